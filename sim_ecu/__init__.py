@@ -1,0 +1,1 @@
+"""Simulated drive ECU: plant models, inverter, FOC, scenarios and the CAN-facing ECU loop."""

@@ -1,0 +1,1 @@
+"""Continuous-time plant models, integrated more accurately than the estimators' own models."""
