@@ -144,12 +144,16 @@ class PmsmParams:
         return 1.5 * self.n_p * self.psi_f
 
     def nominal(self) -> Rating:
-        """The rating, or one derived from the parameters (3000 r/min, back-EMF-limited)."""
+        """The rating, or one derived from the parameters when the TOML gives none.
+
+        Without a `[rating]` table: 3000 r/min, u_n = back-EMF there plus 15 % headroom, and i_n
+        at which the stator resistance drops 5 % of u_n (a typical copper-loss share).
+        """
         if self.rating is not None:
             return self.rating
         w_M_n = 3000.0 * 2.0 * math.pi / 60.0
         u_n = self.n_p * w_M_n * self.psi_f * 1.15
-        i_n = max(1.0, 0.3 * u_n / max(self.R_s, 1e-3) / 10.0)
+        i_n = 0.05 * u_n / self.R_s
         return Rating(i_n=i_n, u_n=u_n, w_M_n=w_M_n, tau_n=self.K_t * i_n)
 
 
