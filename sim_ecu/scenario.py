@@ -1,0 +1,424 @@
+"""Drive scenarios as data: TOML files under `sim_ecu/scenarios/`, loaded into a frozen `Scenario`.
+
+Format (all speeds mechanical rad/s, torques N m, times s; every key is checked)::
+
+    [scenario]
+    description = "..."
+    machine = "im-paper"        # sim_ecu/machines/<name>.toml, or a path (relative to this file);
+                                # or give an inline [machine] table (+ optional [rating]) instead
+    T_s = 1e-4                  # optional: overrides the machine file's [sample] T_s
+    duration = 9.0
+    U_DC = 560.0                # V
+    seed = 1                    # noise seed
+    feedback = "sensored"       # default control feedback: "sensored" | "estimator"
+    mechanics = "dynamic"       # "imposed": w_M follows [speed] exactly, the load profile is
+                                # the torque command (a dynamometer holds the speed)
+    n_sub = 4                   # RK4 sub-steps per sample
+
+    [initial]                   # optional
+    w_M = 0.0
+    theta_M = 0.0
+    premagnetise = false        # IM: start at rotor flux psi_ref on the alpha axis
+
+    [speed]                     # w_M reference, piecewise: held, stepped, ramped
+    initial = 2.0
+    steps = [{ t = 2.0, value = 80.0 }]
+    ramps = [{ t0 = 1.0, t1 = 3.0, value = -10.0 }]   # linear from the value held at t0
+
+    [load]                      # tau_L, same shape, plus
+    k_w = 0.0                   # speed-proportional load tau_L += k_w w_M (N m s/rad)
+
+    [[parameter_steps]]         # the *true* plant parameter jumps by `factor` at t
+    param = "R_s"               # induction: R_s R_r L_s L_r L_m J B; pmsm: R_s L_s psi_f J B
+    t = 3.0
+    factor = 1.2
+
+    [noise]
+    i_sigma = 0.0               # A, gaussian current-sensor noise (per phase-frame axis)
+    i_lsb = 0.0                 # A, current quantisation step (0: none)
+    dead_time_voltage = 0.0     # V per phase
+    dead_time_band = 0.0        # A, linear zone of the dead-time sign
+    tau_L_sigma = 0.0           # N m, white load-torque noise per sample (process noise)
+
+    [controller]                # optional FOC overrides, names of sim_ecu.foc.FocGains
+
+    [segments]                  # named metric windows [t0, t1]
+    "2 rad/s" = [0.5, 2.0]
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.machines import (
+    ConfigError,
+    InductionMachineParams,
+    MachineParams,
+    load_machine,
+    machine_from_dict,
+)
+from sim_ecu.foc import OVERRIDABLE, derive_gains
+
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+MACHINE_DIR = Path(__file__).resolve().parent / "machines"
+
+STEPPABLE = {
+    "induction": ("R_s", "R_r", "L_s", "L_r", "L_m", "J", "B"),
+    "pmsm": ("R_s", "L_s", "psi_f", "J", "B"),
+}
+
+
+@dataclass(frozen=True)
+class Profile:
+    """Piecewise signal: `initial`, then steps (t, value) and ramps (t0, t1, value), in time order."""
+
+    initial: float = 0.0
+    steps: tuple[tuple[float, float], ...] = ()
+    ramps: tuple[tuple[float, float, float], ...] = ()
+
+    def breakpoints(self) -> tuple[np.ndarray, np.ndarray]:
+        """(t, value) corners of the piecewise-linear signal; a step is two corners at one t."""
+        events = [(t, t, v) for t, v in self.steps] + list(self.ramps)
+        events.sort(key=lambda e: e[0])
+        ts, vs = [0.0], [self.initial]
+        for t0, t1, v in events:
+            ts += [t0, t1]
+            vs += [vs[-1], v]
+        return np.array(ts), np.array(vs)
+
+    def sample(self, t: np.ndarray) -> np.ndarray:
+        """Values at times t (s)."""
+        bt, bv = self.breakpoints()
+        t = np.asarray(t, dtype=np.float64)
+        i = np.searchsorted(bt, t, side="right") - 1
+        i = np.clip(i, 0, len(bt) - 1)
+        j = np.minimum(i + 1, len(bt) - 1)
+        dt = bt[j] - bt[i]
+        frac = np.where(dt > 0, (t - bt[i]) / np.where(dt > 0, dt, 1.0), 0.0)
+        frac = np.where(j == i, 0.0, np.clip(frac, 0.0, 1.0))
+        return bv[i] + frac * (bv[j] - bv[i])
+
+    def __call__(self, t: float) -> float:
+        return float(self.sample(np.array([t]))[0])
+
+
+@dataclass(frozen=True)
+class ParameterStep:
+    """At time t (s) the true plant parameter `param` becomes factor x its initial value."""
+
+    param: str
+    t: float
+    factor: float
+
+
+@dataclass(frozen=True)
+class NoiseSettings:
+    """i_sigma (A), i_lsb (A), dead_time_voltage (V), dead_time_band (A), tau_L_sigma (N m)."""
+
+    i_sigma: float = 0.0
+    i_lsb: float = 0.0
+    dead_time_voltage: float = 0.0
+    dead_time_band: float = 0.0
+    tau_L_sigma: float = 0.0
+
+
+@dataclass(frozen=True)
+class InitialState:
+    w_M: float = 0.0
+    theta_M: float = 0.0
+    premagnetise: bool = False
+
+
+@dataclass(frozen=True)
+class Segment:
+    name: str
+    t0: float
+    t1: float
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A whole drive scenario; see the module docstring for the TOML it comes from."""
+
+    name: str
+    params: MachineParams
+    T_s: float
+    duration: float
+    U_DC: float
+    speed: Profile
+    load: Profile = field(default_factory=Profile)
+    load_k_w: float = 0.0
+    parameter_steps: tuple[ParameterStep, ...] = ()
+    noise: NoiseSettings = field(default_factory=NoiseSettings)
+    initial: InitialState = field(default_factory=InitialState)
+    feedback: str = "sensored"
+    mechanics: str = "dynamic"
+    n_sub: int = 4
+    seed: int = 0
+    controller: tuple[tuple[str, Any], ...] = ()
+    segments: tuple[Segment, ...] = ()
+    description: str = ""
+    machine: str = "inline"
+    source: str = ""
+
+    @property
+    def machine_type(self) -> str:
+        return self.params.type
+
+    @property
+    def n_samples(self) -> int:
+        return int(round(self.duration / self.T_s))
+
+    @property
+    def controller_overrides(self) -> dict[str, Any]:
+        return dict(self.controller)
+
+    def segment(self, name: str) -> Segment:
+        for s in self.segments:
+            if s.name == name:
+                return s
+        raise ConfigError(f"scenario {self.name!r}: no segment {name!r}; known: {', '.join(s.name for s in self.segments)}")
+
+    def shortened(self, duration: float) -> "Scenario":
+        """The same scenario cut to `duration` (s); segments are clipped or dropped."""
+        segs = tuple(Segment(s.name, s.t0, min(s.t1, duration)) for s in self.segments if s.t0 < duration)
+        return replace(self, duration=float(duration), segments=segs)
+
+
+# ---------------------------------------------------------------------------------------------
+# loading
+
+def scenario_names() -> list[str]:
+    """Names of the built-in scenarios."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A built-in scenario by name, or a scenario TOML by path; ConfigError on any problem."""
+    s = str(name_or_path)
+    path = Path(s)
+    if not (s.endswith(".toml") or "/" in s or path.exists()):
+        path = SCENARIO_DIR / f"{s}.toml"
+        if not path.exists():
+            raise ConfigError(f"unknown scenario {s!r}; known: {', '.join(scenario_names())}")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: scenario file not found") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read scenario file: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: malformed TOML: {exc}") from None
+    try:
+        return scenario_from_dict(data, name=path.stem, base_dir=path.parent, source=str(path))
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+_TOP = {"scenario", "machine", "rating", "initial", "speed", "load", "parameter_steps", "noise",
+        "controller", "segments"}
+_SCENARIO_KEYS = {"name", "description", "machine", "T_s", "duration", "U_DC", "seed", "feedback",
+                  "mechanics", "n_sub"}
+
+
+def _table(data: dict, key: str, where: str = "") -> dict:
+    v = data.get(key, {})
+    if not isinstance(v, dict):
+        raise ConfigError(f"{where}{key}: expected a table")
+    return v
+
+
+def _check_keys(table: dict, allowed: set[str] | tuple[str, ...], where: str) -> None:
+    unknown = sorted(set(table) - set(allowed))
+    if unknown:
+        raise ConfigError(f"unknown key {unknown[0]!r} in [{where}] (allowed: {', '.join(sorted(allowed))})")
+
+
+def _num(table: dict, key: str, where: str, default: float | None = None, *, lo: float | None = None,
+         positive: bool = False) -> float:
+    if key not in table:
+        if default is None:
+            raise ConfigError(f"[{where}] missing key {key!r}")
+        return float(default)
+    v = table[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ConfigError(f"{where}.{key} must be a finite number, got {v!r}")
+    if positive and not v > 0:
+        raise ConfigError(f"{where}.{key} must be > 0, got {v!r}")
+    if lo is not None and v < lo:
+        raise ConfigError(f"{where}.{key} must be >= {lo}, got {v!r}")
+    return float(v)
+
+
+def _profile(table: dict, where: str, extra: set[str] = frozenset()) -> Profile:
+    _check_keys(table, {"initial", "steps", "ramps"} | set(extra), where)
+    initial = _num(table, "initial", where, 0.0)
+    steps, ramps = [], []
+    for i, st in enumerate(table.get("steps", [])):
+        w = f"{where}.steps[{i}]"
+        if not isinstance(st, dict):
+            raise ConfigError(f"{w}: expected a table {{ t = ..., value = ... }}")
+        _check_keys(st, {"t", "value"}, w)
+        steps.append((_num(st, "t", w, lo=0.0), _num(st, "value", w)))
+    for i, r in enumerate(table.get("ramps", [])):
+        w = f"{where}.ramps[{i}]"
+        if not isinstance(r, dict):
+            raise ConfigError(f"{w}: expected a table {{ t0 = ..., t1 = ..., value = ... }}")
+        _check_keys(r, {"t0", "t1", "value"}, w)
+        t0, t1 = _num(r, "t0", w, lo=0.0), _num(r, "t1", w, lo=0.0)
+        if not t1 > t0:
+            raise ConfigError(f"{w}: t1 ({t1}) must be after t0 ({t0})")
+        ramps.append((t0, t1, _num(r, "value", w)))
+    events = sorted([(t, t) for t, _ in steps] + [(a, b) for a, b, _ in ramps])
+    for (a0, a1), (b0, _) in zip(events, events[1:]):
+        if b0 < a1 or (a0 == a1 == b0):
+            raise ConfigError(f"{where}: steps/ramps overlap at t = {b0}")
+    return Profile(initial, tuple(sorted(steps)), tuple(sorted(ramps)))
+
+
+def scenario_from_dict(data: dict[str, Any], name: str = "scenario", base_dir: Path | None = None,
+                       source: str = "<dict>") -> Scenario:
+    """Validate and build a Scenario from parsed TOML."""
+    _check_keys(data, _TOP, "top level")
+    sc = _table(data, "scenario")
+    _check_keys(sc, _SCENARIO_KEYS, "scenario")
+    name = str(sc.get("name", name))
+
+    # machine: by name/path, or inline
+    if "machine" in sc and "machine" in data:
+        raise ConfigError("give either scenario.machine or an inline [machine] table, not both")
+    T_s_machine = None
+    if "machine" in data:
+        m = dict(_table(data, "machine"))
+        if "rating" in data:
+            m["rating"] = _table(data, "rating")
+        params = machine_from_dict(m)
+        machine_name = "inline"
+    elif "machine" in sc:
+        ref = sc["machine"]
+        if not isinstance(ref, str):
+            raise ConfigError(f"scenario.machine must be a name or path, got {ref!r}")
+        if "rating" in data:
+            raise ConfigError("[rating] only goes with an inline [machine] table")
+        mpath = Path(ref)
+        if ref.endswith(".toml") or "/" in ref:
+            if not mpath.is_absolute() and base_dir is not None:
+                mpath = base_dir / mpath
+        else:
+            mpath = MACHINE_DIR / f"{ref}.toml"
+            if not mpath.exists():
+                known = sorted(p.stem for p in MACHINE_DIR.glob("*.toml"))
+                raise ConfigError(f"unknown machine {ref!r}; known: {', '.join(known)}")
+        spec = load_machine(mpath)
+        params, T_s_machine, machine_name = spec.params, spec.T_s, ref
+    else:
+        raise ConfigError("no machine: set scenario.machine or give an inline [machine] table")
+
+    if "T_s" in sc:
+        T_s = _num(sc, "T_s", "scenario", positive=True)
+        if not T_s < 1:
+            raise ConfigError(f"scenario.T_s must be a period in seconds (0 < T_s < 1), got {T_s}")
+    elif T_s_machine is not None:
+        T_s = T_s_machine
+    else:
+        raise ConfigError("[scenario] missing key 'T_s' (needed with an inline machine)")
+    duration = _num(sc, "duration", "scenario", positive=True)
+    U_DC = _num(sc, "U_DC", "scenario", positive=True)
+    seed = sc.get("seed", 0)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ConfigError(f"scenario.seed must be a non-negative integer, got {seed!r}")
+    feedback = sc.get("feedback", "sensored")
+    if feedback not in ("sensored", "estimator"):
+        raise ConfigError(f"scenario.feedback must be 'sensored' or 'estimator', got {feedback!r}")
+    mechanics = sc.get("mechanics", "dynamic")
+    if mechanics not in ("dynamic", "imposed"):
+        raise ConfigError(f"scenario.mechanics must be 'dynamic' or 'imposed', got {mechanics!r}")
+    n_sub = sc.get("n_sub", 4)
+    if not isinstance(n_sub, int) or isinstance(n_sub, bool) or not 1 <= n_sub <= 100:
+        raise ConfigError(f"scenario.n_sub must be an integer in 1..100, got {n_sub!r}")
+    description = sc.get("description", "")
+    if not isinstance(description, str):
+        raise ConfigError("scenario.description must be a string")
+
+    it = _table(data, "initial")
+    _check_keys(it, {"w_M", "theta_M", "premagnetise"}, "initial")
+    pre = it.get("premagnetise", False)
+    if not isinstance(pre, bool):
+        raise ConfigError(f"initial.premagnetise must be true or false, got {pre!r}")
+    if pre and params.type != "induction":
+        raise ConfigError("initial.premagnetise only applies to an induction machine")
+    initial = InitialState(_num(it, "w_M", "initial", 0.0), _num(it, "theta_M", "initial", 0.0), pre)
+
+    if "speed" not in data:
+        raise ConfigError("missing [speed] table")
+    speed = _profile(_table(data, "speed"), "speed")
+    lt = _table(data, "load")
+    load = _profile(lt, "load", {"k_w"})
+    k_w = _num(lt, "k_w", "load", 0.0, lo=0.0)
+
+    psteps = data.get("parameter_steps", [])
+    if not isinstance(psteps, list):
+        raise ConfigError("parameter_steps: expected an array of tables [[parameter_steps]]")
+    steps = []
+    for i, st in enumerate(psteps):
+        w = f"parameter_steps[{i}]"
+        if not isinstance(st, dict):
+            raise ConfigError(f"{w}: expected a table")
+        _check_keys(st, {"param", "t", "factor"}, w)
+        p = st.get("param")
+        if p not in STEPPABLE[params.type]:
+            raise ConfigError(f"{w}.param must be one of {', '.join(STEPPABLE[params.type])} for a "
+                              f"{params.type} machine, got {p!r}")
+        steps.append(ParameterStep(p, _num(st, "t", w, lo=0.0), _num(st, "factor", w, positive=True)))
+    steps.sort(key=lambda s: s.t)
+    # every intermediate parameter set must be a valid machine
+    current = params
+    for st in steps:
+        try:
+            current = replace(current, **{st.param: getattr(params, st.param) * st.factor})
+        except ConfigError as exc:
+            raise ConfigError(f"parameter step {st.param} x{st.factor} at t = {st.t}: {exc}") from None
+
+    nt = _table(data, "noise")
+    _check_keys(nt, {"i_sigma", "i_lsb", "dead_time_voltage", "dead_time_band", "tau_L_sigma"}, "noise")
+    noise = NoiseSettings(*(_num(nt, k, "noise", 0.0, lo=0.0) for k in
+                            ("i_sigma", "i_lsb", "dead_time_voltage", "dead_time_band", "tau_L_sigma")))
+
+    ct = _table(data, "controller")
+    _check_keys(ct, set(OVERRIDABLE), "controller")
+    for k, v in ct.items():
+        if k == "anti_windup":
+            if not isinstance(v, bool):
+                raise ConfigError(f"controller.anti_windup must be true or false, got {v!r}")
+        else:
+            _num(ct, k, "controller", lo=0.0)
+    derive_gains(params, T_s, ct)  # validates the combination
+
+    segs = []
+    for sname, rng in _table(data, "segments").items():
+        if (not isinstance(rng, list) or len(rng) != 2
+                or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in rng)):
+            raise ConfigError(f"segments.{sname!r} must be [t0, t1], got {rng!r}")
+        t0, t1 = float(rng[0]), float(rng[1])
+        if not 0 <= t0 < t1 <= duration + 1e-12:
+            raise ConfigError(f"segments.{sname!r} = [{t0}, {t1}] must satisfy 0 <= t0 < t1 <= duration ({duration})")
+        segs.append(Segment(sname, t0, t1))
+
+    return Scenario(
+        name=name, params=params, T_s=T_s, duration=duration, U_DC=U_DC, speed=speed, load=load,
+        load_k_w=k_w, parameter_steps=tuple(steps), noise=noise, initial=initial, feedback=feedback,
+        mechanics=mechanics, n_sub=n_sub, seed=seed, controller=tuple(sorted(ct.items())),
+        segments=tuple(segs), description=description, machine=machine_name, source=source,
+    )
+
+
+def is_induction(scenario: Scenario) -> bool:
+    return isinstance(scenario.params, InductionMachineParams)
