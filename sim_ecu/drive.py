@@ -272,9 +272,13 @@ class Trajectory:
     tau_L: np.ndarray
     tau_M: np.ndarray
     w_M_ref: np.ndarray
+    R_s: np.ndarray | None = None
+    """True plant R_s (ohm), L_s (H), J (kg m^2) in effect from t_k (after parameter steps)."""
+    L_s: np.ndarray | None = None
+    J: np.ndarray | None = None
 
     @classmethod
-    def from_rows(cls, scenario: Scenario, rows: np.ndarray) -> "Trajectory":
+    def from_rows(cls, scenario: Scenario, rows: np.ndarray, params: np.ndarray | None = None) -> "Trajectory":
         c = {name: rows[:, i].copy() for i, name in enumerate(MEAS_FIELDS)}
         pair = lambda a, b: np.column_stack([c[a], c[b]])  # noqa: E731
         return cls(
@@ -284,6 +288,9 @@ class Trajectory:
             i_s_ab_true=pair("i_alpha_true", "i_beta_true"), psi_r_ab=pair("psi_r_alpha", "psi_r_beta"),
             w_M=c["w_M"], w_m=c["w_m"], theta_e=c["theta_e"], theta_M=c["theta_M"],
             tau_L=c["tau_L"], tau_M=c["tau_M"], w_M_ref=c["w_M_ref"],
+            R_s=None if params is None else params[:, 0].copy(),
+            L_s=None if params is None else params[:, 1].copy(),
+            J=None if params is None else params[:, 2].copy(),
         )
 
     def __len__(self) -> int:
@@ -300,12 +307,16 @@ class Trajectory:
         return i_al, 0.5 * (-i_al + SQRT3 * i_be)
 
     def to_csv(self, path: str | Path) -> None:
-        """The replay CSV: t, i_a, i_b, u_alpha, u_beta, then truth w_m, w_M, theta_e,
-        psi_r_alpha, psi_r_beta, tau_L (SI units, one header line)."""
+        """The replay CSV: t, i_a, i_b, u_alpha, u_beta, then w_M_enc, w_M_ref and truth w_m, w_M,
+        theta_e, psi_r_alpha, psi_r_beta, tau_L (and R_s, L_s, J when recorded); SI units,
+        one header line."""
         i_a, i_b = self.phase_currents()
-        cols = [self.t, i_a, i_b, self.u_s_ab[:, 0], self.u_s_ab[:, 1], self.w_m, self.w_M,
-                self.theta_e, self.psi_r_ab[:, 0], self.psi_r_ab[:, 1], self.tau_L]
-        header = "t,i_a,i_b,u_alpha,u_beta,w_m,w_M,theta_e,psi_r_alpha,psi_r_beta,tau_L"
+        cols = [self.t, i_a, i_b, self.u_s_ab[:, 0], self.u_s_ab[:, 1], self.w_M_enc, self.w_M_ref,
+                self.w_m, self.w_M, self.theta_e, self.psi_r_ab[:, 0], self.psi_r_ab[:, 1], self.tau_L]
+        header = "t,i_a,i_b,u_alpha,u_beta,w_M_enc,w_M_ref,w_m,w_M,theta_e,psi_r_alpha,psi_r_beta,tau_L"
+        if self.R_s is not None and self.L_s is not None and self.J is not None:
+            cols += [self.R_s, self.L_s, self.J]
+            header += ",R_s,L_s,J"
         np.savetxt(path, np.column_stack(cols), delimiter=",", header=header, comments="", fmt="%.10g")
 
     def to_sample_batch(self):
@@ -323,6 +334,8 @@ def run(scenario: Scenario | str, seed: int | None = None, progress: bool = Fals
     sim = DriveSimulation(scenario, seed=seed)
     n = sim.n_samples
     rows = np.empty((n, N_MEAS))
+    prm = np.empty((n, 3))
+    idx = [sim._mod.PARAM_INDEX[k] for k in ("R_s", "L_s", "J")]
     it = range(n)
     if progress:
         from tqdm import tqdm
@@ -331,4 +344,5 @@ def run(scenario: Scenario | str, seed: int | None = None, progress: bool = Fals
     for k in it:
         rows[k] = sim._measure_values()
         sim.actuate(None)
-    return Trajectory.from_rows(scenario, rows)
+        prm[k] = sim._p[idx]
+    return Trajectory.from_rows(scenario, rows, prm)
