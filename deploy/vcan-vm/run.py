@@ -49,12 +49,28 @@ def _check_path(p: str, what: str) -> str:
 
 
 # --------------------------------------------------------------------------- pure parts
+def with_default_paths(pytest_args: list[str], repo: str, default: str = "tests/vcan") -> list[str]:
+    """Add ``tests/vcan`` unless the args already name a test path (else pytest would
+    collect every test module of the repo: slow under emulation)."""
+    for a in pytest_args:
+        if a.startswith("-"):
+            continue
+        target = a.split("::", 1)[0]
+        if os.path.exists(os.path.join(repo, target)):
+            return list(pytest_args)
+    return [*pytest_args, default]
+
+
 def guest_script(*, repo: str, python: str, rundir: str, numba_cache: str,
-                 pytest_args: list[str], extra_env: dict[str, str] | None = None) -> str:
+                 pytest_args: list[str], extra_env: dict[str, str] | None = None,
+                 junit: bool = False) -> str:
     """Shell script run by the guest's init as ``chroot /host /bin/sh guest.sh``."""
     q = shlex.quote
-    args = list(pytest_args) or ["tests/vcan"]
-    cmd = [python, "-m", "pytest", "-p", "no:cacheprovider", "-m", "vcan", *args]
+    args = with_default_paths(list(pytest_args), repo)
+    cmd = [python, "-m", "pytest", "-p", "no:cacheprovider", "-m", "vcan"]
+    if junit:
+        cmd.append(f"--junitxml={rundir}/junit.xml")
+    cmd += args
     env = {
         "HOME": "/tmp",
         "TMPDIR": "/tmp",
@@ -64,6 +80,7 @@ def guest_script(*, repo: str, python: str, rundir: str, numba_cache: str,
         "PYTHONDONTWRITEBYTECODE": "1",  # the host root is read-only in the guest
         "NUMBA_CPU_NAME": "generic",     # host-CPU code may not run under -cpu max
         "NUMBA_CACHE_DIR": numba_cache,  # shared with the host warm-up, never the repo
+        "HYPOTHESIS_STORAGE_DIRECTORY": "/tmp/.hypothesis",
         "FLUXTRACK_IN_VCAN_VM": "1",
         "FLUXTRACK_VCAN_CHANNEL": "vcan0",
     }
@@ -218,6 +235,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--summary", action="store_true",
                     help="don't stream the console; print only a one-line summary (and the "
                          "pytest log tail on failure)")
+    ap.add_argument("--junitxml", metavar="PATH",
+                    help="copy the guest's pytest JUnit XML report to PATH on the host")
     ap.add_argument("--check", action="store_true", help="only check prerequisites (exit 0 or 3)")
     a = ap.parse_args(argv)
 
@@ -250,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     prune_runs(runs)
     (rundir / "guest.sh").write_text(guest_script(
         repo=repo, python=python, rundir=str(rundir), numba_cache=str(numba_cache),
-        pytest_args=pytest_args, extra_env=extra_env))
+        pytest_args=pytest_args, extra_env=extra_env, junit=bool(a.junitxml)))
 
     t_start = time.monotonic()
     if a.warm_numba:
@@ -271,6 +290,10 @@ def main(argv: list[str] | None = None) -> int:
     console = rundir / "console.log"
     status, wall, boot = run_vm(cmd, console, a.timeout, stream=not a.summary)
     rc_py = read_exit_code(rundir)
+    if a.junitxml and (rundir / "junit.xml").is_file():
+        dst = Path(a.junitxml)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(rundir / "junit.xml", dst)
     total = time.monotonic() - t_start
     boot_s = f", boot {boot:.1f}s" if boot is not None else ""
 

@@ -141,7 +141,7 @@ def test_fd_frame_not_delivered_to_classic_socket(vcan_fd_channel):
     assert [m.arbitration_id for m in got] == [0x56]
 
 
-def test_kernel_filters_keep_foreign_ids_out(vcan_channel, time_scale):
+def test_kernel_filters_keep_foreign_ids_out(vcan_channel):
     filters = [
         {"can_id": 0x123, "can_mask": 0x7FF, "extended": False},       # exactly 0x123 (11-bit)
         {"can_id": 0x18FF0000, "can_mask": 0x1FFF0000, "extended": True},  # 29-bit 0x18FFxxxx
@@ -159,8 +159,10 @@ def test_kernel_filters_keep_foreign_ids_out(vcan_channel, time_scale):
         wanted = [(0x123, False), (0x18FF1234, True)]
         for arb, ext in wanted:
             tx.send(can.Message(arbitration_id=arb, is_extended_id=ext, data=b"\x01"))
-        got = _recv_ids(rx, 3, 2.0 * min(time_scale, 3))
+        got = _recv_ids(rx, len(wanted), 10.0)
+        extra = rx.recv(timeout=0.5)
     assert [(m.arbitration_id, m.is_extended_id) for m in got] == wanted
+    assert extra is None, f"unexpected frame passed the filters: {extra}"
 
 
 def test_receive_timestamps_are_kernel_timestamps(vcan_channel):
@@ -187,17 +189,34 @@ def test_receive_timestamps_are_kernel_timestamps(vcan_channel):
 
 
 def test_error_frame_reception_does_not_break_normal_traffic(vcan_channel, can_process, time_scale):
+    """With every error class enabled, normal traffic is unaffected and an error frame is
+    delivered as such (and only to sockets that asked for error frames)."""
     n = 50
+    CAN_ERR_CRTL, CAN_ERR_CRTL_RX_WARNING = 0x04, 0x04
     sender = can_process(BURST_SENDER, vcan_channel, n)
-    with _bus(vcan_channel, ignore_rx_error_frames=False) as rx:
-        # make sure every error class is enabled on this socket (CAN_RAW_ERR_FILTER = CAN_ERR_MASK)
+    with _bus(vcan_channel, ignore_rx_error_frames=False) as rx, \
+            _bus(vcan_channel, ignore_rx_error_frames=True) as rx_plain, _bus(vcan_channel) as tx:
+        # every error class enabled on rx (CAN_RAW_ERR_FILTER = CAN_ERR_MASK)
         SOL_CAN_RAW, CAN_RAW_ERR_FILTER = socket.SOL_CAN_BASE + socket.CAN_RAW, 2
         rx.socket.setsockopt(SOL_CAN_RAW, CAN_RAW_ERR_FILTER, 0x1FFFFFFF)
         mask, = struct.unpack("I", rx.socket.getsockopt(SOL_CAN_RAW, CAN_RAW_ERR_FILTER, 4))
         assert mask == 0x1FFFFFFF
         sender.wait_line("READY", 20 * time_scale)
         sender.send("GO")
-        got = _recv_ids(rx, n, 20 * time_scale, want=lambda m: m.arbitration_id == 0x321)
-    sender.wait_line("SENT", 20 * time_scale)
-    assert [struct.unpack("<I", bytes(m.data))[0] for m in got] == list(range(n))
-    assert not any(m.is_error_frame for m in got)
+        sender.wait_line("SENT", 20 * time_scale)
+        # a controller-problem error frame (as a driver would report it), then normal traffic
+        tx.send(can.Message(arbitration_id=CAN_ERR_CRTL, is_error_frame=True, is_extended_id=False,
+                            data=bytes([0, CAN_ERR_CRTL_RX_WARNING, 0, 0, 0, 0, 0, 0])))
+        tx.send(can.Message(arbitration_id=0x322, is_extended_id=False, data=b"\x42"))
+        got = _recv_ids(rx, n + 2, 20 * time_scale)
+        got_plain = _recv_ids(rx_plain, n + 1, 20 * time_scale)
+        assert rx_plain.recv(timeout=0.3) is None
+    normal = [m for m in got if not m.is_error_frame]
+    errors = [m for m in got if m.is_error_frame]
+    assert [struct.unpack("<I", bytes(m.data))[0] for m in normal[:n]] == list(range(n))
+    assert normal[n].arbitration_id == 0x322 and bytes(normal[n].data) == b"\x42"
+    assert len(errors) == 1
+    assert errors[0].arbitration_id & 0x1FFFFFFF == CAN_ERR_CRTL
+    assert errors[0].data[1] == CAN_ERR_CRTL_RX_WARNING
+    assert not any(m.is_error_frame for m in got_plain)
+    assert [m.arbitration_id for m in got_plain] == [0x321] * n + [0x322]
