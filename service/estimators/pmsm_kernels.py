@@ -1,0 +1,245 @@
+"""Compiled hot path of the PMSM estimators: EKF step, load-disturbance observers, batch loop.
+
+Everything an estimator instance owns lives in ONE preallocated float64 array `mem` (config,
+state, covariance, observer states, health, workspace), so that a step from Python is a
+single cheap numba call with one array and four floats, and the kernels allocate nothing.
+The layout is given by the index constants below; `service.estimators.pmsm_ekf` fills it.
+
+One step (sample k: current at t_k, voltage mean over [t_k - T_s, t_k)):
+  1. reject if any input is non-finite (counted, state and covariance untouched);
+  2. EKF predict k-1 -> k with u_k (`pmsm_model.transition`), P = F P F^T + Q;
+  3. EKF correct with i_k, H = [I_2 0]; Joseph form; P symmetrised, diagonal floored;
+     NIS = nu^T S^-1 nu (chi-square, 2 dof); theta wrapped to (-pi, pi];
+  4. both load observers advance on the corrected estimate (disturbance.py documents them);
+  5. health: CONVERGING while fewer than CONV_N samples or var(theta) > TH_VAR_MAX,
+     DEGRADED while the averaged NIS exceeds NIS_HI, else VALID.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from service.estimators.disturbance import (
+    DOB_DELTA,
+    DOB_SIZE,
+    MECH_SIZE,
+    MECH_TAU,
+    dob_reset,
+    dob_step,
+    mech_reset,
+    mech_step,
+)
+from service.estimators.pmsm_model import transition, wrap_angle
+
+# --- config ---------------------------------------------------------------------------------
+C_R_S, C_L_S, C_PSI_F, C_N_P, C_J, C_B, C_T_S, C_METHOD = 0, 1, 2, 3, 4, 5, 6, 7
+C_R_I = 8  # measurement noise variance per current component (A^2)
+C_NIS_ALPHA = 9  # exponential averaging weight of the NIS
+C_NIS_HI = 10  # averaged NIS above this -> DEGRADED
+C_CONV_N = 11  # samples after reset before VALID can be reported
+C_TH_VAR_MAX = 12  # theta variance (rad^2) above which the angle counts as not converged
+C_T_I = 13  # disturbance-observer filter time constant (s)
+C_MECH_L1 = 14  # mechanical observer gains (current-estimator form)
+C_MECH_L2 = 15
+C_P_FLOOR = 16  # smallest allowed covariance diagonal
+C_DOB_FILTER_TAU = 17  # 1.0: low-pass tau_M with the same filter as the derivative
+Q0 = 20  # Q (4x4, row-major)
+P00 = 36  # P(0) (4x4)
+X00 = 52  # x(0)
+# --- state ----------------------------------------------------------------------------------
+X0 = 56  # x = [i_alpha, i_beta, w_e, theta_e]
+P0 = 60  # P (4x4)
+S_NIS = 76
+S_NIS_AVG = 77
+S_N_OK = 78
+S_REJ = 79
+S_HEALTH = 80
+D_W_PREV = 81  # disturbance observer state (disturbance.DOB_* layout)
+D_DELTA = D_W_PREV + DOB_DELTA  # Delta_hat (N m)
+D_TAU_M = 85  # electrical torque from the estimate (N m)
+M_W = 86  # mechanical observer state (disturbance.MECH_* layout)
+M_TAU = M_W + MECH_TAU  # its tau_L_hat (N m)
+# --- workspace ------------------------------------------------------------------------------
+W_XP = 96
+W_F = 100
+W_FP = 116
+W_M = 132
+W_BX = 148
+W_BP = 152
+W_K = 168
+MEM_SIZE = 184
+
+# output columns of the batch kernel
+O_W_E, O_TH, O_TAU_DOB, O_TAU_MECH, O_W_MECH, O_NIS, O_STATE, O_TAU_M, O_I_A, O_I_B = range(10)
+N_OUT = 10
+
+ST_INIT, ST_CONVERGING, ST_VALID, ST_DEGRADED = 0, 1, 2, 3
+
+
+@njit(cache=True, nogil=True)
+def pmsm_reset(mem: np.ndarray) -> None:
+    """Initial state and covariance from the X00/P00 config; observers and health cleared."""
+    for i in range(4):
+        mem[X0 + i] = mem[X00 + i]
+    mem[X0 + 3] = wrap_angle(mem[X0 + 3])
+    for i in range(16):
+        mem[P0 + i] = mem[P00 + i]
+    mem[S_NIS] = 0.0
+    mem[S_NIS_AVG] = 0.0
+    mem[S_N_OK] = 0.0
+    mem[S_HEALTH] = ST_INIT
+    mem[D_TAU_M] = 0.0
+    dob_reset(mem[D_W_PREV:D_W_PREV + DOB_SIZE], mem[X0 + 2] / mem[C_N_P])
+    mech_reset(mem[M_W:M_W + MECH_SIZE], mem[X0 + 2] / mem[C_N_P])
+
+
+@njit(cache=True, nogil=True)
+def _observers(mem: np.ndarray) -> None:
+    """Advance both load observers (disturbance.py) on the corrected EKF state."""
+    n_p = mem[C_N_P]
+    th = mem[X0 + 3]
+    i_q = -mem[X0] * math.sin(th) + mem[X0 + 1] * math.cos(th)
+    tau_M = 1.5 * n_p * mem[C_PSI_F] * i_q
+    mem[D_TAU_M] = tau_M
+    w_M = mem[X0 + 2] / n_p
+    dob_step(mem[D_W_PREV:D_W_PREV + DOB_SIZE], w_M, tau_M, mem[C_J], mem[C_T_I], mem[C_T_S],
+             mem[C_DOB_FILTER_TAU] > 0.5)
+    mech_step(mem[M_W:M_W + MECH_SIZE], w_M, tau_M, mem[C_J], mem[C_B], mem[C_T_S],
+              mem[C_MECH_L1], mem[C_MECH_L2])
+
+
+@njit(cache=True, nogil=True)
+def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -> int:
+    """One EKF + observer step in place. Returns 0 (accepted) or 1 (rejected, state kept)."""
+    if not (math.isfinite(i_a) and math.isfinite(i_b) and math.isfinite(u_a) and math.isfinite(u_b)):
+        mem[S_REJ] += 1.0
+        return 1
+    for i in range(4):
+        mem[W_BX + i] = mem[X0 + i]
+    for i in range(16):
+        mem[W_BP + i] = mem[P0 + i]
+    x = mem[X0:X0 + 4]
+    P = mem[P0:P0 + 16].reshape((4, 4))
+    xp = mem[W_XP:W_XP + 4]
+    F = mem[W_F:W_F + 16].reshape((4, 4))
+    FP = mem[W_FP:W_FP + 16].reshape((4, 4))
+    M = mem[W_M:W_M + 16].reshape((4, 4))
+    Q = mem[Q0:Q0 + 16].reshape((4, 4))
+    K = mem[W_K:W_K + 8].reshape((4, 2))
+    # predict
+    transition(x, u_a, u_b, mem[C_R_S], mem[C_L_S], mem[C_PSI_F], mem[C_T_S], int(mem[C_METHOD]), xp, F)
+    for i in range(4):
+        for j in range(4):
+            acc = 0.0
+            for k in range(4):
+                acc += F[i, k] * P[k, j]
+            FP[i, j] = acc
+    for i in range(4):
+        for j in range(4):
+            acc = Q[i, j]
+            for k in range(4):
+                acc += FP[i, k] * F[j, k]
+            P[i, j] = acc
+    for i in range(4):
+        x[i] = xp[i]
+    # correct: S = P[:2,:2] + R, K = P[:, :2] S^-1
+    r = mem[C_R_I]
+    s00 = P[0, 0] + r
+    s01 = 0.5 * (P[0, 1] + P[1, 0])
+    s11 = P[1, 1] + r
+    det = s00 * s11 - s01 * s01
+    if not (det > 0.0):
+        for i in range(4):
+            x[i] = mem[W_BX + i]
+        for i in range(16):
+            mem[P0 + i] = mem[W_BP + i]
+        mem[S_REJ] += 1.0
+        return 1
+    inv00 = s11 / det
+    inv01 = -s01 / det
+    inv11 = s00 / det
+    n0 = i_a - x[0]
+    n1 = i_b - x[1]
+    nis = n0 * (inv00 * n0 + inv01 * n1) + n1 * (inv01 * n0 + inv11 * n1)
+    for i in range(4):
+        K[i, 0] = P[i, 0] * inv00 + P[i, 1] * inv01
+        K[i, 1] = P[i, 0] * inv01 + P[i, 1] * inv11
+    for i in range(4):
+        x[i] += K[i, 0] * n0 + K[i, 1] * n1
+    x[3] = wrap_angle(x[3])
+    # Joseph form: P = (I - K H) P (I - K H)^T + K R K^T, M = I - K H
+    for i in range(4):
+        for j in range(4):
+            M[i, j] = 1.0 if i == j else 0.0
+        M[i, 0] -= K[i, 0]
+        M[i, 1] -= K[i, 1]
+    for i in range(4):
+        for j in range(4):
+            acc = 0.0
+            for k in range(4):
+                acc += M[i, k] * P[k, j]
+            FP[i, j] = acc
+    for i in range(4):
+        for j in range(i + 1):
+            acc = r * (K[i, 0] * K[j, 0] + K[i, 1] * K[j, 1])
+            for k in range(4):
+                acc += FP[i, k] * M[j, k]
+            F[i, j] = acc  # F is free after the predict; M is still read
+    floor = mem[C_P_FLOOR]
+    ok = True
+    for i in range(4):
+        for j in range(i + 1):
+            v = F[i, j]
+            P[i, j] = v
+            P[j, i] = v
+        if not (P[i, i] > floor):
+            P[i, i] = floor
+        if not math.isfinite(x[i]):
+            ok = False
+    if not (ok and math.isfinite(nis) and math.isfinite(P[0, 0] + P[1, 1] + P[2, 2] + P[3, 3])):
+        for i in range(4):
+            x[i] = mem[W_BX + i]
+        for i in range(16):
+            mem[P0 + i] = mem[W_BP + i]
+        mem[S_REJ] += 1.0
+        return 1
+    # health
+    n_ok = mem[S_N_OK] + 1.0
+    mem[S_N_OK] = n_ok
+    mem[S_NIS] = nis
+    if n_ok == 1.0:
+        mem[S_NIS_AVG] = nis
+    else:
+        a = mem[C_NIS_ALPHA]
+        mem[S_NIS_AVG] = (1.0 - a) * mem[S_NIS_AVG] + a * nis
+    if n_ok < mem[C_CONV_N] or P[3, 3] > mem[C_TH_VAR_MAX]:
+        mem[S_HEALTH] = ST_CONVERGING
+    elif mem[S_NIS_AVG] > mem[C_NIS_HI]:
+        mem[S_HEALTH] = ST_DEGRADED
+    else:
+        mem[S_HEALTH] = ST_VALID
+    _observers(mem)
+    return 0
+
+
+@njit(cache=True, nogil=True)
+def pmsm_run(mem: np.ndarray, i_ab: np.ndarray, u_ab: np.ndarray, out: np.ndarray) -> int:
+    """Run `pmsm_step` over N samples; one row of `out` (N x N_OUT) per sample. Returns #rejected."""
+    n_rej = 0
+    for k in range(i_ab.shape[0]):
+        rc = pmsm_step(mem, i_ab[k, 0], i_ab[k, 1], u_ab[k, 0], u_ab[k, 1])
+        n_rej += rc
+        out[k, O_W_E] = mem[X0 + 2]
+        out[k, O_TH] = mem[X0 + 3]
+        out[k, O_TAU_DOB] = mem[D_DELTA]
+        out[k, O_TAU_MECH] = mem[M_TAU]
+        out[k, O_W_MECH] = mem[M_W]
+        out[k, O_NIS] = mem[S_NIS]
+        out[k, O_STATE] = ST_DEGRADED if rc != 0 else mem[S_HEALTH]
+        out[k, O_TAU_M] = mem[D_TAU_M]
+        out[k, O_I_A] = mem[X0]
+        out[k, O_I_B] = mem[X0 + 1]
+    return n_rej

@@ -1,0 +1,147 @@
+"""Surface-PMSM model in the stationary frame, as the PMSM EKF sees it.
+
+State x = [i_alpha, i_beta, w_e, theta_e] (A, A, electrical rad/s, electrical rad), input
+u = [u_alpha, u_beta] (V), output y = [i_alpha, i_beta]. The physics (the seed paper's eqs. (1),
+(9), (13) carry sign typos; these are the corrected forms, see shared/notes/models.md)::
+
+    d i_alpha/dt = (-R_s i_alpha + w_e psi_f sin(theta_e) + u_alpha) / L_s
+    d i_beta/dt  = (-R_s i_beta  - w_e psi_f cos(theta_e) + u_beta ) / L_s
+    d w_e/dt     = 0                      (random walk, as the paper models it)
+    d theta_e/dt = w_e
+
+Two discretisations over one sample period T_s, the voltage held at its period mean:
+
+- ``EULER`` (the paper's eq. (14)): x+ = x + T_s f(x, u), F = I + A(x) T_s with the
+  continuous Jacobian A. The back-EMF is taken at the angle at the *start* of the period,
+  which biases the angle estimate by about w_e T_s / 2.
+- ``EXACT`` (default): the speed is constant over the step, so theta advances by w_e T_s
+  exactly and the current ODE is linear with a rotating back-EMF; in complex notation
+  (i = i_alpha + j i_beta, back-EMF = -j w_e psi_f e^{j theta}) its solution is
+
+      i+ = e^{-aT} i + (1 - e^{-aT}) u / (a L_s) - j e^{j theta} g(w_e),
+      g(w) = (w psi_f / L_s) (e^{j w T} - e^{-aT}) / (a + j w),   a = R_s / L_s.
+
+  F is its exact Jacobian. No bias at any speed; costs a few complex exponentials.
+
+All functions are numba-compiled, allocation-free and write into caller-provided arrays.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+EULER = 0
+EXACT = 1
+METHODS: dict[str, int] = {"euler": EULER, "exact": EXACT}
+
+N_X = 4  # state size
+I_A, I_B, W_E, TH_E = 0, 1, 2, 3
+
+
+@njit(cache=True, nogil=True, inline="always")
+def wrap_angle(theta: float) -> float:
+    """Wrap an angle (rad) to (-pi, pi]."""
+    if -math.pi < theta <= math.pi:
+        return theta
+    return theta - 2.0 * math.pi * math.ceil((theta - math.pi) / (2.0 * math.pi))
+
+
+@njit(cache=True, nogil=True)
+def f_continuous(x: np.ndarray, u_a: float, u_b: float, R_s: float, L_s: float, psi_f: float,
+                 out: np.ndarray) -> None:
+    """dx/dt of the continuous model into `out` (A/s, A/s, rad/s^2, rad/s)."""
+    w, th = x[W_E], x[TH_E]
+    out[0] = (-R_s * x[I_A] + w * psi_f * math.sin(th) + u_a) / L_s
+    out[1] = (-R_s * x[I_B] - w * psi_f * math.cos(th) + u_b) / L_s
+    out[2] = 0.0
+    out[3] = w
+
+
+@njit(cache=True, nogil=True)
+def jacobian_continuous(x: np.ndarray, R_s: float, L_s: float, psi_f: float, A: np.ndarray) -> None:
+    """The continuous Jacobian A = df/dx (4x4) into `A`."""
+    w, th = x[W_E], x[TH_E]
+    a = R_s / L_s
+    c = psi_f / L_s
+    s, co = math.sin(th), math.cos(th)
+    for i in range(4):
+        for j in range(4):
+            A[i, j] = 0.0
+    A[0, 0] = -a
+    A[0, 2] = c * s
+    A[0, 3] = c * w * co
+    A[1, 1] = -a
+    A[1, 2] = -c * co
+    A[1, 3] = c * w * s
+    A[3, 2] = 1.0
+
+
+@njit(cache=True, nogil=True)
+def transition(x: np.ndarray, u_a: float, u_b: float, R_s: float, L_s: float, psi_f: float,
+               T_s: float, method: int, x_out: np.ndarray, F: np.ndarray) -> None:
+    """One step k-1 -> k: x_out = phi(x, u) and F = d phi / dx (4x4). theta is wrapped.
+
+    `x_out` may not alias `x`.
+    """
+    i_a, i_b, w, th = x[I_A], x[I_B], x[W_E], x[TH_E]
+    a = R_s / L_s
+    for i in range(4):
+        for j in range(4):
+            F[i, j] = 0.0
+    F[2, 2] = 1.0
+    F[3, 2] = T_s
+    F[3, 3] = 1.0
+    x_out[W_E] = w
+    x_out[TH_E] = wrap_angle(th + w * T_s)
+    if method == EULER:
+        c = psi_f / L_s
+        s, co = math.sin(th), math.cos(th)
+        x_out[I_A] = i_a + T_s * (-a * i_a + c * w * s + u_a / L_s)
+        x_out[I_B] = i_b + T_s * (-a * i_b - c * w * co + u_b / L_s)
+        F[0, 0] = 1.0 - a * T_s
+        F[0, 2] = T_s * c * s
+        F[0, 3] = T_s * c * w * co
+        F[1, 1] = 1.0 - a * T_s
+        F[1, 2] = -T_s * c * co
+        F[1, 3] = T_s * c * w * s
+    else:
+        ed = math.exp(-a * T_s)
+        gain_u = (1.0 - ed) / R_s  # (1 - e^{-aT}) / (a L_s)
+        rot = complex(math.cos(th), math.sin(th))  # e^{j theta}
+        ewt = complex(math.cos(w * T_s), math.sin(w * T_s))  # e^{j w T}
+        den = complex(a, w)
+        num = ewt - ed
+        k = psi_f / L_s
+        g = k * w * num / den
+        # dg/dw = k [num/den + w (jT e^{jwT}/den - j num/den^2)]
+        dg = k * (num / den + w * (1j * T_s * ewt / den - 1j * num / (den * den)))
+        emf = -1j * rot * g
+        x_out[I_A] = ed * i_a + gain_u * u_a + emf.real
+        x_out[I_B] = ed * i_b + gain_u * u_b + emf.imag
+        d_th = rot * g  # d/dtheta of -j e^{j theta} g
+        d_w = -1j * rot * dg
+        F[0, 0] = ed
+        F[1, 1] = ed
+        F[0, 2] = d_w.real
+        F[1, 2] = d_w.imag
+        F[0, 3] = d_th.real
+        F[1, 3] = d_th.imag
+
+
+def transition_py(x, u_ab, params, T_s: float, method: str = "exact") -> tuple[np.ndarray, np.ndarray]:
+    """Convenience wrapper (allocates): returns (x_next, F) for a `PmsmParams`."""
+    x = np.asarray(x, dtype=np.float64)
+    x_out = np.empty(4)
+    F = np.empty((4, 4))
+    transition(x, float(u_ab[0]), float(u_ab[1]), params.R_s, params.L_s, params.psi_f, T_s,
+               METHODS[method], x_out, F)
+    return x_out, F
+
+
+def electrical_torque(i_s_ab, theta_e: float, n_p: int, psi_f: float) -> float:
+    """tau_M = 1.5 n_p psi_f i_q (N m), i_q = -i_alpha sin theta_e + i_beta cos theta_e."""
+    i_q = -i_s_ab[0] * math.sin(theta_e) + i_s_ab[1] * math.cos(theta_e)
+    return 1.5 * n_p * psi_f * i_q
