@@ -1,0 +1,651 @@
+"""fluxtrack frame codec: the DBC (via cantools) + compiled fast paths + AUTOSAR E2E P01.
+
+    codec = Codec.load(drive_id=0)            # dbc/fluxtrack.dbc + dbc/fluxtrack_fd.dbc
+    codec.db                                  # the cantools Database (the reference)
+    codec.drive_id, codec.names               # 0..15; message names
+    codec.frame_id("DRIVE_SAMPLE")            # wire id for this drive (DBC id + drive_id)
+    codec.message_name(0x100)                 # "DRIVE_SAMPLE" (this drive's ids only) or None
+    codec.locate(0x103)                       # ("DRIVE_SAMPLE", 3): any drive, or None
+    codec.is_fd(name), codec.cycle_time_s(name), codec.per_sample(name)
+    codec.signal_names(name), codec.row_names(name), codec.data_id(name)
+
+    enc = codec.encoder("DRIVE_SAMPLE")       # one per sender: holds the E2E counter
+    enc.signal_names                          # ('I_A', 'I_B', 'U_ALPHA', 'U_BETA'): the DBC order
+    data = enc.encode(i_a, i_b, u_alpha, u_beta)   # SI values -> bytes, E2E applied, counter +1
+    enc.saturated                             # values clipped to the signal range so far (never wrapped)
+    enc.encode_dict({"I_A": 1.0, ...})        # by name; missing signals are 0 (clipped into range)
+    fd = codec.encoder("DRIVE_SAMPLE_FD")
+    fd.encode_batch(seq0, rows)               # rows: 1..7 tuples in fd.row_names order
+    par = codec.encoder("EST_PARAMS")         # multiplexed: encode() sends the next page in turn,
+    par.encode_frames(r_s, l_s, J, tau_L, lam, nis)   # or all pages (one frame each)
+
+    rx = codec.receiver()                     # per-message counter supervision state
+    r = rx.decode(frame_id, data, is_fd=False)     # Decoded or Rejection, never raises on bytes
+    if r.ok:   # Decoded: .name .values (signal_names order, SI) .counter .lost .status .rows
+        ...    # .status: E2EStatus.OK / OK_SOME_LOST (lost > 0) / INITIAL; batches: .rows
+    else:      # Rejection: .kind (RejectKind) .frame_id .name .detail (one line)
+        ...
+    rx.stats()                                # ReceiverStats: per RejectKind, lost, resyncs
+    rx.resync(name=None)                      # forget counters (e.g. after a timeout)
+
+Fast path: messages whose signals are little-endian integers and not multiplexed (DRIVE_SAMPLE,
+DRIVE_SAMPLE_FD, DRIVE_ENCODER, SIM_TRUTH, EST_STATE, EST_STATE_FD) get encode and receive
+functions generated from their cantools layout (dbc/layout.py) and `exec`ed at load time:
+straight-line shifts/masks or one precompiled `struct`, the C E2E check, the counter check
+inline. The others (DRIVE_STATUS, EST_STATUS, EST_PARAMS, EST_COMMAND) go through cantools
+behind the same API. Values that cantools would decode with a value table come back as numbers.
+
+Wire ids: drive d sends/receives every message at DBC id + d (base ids are multiples of 0x10).
+E2E data id = the wire id (or E2EDataID + d when the DBC sets that attribute).
+
+Receiver checks, in order: known id (else UNKNOWN_ID, or FOREIGN_DRIVE for another drive's
+fluxtrack id), FD flag (NOT_FD / NOT_CLASSIC), length (BAD_LENGTH), CRC (BAD_CRC; a payload sent
+under another id or drive lands here too: masquerade), content (DECODE_ERROR: N_SAMPLES outside
+1..rows, a bad mux page), then the counter (REPEATED, WRONG_SEQUENCE; see dbc/e2e.py). A rejected
+frame never changes the counter state except as described for WRONG_SEQUENCE resync.
+
+Encoding: values in SI, in `signal_names` order; out-of-range values (incl. +-inf) are clipped to
+the DBC range and counted in `enc.saturated`; NaN raises ValueError; a wrong number of values
+raises TypeError. `bytes` are returned. Counters are per encoder: one encoder per sender.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import struct
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import cantools
+import cantools.database.can as can_db
+from e2e.p01 import e2e_p01_check, e2e_p01_protect
+
+from dbc import DBC_DIR
+from dbc.e2e import (COUNTER_MODULO, DEFAULT_MAX_DELTA, DEFAULT_RESYNC_FRAMES, E2E_KINDS,
+                     CounterSupervisor, E2EStatus, RejectKind)
+from dbc.layout import COUNT_SIGNAL, E2E_SIGNALS, LayoutError, MessageLayout, decode_source, encode_source, layout_of
+
+__all__ = ["Codec", "Encoder", "Receiver", "Decoded", "Rejection", "RejectKind", "E2EStatus",
+           "ReceiverStats", "CodecError", "DEFAULT_PATHS", "N_DRIVES", "DRIVE_ID_MASK"]
+
+DEFAULT_PATHS: tuple[Path, ...] = (DBC_DIR / "fluxtrack.dbc", DBC_DIR / "fluxtrack_fd.dbc")
+N_DRIVES = 16
+DRIVE_ID_MASK = 0xF
+MAX_STANDARD_ID = 0x7FF
+
+
+class CodecError(ValueError):
+    """Bad use of the codec or a DBC it cannot serve (one-line message)."""
+
+
+class Decoded(tuple):
+    """An accepted frame: (name, values, counter, lost, status, rows) with attribute access."""
+
+    __slots__ = ()
+    ok = True
+
+    name = property(lambda self: self[0], doc="message name")
+    values = property(lambda self: self[1], doc="signal values in signal_names order, SI (None: not on this mux page)")
+    counter = property(lambda self: self[2], doc="E2E counter of the frame (None if unprotected)")
+    lost = property(lambda self: self[3], doc="frames of this message lost before this one (counter gap)")
+    status = property(lambda self: self[4], doc="E2EStatus")
+    rows = property(lambda self: self[5], doc="batch messages: the valid rows (row_names order); else None")
+
+    def __repr__(self) -> str:
+        return (f"Decoded(name={self[0]!r}, values={self[1]!r}, counter={self[2]!r}, lost={self[3]!r}, "
+                f"status={self[4]}, rows={self[5]!r})")
+
+
+# Bypass the tuple subclass' Python-level construction on the hot path.
+_new_decoded = functools.partial(tuple.__new__, Decoded)
+
+
+@dataclass(frozen=True, slots=True)
+class Rejection:
+    """A rejected frame; `detail` is a one-line explanation."""
+
+    kind: RejectKind
+    frame_id: int
+    name: str | None
+    detail: str
+    ok = False  # class attribute (not a field): Decoded.ok is True
+
+
+@dataclass(frozen=True)
+class ReceiverStats:
+    """Counts of a receiver: rejections per kind, frames lost (counter gaps), resyncs."""
+
+    rejected: dict[RejectKind, int] = field(default_factory=dict)
+    lost: int = 0
+    resyncs: int = 0
+
+    @property
+    def e2e_errors(self) -> int:
+        """Rejections by E2E and framing checks (what EST_STATUS.E2E_ERRORS reports)."""
+        return sum(n for k, n in self.rejected.items() if k in E2E_KINDS)
+
+    def as_dict(self) -> dict[str, int]:
+        d = {k.value: self.rejected.get(k, 0) for k in RejectKind}
+        d.update(lost=self.lost, resyncs=self.resyncs, e2e_errors=self.e2e_errors)
+        return d
+
+
+@dataclass(frozen=True)
+class _MsgInfo:
+    name: str
+    message: can_db.Message
+    layout: MessageLayout | None
+    e2e: bool
+    base_id: int
+    wire_id: int
+    data_id: int
+    signal_names: tuple[str, ...]
+    row_names: tuple[str, ...]
+    pages: tuple[tuple[int, str, tuple[str, ...]], ...]  # mux: (page value, mux signal, signals)
+
+
+@functools.lru_cache(maxsize=8)
+def _load_db(paths: tuple[str, ...]) -> can_db.Database:
+    db = cantools.database.load_file(paths[0], strict=True)
+    for p in paths[1:]:
+        db.add_dbc_file(p)
+    return db
+
+
+def _mux_pages(msg: can_db.Message) -> tuple[tuple[int, str, tuple[str, ...]], ...]:
+    pages = []
+    for node in msg.signal_tree:
+        if isinstance(node, dict):
+            for mux_name, branches in node.items():
+                for value, sigs in branches.items():
+                    if any(isinstance(s, dict) for s in sigs):
+                        raise CodecError(f"{msg.name}: nested multiplexers are not supported")
+                    pages.append((value, mux_name, tuple(sigs)))
+    return tuple(pages)
+
+
+def _plain_signal_names(msg: can_db.Message, e2e: bool) -> tuple[str, ...]:
+    names: list[str] = []
+    for node in msg.signal_tree:
+        if isinstance(node, dict):
+            for branches in node.values():
+                for sigs in branches.values():
+                    names += [s for s in sigs if s not in names]
+        elif not (e2e and node in E2E_SIGNALS):
+            names.append(node)
+    return tuple(names)
+
+
+class Codec:
+    """The fluxtrack DBC for one drive id; makes encoders and receivers (see the module doc)."""
+
+    def __init__(self, db: can_db.Database, drive_id: int = 0, *, max_delta: int = DEFAULT_MAX_DELTA,
+                 resync_frames: int = DEFAULT_RESYNC_FRAMES) -> None:
+        if not isinstance(drive_id, int) or not 0 <= drive_id < N_DRIVES:
+            raise CodecError(f"drive id must be 0..{N_DRIVES - 1}, not {drive_id!r}")
+        CounterSupervisor(max_delta, resync_frames)  # validates both
+        self.db = db
+        self.drive_id = drive_id
+        self.max_delta = max_delta
+        self.resync_frames = resync_frames
+        self._info: dict[str, _MsgInfo] = {}
+        self._by_wire: dict[int, str] = {}
+        self._by_base: dict[int, str] = {}
+        for msg in db.messages:
+            self._add(msg)
+
+    @classmethod
+    def load(cls, drive_id: int = 0, paths: Sequence[Path | str] | None = None, *,
+             max_delta: int = DEFAULT_MAX_DELTA, resync_frames: int = DEFAULT_RESYNC_FRAMES) -> Codec:
+        """Load the DBC file(s) (default: ours) for `drive_id`; the parsed DBC is cached."""
+        ps = tuple(str(p) for p in (paths if paths else DEFAULT_PATHS))
+        try:
+            db = _load_db(ps)
+        except (OSError, cantools.database.UnsupportedDatabaseFormatError, ValueError) as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise CodecError(f"cannot load DBC {', '.join(ps)}: {first}") from None
+        return cls(db, drive_id, max_delta=max_delta, resync_frames=resync_frames)
+
+    def _add(self, msg: can_db.Message) -> None:
+        if msg.is_extended_frame or msg.frame_id & DRIVE_ID_MASK or msg.frame_id + DRIVE_ID_MASK > MAX_STANDARD_ID:
+            raise CodecError(f"{msg.name}: DBC id {msg.frame_id:#x} must be an 11-bit id with low nibble 0 "
+                             "(the low nibble carries the drive id)")
+        if msg.frame_id in self._by_base:
+            raise CodecError(f"{msg.name}: id {msg.frame_id:#x} also used by {self._by_base[msg.frame_id]}")
+        try:
+            lay = layout_of(msg)
+        except LayoutError as exc:
+            raise CodecError(str(exc)) from None
+        e2e = lay.e2e if lay is not None else _has_e2e(msg)
+        wire = msg.frame_id + self.drive_id
+        attr = msg.dbc.attributes.get("E2EDataID") if msg.dbc is not None else None
+        data_id = (int(attr.value) + self.drive_id) if attr is not None and int(attr.value) else wire
+        pages = _mux_pages(msg) if msg.is_multiplexed() else ()
+        info = _MsgInfo(
+            name=msg.name, message=msg, layout=lay, e2e=e2e, base_id=msg.frame_id, wire_id=wire,
+            data_id=data_id & 0xFFFF,
+            signal_names=lay.signal_names if lay is not None else _plain_signal_names(msg, e2e),
+            row_names=lay.row_names if lay is not None else (), pages=pages,
+        )
+        self._info[msg.name] = info
+        self._by_wire[wire] = msg.name
+        self._by_base[msg.frame_id] = msg.name
+
+    # ------------------------------------------------------------ look-ups
+
+    def _get(self, name: str) -> _MsgInfo:
+        try:
+            return self._info[name]
+        except KeyError:
+            raise CodecError(f"unknown message {name!r}; the DBC has {', '.join(sorted(self._info))}") from None
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(self._info)
+
+    def frame_id(self, name: str) -> int:
+        """Wire frame id of `name` for this drive."""
+        return self._get(name).wire_id
+
+    def data_id(self, name: str) -> int:
+        """E2E data id of `name` for this drive."""
+        return self._get(name).data_id
+
+    def message_name(self, frame_id: int) -> str | None:
+        """Name of the message with this wire id for this drive, else None."""
+        return self._by_wire.get(frame_id)
+
+    def locate(self, frame_id: int) -> tuple[str, int] | None:
+        """(message name, drive id) for a fluxtrack wire id of any drive, else None."""
+        if not isinstance(frame_id, int) or not 0 <= frame_id <= MAX_STANDARD_ID:
+            return None
+        name = self._by_base.get(frame_id & ~DRIVE_ID_MASK)
+        return None if name is None else (name, frame_id & DRIVE_ID_MASK)
+
+    def is_fd(self, name: str) -> bool:
+        return bool(self._get(name).message.is_fd)
+
+    def length(self, name: str) -> int:
+        return self._get(name).message.length
+
+    def cycle_time_s(self, name: str) -> float | None:
+        """GenMsgCycleTime in seconds; None for per-sample and event messages."""
+        ms = self._get(name).message.cycle_time
+        return ms / 1000.0 if ms else None
+
+    def per_sample(self, name: str) -> bool:
+        """True for messages sent once per sample period (DBC attribute FtPerSample = 1)."""
+        attr = self._get(name).message.dbc.attributes.get("FtPerSample")
+        return attr is not None and int(attr.value) == 1
+
+    def signal_names(self, name: str) -> tuple[str, ...]:
+        return self._get(name).signal_names
+
+    def row_names(self, name: str) -> tuple[str, ...]:
+        return self._get(name).row_names
+
+    def is_fast(self, name: str) -> bool:
+        """True when `name` has a compiled layout (else it goes through cantools)."""
+        return self._get(name).layout is not None
+
+    def encoder(self, name: str) -> Encoder:
+        return Encoder(self._get(name))
+
+    def receiver(self, max_delta: int | None = None, resync_frames: int | None = None) -> Receiver:
+        return Receiver(self, self.max_delta if max_delta is None else max_delta,
+                        self.resync_frames if resync_frames is None else resync_frames)
+
+
+def _has_e2e(msg: can_db.Message) -> bool:
+    from dbc.layout import e2e_header
+    try:
+        return e2e_header(msg)
+    except LayoutError as exc:
+        raise CodecError(str(exc)) from None
+
+
+# ---------------------------------------------------------------- encoding
+
+class Encoder:
+    """Encodes one message for one sender; owns its E2E counter and saturation count."""
+
+    def __init__(self, info: _MsgInfo) -> None:
+        self._info = info
+        self.name = info.name
+        self.frame_id = info.wire_id
+        self.data_id = info.data_id
+        self.is_fd = bool(info.message.is_fd)
+        self.length = info.message.length
+        self.signal_names = info.signal_names
+        self.row_names = info.row_names
+        self.n_rows = info.layout.n_rows if info.layout is not None else 0
+        self.saturated = 0
+        self._c = COUNTER_MODULO - 1  # previous counter: the first frame carries 0
+        self._sent = False
+        self._page = 0
+        lay = info.layout
+        if lay is not None:
+            self.encode = self._compile(lay)  # type: ignore[method-assign]
+
+    @property
+    def counter(self) -> int | None:
+        """Counter of the last frame sent (None before the first)."""
+        return self._c if self._sent else None
+
+    def _compile(self, lay: MessageLayout) -> Callable[..., bytes]:
+        epilogue = []
+        if lay.e2e:
+            epilogue += [f"_protect(buf, {self.data_id})", "self._c = buf[1] & 15"]
+        epilogue += ["self._sent = True", "if n:", "    self.saturated += n", "return bytes(buf)"]
+        src, fmt = encode_source(lay, f"encode_{lay.name}", "self._c" if lay.e2e else "0", epilogue)
+        scope: dict[str, Any] = {
+            "self": self, "_round": round, "_bytearray": bytearray, "_protect": e2e_p01_protect,
+            "_pack_into": struct.Struct(fmt).pack_into if fmt else None,
+        }
+        exec(compile(src, f"<dbc.codec encode {lay.name}>", "exec"), scope)  # noqa: S102 - our own generated source
+        return scope[f"encode_{lay.name}"]
+
+    def encode(self, *values: float) -> bytes:
+        """Signal values (SI, signal_names order) -> frame bytes with E2E; counter +1."""
+        info = self._info
+        if len(values) != len(self.signal_names):
+            raise TypeError(f"{self.name}: expected {len(self.signal_names)} values "
+                            f"({', '.join(self.signal_names)}), got {len(values)}")
+        vals = dict(zip(self.signal_names, values))
+        if info.pages:
+            page = info.pages[self._page]
+            self._page = (self._page + 1) % len(info.pages)
+            return self._encode_page(vals, page)
+        return self._encode_cantools(vals)
+
+    def encode_dict(self, values: Mapping[str, Any]) -> bytes:
+        """Encode by signal name; missing signals are 0 (clipped into their range)."""
+        unknown = set(values) - set(self.signal_names)
+        if unknown:
+            raise TypeError(f"{self.name}: unknown signals {', '.join(sorted(unknown))}")
+        return self.encode(*(values.get(n, 0) for n in self.signal_names))
+
+    def encode_frames(self, *values: float) -> list[bytes]:
+        """All frames for these values: one per mux page (EST_PARAMS), else one."""
+        if not self._info.pages:
+            return [self.encode(*values)]
+        if len(values) != len(self.signal_names):
+            raise TypeError(f"{self.name}: expected {len(self.signal_names)} values "
+                            f"({', '.join(self.signal_names)}), got {len(values)}")
+        vals = dict(zip(self.signal_names, values))
+        return [self._encode_page(vals, page) for page in self._info.pages]
+
+    def encode_batch(self, seq0: int, rows: Sequence[Sequence[float]]) -> bytes:
+        """Batch messages: row k is sample seq0 + k (seq0 wraps at 2^32); 1..n_rows rows."""
+        lay = self._info.layout
+        if lay is None or not lay.row_names:
+            raise TypeError(f"{self.name} is not a batch message")
+        k = len(rows)
+        if not 1 <= k <= lay.n_rows:
+            raise ValueError(f"{self.name}: 1..{lay.n_rows} rows per frame, got {k}")
+        per = len(lay.row_names)
+        flat: list[float] = []
+        for row in rows:
+            if len(row) != per:
+                raise ValueError(f"{self.name}: rows need {per} values ({', '.join(lay.row_names)}), got {len(row)}")
+            flat.extend(row)
+        flat.extend([0] * (per * (lay.n_rows - k)))
+        scalars = {"SEQ": int(seq0) & 0xFFFFFFFF, COUNT_SIGNAL: k}
+        try:
+            head = [scalars[n] for n in lay.scalar_names]
+        except KeyError as exc:
+            raise TypeError(f"{self.name}: encode_batch knows SEQ and {COUNT_SIGNAL}, not {exc}") from None
+        return self.encode(*head, *flat)
+
+    # cantools path (slow messages)
+    def _saturate(self, vals: dict[str, Any]) -> dict[str, Any]:
+        msg = self._info.message
+        out = {}
+        for name, v in vals.items():
+            sig = msg.get_signal_by_name(name)
+            if isinstance(v, str):  # a value-table name: cantools resolves it
+                out[name] = v
+                continue
+            if isinstance(v, float) and math.isnan(v):
+                raise ValueError(f"{self.name}: cannot encode a NaN ({name})")
+            lo, hi = _bounds(sig)
+            if v > hi:
+                v, self.saturated = hi, self.saturated + 1
+            elif v < lo:
+                v, self.saturated = lo, self.saturated + 1
+            out[name] = v
+        return out
+
+    def _finish(self, data: bytes) -> bytes:
+        buf = bytearray(data)
+        if self._info.e2e:
+            e2e_p01_protect(buf, self.data_id)
+            self._c = buf[1] & 15
+        self._sent = True
+        return bytes(buf)
+
+    def _encode_cantools(self, vals: dict[str, Any]) -> bytes:
+        d = self._saturate(vals)
+        if self._info.e2e:
+            d["CRC"], d["COUNTER"] = 0, self._c
+        try:
+            data = self._info.message.encode(d, scaling=True, padding=False, strict=True)
+        except (cantools.database.EncodeError, KeyError, ValueError) as exc:
+            raise ValueError(f"{self.name}: {str(exc).splitlines()[0]}") from None
+        return self._finish(data)
+
+    def _encode_page(self, vals: dict[str, Any], page: tuple[int, str, tuple[str, ...]]) -> bytes:
+        value, mux, sigs = page
+        d = self._saturate({s: vals[s] for s in sigs})
+        d[mux] = value
+        if self._info.e2e:
+            d["CRC"], d["COUNTER"] = 0, self._c
+        try:
+            data = self._info.message.encode(d, scaling=True, padding=False, strict=True)
+        except (cantools.database.EncodeError, KeyError, ValueError) as exc:
+            raise ValueError(f"{self.name}: {str(exc).splitlines()[0]}") from None
+        return self._finish(data)
+
+
+@functools.lru_cache(maxsize=256)
+def _bounds_cached(sig_id: int, length: int, signed: bool, scale: float, offset: float,
+                   minimum: float | None, maximum: float | None) -> tuple[float, float]:
+    raw_lo = -(1 << (length - 1)) if signed else 0
+    raw_hi = (1 << (length - 1)) - 1 if signed else (1 << length) - 1
+    ends = sorted((raw_lo * scale + offset, raw_hi * scale + offset))
+    lo = ends[0] if minimum is None else max(minimum, ends[0])
+    hi = ends[1] if maximum is None else min(maximum, ends[1])
+    return lo, hi
+
+
+def _bounds(sig: can_db.Signal) -> tuple[float, float]:
+    """Physical saturation bounds of a signal: the DBC range clipped to the raw bits."""
+    return _bounds_cached(id(sig), sig.length, sig.is_signed, sig.scale, sig.offset, sig.minimum, sig.maximum)
+
+
+# ---------------------------------------------------------------- receiving
+
+_HANDLER_TEMPLATE = '''
+def make(sup, reject, reject_format, reject_count, reject_seq, _check, _from_bytes, _unpack, _new, _bytearray, _len, OK, _RejectKind):
+    def handle(data, is_fd):
+        if _len(data) != {length} or {fd_test}:
+            return reject_format(data, is_fd)
+        if type(data) is not _bytearray:
+            data = _bytearray(data)
+        if not _check(data, {data_id}):
+            return reject()
+{lines}
+{count_check}
+        c = data[1] & 15
+        if c == sup.next:
+            sup.next = c + 1 if c != {last} else 0
+            return _new(({name!r}, {values}, c, 0, OK, {rows}))
+        status, lost = sup.check(c)
+        if status.__class__ is _RejectKind:
+            return reject_seq(status, c)
+        return _new(({name!r}, {values}, c, lost, status, {rows}))
+    return handle
+'''
+
+
+class Receiver:
+    """Decodes frames of one drive with per-message counter supervision; see the module doc."""
+
+    def __init__(self, codec: Codec, max_delta: int = DEFAULT_MAX_DELTA,
+                 resync_frames: int = DEFAULT_RESYNC_FRAMES) -> None:
+        self.codec = codec
+        self._counts: dict[RejectKind, int] = {k: 0 for k in RejectKind}
+        self._sup: dict[str, CounterSupervisor] = {}
+        handlers: dict[int, Callable[[Any, bool], Decoded | Rejection]] = {}
+        for name, info in codec._info.items():
+            sup = self._sup[name] = CounterSupervisor(max_delta, resync_frames)
+            handlers[info.wire_id] = (self._fast_handler(info, sup) if info.layout is not None and info.e2e
+                                      else self._slow_handler(info, sup))
+        get = handlers.get
+        unknown = self._unknown
+
+        def decode(frame_id: int, data: bytes | bytearray, is_fd: bool = False) -> Decoded | Rejection:
+            h = get(frame_id)
+            if h is None:
+                return unknown(frame_id, data)
+            return h(data, is_fd)
+
+        self.decode = decode  # a closure: no attribute look-ups per frame
+
+    def decode(self, frame_id: int, data: bytes | bytearray, is_fd: bool = False) -> Decoded | Rejection:  # noqa: F811
+        """One frame -> Decoded or Rejection (replaced per instance by a closure in __init__)."""
+        raise NotImplementedError  # pragma: no cover
+
+    # -------------------------------------------------------- rejections
+
+    def _reject(self, kind: RejectKind, frame_id: int, name: str | None, detail: str) -> Rejection:
+        self._counts[kind] += 1
+        return Rejection(kind, frame_id, name, detail)
+
+    def _unknown(self, frame_id: Any, data: Any) -> Rejection:
+        where = self.codec.locate(frame_id) if isinstance(frame_id, int) else None
+        fid = frame_id if isinstance(frame_id, int) else -1
+        if where is not None:
+            name, drive = where
+            return self._reject(RejectKind.FOREIGN_DRIVE, fid, name,
+                                f"{name} of drive {drive} at {fid:#x}; this receiver is drive {self.codec.drive_id}")
+        return self._reject(RejectKind.UNKNOWN_ID, fid, None, f"frame id {frame_id!r} is not a fluxtrack message")
+
+    def _rejectors(self, info: _MsgInfo) -> dict[str, Callable[..., Rejection]]:
+        fid, name, want_fd, length = info.wire_id, info.name, bool(info.message.is_fd), info.message.length
+
+        def reject() -> Rejection:
+            return self._reject(RejectKind.BAD_CRC, fid, name,
+                                f"{name}: E2E CRC wrong for data id {info.data_id:#x} (corrupted, or sent under another id)")
+
+        def reject_format(data: Any, is_fd: bool) -> Rejection:
+            if bool(is_fd) != want_fd:
+                kind = RejectKind.NOT_FD if want_fd else RejectKind.NOT_CLASSIC
+                return self._reject(kind, fid, name, f"{name} is {'a CAN FD' if want_fd else 'a classic CAN'} "
+                                    f"message, received in a{' classic' if want_fd else 'n FD'} frame")
+            try:
+                n = len(data)
+            except TypeError:
+                n = -1
+            return self._reject(RejectKind.BAD_LENGTH, fid, name, f"{name}: {n} bytes, the DBC says {length}")
+
+        def reject_count(n: int) -> Rejection:
+            return self._reject(RejectKind.DECODE_ERROR, fid, name,
+                                f"{name}: {COUNT_SIGNAL} = {n}, must be 1..{info.layout.n_rows if info.layout else 0}")
+
+        def reject_seq(kind: RejectKind, c: int) -> Rejection:
+            sup = self._sup[name]
+            ref = sup.reference
+            what = "repeats" if kind is RejectKind.REPEATED else "is out of sequence after"
+            return self._reject(kind, fid, name, f"{name}: counter {c} {what} {ref} (max delta {sup.max_delta})")
+
+        return dict(reject=reject, reject_format=reject_format, reject_count=reject_count, reject_seq=reject_seq)
+
+    # -------------------------------------------------------- handlers
+
+    def _fast_handler(self, info: _MsgInfo, sup: CounterSupervisor) -> Callable[[Any, bool], Decoded | Rejection]:
+        lay = info.layout
+        assert lay is not None
+        lines, fmt, values, rows = decode_source(lay)
+        count_check = ""
+        if lay.has_count:
+            f = next(f for f in lay.fields if f.name == COUNT_SIGNAL)
+            if f.aligned:
+                n_expr = f"s_{f.name}"
+            elif lay.shape == "struct":
+                n_expr = f"((b{f.start // 8} >> {f.start % 8}) & {f.mask})"
+            else:
+                n_expr = f"((v >> {f.start}) & {f.mask})"
+            count_check = (f"        n_rows = {n_expr}\n"
+                           f"        if not 1 <= n_rows <= {lay.n_rows}:\n"
+                           f"            return reject_count(n_rows)")
+            rows = f"{rows}[:n_rows]"
+        src = _HANDLER_TEMPLATE.format(
+            length=lay.length, fd_test="not is_fd" if lay.is_fd else "is_fd", data_id=info.data_id,
+            lines="\n".join("        " + ln for ln in lines), count_check=count_check,
+            last=COUNTER_MODULO - 1, name=lay.name, values=values, rows=rows,
+        )
+        scope: dict[str, Any] = {}
+        exec(compile(src, f"<dbc.codec receive {lay.name}>", "exec"), scope)  # noqa: S102 - our own generated source
+        r = self._rejectors(info)
+        return scope["make"](sup, r["reject"], r["reject_format"], r["reject_count"], r["reject_seq"],
+                             e2e_p01_check, int.from_bytes, struct.Struct(fmt).unpack_from if fmt else None,
+                             _new_decoded, bytearray, len, E2EStatus.OK, RejectKind)
+
+    def _slow_handler(self, info: _MsgInfo, sup: CounterSupervisor) -> Callable[[Any, bool], Decoded | Rejection]:
+        r = self._rejectors(info)
+        msg, names, length, want_fd = info.message, info.signal_names, info.message.length, bool(info.message.is_fd)
+        e2e, data_id = info.e2e, info.data_id
+
+        def handle(data: Any, is_fd: bool) -> Decoded | Rejection:
+            try:
+                n = len(data)
+            except TypeError:
+                n = -1
+            if n != length or bool(is_fd) != want_fd:
+                return r["reject_format"](data, is_fd)
+            try:
+                data = bytearray(data)
+            except (TypeError, ValueError):
+                return r["reject_format"](data, is_fd)
+            if e2e and not e2e_p01_check(data, data_id):
+                return r["reject"]()
+            try:
+                d = msg.decode(bytes(data), decode_choices=False, scaling=True, allow_truncated=False)
+            except Exception as exc:  # cantools raises several types for bad content  # noqa: BLE001
+                line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                return self._reject(RejectKind.DECODE_ERROR, info.wire_id, info.name, f"{info.name}: {line}")
+            values = tuple(d.get(s) for s in names)
+            if not e2e:
+                return _new_decoded((info.name, values, None, 0, E2EStatus.OK, None))
+            c = data[1] & 15
+            status, lost = sup.check(c)
+            if isinstance(status, RejectKind):
+                return r["reject_seq"](status, c)
+            return _new_decoded((info.name, values, c, lost, status, None))
+
+        return handle
+
+    # -------------------------------------------------------- state
+
+    def stats(self) -> ReceiverStats:
+        """A snapshot of the counts (rejections per kind, lost frames, resyncs)."""
+        return ReceiverStats(
+            rejected={k: n for k, n in self._counts.items() if n},
+            lost=sum(s.lost for s in self._sup.values()),
+            resyncs=sum(s.resyncs for s in self._sup.values()),
+        )
+
+    def supervisor(self, name: str) -> CounterSupervisor:
+        """The counter supervisor of message `name` (state inspection, tests)."""
+        self.codec._get(name)
+        return self._sup[name]
+
+    def resync(self, name: str | None = None) -> None:
+        """Forget the counter reference of `name` (or of every message): the next frame is INITIAL."""
+        for n, s in self._sup.items():
+            if name is None or n == name:
+                s.reset()
