@@ -153,6 +153,8 @@ def test_default_test_path_added_only_without_paths(tmp_path):
 def test_exit_code_mapping():
     assert run.map_exit(0) == run.EXIT_PASS == 0
     assert run.map_exit(1) == run.map_exit(5) == run.map_exit(2) == run.EXIT_FAIL == 1
+    assert run.map_exit(5, user_selection=True) == 0   # e.g. "-k estimator" selects no vcan test
+    assert run.map_exit(1, user_selection=True) == 1
     assert run.map_exit(None) == run.map_exit(125) == run.EXIT_INFRA == 2
     assert run.EXIT_PREREQ == 3
 

@@ -8,7 +8,8 @@ device), shares the host's / read-only over 9p, creates vcan0/vcan1 (mtu 72,
 CAN FD capable), and runs ``<python> -m pytest -m vcan <pytest args>`` in
 ``chroot /host`` with cwd = the repo.  Default pytest args: ``tests/vcan``.
 
-Exit codes: 0 tests passed, 1 tests failed (any non-zero pytest status),
+Exit codes: 0 tests passed (or pytest args given that select no vcan test),
+1 tests failed (any other non-zero pytest status),
 2 VM infrastructure failure or timeout, 3 prerequisites missing.
 
 Environment: FLUXTRACK_VM_CACHE (cache dir, default /var/cache/fluxtrack/vcan-vm),
@@ -115,11 +116,16 @@ def qemu_command(*, qemu: str, kernel: str, initrd: str, rw_dir: str, run_id: st
     ]
 
 
-def map_exit(pytest_rc: int | None) -> int:
+def map_exit(pytest_rc: int | None, user_selection: bool = False) -> int:
+    """pytest status -> runner status.  pytest's 5 (no tests collected) is a pass only
+    when the user narrowed the selection (e.g. ``-k`` meant for the host tier);
+    with the default ``tests/vcan`` it means the tier lost its tests: a failure."""
     if pytest_rc is None:
         return EXIT_INFRA
     if pytest_rc == 125:  # guest script could not even start pytest
         return EXIT_INFRA
+    if pytest_rc == 5 and user_selection:
+        return EXIT_PASS
     return EXIT_PASS if pytest_rc == 0 else EXIT_FAIL
 
 
@@ -302,13 +308,14 @@ def main(argv: list[str] | None = None) -> int:
     elif status == "error":
         rc, verdict = EXIT_INFRA, "VM ERROR: " + console.read_text().strip()
     else:
-        rc = map_exit(rc_py)
+        rc = map_exit(rc_py, user_selection=bool(pytest_args))
         if rc_py is None:
             verdict = "VM ERROR: guest finished without a pytest exit status"
         elif rc == EXIT_INFRA:
             verdict = f"VM ERROR: guest script failed (status {rc_py})"
         else:
-            verdict = ("PASS" if rc == EXIT_PASS else "FAIL") + f" (pytest exit {rc_py})"
+            verdict = ("NO TESTS SELECTED" if rc_py == 5 and rc == EXIT_PASS
+                       else "PASS" if rc == EXIT_PASS else "FAIL") + f" (pytest exit {rc_py})"
     if a.summary and rc != EXIT_PASS:
         src = rundir / "pytest.log" if (rundir / "pytest.log").exists() else console
         try:

@@ -22,7 +22,7 @@ import pytest
 CAN_MTU, CANFD_MTU = 16, 72
 IN_VM = os.environ.get("FLUXTRACK_IN_VCAN_VM") == "1"
 # Guest Python under software emulation is ~25x slower than the host: scale waits.
-TIME_SCALE = float(os.environ.get("FLUXTRACK_VCAN_TIME_SCALE") or (30.0 if IN_VM else 1.0))
+TIME_SCALE = float(os.environ.get("FLUXTRACK_VCAN_TIME_SCALE") or (10.0 if IN_VM else 1.0))
 
 
 def pytest_configure(config):

@@ -137,8 +137,10 @@ def test_fd_frame_not_delivered_to_classic_socket(vcan_fd_channel):
     with _bus(vcan_fd_channel, fd=False) as classic, _bus(vcan_fd_channel, fd=True) as tx:
         tx.send(can.Message(arbitration_id=0x55, is_fd=True, is_extended_id=False, data=bytes(range(64))))
         tx.send(can.Message(arbitration_id=0x56, is_extended_id=False, data=b"\x01\x02"))
-        got = _recv_ids(classic, 2, 3.0)
-    assert [m.arbitration_id for m in got] == [0x56]
+        got = _recv_ids(classic, 1, 10.0)
+        extra = classic.recv(timeout=0.5)
+    assert [m.arbitration_id for m in got] == [0x56], "FD frame reached a classic socket"
+    assert extra is None, f"unexpected frame on the classic socket: {extra}"
 
 
 def test_kernel_filters_keep_foreign_ids_out(vcan_channel):
