@@ -240,6 +240,7 @@ class ImStfPso(ImStf):
         self.tuning.pso.validate()
         self.tracker = ImParamTracker(self.tuning.pso)
         self._win = np.zeros_like(self.hist)
+        self.skipped_rounds = 0
 
     def reset(self, x0=None) -> None:
         super().reset(x0)
@@ -266,13 +267,21 @@ class ImStfPso(ImStf):
 
     def _next_round(self) -> int:
         s = self.tuning.pso
-        return max(s.window, self._rounds_at + s.period)
+        # warm-up: the whole window after the flux has converged (5 T_r) and the filter is VALID
+        warm = s.window + int(round(5.0 * self.params.T_r / self.T_s))
+        return max(warm, self._rounds_at + s.period)
 
     def _round_due(self) -> bool:
         return int(self.st[K.ST_HCNT]) >= self._next_round()
 
+    def _filter_ok(self) -> bool:
+        return self.st[K.ST_HEALTH] == K.VALID and self.st[K.ST_IN] >= self.tuning.pso.window
+
     def _start_round(self, sync: bool) -> None:
         self._rounds_at = int(self.st[K.ST_HCNT])
+        if not self._filter_ok():
+            self.skipped_rounds += 1
+            return
         anchor = np.array([self.p[P_RS], self.p[P_LS], self.p[P_J]])
         disc = int(self.cfg[K.CF_DISC])
         if sync:

@@ -289,6 +289,9 @@ class Swarm:
         anchor = np.ascontiguousarray(anchor, dtype=float)
         if not self.started:
             self._start(anchor)
+        # the current parameters compete as particle 0's memory: a round never returns a
+        # point worse than them on this window (the filter keeps its parameters if nothing fits better)
+        self.pbest[0] = np.clip(anchor, self.lo, self.hi)
         self.rng.random(out=self.r1)
         self.rng.random(out=self.r2)
         self.cfg[C_DISC] = float(disc)
