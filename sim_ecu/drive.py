@@ -155,6 +155,9 @@ class DriveSimulation:
         self._meas_k = -1
         self._meas_vals: tuple = ()
         self._tau_in = 0.0
+        self._last_fb = (0.0, 0.0, 0.0, -1.0)
+        self.rejected_feedback = 0
+        """Count of actuate() calls whose feedback was non-finite (the last good one was used)."""
 
     # ------------------------------------------------------------------ properties
     @property
@@ -236,6 +239,12 @@ class DriveSimulation:
         else:
             w_fb, th_fb, tau_ff = feedback.w_M, feedback.theta_e, feedback.tau_L_ff
             psi_fb = -1.0 if feedback.psi_r is None else feedback.psi_r
+            if not (math.isfinite(w_fb) and math.isfinite(th_fb) and math.isfinite(tau_ff)
+                    and math.isfinite(psi_fb)):
+                # a diverged estimate must not poison the plant: hold the last good feedback
+                self.rejected_feedback += 1
+                w_fb, th_fb, tau_ff, psi_fb = self._last_fb
+            self._last_fb = (w_fb, th_fb, tau_ff, psi_fb)
         self._u_in[2] = self._tau_in
         self._u_in[3] = self._k_w
         tau_ref = self._tau_prof[kr]

@@ -104,3 +104,17 @@ def test_csv_has_the_replay_columns_and_phase_currents(tmp_path):
     np.testing.assert_allclose(i_a, tr.i_s_ab[:, 0], atol=1e-8)
     np.testing.assert_allclose((i_a + 2 * i_b) / math.sqrt(3), tr.i_s_ab[:, 1], atol=1e-8)
     np.testing.assert_allclose(data[:, header.index("u_beta")], tr.u_s_ab[:, 1], rtol=1e-9, atol=1e-8)
+
+
+def test_non_finite_feedback_is_rejected_and_the_plant_stays_finite():
+    from sim_ecu.foc import Feedback
+
+    sim = DriveSimulation(short("pmsm-load-step", 0.05))
+    for k in range(300):
+        m = sim.measure()
+        bad = k % 7 == 3
+        sim.actuate(Feedback(w_M=float("nan") if bad else m.w_M, theta_e=m.theta_e))
+    m = sim.measure()
+    assert sim.rejected_feedback == len([k for k in range(300) if k % 7 == 3])
+    assert all(math.isfinite(v) for v in (*m.i_s_ab_true, m.w_M, *m.u_s_ab))
+    assert m.w_M > 5.0  # still accelerating along the ramp
