@@ -306,3 +306,18 @@ def test_missing_prerequisites_exit_3(fake_vm, tmp_path):
     assert "PREREQUISITES MISSING" in r.stdout and "qemu" in r.stdout and "install-deps.sh" in r.stdout
     r, _ = fake_vm("pass", "--check")
     assert r.returncode == 0 and "ready" in r.stdout
+
+
+def test_guest_watchdog_stops_hung_pytest_and_reports_timeout(tmp_path):
+    fake_py = tmp_path / "py"
+    fake_py.write_text("#!/bin/sh\necho started\nsleep 60\n")
+    fake_py.chmod(0o755)
+    script = run.guest_script(repo=str(tmp_path), python=str(fake_py), rundir=str(tmp_path),
+                              numba_cache=str(tmp_path / "n"), pytest_args=[], guest_timeout=1)
+    assert "timeout -s ABRT" in script
+    t0 = time.monotonic()
+    r = subprocess.run(["sh", "-c", script], capture_output=True, text=True, timeout=40)
+    assert time.monotonic() - t0 < 30
+    assert run.read_exit_code(tmp_path) in run.GUEST_TIMEOUT_RC
+    assert run.map_exit(run.read_exit_code(tmp_path)) == run.EXIT_INFRA
+    assert "started" in (tmp_path / "pytest.log").read_text()

@@ -22,6 +22,7 @@ fi
 command -v xz >/dev/null || need+=(xz-utils)
 command -v dpkg-deb >/dev/null || need+=(dpkg)
 command -v ip >/dev/null || need+=(iproute2)
+command -v modprobe >/dev/null || need+=(kmod)   # "modprobe vcan" for the direct tier
 command -v python3 >/dev/null || need+=(python3)
 
 if [ "${#need[@]}" -gt 0 ]; then

@@ -36,6 +36,8 @@ DEFAULT_TIMEOUT = 540.0
 
 EXIT_PASS, EXIT_FAIL, EXIT_INFRA, EXIT_PREREQ = 0, 1, 2, 3
 KEEP_RUNS = 10
+GUEST_TIMEOUT_RC = (124, 137)  # GNU timeout: timed out (signal sent) / had to SIGKILL
+BOOT_ALLOWANCE = 45.0          # host timeout minus this = in-guest pytest watchdog
 
 
 def cache_dir() -> Path:
@@ -64,7 +66,7 @@ def with_default_paths(pytest_args: list[str], repo: str, default: str = "tests/
 
 def guest_script(*, repo: str, python: str, rundir: str, numba_cache: str,
                  pytest_args: list[str], extra_env: dict[str, str] | None = None,
-                 junit: bool = False) -> str:
+                 junit: bool = False, guest_timeout: float | None = None) -> str:
     """Shell script run by the guest's init as ``chroot /host /bin/sh guest.sh``."""
     q = shlex.quote
     args = with_default_paths(list(pytest_args), repo)
@@ -82,6 +84,7 @@ def guest_script(*, repo: str, python: str, rundir: str, numba_cache: str,
         "NUMBA_CPU_NAME": "generic",     # host-CPU code may not run under -cpu max
         "NUMBA_CACHE_DIR": numba_cache,  # shared with the host warm-up, never the repo
         "HYPOTHESIS_STORAGE_DIRECTORY": "/tmp/.hypothesis",
+        "PYTHONFAULTHANDLER": "1",       # SIGABRT from the in-guest timeout dumps tracebacks
         "FLUXTRACK_IN_VCAN_VM": "1",
         "FLUXTRACK_VCAN_CHANNEL": "vcan0",
     }
@@ -94,7 +97,16 @@ def guest_script(*, repo: str, python: str, rundir: str, numba_cache: str,
         f"mkdir -p {q(numba_cache)}",
         f"cd {q(repo)} || {{ echo 'FLUXTRACK-VM: ERROR: cannot cd to repo'; echo 125 > \"$RUNDIR/exit_code\"; exit 125; }}",
         f"echo 'FLUXTRACK-VM: running:' {q(shlex.join(cmd))}",
-        f"{{ {shlex.join(cmd)}; echo $? > \"$RUNDIR/exit_code.tmp\"; }} 2>&1 | tee \"$RUNDIR/pytest.log\"",
+    ]
+    run_cmd = shlex.join(cmd)
+    if guest_timeout:
+        # in-guest watchdog, shorter than the host's: a hung test gets SIGABRT, so
+        # faulthandler prints where it hung and the log still comes back
+        t = max(int(guest_timeout), 1)
+        lines.append(f"TO=; command -v timeout >/dev/null && TO='timeout -s ABRT -k 15 {t}'")
+        run_cmd = "$TO " + run_cmd
+    lines += [
+        f"{{ {run_cmd}; echo $? > \"$RUNDIR/exit_code.tmp\"; }} 2>&1 | tee \"$RUNDIR/pytest.log\"",
         "mv \"$RUNDIR/exit_code.tmp\" \"$RUNDIR/exit_code\"",
         "exit $(cat \"$RUNDIR/exit_code\")",
         "",
@@ -122,7 +134,7 @@ def map_exit(pytest_rc: int | None, user_selection: bool = False) -> int:
     with the default ``tests/vcan`` it means the tier lost its tests: a failure."""
     if pytest_rc is None:
         return EXIT_INFRA
-    if pytest_rc == 125:  # guest script could not even start pytest
+    if pytest_rc in (125, *GUEST_TIMEOUT_RC):  # could not start pytest / watchdog fired
         return EXIT_INFRA
     if pytest_rc == 5 and user_selection:
         return EXIT_PASS
@@ -215,8 +227,15 @@ def run_vm(cmd: list[str], console_log: Path, timeout: float, stream: bool) -> t
     return status, time.monotonic() - t0, boot[0]
 
 
+def _raise_exit(signum, frame):  # SIGTERM/SIGHUP: unwind so the finally kills qemu
+    raise SystemExit(128 + signum)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            signal.signal(sig, _raise_exit)
     if "--" in argv:
         i = argv.index("--")
         argv, pytest_args = argv[:i], argv[i + 1:]
@@ -275,7 +294,8 @@ def main(argv: list[str] | None = None) -> int:
     prune_runs(runs)
     (rundir / "guest.sh").write_text(guest_script(
         repo=repo, python=python, rundir=str(rundir), numba_cache=str(numba_cache),
-        pytest_args=pytest_args, extra_env=extra_env, junit=bool(a.junitxml)))
+        pytest_args=pytest_args, extra_env=extra_env, junit=bool(a.junitxml),
+        guest_timeout=max(a.timeout - BOOT_ALLOWANCE, a.timeout / 2)))
 
     t_start = time.monotonic()
     if a.warm_numba:
@@ -311,6 +331,10 @@ def main(argv: list[str] | None = None) -> int:
         rc = map_exit(rc_py, user_selection=bool(pytest_args))
         if rc_py is None:
             verdict = "VM ERROR: guest finished without a pytest exit status"
+        elif rc_py in GUEST_TIMEOUT_RC:
+            verdict = (f"TIMEOUT: pytest in the guest still running after "
+                       f"{max(a.timeout - BOOT_ALLOWANCE, a.timeout / 2):.0f}s, killed by the in-guest "
+                       f"watchdog (tracebacks in pytest.log)")
         elif rc == EXIT_INFRA:
             verdict = f"VM ERROR: guest script failed (status {rc_py})"
         else:
