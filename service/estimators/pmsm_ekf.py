@@ -52,15 +52,19 @@ def _fill_config(mem: np.ndarray, params: PmsmParams, T_s: float, tuning: PmsmTu
     mem[kn.C_MECH_L2] = l_2
     mem[kn.C_P_FLOOR] = tuning.p_floor
     mem[kn.C_DOB_FILTER_TAU] = 1.0 if tuning.dob_filter_tau else 0.0
+    mem[kn.C_R_MIN] = tuning.R_min
+    mem[kn.C_R_MAX] = tuning.R_max
     # Q: currents diagonal; [w_e, theta_e] as integrated white acceleration (per-step q_w)
-    Q = np.zeros((4, 4))
+    Q = np.zeros((kn.NX, kn.NX))
     Q[0, 0] = Q[1, 1] = tuning.q_i
     Q[2, 2] = tuning.q_w
     Q[2, 3] = Q[3, 2] = tuning.q_w * T_s / 2.0
     Q[3, 3] = tuning.q_w * T_s**2 / 3.0 + tuning.q_th
-    mem[kn.Q0:kn.Q0 + 16] = Q.ravel()
-    mem[kn.P00:kn.P00 + 16] = np.diag(np.asarray(tuning.P0, dtype=np.float64)).ravel()
+    Q[4, 4] = tuning.q_R
+    mem[kn.Q0:kn.Q0 + kn.NXX] = Q.ravel()
+    mem[kn.P00:kn.P00 + kn.NXX] = np.diag([*tuning.P0, tuning.P0_R]).ravel()
     mem[kn.X00:kn.X00 + 4] = tuning.x0
+    mem[kn.X00 + 4] = 0.0
 
 
 class _PmsmEkfBase(Estimator):
@@ -85,6 +89,7 @@ class _PmsmEkfBase(Estimator):
             if x.shape != (4,) or not np.all(np.isfinite(x)):
                 raise ConfigError("x0 must be 4 finite numbers [i_alpha, i_beta, w_e, theta_e]")
             self.mem[kn.X00:kn.X00 + 4] = x
+            self.mem[kn.X00 + 4] = 0.0
         else:
             self.mem[kn.X00:kn.X00 + 4] = self.tuning.x0
         kn.pmsm_reset(self.mem)
@@ -125,7 +130,7 @@ class _PmsmEkfBase(Estimator):
             theta_e=th,
             psi_r_ab=(psi_f * math.cos(th), psi_f * math.sin(th)),
             tau_L=float(m[self._tau_index]),
-            R_s=self.params.R_s,
+            R_s=self.params.R_s + float(m[kn.X0 + 4]),
             L_s=self.params.L_s,
             J=self.params.J,
             lam=1.0,
@@ -156,7 +161,7 @@ class _PmsmEkfBase(Estimator):
             theta_e=th.copy(),
             psi_r_ab=p.psi_f * np.column_stack((np.cos(th), np.sin(th))),
             tau_L=out[:, self._tau_column].copy(),
-            R_s=np.full(n, p.R_s),
+            R_s=p.R_s + out[:, kn.O_DR],
             L_s=np.full(n, p.L_s),
             J=np.full(n, p.J),
             lam=np.ones(n),
@@ -174,13 +179,13 @@ class _PmsmEkfBase(Estimator):
     # --- extras ---------------------------------------------------------------------------
     @property
     def x(self) -> np.ndarray:
-        """Current state [i_alpha, i_beta, w_e, theta_e] (copy)."""
-        return self.mem[kn.X0:kn.X0 + 4].copy()
+        """Current state [i_alpha, i_beta, w_e, theta_e, dR_s] (copy)."""
+        return self.mem[kn.X0:kn.X0 + kn.NX].copy()
 
     @property
     def P(self) -> np.ndarray:
-        """Current covariance (4x4 copy)."""
-        return self.mem[kn.P0:kn.P0 + 16].reshape(4, 4).copy()
+        """Current covariance (5x5 copy)."""
+        return self.mem[kn.P0:kn.P0 + kn.NXX].reshape(kn.NX, kn.NX).copy()
 
 
 @register

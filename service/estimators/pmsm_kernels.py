@@ -32,7 +32,7 @@ from service.estimators.disturbance import (
     mech_reset,
     mech_step,
 )
-from service.estimators.pmsm_model import transition, wrap_angle
+from service.estimators.pmsm_model import N_X, transition, wrap_angle
 
 # --- config ---------------------------------------------------------------------------------
 C_R_S, C_L_S, C_PSI_F, C_N_P, C_J, C_B, C_T_S, C_METHOD = 0, 1, 2, 3, 4, 5, 6, 7
@@ -46,35 +46,39 @@ C_MECH_L1 = 14  # mechanical observer gains (current-estimator form)
 C_MECH_L2 = 15
 C_P_FLOOR = 16  # smallest allowed covariance diagonal
 C_DOB_FILTER_TAU = 17  # 1.0: low-pass tau_M with the same filter as the derivative
-Q0 = 20  # Q (4x4, row-major)
-P00 = 36  # P(0) (4x4)
-X00 = 52  # x(0)
+C_R_MIN = 18  # smallest R_s + dR_s the model may use (ohm)
+C_R_MAX = 19  # largest (ohm)
+NX = N_X  # state size (pmsm_model.N_X)
+NXX = N_X * N_X
+Q0 = 20  # Q (NX x NX, row-major)
+P00 = Q0 + NXX  # P(0)
+X00 = P00 + NXX  # x(0)
 # --- state ----------------------------------------------------------------------------------
-X0 = 56  # x = [i_alpha, i_beta, w_e, theta_e]
-P0 = 60  # P (4x4)
-S_NIS = 76
-S_NIS_AVG = 77
-S_N_OK = 78
-S_REJ = 79
-S_HEALTH = 80
-D_W_PREV = 81  # disturbance observer state (disturbance.DOB_* layout)
+X0 = X00 + NX  # x = [i_alpha, i_beta, w_e, theta_e, dR_s]
+P0 = X0 + NX  # P (NX x NX)
+S_NIS = P0 + NXX
+S_NIS_AVG = S_NIS + 1
+S_N_OK = S_NIS + 2
+S_REJ = S_NIS + 3
+S_HEALTH = S_NIS + 4
+D_W_PREV = S_NIS + 5  # disturbance observer state (disturbance.DOB_* layout)
 D_DELTA = D_W_PREV + DOB_DELTA  # Delta_hat (N m)
-D_TAU_M = 85  # electrical torque from the estimate (N m)
-M_W = 86  # mechanical observer state (disturbance.MECH_* layout)
+D_TAU_M = D_W_PREV + DOB_SIZE  # electrical torque from the estimate (N m)
+M_W = D_TAU_M + 1  # mechanical observer state (disturbance.MECH_* layout)
 M_TAU = M_W + MECH_TAU  # its tau_L_hat (N m)
 # --- workspace ------------------------------------------------------------------------------
-W_XP = 96
-W_F = 100
-W_FP = 116
-W_M = 132
-W_BX = 148
-W_BP = 152
-W_K = 168
-MEM_SIZE = 184
+W_XP = M_W + MECH_SIZE
+W_F = W_XP + NX
+W_FP = W_F + NXX
+W_M = W_FP + NXX
+W_BX = W_M + NXX
+W_BP = W_BX + NX
+W_K = W_BP + NXX
+MEM_SIZE = W_K + 2 * NX
 
 # output columns of the batch kernel
-O_W_E, O_TH, O_TAU_DOB, O_TAU_MECH, O_W_MECH, O_NIS, O_STATE, O_TAU_M, O_I_A, O_I_B = range(10)
-N_OUT = 10
+O_W_E, O_TH, O_TAU_DOB, O_TAU_MECH, O_W_MECH, O_NIS, O_STATE, O_TAU_M, O_I_A, O_I_B, O_DR = range(11)
+N_OUT = 11
 
 ST_INIT, ST_CONVERGING, ST_VALID, ST_DEGRADED = 0, 1, 2, 3
 
@@ -82,10 +86,10 @@ ST_INIT, ST_CONVERGING, ST_VALID, ST_DEGRADED = 0, 1, 2, 3
 @njit(cache=True, nogil=True)
 def pmsm_reset(mem: np.ndarray) -> None:
     """Initial state and covariance from the X00/P00 config; observers and health cleared."""
-    for i in range(4):
+    for i in range(NX):
         mem[X0 + i] = mem[X00 + i]
     mem[X0 + 3] = wrap_angle(mem[X0 + 3])
-    for i in range(16):
+    for i in range(NXX):
         mem[P0 + i] = mem[P00 + i]
     mem[S_NIS] = 0.0
     mem[S_NIS_AVG] = 0.0
@@ -117,33 +121,34 @@ def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -
     if not (math.isfinite(i_a) and math.isfinite(i_b) and math.isfinite(u_a) and math.isfinite(u_b)):
         mem[S_REJ] += 1.0
         return 1
-    for i in range(4):
+    for i in range(NX):
         mem[W_BX + i] = mem[X0 + i]
-    for i in range(16):
+    for i in range(NXX):
         mem[W_BP + i] = mem[P0 + i]
-    x = mem[X0:X0 + 4]
-    P = mem[P0:P0 + 16].reshape((4, 4))
-    xp = mem[W_XP:W_XP + 4]
-    F = mem[W_F:W_F + 16].reshape((4, 4))
-    FP = mem[W_FP:W_FP + 16].reshape((4, 4))
-    M = mem[W_M:W_M + 16].reshape((4, 4))
-    Q = mem[Q0:Q0 + 16].reshape((4, 4))
-    K = mem[W_K:W_K + 8].reshape((4, 2))
+    x = mem[X0:X0 + NX]
+    P = mem[P0:P0 + NXX].reshape((NX, NX))
+    xp = mem[W_XP:W_XP + NX]
+    F = mem[W_F:W_F + NXX].reshape((NX, NX))
+    FP = mem[W_FP:W_FP + NXX].reshape((NX, NX))
+    M = mem[W_M:W_M + NXX].reshape((NX, NX))
+    Q = mem[Q0:Q0 + NXX].reshape((NX, NX))
+    K = mem[W_K:W_K + 2 * NX].reshape((NX, 2))
     # predict
-    transition(x, u_a, u_b, mem[C_R_S], mem[C_L_S], mem[C_PSI_F], mem[C_T_S], int(mem[C_METHOD]), xp, F)
-    for i in range(4):
-        for j in range(4):
+    transition(x, u_a, u_b, mem[C_R_S], mem[C_L_S], mem[C_PSI_F], mem[C_T_S], int(mem[C_METHOD]),
+               mem[C_R_MIN], mem[C_R_MAX], xp, F)
+    for i in range(NX):
+        for j in range(NX):
             acc = 0.0
-            for k in range(4):
+            for k in range(NX):
                 acc += F[i, k] * P[k, j]
             FP[i, j] = acc
-    for i in range(4):
-        for j in range(4):
+    for i in range(NX):
+        for j in range(NX):
             acc = Q[i, j]
-            for k in range(4):
+            for k in range(NX):
                 acc += FP[i, k] * F[j, k]
             P[i, j] = acc
-    for i in range(4):
+    for i in range(NX):
         x[i] = xp[i]
     # correct: S = P[:2,:2] + R, K = P[:, :2] S^-1
     r = mem[C_R_I]
@@ -152,9 +157,9 @@ def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -
     s11 = P[1, 1] + r
     det = s00 * s11 - s01 * s01
     if not (det > 0.0):
-        for i in range(4):
+        for i in range(NX):
             x[i] = mem[W_BX + i]
-        for i in range(16):
+        for i in range(NXX):
             mem[P0 + i] = mem[W_BP + i]
         mem[S_REJ] += 1.0
         return 1
@@ -164,45 +169,47 @@ def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -
     n0 = i_a - x[0]
     n1 = i_b - x[1]
     nis = n0 * (inv00 * n0 + inv01 * n1) + n1 * (inv01 * n0 + inv11 * n1)
-    for i in range(4):
+    for i in range(NX):
         K[i, 0] = P[i, 0] * inv00 + P[i, 1] * inv01
         K[i, 1] = P[i, 0] * inv01 + P[i, 1] * inv11
-    for i in range(4):
+    for i in range(NX):
         x[i] += K[i, 0] * n0 + K[i, 1] * n1
     x[3] = wrap_angle(x[3])
+    # keep R_s + dR_s physical (dR_s wanders where the current is too small to observe it)
+    x[4] = min(max(x[4], mem[C_R_MIN] - mem[C_R_S]), mem[C_R_MAX] - mem[C_R_S])
     # Joseph form: P = (I - K H) P (I - K H)^T + K R K^T, M = I - K H
-    for i in range(4):
-        for j in range(4):
+    for i in range(NX):
+        for j in range(NX):
             M[i, j] = 1.0 if i == j else 0.0
         M[i, 0] -= K[i, 0]
         M[i, 1] -= K[i, 1]
-    for i in range(4):
-        for j in range(4):
+    for i in range(NX):
+        for j in range(NX):
             acc = 0.0
-            for k in range(4):
+            for k in range(NX):
                 acc += M[i, k] * P[k, j]
             FP[i, j] = acc
-    for i in range(4):
+    for i in range(NX):
         for j in range(i + 1):
             acc = r * (K[i, 0] * K[j, 0] + K[i, 1] * K[j, 1])
-            for k in range(4):
+            for k in range(NX):
                 acc += FP[i, k] * M[j, k]
             F[i, j] = acc  # F is free after the predict; M is still read
     floor = mem[C_P_FLOOR]
     ok = True
-    for i in range(4):
+    for i in range(NX):
         for j in range(i + 1):
             v = F[i, j]
             P[i, j] = v
             P[j, i] = v
-        if not (P[i, i] > floor):
-            P[i, i] = floor
+        if not (P[i, i] > floor) and Q[i, i] > 0.0:
+            P[i, i] = floor  # states without process noise (dR_s frozen) may sit at 0
         if not math.isfinite(x[i]):
             ok = False
-    if not (ok and math.isfinite(nis) and math.isfinite(P[0, 0] + P[1, 1] + P[2, 2] + P[3, 3])):
-        for i in range(4):
+    if not (ok and math.isfinite(nis) and math.isfinite(P[0, 0] + P[1, 1] + P[2, 2] + P[3, 3] + P[4, 4])):
+        for i in range(NX):
             x[i] = mem[W_BX + i]
-        for i in range(16):
+        for i in range(NXX):
             mem[P0 + i] = mem[W_BP + i]
         mem[S_REJ] += 1.0
         return 1
@@ -242,4 +249,5 @@ def pmsm_run(mem: np.ndarray, i_ab: np.ndarray, u_ab: np.ndarray, out: np.ndarra
         out[k, O_TAU_M] = mem[D_TAU_M]
         out[k, O_I_A] = mem[X0]
         out[k, O_I_B] = mem[X0 + 1]
+        out[k, O_DR] = mem[X0 + 4]
     return n_rej

@@ -1,6 +1,6 @@
 """Surface-PMSM model in the stationary frame, as the PMSM EKF sees it.
 
-State x = [i_alpha, i_beta, w_e, theta_e] (A, A, electrical rad/s, electrical rad), input
+State x = [i_alpha, i_beta, w_e, theta_e, dR_s] (A, A, electrical rad/s, electrical rad, ohm), input
 u = [u_alpha, u_beta] (V), output y = [i_alpha, i_beta]. The physics (the seed paper's eqs. (1),
 (9), (13) carry sign typos; these are the corrected forms, see shared/notes/models.md)::
 
@@ -8,6 +8,12 @@ u = [u_alpha, u_beta] (V), output y = [i_alpha, i_beta]. The physics (the seed p
     d i_beta/dt  = (-R_s i_beta  - w_e psi_f cos(theta_e) + u_beta ) / L_s
     d w_e/dt     = 0                      (random walk, as the paper models it)
     d theta_e/dt = w_e
+    d dR_s/dt    = 0                      (random walk; R_s + dR_s is used above)
+
+dR_s is our extension (off in the paper's tuning: zero process noise and zero initial variance,
+which makes the filter exactly the paper's 4-state EKF). It absorbs voltage errors proportional
+to the current - the inverter's dead time above all, whose fundamental acts like an extra
+resistance - that otherwise bias the speed and angle at low speed.
 
 Two discretisations over one sample period T_s, the voltage held at its period mean:
 
@@ -37,8 +43,8 @@ EULER = 0
 EXACT = 1
 METHODS: dict[str, int] = {"euler": EULER, "exact": EXACT}
 
-N_X = 4  # state size
-I_A, I_B, W_E, TH_E = 0, 1, 2, 3
+N_X = 5  # state size
+I_A, I_B, W_E, TH_E, D_R = 0, 1, 2, 3, 4
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -52,23 +58,25 @@ def wrap_angle(theta: float) -> float:
 @njit(cache=True, nogil=True)
 def f_continuous(x: np.ndarray, u_a: float, u_b: float, R_s: float, L_s: float, psi_f: float,
                  out: np.ndarray) -> None:
-    """dx/dt of the continuous model into `out` (A/s, A/s, rad/s^2, rad/s)."""
+    """dx/dt of the continuous model into `out` (A/s, A/s, rad/s^2, rad/s, ohm/s)."""
     w, th = x[W_E], x[TH_E]
+    R_s = R_s + x[D_R]
     out[0] = (-R_s * x[I_A] + w * psi_f * math.sin(th) + u_a) / L_s
     out[1] = (-R_s * x[I_B] - w * psi_f * math.cos(th) + u_b) / L_s
     out[2] = 0.0
     out[3] = w
+    out[4] = 0.0
 
 
 @njit(cache=True, nogil=True)
 def jacobian_continuous(x: np.ndarray, R_s: float, L_s: float, psi_f: float, A: np.ndarray) -> None:
-    """The continuous Jacobian A = df/dx (4x4) into `A`."""
+    """The continuous Jacobian A = df/dx (5x5) into `A`."""
     w, th = x[W_E], x[TH_E]
-    a = R_s / L_s
+    a = (R_s + x[D_R]) / L_s
     c = psi_f / L_s
     s, co = math.sin(th), math.cos(th)
-    for i in range(4):
-        for j in range(4):
+    for i in range(N_X):
+        for j in range(N_X):
             A[i, j] = 0.0
     A[0, 0] = -a
     A[0, 2] = c * s
@@ -77,25 +85,37 @@ def jacobian_continuous(x: np.ndarray, R_s: float, L_s: float, psi_f: float, A: 
     A[1, 2] = -c * co
     A[1, 3] = c * w * s
     A[3, 2] = 1.0
+    A[0, 4] = -x[I_A] / L_s
+    A[1, 4] = -x[I_B] / L_s
 
 
 @njit(cache=True, nogil=True)
 def transition(x: np.ndarray, u_a: float, u_b: float, R_s: float, L_s: float, psi_f: float,
-               T_s: float, method: int, x_out: np.ndarray, F: np.ndarray) -> None:
-    """One step k-1 -> k: x_out = phi(x, u) and F = d phi / dx (4x4). theta is wrapped.
+               T_s: float, method: int, R_min: float, R_max: float, x_out: np.ndarray,
+               F: np.ndarray) -> None:
+    """One step k-1 -> k: x_out = phi(x, u) and F = d phi / dx (5x5). theta is wrapped.
 
-    `x_out` may not alias `x`.
+    The model resistance is R_s + dR_s, limited to [R_min, R_max] (ohm; the derivative
+    column of dR_s is zero where the limit acts). `x_out` may not alias `x`.
     """
     i_a, i_b, w, th = x[I_A], x[I_B], x[W_E], x[TH_E]
-    a = R_s / L_s
-    for i in range(4):
-        for j in range(4):
+    R = R_s + x[D_R]
+    limited = False
+    if R < R_min:
+        R, limited = R_min, True
+    elif R > R_max:
+        R, limited = R_max, True
+    a = R / L_s
+    for i in range(N_X):
+        for j in range(N_X):
             F[i, j] = 0.0
     F[2, 2] = 1.0
     F[3, 2] = T_s
     F[3, 3] = 1.0
+    F[4, 4] = 1.0
     x_out[W_E] = w
     x_out[TH_E] = wrap_angle(th + w * T_s)
+    x_out[D_R] = x[D_R]
     if method == EULER:
         c = psi_f / L_s
         s, co = math.sin(th), math.cos(th)
@@ -107,9 +127,11 @@ def transition(x: np.ndarray, u_a: float, u_b: float, R_s: float, L_s: float, ps
         F[1, 1] = 1.0 - a * T_s
         F[1, 2] = -T_s * c * co
         F[1, 3] = T_s * c * w * s
+        d_R_a = -T_s * i_a / L_s
+        d_R_b = -T_s * i_b / L_s
     else:
         ed = math.exp(-a * T_s)
-        gain_u = (1.0 - ed) / R_s  # (1 - e^{-aT}) / (a L_s)
+        gain_u = (1.0 - ed) / (a * L_s)
         rot = complex(math.cos(th), math.sin(th))  # e^{j theta}
         ewt = complex(math.cos(w * T_s), math.sin(w * T_s))  # e^{j w T}
         den = complex(a, w)
@@ -129,15 +151,27 @@ def transition(x: np.ndarray, u_a: float, u_b: float, R_s: float, L_s: float, ps
         F[1, 2] = d_w.imag
         F[0, 3] = d_th.real
         F[1, 3] = d_th.imag
+        # d/dR = (1/L_s) d/da of all three terms
+        dgu = (T_s * ed / a - (1.0 - ed) / (a * a)) / L_s
+        dga = k * w * (T_s * ed / den - num / (den * den))
+        d_emf = -1j * rot * dga
+        d_R_a = (-T_s * ed * i_a + dgu * u_a + d_emf.real) / L_s
+        d_R_b = (-T_s * ed * i_b + dgu * u_b + d_emf.imag) / L_s
+    if not limited:
+        F[0, 4] = d_R_a
+        F[1, 4] = d_R_b
 
 
-def transition_py(x, u_ab, params, T_s: float, method: str = "exact") -> tuple[np.ndarray, np.ndarray]:
-    """Convenience wrapper (allocates): returns (x_next, F) for a `PmsmParams`."""
-    x = np.asarray(x, dtype=np.float64)
-    x_out = np.empty(4)
-    F = np.empty((4, 4))
+def transition_py(x_in_, u_ab, params, T_s: float, method: str = "exact", R_min: float = 0.0,
+                  R_max: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
+    """Convenience wrapper (allocates): (x_next, F) for a `PmsmParams`; x of 4 (dR_s = 0) or 5."""
+    x_in = np.asarray(x_in_, dtype=np.float64)
+    x = np.zeros(N_X)
+    x[: x_in.shape[0]] = x_in
+    x_out = np.empty(N_X)
+    F = np.empty((N_X, N_X))
     transition(x, float(u_ab[0]), float(u_ab[1]), params.R_s, params.L_s, params.psi_f, T_s,
-               METHODS[method], x_out, F)
+               METHODS[method], R_min, R_max, x_out, F)
     return x_out, F
 
 

@@ -13,6 +13,14 @@ simulators and motors given only a machine TOML and T_s. The derivation (rating 
   rad/s^2, 2x overload torque). Modelled as white acceleration whose per-step speed change
   has the standard deviation a_e T_s: Q_ww = (a_e T_s)^2, and the consistent angle terms of
   integrated white acceleration Q_wth = Q_ww T_s / 2, Q_thth = Q_ww T_s^2 / 3.
+- Resistance state dR_s (our extension, OFF by default: q_R = P0_R = 0 is exactly the
+  paper's 4-state EKF). The inverter's dead time leaves a voltage error against the current
+  whose fundamental acts like an extra resistance; unmodelled, it biases the speed at low
+  speed under load (measured on pmsm-inertia-paper, 1 V dead time: +25 r/min at 300 r/min,
+  1.2 N m). Enabling dR_s (e.g. q_R = (0.3 R_s)^2 T_s / 0.1 s, P0_R = (0.3 R_s)^2) removes
+  that bias (to about 1 r/min) but lets R and w trade off during the start and the load step:
+  the start-up overshoot and the dip got worse, so it stays an opt-in. The model resistance
+  is kept in [0.5 R_s, 3 R_s] when it is on.
 - P(0): currents known (zero at start) to sigma_i; speed to 1 % of w_e_n; angle to 0.1 rad.
   Start-up assumption: the drive starts from standstill with the rotor aligned at
   theta_e(0) = theta_e0 (default 0, as after the usual DC alignment and as in the paper's
@@ -57,6 +65,8 @@ class PmsmTuning:
     conv_time: time after reset before VALID (s); theta_sigma_max: angle std still CONVERGING (rad)
     T_i: disturbance-observer filter time constant (s); dob_filter_tau: also low-pass tau_M
     w_o_mech: mechanical-observer double pole (rad/s)
+    q_R: dR_s random-walk variance per step (ohm^2); P0_R: its initial variance (ohm^2);
+    R_min, R_max: limits of R_s + dR_s (ohm). q_R = P0_R = 0: the paper's 4-state EKF.
     """
 
     method: str
@@ -72,6 +82,10 @@ class PmsmTuning:
     theta_sigma_max: float
     T_i: float
     w_o_mech: float
+    q_R: float = 0.0
+    P0_R: float = 0.0
+    R_min: float = 0.0
+    R_max: float = math.inf
     dob_filter_tau: bool = True
     p_floor: float = 1e-14
 
@@ -86,7 +100,8 @@ class PmsmTuning:
             if f.name in ("P0", "x0") and len(vals) != 4:
                 raise ConfigError(f"tuning.{f.name} must have 4 entries, got {len(vals)}")
             for e in vals:
-                if isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e):
+                if isinstance(e, bool) or not isinstance(e, (int, float)) or math.isnan(e) or (
+                        math.isinf(e) and f.name != "R_max"):
                     raise ConfigError(f"tuning.{f.name} must be finite numbers, got {v!r}")
                 if f.name != "x0" and e < 0:
                     raise ConfigError(f"tuning.{f.name} must be >= 0, got {v!r}")
@@ -130,14 +145,19 @@ def derive_tuning(params: PmsmParams, T_s: float) -> PmsmTuning:
         theta_sigma_max=0.2,
         T_i=T_i,
         w_o_mech=1.0 / T_i,
+        q_R=0.0,
+        P0_R=0.0,
+        R_min=0.5 * params.R_s,
+        R_max=3.0 * params.R_s,
     )
 
 
 def paper_tuning(params: PmsmParams, T_s: float) -> PmsmTuning:
     """The paper's choices where it gives them: Euler discretisation (its eq. (14)), T_i = 2 ms,
-    Delta_hat = tau_M - J (filtered dw/dt) with raw tau_M. It gives no Q, R: those are derived."""
+    Delta_hat = tau_M - J (filtered dw/dt) with raw tau_M, and the 4-state EKF (no dR_s). It gives
+    no Q, R: those are derived."""
     return replace(derive_tuning(params, T_s), method="euler", T_i=2e-3, w_o_mech=500.0,
-                   dob_filter_tau=False)
+                   dob_filter_tau=False, q_R=0.0, P0_R=0.0)
 
 
 def resolve_tuning(params: PmsmParams, T_s: float, tuning: Any) -> PmsmTuning:

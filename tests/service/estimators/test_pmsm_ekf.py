@@ -142,7 +142,8 @@ def test_covariance_stays_symmetric_positive_definite(fast_run):
         if k % 250 == 0:
             Pc = est.P
             np.testing.assert_array_equal(Pc, Pc.T)
-            assert np.linalg.eigvalsh(Pc).min() > 0
+            assert np.linalg.eigvalsh(Pc[:4, :4]).min() > 0  # dR_s is frozen (variance 0) by default
+            assert np.all(Pc[4] == 0.0)
 
 
 def test_nis_is_consistent_then_degrades_with_a_wrong_model(fast_run):
@@ -185,3 +186,31 @@ def test_estimate_fields_and_set_params(fast_run):
         PmsmEkf(P, T_S, {"no_such_key": 1.0})
     with pytest.raises(ConfigError):
         PmsmEkf(P, 0.0)
+
+
+def test_registered_by_name_with_the_paper_default():
+    from service.estimators.base import ALGORITHM_IDS, create, default_name, names
+
+    assert {"pmsm-ekf", "pmsm-ekf-mech"} <= set(names("pmsm"))
+    assert default_name("pmsm") == "pmsm-ekf"
+    assert ALGORITHM_IDS["pmsm-ekf"] == 4 and ALGORITHM_IDS["pmsm-ekf-mech"] == 5
+    assert isinstance(create(None, P, T_S), PmsmEkf)
+    paper = create("pmsm-ekf", P, T_S, "paper")
+    assert paper.tuning.method == "euler" and paper.tuning.T_i == 2e-3 and paper.tuning.q_R == 0.0
+
+
+def test_resistance_state_removes_the_dead_time_speed_bias():
+    # sensored run of the paper scenario (1 V dead time); loaded steady state at 300 r/min
+    from sim_ecu.drive import run
+
+    traj = run("pmsm-inertia-paper")
+    batch = traj.to_sample_batch()
+    late = batch.t > 0.6
+    Rs = P.R_s
+    plain = PmsmEkf(P, T_S).run_batch(batch)
+    with_r = PmsmEkf(P, T_S, {"q_R": (0.3 * Rs) ** 2 * T_S / 0.1, "P0_R": (0.3 * Rs) ** 2}).run_batch(batch)
+    bias_plain = abs(np.mean(plain.w_M[late] - traj.w_M[late]))
+    bias_r = abs(np.mean(with_r.w_M[late] - traj.w_M[late]))
+    assert bias_plain > 1.0  # rad/s: dead time read as back-EMF
+    assert bias_r < 0.3 * bias_plain
+    assert np.mean(with_r.R_s[late]) > Rs  # the dead-time error looks like extra resistance

@@ -21,8 +21,8 @@ T_S = 1e-4
 
 
 def _fd_jacobian(x, u, method, rel=1e-6):
-    Fn = np.zeros((4, 4))
-    for j in range(4):
+    Fn = np.zeros((5, 5))
+    for j in range(5):
         h = rel * max(1.0, abs(x[j]))
         xp, xm = x.copy(), x.copy()
         xp[j] += h
@@ -34,7 +34,8 @@ def _fd_jacobian(x, u, method, rel=1e-6):
 
 
 states = st.tuples(
-    st.floats(-20, 20), st.floats(-20, 20), st.floats(-2000, 2000), st.floats(-math.pi, math.pi)
+    st.floats(-20, 20), st.floats(-20, 20), st.floats(-2000, 2000), st.floats(-math.pi, math.pi),
+    st.floats(-1.0, 3.0),  # dR_s (ohm)
 )
 
 
@@ -52,13 +53,13 @@ def test_transition_jacobian_matches_finite_differences(method, x, u):
 def test_continuous_jacobian_matches_finite_differences():
     rng = np.random.default_rng(1)
     for _ in range(20):
-        x = rng.uniform([-10, -10, -800, -3], [10, 10, 800, 3])
-        A = np.zeros((4, 4))
+        x = rng.uniform([-10, -10, -800, -3, -1], [10, 10, 800, 3, 2])
+        A = np.zeros((5, 5))
         jacobian_continuous(x, P.R_s, P.L_s, P.psi_f, A)
-        An = np.zeros((4, 4))
-        for j in range(4):
+        An = np.zeros((5, 5))
+        for j in range(5):
             h = 1e-6 * max(1.0, abs(x[j]))
-            fp, fm = np.zeros(4), np.zeros(4)
+            fp, fm = np.zeros(5), np.zeros(5)
             xp, xm = x.copy(), x.copy()
             xp[j] += h
             xm[j] -= h
@@ -69,29 +70,38 @@ def test_continuous_jacobian_matches_finite_differences():
 
 
 def test_euler_is_I_plus_A_Ts():
-    x = np.array([1.0, -2.0, 400.0, 2.0])
+    x = np.array([1.0, -2.0, 400.0, 2.0, 0.3])
     _, F = transition_py(x, (30.0, 10.0), P, T_S, "euler")
-    A = np.zeros((4, 4))
+    A = np.zeros((5, 5))
     jacobian_continuous(x, P.R_s, P.L_s, P.psi_f, A)
-    np.testing.assert_allclose(F, np.eye(4) + A * T_S, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(F, np.eye(5) + A * T_S, rtol=0, atol=1e-12)
+
+
+def test_resistance_limits_hold_the_model_and_zero_its_column():
+    x = np.array([2.0, -1.0, 300.0, 0.4, 5.0])  # R_s + dR_s = 7.9 ohm, above the limit
+    lim, F = transition_py(x, (30.0, 10.0), P, T_S, "exact", R_min=1.0, R_max=4.0)
+    ref, _ = transition_py(np.r_[x[:4], 4.0 - P.R_s], (30.0, 10.0), P, T_S, "exact")
+    np.testing.assert_allclose(lim[:4], ref[:4], atol=1e-12)
+    assert F[0, 4] == F[1, 4] == 0.0
 
 
 def test_back_emf_signs_are_the_physical_ones():
     # rotor at theta = 0 turning forward: back-EMF e = w psi (sin, -cos) = (0, -w psi)
-    x = np.array([0.0, 0.0, 100.0, 0.0])
-    dx = np.zeros(4)
+    x = np.array([0.0, 0.0, 100.0, 0.0, 0.0])
+    dx = np.zeros(5)
     f_continuous(x, 0.0, 0.0, P.R_s, P.L_s, P.psi_f, dx)
     assert dx[0] == pytest.approx(0.0, abs=1e-9)
     assert dx[1] == pytest.approx(-100.0 * P.psi_f / P.L_s)
 
 
-@pytest.mark.parametrize("x0", [[1.0, -2.0, 600.0, 3.1], [0.0, 0.0, -1500.0, -3.0], [4.0, 1.0, 0.0, 0.5]])
+@pytest.mark.parametrize("x0", [[1.0, -2.0, 600.0, 3.1, 0.0], [0.0, 0.0, -1500.0, -3.0, 0.5],
+                                [4.0, 1.0, 0.0, 0.5, -0.2]])
 def test_exact_step_matches_the_ode_and_euler_does_not(x0):
     x0 = np.array(x0)
     u = (50.0, 30.0)
 
     def f(_t, z):
-        out = np.zeros(4)
+        out = np.zeros(5)
         f_continuous(z, u[0], u[1], P.R_s, P.L_s, P.psi_f, out)
         return out
 
