@@ -133,22 +133,25 @@ def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -
     M = mem[W_M:W_M + NXX].reshape((NX, NX))
     Q = mem[Q0:Q0 + NXX].reshape((NX, NX))
     K = mem[W_K:W_K + 2 * NX].reshape((NX, 2))
+    # dR_s frozen (no process noise, no variance): its row and column of P stay 0, so the
+    # products run over the first 4 states only (the paper's 4-state EKF, at its cost)
+    nx = NX if (Q[4, 4] > 0.0 or P[4, 4] > 0.0) else NX - 1
     # predict
     transition(x, u_a, u_b, mem[C_R_S], mem[C_L_S], mem[C_PSI_F], mem[C_T_S], int(mem[C_METHOD]),
                mem[C_R_MIN], mem[C_R_MAX], xp, F)
-    for i in range(NX):
-        for j in range(NX):
+    for i in range(nx):
+        for j in range(nx):
             acc = 0.0
-            for k in range(NX):
+            for k in range(nx):
                 acc += F[i, k] * P[k, j]
             FP[i, j] = acc
-    for i in range(NX):
-        for j in range(NX):
+    for i in range(nx):
+        for j in range(nx):
             acc = Q[i, j]
-            for k in range(NX):
+            for k in range(nx):
                 acc += FP[i, k] * F[j, k]
             P[i, j] = acc
-    for i in range(NX):
+    for i in range(nx):
         x[i] = xp[i]
     # correct: S = P[:2,:2] + R, K = P[:, :2] S^-1
     r = mem[C_R_I]
@@ -157,7 +160,7 @@ def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -
     s11 = P[1, 1] + r
     det = s00 * s11 - s01 * s01
     if not (det > 0.0):
-        for i in range(NX):
+        for i in range(nx):
             x[i] = mem[W_BX + i]
         for i in range(NXX):
             mem[P0 + i] = mem[W_BP + i]
@@ -169,35 +172,35 @@ def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -
     n0 = i_a - x[0]
     n1 = i_b - x[1]
     nis = n0 * (inv00 * n0 + inv01 * n1) + n1 * (inv01 * n0 + inv11 * n1)
-    for i in range(NX):
+    for i in range(nx):
         K[i, 0] = P[i, 0] * inv00 + P[i, 1] * inv01
         K[i, 1] = P[i, 0] * inv01 + P[i, 1] * inv11
-    for i in range(NX):
+    for i in range(nx):
         x[i] += K[i, 0] * n0 + K[i, 1] * n1
     x[3] = wrap_angle(x[3])
     # keep R_s + dR_s physical (dR_s wanders where the current is too small to observe it)
     x[4] = min(max(x[4], mem[C_R_MIN] - mem[C_R_S]), mem[C_R_MAX] - mem[C_R_S])
     # Joseph form: P = (I - K H) P (I - K H)^T + K R K^T, M = I - K H
-    for i in range(NX):
-        for j in range(NX):
+    for i in range(nx):
+        for j in range(nx):
             M[i, j] = 1.0 if i == j else 0.0
         M[i, 0] -= K[i, 0]
         M[i, 1] -= K[i, 1]
-    for i in range(NX):
-        for j in range(NX):
+    for i in range(nx):
+        for j in range(nx):
             acc = 0.0
-            for k in range(NX):
+            for k in range(nx):
                 acc += M[i, k] * P[k, j]
             FP[i, j] = acc
-    for i in range(NX):
+    for i in range(nx):
         for j in range(i + 1):
             acc = r * (K[i, 0] * K[j, 0] + K[i, 1] * K[j, 1])
-            for k in range(NX):
+            for k in range(nx):
                 acc += FP[i, k] * M[j, k]
             F[i, j] = acc  # F is free after the predict; M is still read
     floor = mem[C_P_FLOOR]
     ok = True
-    for i in range(NX):
+    for i in range(nx):
         for j in range(i + 1):
             v = F[i, j]
             P[i, j] = v
@@ -207,7 +210,7 @@ def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -
         if not math.isfinite(x[i]):
             ok = False
     if not (ok and math.isfinite(nis) and math.isfinite(P[0, 0] + P[1, 1] + P[2, 2] + P[3, 3] + P[4, 4])):
-        for i in range(NX):
+        for i in range(nx):
             x[i] = mem[W_BX + i]
         for i in range(NXX):
             mem[P0 + i] = mem[W_BP + i]
