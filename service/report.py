@@ -99,7 +99,7 @@ def write_report(results: Sequence, out: str | Path, scenario=None) -> dict[str,
            "Step delay: estimate's time to 50 % of the step minus the truth's; lag: least-squares alignment. "
            "Settling: time from the jump of the true parameter until the estimate stays within 5 %.", ""]
     if r0.scenario == "pmsm-inertia-paper":
-        md += _paper_section(results, out, files)
+        md += _paper_section(results, out, files, scenario)
     md += ["## Plots", ""] + [f"![{f.stem}]({f.name})" for f in files if f.suffix == ".png"] + [""]
     (out / "report.md").write_text("\n".join(md), encoding="utf-8")
     (out / "metrics.json").write_text(json.dumps(doc, indent=1, allow_nan=False, default=_json_default), encoding="utf-8")
@@ -220,34 +220,44 @@ def _slug(s: str) -> str:
 # PMSM paper comparison
 # ---------------------------------------------------------------------------------------
 
-def _paper_section(results: Sequence, out: Path, files: list[Path]) -> list[str]:
-    """The PMSM paper's six figures, ours with and without compensation, beside the paper's."""
+def _paper_section(results: Sequence, out: Path, files: list[Path], scenario=None) -> list[str]:
+    """The PMSM paper's six figures, ours with and without compensation, beside the paper's
+    (`service.estimators.pmsm_figures`), and a PNG of the runs in the paper's layout."""
     plain = next((r for r in results if r.algorithm.startswith("pmsm-ekf") and r.variant == "sensorless"), None)
     comp = next((r for r in results if r.algorithm.startswith("pmsm-ekf") and r.variant == "sensorless-comp"), None)
     lines = ["## The PMSM paper's figures, ours beside theirs", ""]
     if plain is None or comp is None:
         return lines + ["(needs the `sensorless` and `sensorless-comp` variants of a pmsm-ekf algorithm)", ""]
-    try:
-        from service.estimators import pmsm_figures
-    except ImportError as exc:
-        return lines + [f"(service.estimators.pmsm_figures is not available: {exc})", ""]
+    from service.estimators import pmsm_figures
+
+    t_load = 0.4
+    if scenario is not None and scenario.load.steps:
+        t_load = float(scenario.load.steps[0][0])
     ours = {}
-    for key, r in (("plain", plain), ("comp", comp)):
-        ours[key] = pmsm_figures.paper_figures(t=r.t, w_M=r.truth["w_M"], w_M_hat=r.est.w_M,
-                                               theta_e=r.truth["theta_e"], theta_e_hat=r.est.theta_e,
-                                               w_M_ref=r.truth["w_M_ref"])
-    table = pmsm_figures.comparison_table(ours["plain"], ours["comp"]) if hasattr(pmsm_figures, "comparison_table") \
-        else _figures_table(ours["plain"], ours["comp"])
-    return lines + [table, ""]
-
-
-def _figures_table(plain, comp) -> str:
-    def as_dict(x):
-        return x if isinstance(x, dict) else {k: getattr(x, k) for k in getattr(x, "__dataclass_fields__", {})}
-
-    a, b = as_dict(plain), as_dict(comp)
-    lines = ["| figure | ours, EKF alone | ours, EKF + compensation |", "|---|---|---|"]
-    for k in a:
-        lines.append(f"| {k} | {M.fmt(a[k]) if isinstance(a[k], float) else a[k]} | "
-                     f"{M.fmt(b.get(k)) if isinstance(b.get(k), float) else b.get(k)} |")
-    return "\n".join(lines)
+    for label, r in ((f"ours {plain.algorithm}", plain), (f"ours {comp.algorithm}+comp", comp)):
+        if r.t[-1] <= t_load:
+            return lines + [f"(the run ends before the load step at {t_load:g} s: no figures)", ""]
+        k = int(np.searchsorted(r.t, t_load))
+        w_ref = float(r.truth["w_M_ref"][max(0, k - 1)])
+        ours[label] = pmsm_figures.paper_figures(r.t, r.truth["w_M"], r.est.w_M, r.truth["theta_e"], r.est.theta_e,
+                                                 w_ref, t_load)
+    # the paper's figures: speed response, speed estimation error, rotor position error;
+    # left without, right with compensation
+    fig, ax = plt.subplots(3, 2, figsize=(11, 8), sharex=True)
+    for j, (r, title) in enumerate(((plain, "EKF alone"), (comp, "EKF + inertia compensation"))):
+        ax[0, j].plot(r.t, RPM * r.truth["w_M_ref"], "k:", lw=1, label="reference")
+        ax[0, j].plot(r.t, RPM * r.truth["w_M"], "k", lw=1.5, label="true")
+        ax[0, j].plot(r.t, RPM * r.est.w_M, lw=1, label="estimated")
+        ax[1, j].plot(r.t, RPM * (r.est.w_M - r.truth["w_M"]), lw=1)
+        ax[2, j].plot(r.t, M.angle_error(r.est.theta_e, r.truth["theta_e"]), lw=1)
+        ax[0, j].set_title(title)
+        ax[2, j].set_xlabel("t (s)")
+    ax[0, 0].set_ylabel("speed (r/min)")
+    ax[1, 0].set_ylabel("speed error (r/min)")
+    ax[2, 0].set_ylabel("position error (rad)")
+    ax[0, 0].legend(fontsize=8)
+    _save(fig, out / "paper_figures.png", files)
+    return lines + [pmsm_figures.markdown_table(ours), "",
+                    "Paper: its own simulation (plant and tuning differ from ours). Speeds r/min, times s, "
+                    "angles rad. Ours: the `sensorless` and `sensorless-comp` runs above; definitions in "
+                    "`service/estimators/pmsm_figures.py`.", "", "![paper figures](paper_figures.png)", ""]

@@ -259,3 +259,200 @@ def read_estimates_csv(path: str | Path) -> dict[str, np.ndarray]:
         vals = [r[j] for r in rows]
         out[name] = np.array(vals) if name == "state" else np.array(vals, dtype=float)
     return out
+
+
+# ---------------------------------------------------------------------------------------
+# CAN logs
+# ---------------------------------------------------------------------------------------
+
+_PER_SAMPLE = ("DRIVE_SAMPLE", "DRIVE_ENCODER", "SIM_TRUTH")
+
+
+class _Stream:
+    """Sample index of one per-sample classic message stream, from its E2E counter."""
+
+    __slots__ = ("idx", "t_last", "values")
+
+    def __init__(self) -> None:
+        self.idx: int | None = None
+        self.t_last = 0.0
+        self.values: dict[int, tuple] = {}
+
+    def advance(self, status, lost: int, ts: float, anchor: int, T_s: float) -> int:
+        from dbc.e2e import E2EStatus
+
+        if self.idx is None:
+            self.idx = anchor
+        elif status is E2EStatus.INITIAL:
+            # the receiver resynchronised after a counter jump: the gap is unknown from the
+            # counter (mod 15), take it from the timestamps
+            self.idx += max(1, int(round((ts - self.t_last) / T_s)))
+        else:
+            self.idx += 1 + int(lost)
+        self.t_last = ts
+        return self.idx
+
+
+def read_can_log(path: str | Path, T_s: float, n_p: int, drive_id: int = 0,
+                 jitter_tol: float = DEFAULT_JITTER_TOL) -> Recording:
+    """Decode a python-can log (.asc, .blf, candump .log, python-can .csv, ...) into samples.
+
+    Frames are decoded with the project DBC through `dbc.codec` (E2E P01 checked, counters
+    supervised); rejected frames are counted per kind in `stats` and never used. Frames of
+    other ids or drives are counted as `foreign` and ignored.
+
+    Samples: DRIVE_SAMPLE_FD rows (sample number = SEQ + row) or, when the log has none,
+    DRIVE_SAMPLE frames (sample number from the 4-bit E2E counter: +1 + lost per frame; after
+    a counter resync the gap comes from the frame timestamps). I_A, I_B become i_s_ab by the
+    amplitude-invariant Clarke transform. Time: t_k = (k - k_0) T_s, from the sample numbers and
+    the TOML's T_s, not from the log's timestamps (those carry bus and logger jitter, and
+    offline/lockstep logs have arbitrary ones); so the jitter check does not apply to CAN logs,
+    but a DRIVE_STATUS.T_S that differs from T_s by more than jitter_tol is an error.
+    Samples lost on the bus leave gaps in t (counted and noted); the estimator is fed the
+    samples that arrived, in order.
+    DRIVE_ENCODER -> w_M_meas (rad/s); SIM_TRUTH -> truth psi_r_ab, theta_e, tau_L; with
+    SIM_TRUTH present (a sim ECU log) the encoder speed is also the speed truth (the sim's
+    encoder is ideal; SIM_TRUTH has no speed signal). Per-sample streams other than the
+    samples are aligned by their own counters, their first frame to the latest sample seen
+    (the sim ECU sends DRIVE_SAMPLE k first), or to sample 0 when none has been seen yet.
+    """
+    import can
+
+    from dbc.codec import Codec
+    from dbc.e2e import RejectKind
+
+    src = str(path)
+    codec = Codec.load(drive_id=drive_id)
+    rx = codec.receiver()
+    streams = {name: _Stream() for name in _PER_SAMPLE}
+    fd_rows: dict[int, tuple] = {}
+    fd_seq0: int | None = None
+    fd_last = -1
+    latest = -1  # newest sample index seen (either kind)
+    stats: dict[str, int] = {"frames": 0, "foreign": 0}
+    rejected: dict[str, int] = {}
+    t_s_seen: list[float] = []
+    try:
+        reader = can.LogReader(src)
+    except (ValueError, OSError, NotImplementedError) as exc:
+        raise ConfigError(f"{src}: cannot read as a CAN log: {exc}") from None
+    n_frame = 0
+    try:
+        for msg in reader:
+            n_frame += 1
+            if msg.is_error_frame or msg.is_remote_frame:
+                stats["error/remote frames"] = stats.get("error/remote frames", 0) + 1
+                continue
+            stats["frames"] += 1
+            r = rx.decode(msg.arbitration_id, bytes(msg.data), bool(msg.is_fd))
+            if not r.ok:
+                if r.kind in (RejectKind.UNKNOWN_ID, RejectKind.FOREIGN_DRIVE):
+                    stats["foreign"] += 1
+                else:
+                    rejected[r.kind.value] = rejected.get(r.kind.value, 0) + 1
+                continue
+            name = r.name
+            ts = float(msg.timestamp)
+            if name == "DRIVE_SAMPLE_FD":
+                n_rows, seq = r.values
+                if fd_seq0 is None:
+                    fd_seq0 = int(seq)
+                base = (int(seq) - fd_seq0) & 0xFFFFFFFF
+                if base >= 0x80000000:  # before the first frame (reordered log): negative
+                    base -= 0x100000000
+                for j, row in enumerate(r.rows):
+                    fd_rows[base + j] = row
+                fd_last = max(fd_last, base + len(r.rows) - 1)
+                latest = max(latest, fd_last)
+            elif name in streams:
+                st = streams[name]
+                anchor = 0 if name == "DRIVE_SAMPLE" else max(latest, 0)
+                k = st.advance(r.status, r.lost, ts, anchor, T_s)
+                st.values[k] = r.values
+                if name == "DRIVE_SAMPLE":
+                    latest = max(latest, k)
+            elif name == "DRIVE_STATUS":
+                T_S_frame = float(r.values[1])
+                if T_S_frame > 0 and abs(T_S_frame - T_s) > max(jitter_tol * T_s, 1e-7):
+                    raise ConfigError(f"{src}: frame {n_frame}: DRIVE_STATUS.T_S = {T_S_frame:g} s, the machine "
+                                      f"file says T_s = {T_s:g} s")
+                t_s_seen.append(T_S_frame)
+    except ConfigError:
+        raise
+    except Exception as exc:  # python-can readers raise assorted errors on malformed files
+        raise ConfigError(f"{src}: frame {n_frame + 1}: cannot parse the CAN log: {exc}") from None
+
+    notes: list[str] = []
+    if fd_rows:
+        samples = fd_rows
+        if streams["DRIVE_SAMPLE"].values:
+            notes.append(f"{src}: both DRIVE_SAMPLE_FD and DRIVE_SAMPLE frames; using DRIVE_SAMPLE_FD")
+    else:
+        samples = streams["DRIVE_SAMPLE"].values
+    if not samples:
+        raise ConfigError(f"{src}: no DRIVE_SAMPLE or DRIVE_SAMPLE_FD frames of drive {drive_id} "
+                          f"({stats['frames']} frames, {sum(rejected.values())} rejected)")
+    ks = np.array(sorted(samples), dtype=np.int64)
+    k0 = int(ks[0])
+    vals = np.array([samples[int(k)] for k in ks], dtype=float)
+    t = (ks - k0) * T_s
+    i_s_ab = clarke(vals[:, 0], vals[:, 1])
+    u_s_ab = np.ascontiguousarray(vals[:, 2:4])
+    pos = {int(k): j for j, k in enumerate(ks)}
+
+    def aligned(values: dict[int, tuple], col: int) -> np.ndarray:
+        out = np.full(ks.size, np.nan)
+        for k, v in values.items():
+            j = pos.get(k)
+            if j is not None:
+                out[j] = v[col]
+        return out
+
+    w_M_meas = None
+    truth: dict[str, np.ndarray] = {}
+    enc = streams["DRIVE_ENCODER"].values
+    if enc:
+        w_M_meas = aligned(enc, 0)
+    tr = streams["SIM_TRUTH"].values
+    if tr:
+        truth["psi_r_ab"] = np.column_stack((aligned(tr, 0), aligned(tr, 1)))
+        truth["theta_e"] = aligned(tr, 2)
+        truth["tau_L"] = aligned(tr, 3)
+        if w_M_meas is not None:
+            truth["w_M"] = w_M_meas.copy()
+            truth["w_m"] = n_p * w_M_meas
+            notes.append(f"{src}: speed truth is the sim's encoder (DRIVE_ENCODER.W_M); SIM_TRUTH carries no speed")
+    lost = int(ks[-1] - k0 + 1 - ks.size)
+    stats["samples"] = int(ks.size)
+    stats["samples lost"] = lost
+    for kind, n in sorted(rejected.items()):
+        stats[f"rejected {kind}"] = n
+    stats["rejected"] = sum(rejected.values())
+    if rejected:
+        notes.append(f"{src}: {stats['rejected']} frames rejected by the E2E/framing checks ("
+                     + ", ".join(f"{k} {n}" for k, n in sorted(rejected.items())) + "); not used")
+    if lost:
+        notes.append(f"{src}: {lost} samples lost (sample-number gaps); the estimator gets the rest in order")
+    if stats["foreign"]:
+        notes.append(f"{src}: {stats['foreign']} frames of other ids or drives ignored")
+    return Recording(SampleBatch(t=t, i_s_ab=i_s_ab, u_s_ab=u_s_ab, w_M_meas=w_M_meas), truth, notes, stats,
+                     seq=ks - k0)
+
+
+def write_samples_csv(path: str | Path, t: np.ndarray, i_s_ab: np.ndarray, u_s_ab: np.ndarray,
+                      w_M_enc: np.ndarray | None = None, truth: Mapping[str, np.ndarray] | None = None) -> None:
+    """Write a sample CSV that `read_csv` reads back bit-exactly (%.17g; i_alpha/i_beta columns).
+
+    truth: any of w_M, w_m, theta_e, tau_L, w_M_ref, R_s, L_s, J [N] and psi_r_ab [N, 2].
+    """
+    cols: dict[str, np.ndarray] = {"t": t, "i_alpha": i_s_ab[:, 0], "i_beta": i_s_ab[:, 1],
+                                   "u_alpha": u_s_ab[:, 0], "u_beta": u_s_ab[:, 1]}
+    if w_M_enc is not None:
+        cols["w_M_enc"] = w_M_enc
+    for name, v in (truth or {}).items():
+        if name == "psi_r_ab":
+            cols["psi_r_alpha"], cols["psi_r_beta"] = v[:, 0], v[:, 1]
+        elif name in KNOWN_COLUMNS:
+            cols[name] = v
+    data = np.column_stack([np.asarray(v, dtype=float) for v in cols.values()])
+    np.savetxt(path, data, delimiter=",", header=",".join(cols), comments="", fmt="%.17g")
