@@ -1,0 +1,706 @@
+"""`fluxtrack serve`: the real-time estimator service on a CAN bus.
+
+    fluxtrack serve [--config fluxtrack.toml] [bus options] [--params machine.toml] [--drive N ...]
+
+One loop, one thread: receive a frame, decode it (compiled codec for the built-in DBC, cantools
+for a foreign one), hand the sample to that drive's estimator, publish the estimate (EST_STATE
+on CAN, every `Publisher`), and at the DBC cycle times EST_PARAMS and EST_STATUS. Supervision
+(service/supervision.py) sits on this loop: counters, gaps, timeouts, latency. SIGINT/SIGTERM end
+the loop; then the recording is written out, publishers closed (zenoh token withdrawn), the bus
+shut down, and a summary logged; exit status 0.
+
+Nothing is opened before the whole configuration (file + command line) has been validated and
+every estimator built.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import queue
+import signal
+import socket
+import threading
+import time
+from dataclasses import replace
+from typing import Any, Callable, Sequence
+
+import can
+
+from service.bus import add_bus_arguments, bus_kwargs_from_args, open_bus
+from service.config import DriveSettings, ServiceConfig, apply_overrides, load_config
+from service.estimators.base import ALGORITHM_IDS, Estimate, EstimatorState, Sample, SpeedReference
+from service.logs import event, flush as flush_logs, setup_logging
+from service.machines import ConfigError
+from service.publish.base import Publisher, StatusSnapshot
+from service.supervision import COAST, RESET, DriveSupervisor, finite_estimate, may_publish_on_can
+
+_ALGO_BY_ID = {v: k for k, v in ALGORITHM_IDS.items()}
+_INPUT_MESSAGES = ("DRIVE_SAMPLE", "DRIVE_SAMPLE_FD", "DRIVE_ENCODER", "DRIVE_STATUS", "EST_COMMAND")
+_OUTPUT_MESSAGES = ("EST_STATE", "EST_STATE_FD", "EST_PARAMS", "EST_STATUS", "SIM_TRUTH")
+
+
+# ------------------------------------------------------------------------------ CLI
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", metavar="TOML", help="service configuration (default: the shipped fluxtrack.toml)")
+    parser.add_argument("--params", metavar="MACHINE.toml", help="machine parameters for every drive (overrides the config)")
+    parser.add_argument("--drive", type=int, action="append", metavar="N",
+                        help="serve only drive N (repeatable); with one configured drive, serve it as N")
+    parser.add_argument("--algorithm", choices=sorted(ALGORITHM_IDS), help="algorithm for every drive")
+    parser.add_argument("--record", metavar="FILE", help="record every received frame (.asc .blf .log .csv .trc .txt)")
+    parser.add_argument("--no-zenoh", action="store_true", help="no zenoh session")
+    parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    parser.add_argument("--summary", metavar="FILE", help="write the final counters as JSON ('-' = stdout)")
+    parser.add_argument("--ready-file", metavar="FILE", help="create FILE once the bus is open and the loop runs")
+    add_bus_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = load_config(args.config, params=args.params)
+    cfg = apply_overrides(cfg, bus=bus_kwargs_from_args(args), drives=args.drive, record=args.record,
+                          algorithm=args.algorithm)
+    if args.no_zenoh:
+        cfg = replace(cfg, zenoh=replace(cfg.zenoh, enabled=False))
+    svc = Service(cfg)
+    svc.open()
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        if args.ready_file:
+            open(args.ready_file, "w").close()
+        summary = svc.run(stop, duration=args.duration)
+    finally:
+        svc.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+    summary = svc.summary()
+    if args.summary:
+        text = json.dumps(summary, indent=1, default=str)
+        if args.summary == "-":
+            print(text, flush=True)
+        else:
+            with open(args.summary, "w", encoding="utf-8") as f:
+                f.write(text)
+    return 0
+
+
+# ------------------------------------------------------------------------------ estimators
+
+def make_tuning(params: Any, T_s: float, overrides: dict[str, Any]) -> Any:
+    """Tuning overrides from the config -> the estimator's tuning object (None: its default)."""
+    if not overrides:
+        return None
+    if params.type == "pmsm":
+        return dict(overrides)  # resolve_tuning takes a table of overrides
+    from dataclasses import fields
+
+    from service.estimators.im_tuning import ImFilterTuning, default_im_tuning, with_changes
+
+    known = {f.name for f in fields(ImFilterTuning)}
+    bad = sorted(set(overrides) - known)
+    if bad:
+        raise ConfigError(f"tuning: unknown key {bad[0]!r} for the induction-machine filters")
+    conv = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+    return with_changes(default_im_tuning(params, T_s), **conv)
+
+
+def make_estimator(name: str | None, d: DriveSettings) -> Any:
+    from service.estimators.base import create
+
+    try:
+        return create(name, d.spec.params, d.T_s, make_tuning(d.spec.params, d.T_s, dict(d.tuning)))
+    except ConfigError as exc:
+        raise ConfigError(f"drive {d.id}: {exc}") from None
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"drive {d.id}: tuning: {' '.join(str(exc).split())}") from None
+
+
+def coast(est: Any, n: int, u_s_ab: tuple[float, float]) -> bool:
+    """Predict-only over `n` missing samples with the last voltage. Uses `est.coast(n, u_s_ab)`
+    where the estimator has it (proposed interface); returns False when it does not, so that the
+    caller counts the gap as bridged only by the next correction."""
+    fn = getattr(est, "coast", None)
+    if fn is None:
+        return False
+    fn(n, u_s_ab)
+    return True
+
+
+# ------------------------------------------------------------------------------ one drive
+
+class DrivePipe:
+    """Codec/receiver, estimator, supervisor and CAN encoders of one drive."""
+
+    def __init__(self, svc: "Service", d: DriveSettings) -> None:
+        from dbc.codec import Codec, E2EStatus
+
+        self.svc = svc
+        self.settings = d
+        self.id = d.id
+        self.T_s = d.T_s
+        self.codec = Codec.load(d.id)
+        self.rx = self.codec.receiver()
+        self.decode = self.rx.decode
+        self.sup = DriveSupervisor(d.id, self.T_s, svc.cfg.supervision)
+        self.algorithm = d.algorithm or _default_algorithm(d)
+        self.est = make_estimator(self.algorithm, d)
+        _warm_up(self.est, self.T_s)
+        self.tracking = bool(getattr(self.est, "_tracking", False))
+        self.decimation = d.decimation
+        self._dec = 0
+        self.seq = -1
+        self.last_u = (0.0, 0.0)
+        self.last: Estimate | None = None
+        self.w_M_meas: float | None = None
+        self.u_dc: float | None = None
+        self._INITIAL = E2EStatus.INITIAL
+        self._e2e_base = 0
+        self._lost_base = 0
+        self._rej_base = 0
+        enc = self.codec.encoder
+        self.enc_state = enc("EST_STATE")
+        self.enc_state_fd = enc("EST_STATE_FD")
+        self.enc_params = enc("EST_PARAMS")
+        self.enc_status = enc("EST_STATUS")
+        self.fd_out = svc.cfg.publish.fd
+        self.id_state, self.id_state_fd = self.enc_state.frame_id, self.enc_state_fd.frame_id
+        self.id_params, self.id_status = self.enc_params.frame_id, self.enc_status.frame_id
+        m = d.input
+        self.source = None
+        if m.builtin:
+            names = self.codec.signal_names("DRIVE_SAMPLE")
+            from service.inputs import build_converter
+
+            self.convert = build_converter(m, lambda r: names.index(r.signal))
+            row = self.codec.row_names("DRIVE_SAMPLE_FD")
+            self.convert_row = build_converter(m, lambda r: row.index(r.signal))
+            self.w_M_gain = m.w_M.gain if m.w_M is not None else None
+        else:
+            from service.inputs import ForeignSource, load_dbc
+
+            self.source = ForeignSource(m, load_dbc(m.dbc), self.T_s, self.sup.reject)
+
+    # ---- frame handlers (hot path) ---------------------------------------------------------
+    def handlers(self, commands: bool) -> dict[int, Callable[[can.Message], None]]:
+        out: dict[int, Callable[[can.Message], None]] = {}
+        if self.source is None:
+            fid = self.codec.frame_id
+            out[fid("DRIVE_SAMPLE")] = self.on_sample
+            out[fid("DRIVE_SAMPLE_FD")] = self.on_sample_fd
+            if self.w_M_gain is not None:
+                out[fid("DRIVE_ENCODER")] = self.on_encoder
+            out[fid("DRIVE_STATUS")] = self.on_drive_status
+        else:
+            for f in self.source.frame_ids:
+                out[f] = self.on_foreign
+        if commands:
+            out[self.codec.frame_id("EST_COMMAND")] = self.on_command
+        return out
+
+    def on_sample(self, msg: can.Message) -> None:
+        sup = self.sup
+        sup.frames_in += 1
+        r = self.decode(msg.arbitration_id, msg.data, msg.is_fd)
+        if not r.ok:
+            sup.reject(r.kind.name, r.detail)
+            return
+        sup.decoded += 1
+        lost = r[3]
+        disc = r[4] is self._INITIAL and self.seq >= 0
+        self.seq += 1 + lost
+        i_s_ab, u_s_ab = self.convert(r[1])
+        self.step(Sample(self.seq * self.T_s, self.seq, i_s_ab, u_s_ab, self.w_M_meas), lost, disc, msg.timestamp)
+        self.publish_last(msg.timestamp)
+
+    def on_sample_fd(self, msg: can.Message) -> None:
+        sup = self.sup
+        sup.frames_in += 1
+        r = self.decode(msg.arbitration_id, msg.data, msg.is_fd)
+        if not r.ok:
+            sup.reject(r.kind.name, r.detail)
+            return
+        sup.decoded += 1
+        seq = r[1][1]
+        conv, T_s, w = self.convert_row, self.T_s, self.w_M_meas
+        batch = self.fd_out != "off"
+        rows_out = [] if batch else None
+        for row in r[5]:
+            if seq <= self.seq:  # a batch overlapping what we already have
+                sup.reject("WRONG_SEQUENCE", f"DRIVE_SAMPLE_FD row {seq} after {self.seq}")
+                seq += 1
+                continue
+            gap = seq - self.seq - 1 if self.seq >= 0 else 0
+            self.seq = seq
+            i_s_ab, u_s_ab = conv(row)
+            e = self.step(Sample(seq * T_s, seq, i_s_ab, u_s_ab, w), gap, False, msg.timestamp)
+            if e is not None:
+                if batch:
+                    rows_out.append(e)
+                else:
+                    self.publish_last(msg.timestamp)
+            seq += 1
+        if batch and rows_out:
+            self.publish_batch(rows_out, msg.timestamp)
+
+    def on_foreign(self, msg: can.Message) -> None:
+        sup = self.sup
+        sup.frames_in += 1
+        s = self.source.feed(msg.arbitration_id, msg.data, msg.timestamp)
+        if s is None:
+            return
+        sup.decoded += 1
+        gap = s.seq - self.seq - 1 if self.seq >= 0 else 0
+        self.seq = s.seq
+        self.step(s, gap, False, msg.timestamp)
+        self.publish_last(msg.timestamp)
+
+    def on_encoder(self, msg: can.Message) -> None:
+        r = self.decode(msg.arbitration_id, msg.data, msg.is_fd)
+        self.sup.frames_in += 1
+        if r.ok:
+            self.sup.decoded += 1
+            self.w_M_meas = r[1][0] * self.w_M_gain
+        else:
+            self.sup.reject(r.kind.name, r.detail)
+
+    def on_drive_status(self, msg: can.Message) -> None:
+        r = self.decode(msg.arbitration_id, msg.data, msg.is_fd)
+        self.sup.frames_in += 1
+        if not r.ok:
+            self.sup.reject(r.kind.name, r.detail)
+            return
+        self.sup.decoded += 1
+        names = self.codec.signal_names("DRIVE_STATUS")
+        vals = dict(zip(names, r[1]))
+        self.u_dc = vals.get("U_DC")
+        T_s = vals.get("T_S")
+        if T_s and abs(T_s - self.T_s) > 0.01 * self.T_s and not getattr(self, "_warned_T_s", False):
+            self._warned_T_s = True
+            event(self.svc.log, "t_s_mismatch", 30, drive=self.id, drive_T_s=T_s, configured_T_s=self.T_s)
+
+    def on_command(self, msg: can.Message) -> None:
+        r = self.decode(msg.arbitration_id, msg.data, msg.is_fd)
+        self.sup.frames_in += 1
+        if not r.ok:
+            self.sup.reject(r.kind.name, r.detail)
+            return
+        self.sup.decoded += 1
+        algo, reset, tracking = (int(v) for v in r[1])
+        self.command(algorithm=_ALGO_BY_ID.get(algo) if algo else None, bad_algorithm=algo and algo not in _ALGO_BY_ID,
+                     reset=bool(reset), tracking={1: False, 2: True}.get(tracking), source="can")
+
+    # ---- sample -> estimate ----------------------------------------------------------------
+    def step(self, s: Sample, gap: int, disc: bool, t_rx: float) -> Estimate | None:
+        sup = self.sup
+        act = sup.on_sample(gap, disc, t_rx)
+        if act:
+            if act == COAST:
+                coast(self.est, gap, self.last_u)
+            elif act == RESET:
+                self.est.reset()
+        e = self.est.step(s)
+        self.last_u = s.u_s_ab
+        if not finite_estimate(e):
+            sup.on_nonfinite()
+            self.est.reset()
+            self.last = None
+            return None
+        state = sup.publish_state(e.state)
+        if state is not e.state:
+            e = replace(e, state=state)
+        sup.state = state
+        self.last = e
+        return e
+
+    def publish_last(self, t_rx: float) -> None:
+        e = self.last
+        if e is None or e.seq != self.seq:
+            return
+        self._dec += 1
+        if self._dec < self.decimation:
+            return
+        self._dec = 0
+        svc = self.svc
+        sup = self.sup
+        if may_publish_on_can(e.state):
+            if svc.can_out:
+                svc.send(self.id_state, self.enc_state.encode(e.w_M, e.theta_e, e.psi_r), False)
+            sup.published += 1
+        else:
+            sup.suppressed += 1
+        for p in svc.publishers:
+            p.publish_estimate(self.id, e)
+        dt = time.time() - t_rx
+        sup.latency.add(dt)
+        if dt > sup.late_s:
+            sup.late += 1
+
+    def publish_batch(self, rows: list[Estimate], t_rx: float) -> None:
+        sup = self.sup
+        ok = [e for e in rows if may_publish_on_can(e.state)]
+        sup.suppressed += len(rows) - len(ok)
+        if ok and self.svc.can_out:
+            # EST_STATE_FD rows are consecutive samples: send runs of consecutive seqs
+            run: list[Estimate] = []
+            for e in ok:
+                if run and (e.seq != run[-1].seq + 1 or len(run) == self.enc_state_fd.n_rows):
+                    self._send_fd(run)
+                    run = []
+                run.append(e)
+            self._send_fd(run)
+        sup.published += len(ok)
+        for p in self.svc.publishers:
+            for e in rows:
+                p.publish_estimate(self.id, e)
+        dt = time.time() - t_rx
+        sup.latency.add(dt)
+        if dt > sup.late_s:
+            sup.late += 1
+
+    def _send_fd(self, run: list[Estimate]) -> None:
+        data = self.enc_state_fd.encode_batch(run[0].seq, [(e.w_M, e.theta_e, e.psi_r) for e in run])
+        self.svc.send(self.id_state_fd, data, True)
+
+    # ---- commands (CAN or zenoh, always on the loop thread) ----------------------------------
+    def command(self, algorithm: str | None = None, bad_algorithm: bool = False, reset: bool = False,
+                tracking: bool | None = None, source: str = "can") -> None:
+        sup = self.sup
+        sup.commands += 1
+        log = self.svc.log
+        if bad_algorithm:
+            sup.commands_rejected += 1
+            event(log, "command_rejected", 30, drive=self.id, source=source, reason="unknown algorithm id")
+            return
+        if algorithm is not None and algorithm != self.algorithm:
+            try:
+                new = make_estimator(algorithm, replace(self.settings, tuning={}))
+                _warm_up(new, self.T_s)
+            except ConfigError as exc:
+                sup.commands_rejected += 1
+                event(log, "command_rejected", 30, drive=self.id, source=source, reason=str(exc))
+                return
+            self.est.close()
+            self.est, self.algorithm = new, algorithm
+            self.tracking = bool(getattr(new, "_tracking", False))
+            event(log, "algorithm", drive=self.id, source=source, algorithm=algorithm)
+        if reset:
+            self.est.reset()
+            self._e2e_base, self._lost_base = sup.e2e_errors, sup.samples_lost
+            self._rej_base = self.est.rejected
+            event(log, "reset", drive=self.id, source=source)
+        if tracking is not None and tracking != self.tracking:
+            fn = getattr(self.est, "set_tracking", None)
+            if fn is None:
+                sup.commands_rejected += 1
+                event(log, "command_rejected", 30, drive=self.id, source=source,
+                      reason=f"{self.algorithm} has no parameter tracking switch")
+            else:
+                fn(tracking)
+                self.tracking = tracking
+                event(log, "tracking", drive=self.id, source=source, on=tracking)
+
+    # ---- periodic ----------------------------------------------------------------------------
+    def send_params(self) -> None:
+        e = self.last
+        if e is None or not self.svc.can_out and not self.svc.publishers:
+            return
+        if self.svc.can_out:
+            nis = e.nis if math.isfinite(e.nis) else 0.0
+            for data in self.enc_params.encode_frames(e.R_s, e.L_s, e.J, e.tau_L, e.lam, nis):
+                self.svc.send(self.id_params, data, False)
+        for p in self.svc.publishers:
+            p.publish_params(self.id, e)
+
+    def status(self, now_mono: float) -> StatusSnapshot:
+        sup = self.sup
+        sup.tick(time.time())
+        c = sup.counters()
+        c.update(self.svc.service_counters)
+        c["est_rejected"] = int(self.est.rejected)
+        c["saturated"] = self.enc_state.saturated
+        e = self.last
+        return StatusSnapshot(
+            drive_id=self.id, t=time.time(), state=sup.current_state.name.lower(), algorithm=self.algorithm,
+            speed_ref=(e.speed_ref if e is not None else SpeedReference.NONE).name.lower(),
+            counters=c, rates=sup.rates(now_mono), latency_us=sup.latency.percentiles_us(),
+            extra={"tracking": self.tracking, **sup.snapshot_extra()})
+
+    def send_status(self, snap: StatusSnapshot) -> None:
+        if self.svc.can_out:
+            sup = self.sup
+            e = self.last
+            data = self.enc_status.encode(
+                int(EstimatorState[snap.state.upper()]), ALGORITHM_IDS.get(self.algorithm, 0),
+                min(255, sup.e2e_errors - self._e2e_base), min(65535, sup.samples_lost - self._lost_base),
+                min(255, max(0, int(self.est.rejected) - self._rej_base) + sup.nonfinite),
+                int(e.speed_ref) if e is not None else 0, int(self.tracking))
+            self.svc.send(self.id_status, data, False)
+        for p in self.svc.publishers:
+            p.publish_status(snap)
+
+
+def _warm_up(est: Any, T_s: float) -> None:
+    """One step on a zero sample, then reset: compiled kernels are loaded before the bus opens,
+    so the first real sample does not wait for them."""
+    est.step(Sample(0.0, 0, (0.0, 0.0), (0.0, 0.0), None))
+    est.reset()
+
+
+def _default_algorithm(d: DriveSettings) -> str:
+    from service.estimators.base import default_name
+
+    return default_name(d.spec.params.type)
+
+
+# ------------------------------------------------------------------------------ the service
+
+class Service:
+    """The loop: bus -> drives -> publishers. `open()`, `run(stop)`, `close()`, `summary()`.
+
+    `bus` and `publishers` may be given (tests, benches, the demo); otherwise they are made from
+    the config. Estimators are built in the constructor, before anything is opened."""
+
+    def __init__(self, cfg: ServiceConfig, bus: can.BusABC | None = None,
+                 publishers: Sequence[Publisher] | None = None) -> None:
+        self.cfg = cfg
+        self.log = setup_logging(cfg.log.level, cfg.log.format, cfg.log.file)
+        self.drives = [DrivePipe(self, d) for d in cfg.drives]  # validates algorithms and tuning
+        self.bus = bus
+        self._own_bus = bus is None
+        self.publishers: list[Publisher] = list(publishers) if publishers is not None else []
+        self._make_publishers = publishers is None
+        self.can_out = cfg.publish.can
+        self.recorder = None
+        self.commands: "queue.SimpleQueue[tuple[int, dict[str, Any]]]" = queue.SimpleQueue()
+        self.service_counters = {"unknown_id": 0, "foreign_drive": 0, "ignored": 0, "send_errors": 0}
+        self._handlers: dict[int, Callable[[can.Message], None]] = {}
+        self._ignore: set[int] = set()
+        self._closed = False
+        self.started = time.time()
+        self.stopped: float | None = None
+
+    # ---- opening -----------------------------------------------------------------------------
+    def open(self) -> None:
+        cfg = self.cfg
+        for d in self.drives:
+            self._handlers.update(d.handlers(cfg.publish.commands))
+            for name in _OUTPUT_MESSAGES + _INPUT_MESSAGES:
+                fid = d.codec.frame_id(name)
+                if fid not in self._handlers:
+                    self._ignore.add(fid)  # our own outputs (echoed by udp_multicast), SIM_TRUTH, ...
+        if cfg.log.record:
+            from service.recorder import Recorder
+
+            self.recorder = Recorder(cfg.log.record)
+        if self.bus is None:
+            kwargs = dict(cfg.bus)
+            if kwargs.get("interface") == "socketcan":
+                kwargs.setdefault("can_filters", self.can_filters())
+            self.bus = open_bus(kwargs)
+            _enlarge_udp_buffer(self.bus)
+        if self._make_publishers and cfg.zenoh.enabled:
+            from service.publish.zenoh_pub import ZenohPublisher
+
+            self.publishers.append(ZenohPublisher(cfg.zenoh, drives=[d.id for d in self.drives],
+                                                  config_provider=self._config_for,
+                                                  command_handler=self._zenoh_command))
+        event(self.log, "started", drives=",".join(f"{d.id}:{d.algorithm}" for d in self.drives),
+              bus=_describe_bus(self.cfg.bus), record=cfg.log.record or "-",
+              zenoh=bool(self.publishers), can_out=self.can_out)
+
+    def can_filters(self) -> list[dict[str, Any]]:
+        """Kernel filters: the input messages of all 16 drive ids (mask 0x7F0), so frames of
+        drives not served are still seen and counted as foreign; everything else is dropped."""
+        seen = set()
+        out = []
+        for d in self.drives:
+            ids = [f for f in d.handlers(self.cfg.publish.commands)]
+            for f in ids:
+                key = (f & ~0xF) if d.source is None else f
+                if key in seen:
+                    continue
+                seen.add(key)
+                out.append({"can_id": key, "can_mask": 0x7F0 if d.source is None else 0x7FF, "extended": False})
+        return out
+
+    # ---- the loop ----------------------------------------------------------------------------
+    def run(self, stop: threading.Event, duration: float | None = None) -> dict[str, Any]:
+        bus = self.bus
+        assert bus is not None, "open() first"
+        get = self._handlers.get
+        ignore = self._ignore
+        rec = self.recorder
+        sc = self.service_counters
+        pub = self.cfg.publish
+        status_T = pub.status_period_s or self.drives[0].codec.cycle_time_s("EST_STATUS") or 0.1
+        params_T = pub.params_period_s or self.drives[0].codec.cycle_time_s("EST_PARAMS") or 0.1
+        report_T = self.cfg.log.report_interval_s
+        mono = time.monotonic
+        t0 = mono()
+        t_end = t0 + duration if duration else math.inf
+        next_status = t0 + status_T
+        next_params = t0 + params_T
+        next_report = t0 + report_T if report_T else math.inf
+        next_tick = min(next_status, next_params, t_end)
+        recv = bus.recv
+        stop_set = stop.is_set
+        timeout = min(0.05, status_T / 2)
+        try:
+            while not stop_set():
+                msg = recv(timeout)
+                if msg is not None:
+                    if rec is not None:
+                        rec.add(msg)
+                    h = get(msg.arbitration_id)
+                    if h is not None:
+                        h(msg)
+                    elif msg.arbitration_id in ignore:
+                        sc["ignored"] += 1
+                    else:
+                        self._unknown(msg)
+                now = mono()
+                if now < next_tick:
+                    continue
+                if now >= t_end:
+                    break
+                if not self.commands.empty():
+                    self._drain_commands()
+                if now >= next_params:
+                    next_params += params_T * max(1, math.floor((now - next_params) / params_T) + 1)
+                    for d in self.drives:
+                        d.send_params()
+                if now >= next_status:
+                    next_status += status_T * max(1, math.floor((now - next_status) / status_T) + 1)
+                    snaps = [d.status(now) for d in self.drives]
+                    for d, s in zip(self.drives, snaps):
+                        d.send_status(s)
+                    if rec is not None:
+                        rec.flush()
+                    if now >= next_report:
+                        next_report = now + report_T
+                        for s in snaps:
+                            self._log_status(s)
+                next_tick = min(next_status, next_params, t_end)
+        finally:
+            self.stopped = time.time()
+        return self.summary()
+
+    def send(self, frame_id: int, data: bytes, is_fd: bool) -> None:
+        try:
+            self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False,
+                                      is_fd=is_fd, bitrate_switch=is_fd), timeout=0.001)
+        except (can.CanError, OSError) as exc:
+            sc = self.service_counters
+            sc["send_errors"] += 1
+            if sc["send_errors"] in (1, 10, 100, 1000) or sc["send_errors"] % 10000 == 0:
+                event(self.log, "send_error", 30, count=sc["send_errors"], error=" ".join(str(exc).split()))
+
+    def _unknown(self, msg: can.Message) -> None:
+        loc = self.drives[0].codec.locate(msg.arbitration_id) if not msg.is_extended_id else None
+        key = "foreign_drive" if loc is not None else "unknown_id"
+        self.service_counters[key] += 1
+
+    # ---- commands from zenoh (their thread) -> the loop ----------------------------------------
+    def _zenoh_command(self, drive_id: int, cmd: dict[str, Any]) -> dict[str, Any]:
+        if cmd.get("cmd") == "params":
+            raise ValueError("params commands are not supported by serve; restart with --params")
+        self.commands.put((drive_id, cmd))
+        return {"queued": cmd.get("cmd")}
+
+    def _drain_commands(self) -> None:
+        by_id = {d.id: d for d in self.drives}
+        while not self.commands.empty():
+            drive_id, cmd = self.commands.get_nowait()
+            d = by_id.get(drive_id)
+            if d is None:
+                continue
+            if cmd["cmd"] == "reset":
+                d.command(reset=True, source="zenoh")
+            elif cmd["cmd"] == "algorithm":
+                d.command(algorithm=cmd["name"], source="zenoh")
+
+    def _config_for(self, drive_id: int) -> dict[str, Any]:
+        d = next((x for x in self.drives if x.id == drive_id), None)
+        if d is None:
+            return {}
+        return {"drive": drive_id, "algorithm": d.algorithm, "T_s": d.T_s, "decimation": d.decimation,
+                "machine": d.settings.spec.params.type, "config": self.cfg.source, "bus": _describe_bus(self.cfg.bus)}
+
+    # ---- reporting and shutdown -----------------------------------------------------------------
+    def _log_status(self, s: StatusSnapshot) -> None:
+        c = s.counters
+        event(self.log, "status", drive=s.drive_id, state=s.state, algorithm=s.algorithm,
+              samples=c["samples"], lost=c["samples_lost"], e2e_errors=c["e2e_errors"],
+              published=c["published"], rate=s.rates.get("samples_per_s", 0.0),
+              p50_us=s.latency_us.get("p50", 0.0), p99_us=s.latency_us.get("p99", 0.0))
+
+    def summary(self) -> dict[str, Any]:
+        now = time.monotonic()
+        drives = {}
+        for d in self.drives:
+            s = d.status(now)
+            drives[str(d.id)] = {"state": s.state, "algorithm": s.algorithm, "counters": s.counters,
+                                 "latency_us": s.latency_us, "rates": s.rates}
+        return {"drives": drives, "service": dict(self.service_counters),
+                "recorded": self.recorder.written if self.recorder is not None else None,
+                "duration_s": round((self.stopped or time.time()) - self.started, 3)}
+
+    def close(self) -> None:
+        """Write the recording, close publishers (zenoh token withdrawn), shut the bus; idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        errors = []
+        if self.recorder is not None:
+            try:
+                self.recorder.close()
+            except Exception as exc:  # keep closing the rest
+                errors.append(f"recorder: {exc}")
+        for p in self.publishers:
+            try:
+                p.close()
+            except Exception as exc:
+                errors.append(f"publisher: {exc}")
+        for d in self.drives:
+            try:
+                d.est.close()
+            except Exception as exc:
+                errors.append(f"estimator: {exc}")
+        if self.bus is not None and self._own_bus:
+            try:
+                self.bus.shutdown()
+            except Exception as exc:
+                errors.append(f"bus: {exc}")
+        s = self.summary()
+        event(self.log, "stopped", recorded=s["recorded"] if s["recorded"] is not None else "-",
+              **{f"drive{k}": f"samples:{v['counters']['samples']},frames_in:{v['counters']['frames_in']},"
+                 f"lost:{v['counters']['samples_lost']},e2e_errors:{v['counters']['e2e_errors']}"
+                 for k, v in s["drives"].items()},
+              errors="; ".join(errors) or "-")
+        flush_logs(self.log)
+
+
+def _describe_bus(bus: Any) -> str:
+    return f"{bus.get('interface', '<python-can config>')}:{bus.get('channel', '<default>')}"
+
+
+def _enlarge_udp_buffer(bus: can.BusABC) -> None:
+    """udp_multicast: a larger receive buffer so that a burst does not overflow the 208 kB default.
+    (python-can exposes no option for it; best effort on its socket.)"""
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if sock is None:
+        return
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, 8 << 20)
+            return
+        except OSError:
+            continue
