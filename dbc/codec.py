@@ -469,7 +469,7 @@ def _bounds(sig: can_db.Signal) -> tuple[float, float]:
 # ---------------------------------------------------------------- receiving
 
 _HANDLER_TEMPLATE = '''
-def make(sup, reject, reject_format, reject_count, reject_seq, _check, _from_bytes, _unpack, _new, _bytearray, _len, OK, _RejectKind):
+def make(sup, reject, reject_format, reject_count, reject_seq, _check, _from_bytes, _unpack, _new, _D, _bytearray, _len, OK, _RejectKind):
     def handle(data, is_fd):
         if _len(data) != {length} or {fd_test}:
             return reject_format(data, is_fd)
@@ -482,11 +482,11 @@ def make(sup, reject, reject_format, reject_count, reject_seq, _check, _from_byt
         c = data[1] & 15
         if c == sup.next:
             sup.next = c + 1 if c != {last} else 0
-            return _new(({name!r}, {values}, c, 0, OK, {rows}))
+            return _new(_D, ({name!r}, {values}, c, 0, OK, {rows}))
         status, lost = sup.check(c)
         if status.__class__ is _RejectKind:
             return reject_seq(status, c)
-        return _new(({name!r}, {values}, c, lost, status, {rows}))
+        return _new(_D, ({name!r}, {values}, c, lost, status, {rows}))
     return handle
 '''
 
@@ -593,7 +593,7 @@ class Receiver:
         r = self._rejectors(info)
         return scope["make"](sup, r["reject"], r["reject_format"], r["reject_count"], r["reject_seq"],
                              e2e_p01_check, int.from_bytes, struct.Struct(fmt).unpack_from if fmt else None,
-                             _new_decoded, bytearray, len, E2EStatus.OK, RejectKind)
+                             tuple.__new__, Decoded, bytearray, len, E2EStatus.OK, RejectKind)
 
     def _slow_handler(self, info: _MsgInfo, sup: CounterSupervisor) -> Callable[[Any, bool], Decoded | Rejection]:
         r = self._rejectors(info)

@@ -221,7 +221,7 @@ def decode_source(lay: MessageLayout) -> tuple[list[str], str | None, str, str]:
     else:
         lines.append("v = _from_bytes(data, 'little')")
         top = 8 * lay.length
-        for f in lay.fields:
+        for f in lay.fields:  # the top field needs no mask
             raw = f"(v >> {f.start})" if f.start + f.length == top else f"((v >> {f.start}) & {f.mask})"
             exprs[f.name] = _scaled(f, _sign(f, raw))
     scalars = [exprs[n] for n in lay.scalar_names]
