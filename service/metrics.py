@@ -314,7 +314,7 @@ def segment_metrics(t: np.ndarray, est: Mapping[str, np.ndarray], truth: Mapping
                     settings: MetricSettings = MetricSettings()) -> list[SegmentMetrics]:
     """Per-segment errors; the first row is always the whole run ("all").
 
-    segments: name -> (t0, t1), the window [t0, t1) in s.
+    segments: name -> (t0, t1), the window [t0, t1) in s; windows without samples are left out.
     """
     t = np.asarray(t, dtype=float)
     err = errors(est, truth, settings)
@@ -324,6 +324,8 @@ def segment_metrics(t: np.ndarray, est: Mapping[str, np.ndarray], truth: Mapping
     rows = []
     for name, t0, t1 in windows:
         m = (t >= t0) & (t < t1)
+        if name != "all" and not m.any():
+            continue  # a window beyond the data (a shortened run)
         vals: dict[str, float] = {}
         if "w_M" in err:
             vals["w_M_rms"] = rms(err["w_M"][m])

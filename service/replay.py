@@ -133,9 +133,9 @@ def replay(path: str | Path, params_path: str | Path, algorithm: str | None, out
 def _segments_of(scenario: str | None) -> dict[str, tuple[float, float]] | None:
     if scenario is None:
         return None
-    from sim_ecu.scenario import load_scenario
+    from service.scenario import load, segments_of
 
-    return dict(load_scenario(scenario).segments)
+    return segments_of(load(scenario))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -145,7 +145,8 @@ def run(args: argparse.Namespace) -> int:
     est, rec, rows = replay(args.file, args.params, args.algorithm, args.out, args.jitter_tol, segments, args.drive_id)
     for n in rec.notes:
         print(f"note: {n}", file=sys.stderr)
-    name = args.algorithm or "default"
+    spec = load_machine(args.params)
+    name = args.algorithm or f"{est_base.default_name(spec.params.type)} (default)"
     n_valid = int(np.sum(est.state == int(est_base.EstimatorState.VALID)))
     print(f"{args.file}: {len(rec)} samples, {name} -> {args.out} ({n_valid} valid)")
     if rec.stats:

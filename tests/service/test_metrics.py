@@ -136,3 +136,8 @@ def test_segment_table_markdown():
     assert "w_M RMS (rad/s)" in lines[0] and "psi_r" not in lines[0]  # empty columns dropped
     assert lines[2].split("|")[4].strip() == "0-1.999"
     assert lines[2].split("|")[5].strip() == "1.000"
+
+
+def test_windows_beyond_the_data_are_left_out():
+    rows = M.segment_metrics(t, {"w_M": 0 * t}, {"w_M": 0 * t}, {"in": (0.5, 1.0), "later": (5.0, 6.0)})
+    assert [r.segment for r in rows] == ["all", "in"]
