@@ -275,7 +275,9 @@ class ImStfPso(ImStf):
         return int(self.st[K.ST_HCNT]) >= self._next_round()
 
     def _filter_ok(self) -> bool:
-        return self.st[K.ST_HEALTH] == K.VALID and self.st[K.ST_IN] >= self.tuning.pso.window
+        # VALID or DEGRADED: a parameter change is what drives the NIS out of band, and
+        # exactly then the tracker must keep running (gating on VALID would lock it out)
+        return self.st[K.ST_HEALTH] in (K.VALID, K.DEGRADED)
 
     def _start_round(self, sync: bool) -> None:
         self._rounds_at = int(self.st[K.ST_HCNT])
@@ -319,4 +321,7 @@ class ImStfPso(ImStf):
             self.tracker.close()
 
 
-set_default("induction", "stf-pso")
+# Measured on im-stf-paper (with dead time): stf-pso improves the low-speed flux but its
+# speed error in the 2->80 transition is 2-10x the STF's (R_s absorbs the dead-time error);
+# the plain STF is the robust default until the tracker models the inverter error.
+set_default("induction", "stf")

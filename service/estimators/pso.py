@@ -31,7 +31,10 @@ measured current, speed reference, the filter's posterior state)::
   (a 1 % R_s error costs ~10^2 in the current term at rated current).
 
 Dynamic: each round first re-evaluates every personal best and the global best on the new
-window, then iterates; the swarm's positions and velocities carry over between rounds.
+window, then iterates; the swarm's positions and velocities carry over between rounds. The
+current parameters are particle 0's memory (a round never returns a worse point than them),
+and 20 % of the swarm restarts at random points each round (random immigrants: a swarm that
+has converged onto one point cannot see a jump otherwise).
 Deterministic for a seed: the random numbers come from one seeded numpy Generator.
 
 Runs beside the filter: ``ImParamTracker`` in ``mode="thread"`` hands window snapshots to a
@@ -60,7 +63,7 @@ class PsoSettings:
     window, period: samples in the fitness window and between rounds; lo, hi: bounds (ohm,
     H, kg m^2); v_frac: v_max as a fraction of (hi - lo); i_scale (A), w_scale (electrical
     rad/s): normalisation of the two fitness terms; prior_std: relative prior width per
-    round; mode: "sync" or "thread"; parallel: prange over the particles.
+    round; immigrants: fraction of the swarm restarted at random points each round; mode: "sync" or "thread"; parallel: prange over the particles.
     """
 
     n_particles: int = 50
@@ -79,6 +82,7 @@ class PsoSettings:
     i_scale: float = 1.0
     w_scale: float = 1.0
     prior_std: float = 0.1
+    immigrants: float = 0.2
     seed: int = 0
     mode: str = "sync"
     parallel: bool = False
@@ -292,6 +296,15 @@ class Swarm:
         # the current parameters compete as particle 0's memory: a round never returns a
         # point worse than them on this window (the filter keeps its parameters if nothing fits better)
         self.pbest[0] = np.clip(anchor, self.lo, self.hi)
+        # random immigrants: a converged swarm has collapsed onto one point and would never see
+        # a parameter jump, so a fraction of it restarts at random points every round
+        n_imm = int(round(self.s.immigrants * self.s.n_particles))
+        if self.rounds > 0 and n_imm > 0:
+            S = self.s.n_particles
+            idx = 1 + (np.arange(n_imm) + self.rounds * n_imm) % (S - 1)
+            self.pos[idx] = self.lo + (self.hi - self.lo) * self.rng.random((n_imm, 3))
+            self.vel[idx] = 0.0
+            self.pbest[idx] = self.pos[idx]
         self.rng.random(out=self.r1)
         self.rng.random(out=self.r2)
         self.cfg[C_DISC] = float(disc)
