@@ -207,7 +207,7 @@ def _open_session(args: argparse.Namespace) -> Any:
     try:
         return zenoh.open(cfg)
     except Exception as exc:
-        first = (str(exc).splitlines() or [type(exc).__name__])[0].split(" at /")[0]
+        first = (str(exc).splitlines() or [type(exc).__name__])[0].split(" at /")[0].strip()
         raise ConfigError(f"cannot open a zenoh session to {', '.join(endpoints)}: {first}") from None
 
 

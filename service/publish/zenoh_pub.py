@@ -44,15 +44,14 @@ class _Drive:
     """Per-drive state. Hot-path fields are written by the loop thread only."""
 
     __slots__ = (
-        "drive_id", "count", "t_next", "t_last", "latest", "params", "status",
+        "drive_id", "count", "t_last", "latest", "params", "status",
         "published", "declared", "pubs", "token", "queryables",
     )
 
     def __init__(self, drive_id: int) -> None:
         self.drive_id = drive_id
         self.count = 0                  # samples since the last one kept by decimation
-        self.t_next = float("-inf")     # sample time from which the next estimate may go out
-        self.t_last = float("-inf")     # sample time of the last estimate kept
+        self.t_last = float("-inf")     # sample time of the last estimate kept by the rate limit
         self.latest: Estimate | None = None
         self.params: collections.deque = collections.deque(maxlen=1)
         self.status: collections.deque = collections.deque(maxlen=1)
@@ -89,7 +88,8 @@ class ZenohPublisher(Publisher):
         self.settings = settings
         self._prefix = settings.key_prefix
         self._decimation = settings.decimation
-        self._period = 1.0 / settings.max_rate_hz if settings.max_rate_hz > 0 else 0.0
+        # Minimum sample-time spacing; the 1e-6 slack absorbs float error on t = k*T_s.
+        self._min_dt = (1.0 - 1e-6) / settings.max_rate_hz if settings.max_rate_hz > 0 else 0.0
         self._qmax = settings.queue_size
         self._queue: collections.deque = collections.deque(maxlen=settings.queue_size)
         self._config_provider = config_provider
@@ -129,16 +129,12 @@ class ZenohPublisher(Publisher):
         if d.count < self._decimation:
             return
         d.count = 0
-        period = self._period
-        if period:
+        if self._min_dt:
             t = estimate.t
-            if not t >= d.t_next:          # too early, or t is NaN ...
-                if not t < d.t_last:       # ... unless time went backwards (replay restart)
+            if not t - d.t_last >= self._min_dt:   # too early, or t is NaN ...
+                if not t < d.t_last:               # ... unless time went backwards (replay restart)
                     return
-                d.t_next = t
             d.t_last = t
-            t_next = d.t_next + period     # a fixed grid: exactly max_rate_hz on a steady stream
-            d.t_next = t_next if t_next > t else t + period
         q = self._queue
         if len(q) == self._qmax:
             self.dropped += 1
