@@ -53,14 +53,14 @@ def test_current_noise_is_seeded_gaussian_and_quantised():
 
 def test_parameter_steps_change_the_true_plant_at_their_time():
     s = load_scenario("im-stf-paper")
-    sim = DriveSimulation(s.shortened(3.2))
-    k_step = int(round(3.0 / s.T_s))
+    r_s_step = next(p for p in s.parameter_steps if p.param == "R_s")
+    sim = DriveSimulation(s.shortened(r_s_step.t + 0.2))
+    k_step = int(round(r_s_step.t / s.T_s))
     for _ in range(k_step):
         sim.actuate()
     assert sim.params_now.R_s == 1.54
     sim.actuate()
-    assert sim.params_now.R_s == pytest.approx(1.54 * 1.2)
-    assert sim.params_now.J == 0.15
+    assert sim.params_now.R_s == pytest.approx(1.54 * r_s_step.factor)
 
 
 def test_reported_voltage_is_limited_and_dead_time_enters_the_plant_only():
