@@ -321,3 +321,8 @@ def test_guest_watchdog_stops_hung_pytest_and_reports_timeout(tmp_path):
     assert run.read_exit_code(tmp_path) in run.GUEST_TIMEOUT_RC
     assert run.map_exit(run.read_exit_code(tmp_path)) == run.EXIT_INFRA
     assert "started" in (tmp_path / "pytest.log").read_text()
+
+
+def test_console_cleanup_strips_terminal_sequences():
+    raw = "\x1bc\x1b[?7l\x1b[2J\x1b[0mSeaBIOS (version 1.16)\r\nFLUXTRACK-VM: booted\r\n"
+    assert run.clean_console(raw) == "SeaBIOS (version 1.16)\nFLUXTRACK-VM: booted\n"

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import shlex
 import shutil
 import signal
@@ -178,6 +179,14 @@ def prune_runs(runs: Path, keep: int = KEEP_RUNS) -> None:
 
 
 # --------------------------------------------------------------------------- running
+_ANSI = re.compile(r"\x1b(?:\[[0-9;?]*[A-Za-z]|[c()][0-9A-B]?)")
+
+
+def clean_console(text: str) -> str:
+    """Serial console text without terminal control sequences (SeaBIOS clears the screen)."""
+    return _ANSI.sub("", text).replace("\r\n", "\n").replace("\r", "")
+
+
 def kill_group(proc: subprocess.Popen) -> None:
     for sig, wait in ((signal.SIGTERM, 3), (signal.SIGKILL, 5)):
         if proc.poll() is not None:
@@ -211,7 +220,7 @@ def run_vm(cmd: list[str], console_log: Path, timeout: float, stream: bool) -> t
                 if boot[0] is None and b"FLUXTRACK-VM: vcan0/vcan1 up" in raw:
                     boot[0] = time.monotonic() - t0
                 if stream:
-                    sys.stdout.write(raw.decode("utf-8", "replace").replace("\r\n", "\n"))
+                    sys.stdout.write(clean_console(raw.decode("utf-8", "replace")))
                     sys.stdout.flush()
 
     th = threading.Thread(target=pump, daemon=True)
@@ -343,13 +352,13 @@ def main(argv: list[str] | None = None) -> int:
     if a.summary and rc != EXIT_PASS:
         src = rundir / "pytest.log" if (rundir / "pytest.log").exists() else console
         try:
-            tail = src.read_text(errors="replace").splitlines()[-60:]
+            tail = clean_console(src.read_text(errors="replace")).splitlines()[-60:]
         except OSError:
             tail = []
         print("\n".join(tail))
     if rc == EXIT_INFRA and not a.summary:
         try:
-            tail = console.read_text(errors="replace").splitlines()[-15:]
+            tail = clean_console(console.read_text(errors="replace")).splitlines()[-15:]
             print("vcan-vm: last console lines:\n  " + "\n  ".join(tail))
         except OSError:
             pass
