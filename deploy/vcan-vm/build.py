@@ -275,7 +275,17 @@ def kernel_version_of(pkg: str) -> str:
 def build(force: bool = False) -> Path:
     cache = cache_dir()
     cache.mkdir(parents=True, exist_ok=True)
-    pkgs = select_kernel_package()
+    try:
+        pkgs = select_kernel_package()
+    except (SystemExit, OSError, subprocess.CalledProcessError) as e:
+        cur = cache / "current"
+        kver = cur.read_text().strip() if cur.is_file() else ""
+        if kver and (cache / "kernels" / kver / "vmlinuz").is_file() \
+                and (cache / "kernels" / kver / "initrd.gz").is_file():
+            log(f"kernel lookup failed ({e}); keeping cached kernel {kver}")
+            print(cache / "kernels" / kver)
+            return cache / "kernels" / kver
+        raise
     kver = kernel_version_of(pkgs[0])
     kdir = cache / "kernels" / kver
     init_src = (HERE / "init").read_bytes()
