@@ -1,0 +1,164 @@
+"""The service loop over a real python-can virtual bus: every kind of bad frame is counted and
+never published as valid; two drives in one service; estimates follow the sim ECU's truth."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from service.config import load_config
+from service.machines import load_machine
+
+
+EST_STATE_0 = 0x140
+
+
+def _est_states(received, frame_id):
+    from dbc.codec import Codec
+
+    rx = Codec.load(frame_id & 0xF).receiver()
+    out = []
+    for m in received:
+        if m.arbitration_id == frame_id:
+            r = rx.decode(m.arbitration_id, m.data, False)
+            assert r.ok, r.detail
+            out.append(r.values)
+    return out
+
+
+def test_bad_frames_are_counted_and_never_published(kit, serve_virtual, im_trajectory):
+    s = serve_virtual()
+    frames = kit.sample_frames(im_trajectory, stop=400)
+    s.send(frames[:300])
+    d = s.drive(0)
+    assert kit.wait_for(lambda: d.sup.samples == 300)
+    published_before = d.sup.published
+    assert published_before > 100  # past INIT: estimates go out
+
+    fid, good = frames[300]
+    bad = [
+        (fid, bytes([good[0] ^ 0x01]) + good[1:]),     # corrupted CRC
+        (fid, good[:7]),                               # wrong length
+        (0x7F3, good),                                 # unknown id
+        (0x105, good),                                 # DRIVE_SAMPLE of drive 5 (not served)
+    ]
+    s.send(bad)
+    s.send([frames[300]])
+    s.send([frames[300]])                              # repeated
+    s.send([frames[302]])    # skipped 301: one lost
+    s.send([frames[301]])                              # out of order (old counter)
+    assert kit.wait_for(lambda: d.sup.samples == 302 and sum(d.sup.rejected.values()) == 4
+                    and s.svc.service_counters["foreign_drive"] == 1)
+    s.drain()
+    r = d.sup.rejected
+    assert r == {"BAD_CRC": 1, "BAD_LENGTH": 1, "REPEATED": 1, "WRONG_SEQUENCE": 1}, r
+    assert s.svc.service_counters["unknown_id"] == 1
+    assert d.sup.samples_lost == 1 and d.sup.coasted == 1
+    # exactly one EST_STATE per accepted sample, none for the bad ones
+    assert d.sup.published + d.sup.suppressed == d.sup.samples
+    assert len(_est_states(s.received, EST_STATE_0)) == d.sup.published
+    st = d.status(0.0)
+    assert st.counters["e2e_errors"] == 4 and st.counters["foreign_drive"] == 1
+
+
+def test_estimates_follow_the_drive(kit, serve_virtual, im_trajectory):
+    s = serve_virtual()
+    n = 6000
+    s.send(kit.sample_frames(im_trajectory, stop=n))
+    s.drain()
+    w = np.array([v[0] for v in _est_states(s.received, EST_STATE_0)])
+    assert len(w) > n - 200  # all but the INIT phase
+    true_w = im_trajectory.w_M[n - 500:n]
+    assert np.mean(true_w) > 40
+    assert np.max(np.abs(w[-500:] - true_w)) < 0.05 * np.mean(true_w)
+
+
+def test_two_drives_in_one_service(kit, serve_virtual, im_trajectory, pmsm_trajectory):
+    from service.config import config_from_dict
+    import tomllib
+    from service.config import DEFAULT_CONFIG
+
+    data = tomllib.loads(DEFAULT_CONFIG.read_text())
+    data["drive"].append({"id": 3, "machine": str(kit.ROOT / "sim_ecu/machines/pmsm-paper.toml")})
+    cfg = config_from_dict(data, source="two.toml", base_dir=DEFAULT_CONFIG.parent)
+    s = serve_virtual(cfg)
+    n = 5000
+    fa = kit.sample_frames(im_trajectory, 0, stop=n)
+    fb = kit.sample_frames(pmsm_trajectory, 3, stop=n)
+    for k in range(n):
+        s.send([fa[k]])
+        s.send([fb[k]])
+    s.drain()
+    assert s.drive(3).algorithm.startswith("pmsm")
+    for fid, tr in ((EST_STATE_0, im_trajectory), (0x143, pmsm_trajectory)):
+        w = np.array([v[0] for v in _est_states(s.received, fid)])
+        true_w = tr.w_M[n - 300:n]
+        assert abs(np.mean(true_w)) > 10
+        assert np.max(np.abs(w[-300:] - true_w)) < 0.1 * abs(np.mean(true_w)), hex(fid)
+    assert s.drive(0).sup.samples == n and s.drive(3).sup.samples == n
+    assert s.svc.service_counters["foreign_drive"] == 0
+
+
+def test_counter_discontinuity_flags_degraded_then_recovers(kit, serve_virtual, im_trajectory):
+    s = serve_virtual()
+    frames = kit.sample_frames(im_trajectory, stop=700)
+    s.send(frames[:400])
+    d = s.drive(0)
+    assert kit.wait_for(lambda: d.sup.samples == 400)
+    sup_before = d.sup.suppressed
+    # 40 samples lost: beyond what the 4-bit counter can tell; the receiver resynchronises
+    s.send(frames[440:700])
+    assert kit.wait_for(lambda: d.sup.samples >= 400 + 257)
+    assert d.sup.discontinuities == 1
+    hold = load_config().supervision.recover_samples
+    assert d.sup.suppressed - sup_before == hold  # degraded estimates never go out as valid
+    assert d.last.state.name in ("VALID", "CONVERGING")  # recovered
+
+
+def test_commands_reset_and_switch_algorithm(kit, serve_virtual, im_trajectory):
+    from dbc.codec import Codec
+    from service.estimators.base import ALGORITHM_IDS
+
+    s = serve_virtual()
+    s.send(kit.sample_frames(im_trajectory, stop=200))
+    d = s.drive(0)
+    cmd = Codec.load(0).encoder("EST_COMMAND")
+    s.send([(cmd.frame_id, cmd.encode(ALGORITHM_IDS["ekf"], 0, 0))])
+    assert kit.wait_for(lambda: d.algorithm == "ekf")
+    s.send([(cmd.frame_id, cmd.encode(ALGORITHM_IDS["pmsm-ekf"], 0, 0))])  # wrong machine type
+    assert kit.wait_for(lambda: d.sup.commands_rejected == 1)
+    assert d.algorithm == "ekf"
+    bad = cmd.encode(ALGORITHM_IDS["stf"], 1, 0)
+    s.send([(cmd.frame_id, bytes([bad[0] ^ 0xFF]) + bad[1:])])  # E2E-failed command: ignored
+    assert kit.wait_for(lambda: d.sup.rejected.get("BAD_CRC") == 1)
+    assert d.algorithm == "ekf"
+
+
+def test_commands_can_be_switched_off(kit, serve_virtual):
+    import tomllib
+    from service.config import DEFAULT_CONFIG, config_from_dict
+    from dbc.codec import Codec
+
+    data = tomllib.loads(DEFAULT_CONFIG.read_text())
+    data["publish"]["commands"] = False
+    s = serve_virtual(config_from_dict(data, "c.toml", DEFAULT_CONFIG.parent))
+    cmd = Codec.load(0).encoder("EST_COMMAND")
+    s.send([(cmd.frame_id, cmd.encode(1, 1, 0))])
+    assert kit.wait_for(lambda: s.svc.service_counters["ignored"] == 1)
+    assert s.drive(0).algorithm == "stf" and s.drive(0).sup.commands == 0
+
+
+def test_cli_reports_config_errors_with_exit_2(kit, tmp_path, capsys):
+    from service.cli import main
+
+    bad = tmp_path / "bad.toml"
+    from service.config import DEFAULT_CONFIG
+
+    bad.write_text(DEFAULT_CONFIG.read_text().replace("coast_cycles    = 10", "coast = 3"))
+    machine = str(kit.ROOT / "sim_ecu/machines/im-paper.toml")
+    assert main(["serve", "--config", str(bad), "--params", machine, "-i", "virtual"]) == 2
+    err = capsys.readouterr().err
+    assert "fluxtrack serve: error:" in err and "unknown key 'coast'" in err
