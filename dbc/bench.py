@@ -1,18 +1,22 @@
 """Codec benchmark: cantools vs the compiled fast path for DRIVE_SAMPLE (and the FD batch).
 
-`bench_codec()` returns medians in microseconds per frame (median over `repeats` runs of
-`n` calls, time.perf_counter_ns) and the speed-up ratios; `fluxtrack bench` calls it.
+`bench_codec()` returns medians in microseconds per frame and the speed-up ratios; `fluxtrack
+bench` calls it. Each repeat times `n` calls (time.perf_counter_ns) of every contender in turn,
+so that a busy machine slows all of them alike; the figures are the medians over `repeats`.
 
     cantools_decode_us      cantools Message.decode (no E2E)
     fast_decode_e2e_us      Receiver.decode: E2E CRC check + counter supervision + values
     cantools_encode_us      cantools Message.encode (no E2E)
     fast_encode_e2e_us      Encoder.encode: saturation, packing, E2E protect, counter
     decode_ratio, encode_ratio   cantools / fast
-    fd_cantools_decode_us, fd_fast_decode_e2e_us, fd_decode_ratio   DRIVE_SAMPLE_FD (7 samples)
+    fd_cantools_decode_us, fd_fast_decode_e2e_us, fd_decode_ratio   DRIVE_SAMPLE_FD (7 samples;
+                            per frame, so per sample divide by 7)
+    loop_overhead_us        the bare timing loop (included in every figure)
 """
 
 from __future__ import annotations
 
+import itertools
 import statistics
 import time
 from typing import Callable
@@ -20,70 +24,57 @@ from typing import Callable
 from dbc.codec import Codec
 
 
-def _median_us(fn: Callable[[], object], n: int, repeats: int) -> float:
-    runs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter_ns()
-        for _ in range(n):
-            fn()
-        runs.append((time.perf_counter_ns() - t0) / n / 1000.0)
-    return statistics.median(runs)
+def _time_us(fn: Callable[[], object], n: int) -> float:
+    t0 = time.perf_counter_ns()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter_ns() - t0) / n / 1000.0
 
 
-def _frames(codec: Codec, name: str, count: int) -> list[bytes]:
+def _frames(codec: Codec, name: str, count: int) -> list[bytearray]:
     enc = codec.encoder(name)
     if codec.row_names(name):
         rows = [(1.25 + k, -2.5, 120.0 - k, -60.0) for k in range(7)]
-        return [enc.encode_batch(7 * i, rows) for i in range(count)]
-    return [enc.encode(1.25, -2.5, 120.0, -60.0) for _ in range(count)]
+        return [bytearray(enc.encode_batch(7 * i, rows)) for i in range(count)]
+    return [bytearray(enc.encode(1.25, -2.5, 120.0, -60.0)) for _ in range(count)]
 
 
-def bench_codec(n: int = 20000, repeats: int = 7) -> dict[str, float]:
+def bench_codec(n: int = 10000, repeats: int = 9) -> dict[str, float]:
     """Medians (us per frame) and ratios; see the module docstring."""
     codec = Codec.load()
-    out: dict[str, float] = {}
-    for prefix, name, nn in (("", "DRIVE_SAMPLE", n), ("fd_", "DRIVE_SAMPLE_FD", max(n // 4, 1))):
+    contenders: dict[str, Callable[[], object]] = {}
+    receivers = []
+    for prefix, name in (("", "DRIVE_SAMPLE"), ("fd_", "DRIVE_SAMPLE_FD")):
         msg = codec.db.get_message_by_name(name)
         fid, fd = codec.frame_id(name), codec.is_fd(name)
-        # A run of frames with consecutive counters, decoded in order so that every frame is a
-        # real OK frame (a repeated frame would be rejected early and flatter the figure).
-        frames = [bytearray(f) for f in _frames(codec, name, 15 * 64)]
+        # Frames with consecutive counters, decoded in order: every one is a real OK frame (a
+        # repeated frame would be rejected early and flatter the figure).
+        frames = _frames(codec, name, 15 * 64)
         one = frames[1]
-        out[f"{prefix}cantools_decode_us"] = _median_us(lambda: msg.decode(one, decode_choices=False), nn, repeats)
         rx = codec.receiver()
-        decode = rx.decode
-        state = {"i": 0}
-        m = len(frames)
-
-        def fast_decode() -> object:
-            i = state["i"]
-            state["i"] = i + 1 if i + 1 < m else 0
-            return decode(fid, frames[i], fd)
-
-        # Measure the iteration overhead (index bookkeeping) and subtract it.
-        dummy = {"i": 0}
-
-        def overhead() -> object:
-            i = dummy["i"]
-            dummy["i"] = i + 1 if i + 1 < m else 0
-            return frames[i]
-
-        for _ in range(m):  # prime: one full pass, then steady state
-            fast_decode()
-        r = fast_decode()
-        assert r.ok, r
-        base = _median_us(overhead, nn, repeats)
-        out[f"{prefix}fast_decode_e2e_us"] = max(_median_us(fast_decode, nn, repeats) - base, 1e-3)
-        stats = rx.stats()
-        assert not stats.rejected, stats  # every benchmarked frame was accepted
-        out[f"{prefix}decode_ratio"] = out[f"{prefix}cantools_decode_us"] / out[f"{prefix}fast_decode_e2e_us"]
-        if prefix:
-            continue
-        vals = {"CRC": 0, "COUNTER": 3, "I_A": 1.25, "I_B": -2.5, "U_ALPHA": 120.0, "U_BETA": -60.0}
-        out["cantools_encode_us"] = _median_us(lambda: msg.encode(vals), n, repeats)
-        enc = codec.encoder(name).encode
-        out["fast_encode_e2e_us"] = _median_us(lambda: enc(1.25, -2.5, 120.0, -60.0), n, repeats)
-        out["encode_ratio"] = out["cantools_encode_us"] / out["fast_encode_e2e_us"]
+        receivers.append(rx)
+        decode, nxt = rx.decode, itertools.cycle(frames).__next__
+        for f in frames:
+            decode(fid, f, fd)
+        contenders[f"{prefix}cantools_decode_us"] = lambda m=msg, d=one: m.decode(d, decode_choices=False)
+        contenders[f"{prefix}fast_decode_e2e_us"] = lambda dec=decode, f=fid, x=fd, nx=nxt: dec(f, nx(), x)
+    msg = codec.db.get_message_by_name("DRIVE_SAMPLE")
+    vals = {"CRC": 0, "COUNTER": 3, "I_A": 1.25, "I_B": -2.5, "U_ALPHA": 120.0, "U_BETA": -60.0}
+    enc = codec.encoder("DRIVE_SAMPLE").encode
+    contenders["cantools_encode_us"] = lambda: msg.encode(vals)
+    contenders["fast_encode_e2e_us"] = lambda: enc(1.25, -2.5, 120.0, -60.0)
+    contenders["loop_overhead_us"] = lambda: None
+    runs: dict[str, list[float]] = {k: [] for k in contenders}
+    for _ in range(repeats):
+        for k, fn in contenders.items():
+            runs[k].append(_time_us(fn, n if not k.startswith("fd_") else max(n // 4, 1)))
+    for rx in receivers:  # every benchmarked frame was accepted
+        s = rx.stats()
+        assert not s.rejected and not s.lost, s
+    out = {k: statistics.median(v) for k, v in runs.items()}
+    out["decode_ratio"] = out["cantools_decode_us"] / out["fast_decode_e2e_us"]
+    out["encode_ratio"] = out["cantools_encode_us"] / out["fast_encode_e2e_us"]
+    out["fd_decode_ratio"] = out["fd_cantools_decode_us"] / out["fd_fast_decode_e2e_us"]
     return out
 
 

@@ -13,7 +13,7 @@
     enc.signal_names                          # ('I_A', 'I_B', 'U_ALPHA', 'U_BETA'): the DBC order
     data = enc.encode(i_a, i_b, u_alpha, u_beta)   # SI values -> bytes, E2E applied, counter +1
     enc.saturated                             # values clipped to the signal range so far (never wrapped)
-    enc.encode_dict({"I_A": 1.0, ...})        # by name; missing signals are 0 (clipped into range)
+    enc.encode_dict({"MODE": "sensorless"})  # by name, value-table names allowed; missing = 0
     fd = codec.encoder("DRIVE_SAMPLE_FD")
     fd.encode_batch(seq0, rows)               # rows: 1..7 tuples in fd.row_names order
     par = codec.encoder("EST_PARAMS")         # multiplexed: encode() sends the next page in turn,
@@ -28,12 +28,13 @@
     rx.stats()                                # ReceiverStats: per RejectKind, lost, resyncs
     rx.resync(name=None)                      # forget counters (e.g. after a timeout)
 
-Fast path: messages whose signals are little-endian integers and not multiplexed (DRIVE_SAMPLE,
-DRIVE_SAMPLE_FD, DRIVE_ENCODER, SIM_TRUTH, EST_STATE, EST_STATE_FD) get encode and receive
-functions generated from their cantools layout (dbc/layout.py) and `exec`ed at load time:
-straight-line shifts/masks or one precompiled `struct`, the C E2E check, the counter check
-inline. The others (DRIVE_STATUS, EST_STATUS, EST_PARAMS, EST_COMMAND) go through cantools
-behind the same API. Values that cantools would decode with a value table come back as numbers.
+Fast path: every message whose signals are little-endian integers and which is not multiplexed
+gets encode and receive functions generated from its cantools layout (dbc/layout.py) and
+`exec`ed at load time: straight-line shifts/masks (small fields through lookup tables) or one
+precompiled `struct`, the C E2E check, the counter check inline. That is every fluxtrack
+message except the multiplexed EST_PARAMS, which goes through cantools behind the same API (as
+would a DBC message with big-endian or float signals). Values with a value table come back as
+numbers.
 
 Wire ids: drive d sends/receives every message at DBC id + d (base ids are multiples of 0x10).
 E2E data id = the wire id (or E2EDataID + d when the DBC sets that attribute).
@@ -294,9 +295,14 @@ class Codec:
     def encoder(self, name: str) -> Encoder:
         return Encoder(self._get(name))
 
-    def receiver(self, max_delta: int | None = None, resync_frames: int | None = None) -> Receiver:
+    def receiver(self, max_delta: int | None = None, resync_frames: int | None = None, *,
+                 tables: bool = True) -> Receiver:
+        """A receiver with its own counter supervision (defaults: the codec's max_delta/resync_frames).
+
+        tables=False: decode small fields by arithmetic instead of lookup tables (same results).
+        """
         return Receiver(self, self.max_delta if max_delta is None else max_delta,
-                        self.resync_frames if resync_frames is None else resync_frames)
+                        self.resync_frames if resync_frames is None else resync_frames, tables=tables)
 
 
 def _has_e2e(msg: can_db.Message) -> bool:
@@ -362,11 +368,22 @@ class Encoder:
         return self._encode_cantools(vals)
 
     def encode_dict(self, values: Mapping[str, Any]) -> bytes:
-        """Encode by signal name; missing signals are 0 (clipped into their range)."""
+        """Encode by signal name; value-table names allowed; missing signals are 0 (clipped into range)."""
         unknown = set(values) - set(self.signal_names)
         if unknown:
             raise TypeError(f"{self.name}: unknown signals {', '.join(sorted(unknown))}")
-        return self.encode(*(values.get(n, 0) for n in self.signal_names))
+        return self.encode(*(self._number(n, values.get(n, 0)) for n in self.signal_names))
+
+    def _number(self, signal: str, value: Any) -> Any:
+        """A value-table name (e.g. MODE "sensorless") -> its number; numbers pass through."""
+        if not isinstance(value, str):
+            return value
+        choices = self._info.message.get_signal_by_name(signal).choices or {}
+        for number, label in choices.items():
+            if str(label) == value:
+                return int(number)
+        names = ", ".join(str(v) for v in choices.values()) or "none"
+        raise ValueError(f"{self.name}.{signal}: unknown value {value!r} (value table: {names})")
 
     def encode_frames(self, *values: float) -> list[bytes]:
         """All frames for these values: one per mux page (EST_PARAMS), else one."""
@@ -469,7 +486,7 @@ def _bounds(sig: can_db.Signal) -> tuple[float, float]:
 # ---------------------------------------------------------------- receiving
 
 _HANDLER_TEMPLATE = '''
-def make(sup, reject, reject_format, reject_count, reject_seq, _check, _from_bytes, _unpack, _new, _D, _bytearray, _len, OK, _RejectKind):
+def make(sup, reject, reject_format, reject_count, reject_seq, _check, _from_bytes, _unpack, _new, _D, _bytearray, _len, OK, _RejectKind{tables}):
     def handle(data, is_fd):
         if _len(data) != {length} or {fd_test}:
             return reject_format(data, is_fd)
@@ -495,8 +512,9 @@ class Receiver:
     """Decodes frames of one drive with per-message counter supervision; see the module doc."""
 
     def __init__(self, codec: Codec, max_delta: int = DEFAULT_MAX_DELTA,
-                 resync_frames: int = DEFAULT_RESYNC_FRAMES) -> None:
+                 resync_frames: int = DEFAULT_RESYNC_FRAMES, *, tables: bool = True) -> None:
         self.codec = codec
+        self._use_tables = tables  # lookup tables for small scaled fields (False: arithmetic)
         self._counts: dict[RejectKind, int] = {k: 0 for k in RejectKind}
         self._sup: dict[str, CounterSupervisor] = {}
         handlers: dict[int, Callable[[Any, bool], Decoded | Rejection]] = {}
@@ -569,7 +587,8 @@ class Receiver:
     def _fast_handler(self, info: _MsgInfo, sup: CounterSupervisor) -> Callable[[Any, bool], Decoded | Rejection]:
         lay = info.layout
         assert lay is not None
-        lines, fmt, values, rows = decode_source(lay)
+        tables: dict[str, tuple] = {}
+        lines, fmt, values, rows = decode_source(lay, tables if self._use_tables else None)
         count_check = ""
         if lay.has_count:
             f = next(f for f in lay.fields if f.name == COUNT_SIGNAL)
@@ -587,13 +606,14 @@ class Receiver:
             length=lay.length, fd_test="not is_fd" if lay.is_fd else "is_fd", data_id=info.data_id,
             lines="\n".join("        " + ln for ln in lines), count_check=count_check,
             last=COUNTER_MODULO - 1, name=lay.name, values=values, rows=rows,
+            tables="".join(", " + t for t in tables),
         )
         scope: dict[str, Any] = {}
         exec(compile(src, f"<dbc.codec receive {lay.name}>", "exec"), scope)  # noqa: S102 - our own generated source
         r = self._rejectors(info)
         return scope["make"](sup, r["reject"], r["reject_format"], r["reject_count"], r["reject_seq"],
                              e2e_p01_check, int.from_bytes, struct.Struct(fmt).unpack_from if fmt else None,
-                             tuple.__new__, Decoded, bytearray, len, E2EStatus.OK, RejectKind)
+                             tuple.__new__, Decoded, bytearray, len, E2EStatus.OK, RejectKind, *tables.values())
 
     def _slow_handler(self, info: _MsgInfo, sup: CounterSupervisor) -> Callable[[Any, bool], Decoded | Rejection]:
         r = self._rejectors(info)

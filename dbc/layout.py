@@ -21,6 +21,7 @@ N_SAMPLES, if present, says how many rows are valid.
 
 from __future__ import annotations
 
+import functools
 import re
 from dataclasses import dataclass
 
@@ -195,10 +196,42 @@ def _struct_plan(lay: MessageLayout) -> tuple[str, list[tuple[str, int | FieldLa
     return fmt, plan
 
 
-def decode_source(lay: MessageLayout) -> tuple[list[str], str | None, str, str]:
+TABLE_BITS = 13
+"""Signals up to this many bits that need scaling decode through a lookup table (one subscript
+instead of sign extension and scaling; at most 2^13 floats per distinct table)."""
+
+
+def scale_table(f: FieldLayout) -> tuple[float | int, ...]:
+    """Physical value of every raw bit pattern of `f`, computed with cantools' arithmetic."""
+    return _table(f.length, f.signed, f.scale, f.offset)
+
+
+@functools.lru_cache(maxsize=64)
+def _table(length: int, signed: bool, scale: float | int, offset: float | int) -> tuple[float | int, ...]:
+    h = 1 << (length - 1)
+    raws = [((r ^ h) - h) if signed else r for r in range(1 << length)]
+    if offset == 0 and scale > 0:  # as _scaled: + 0 only matters for -0.0
+        return tuple(r * scale for r in raws)
+    return tuple(r * scale + offset for r in raws)
+
+
+def _lookup(f: FieldLayout, raw: str, tables: dict[str, tuple] | None) -> str:
+    """Table subscript for small scaled fields (when `tables` collects them), else arithmetic."""
+    if tables is None or f.length > TABLE_BITS or (f.integer and f.scale == 1 and f.offset == 0):
+        return _scaled(f, _sign(f, raw))
+    key = f"_T_{f.length}_{int(f.signed)}_{f.scale!r}_{f.offset!r}"
+    name = "_T" + str(abs(hash(key)))
+    tables.setdefault(name, scale_table(f))
+    return f"{name}[{raw}]"
+
+
+def decode_source(lay: MessageLayout, tables: dict[str, tuple] | None = None
+                  ) -> tuple[list[str], str | None, str, str]:
     """(statement lines computing locals from `data`, struct format or None, values expr, rows expr).
 
-    The lines read only `data` (and `_unpack` / `_from_bytes` from the enclosing scope).
+    The lines read only `data` (and `_unpack` / `_from_bytes` from the enclosing scope). With
+    `tables` (a dict), small scaled fields decode through lookup tables, which are added to it
+    under the names the expressions use.
     """
     exprs: dict[str, str] = {}
     lines: list[str] = []
@@ -217,13 +250,13 @@ def decode_source(lay: MessageLayout) -> tuple[list[str], str | None, str, str]:
         for f in lay.fields:
             if not f.aligned:
                 raw = f"((b{f.start // 8} >> {f.start % 8}) & {f.mask})"
-                exprs[f.name] = _scaled(f, _sign(f, raw))
+                exprs[f.name] = _lookup(f, raw, tables)
     else:
         lines.append("v = _from_bytes(data, 'little')")
         top = 8 * lay.length
         for f in lay.fields:  # the top field needs no mask
             raw = f"(v >> {f.start})" if f.start + f.length == top else f"((v >> {f.start}) & {f.mask})"
-            exprs[f.name] = _scaled(f, _sign(f, raw))
+            exprs[f.name] = _lookup(f, raw, tables)
     scalars = [exprs[n] for n in lay.scalar_names]
     values = "(" + "".join(e + ", " for e in scalars) + ")"
     if not lay.row_names:

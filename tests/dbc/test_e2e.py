@@ -221,3 +221,15 @@ def test_supervisor_model() -> None:
                 if status is E2EStatus.INITIAL:
                     ref = c
             assert sup.reference == ref
+
+
+def test_encode_dict_takes_value_table_names() -> None:
+    enc, rx = CODEC.encoder("DRIVE_STATUS"), CODEC.receiver()
+    r = rx.decode(CODEC.frame_id("DRIVE_STATUS"),
+                  enc.encode_dict({"U_DC": 310.0, "T_S": 1e-4, "MACHINE": "pmsm", "MODE": "sensorless"}))
+    assert r.ok and r.values[2:] == (1, 3, 0) and r.values[0] == pytest.approx(310.0)
+    assert r.values[1] == pytest.approx(1e-4, abs=1e-7)
+    with pytest.raises(ValueError, match="DRIVE_STATUS.MODE: unknown value 'bogus'"):
+        enc.encode_dict({"MODE": "bogus"})
+    with pytest.raises(TypeError, match="unknown signals"):
+        enc.encode_dict({"SPEED": 1})

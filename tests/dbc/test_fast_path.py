@@ -14,6 +14,7 @@ from dbc.codec import Codec, Decoded, E2EStatus, RejectKind
 from dbc.layout import layout_of
 
 FAST = ["DRIVE_SAMPLE", "DRIVE_SAMPLE_FD", "DRIVE_ENCODER", "SIM_TRUTH", "EST_STATE", "EST_STATE_FD"]
+COMPILED = FAST + ["DRIVE_STATUS", "EST_STATUS", "EST_COMMAND"]  # compiled too, though not per sample
 CODEC = Codec.load()
 SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -32,8 +33,9 @@ def _bounds(name: str) -> dict[str, tuple[float, float]]:
 
 
 def test_the_per_sample_messages_are_compiled() -> None:
-    for name in FAST:
+    for name in COMPILED:
         assert CODEC.is_fast(name), name
+    assert not CODEC.is_fast("EST_PARAMS")  # multiplexed: cantools
     shapes = {n: layout_of(CODEC.db.get_message_by_name(n)).shape for n in FAST}
     assert shapes["DRIVE_SAMPLE_FD"] == shapes["EST_STATE_FD"] == "struct"  # byte-aligned batches
     assert shapes["DRIVE_SAMPLE"] == "int"  # 13-bit signals
@@ -54,7 +56,7 @@ def physical_values(draw: st.DrawFn, name: str) -> list[float]:
     return out
 
 
-@pytest.mark.parametrize("name", FAST)
+@pytest.mark.parametrize("name", COMPILED)
 def test_encode_equals_cantools_after_saturation(name: str) -> None:
     msg = CODEC.db.get_message_by_name(name)
     bounds = _bounds(name)
@@ -75,7 +77,7 @@ def test_encode_equals_cantools_after_saturation(name: str) -> None:
     check()
 
 
-@pytest.mark.parametrize("name", FAST)
+@pytest.mark.parametrize("name", COMPILED)
 def test_decode_equals_cantools_for_any_payload(name: str) -> None:
     msg = CODEC.db.get_message_by_name(name)
     rx = CODEC.receiver()
@@ -113,7 +115,7 @@ def test_decode_equals_cantools_for_any_payload(name: str) -> None:
     check()
 
 
-@pytest.mark.parametrize("name", FAST)
+@pytest.mark.parametrize("name", COMPILED)
 def test_round_trip_within_half_a_step(name: str) -> None:
     msg = CODEC.db.get_message_by_name(name)
     enc, rx = CODEC.encoder(name), CODEC.receiver()
@@ -156,3 +158,24 @@ def test_encode_errors_are_clear() -> None:
     with pytest.raises(TypeError):
         enc.encode(1.0, 2.0)
     assert enc.counter is None  # nothing was sent
+
+
+@pytest.mark.parametrize("name", ["DRIVE_SAMPLE", "SIM_TRUTH", "EST_STATE"])
+def test_table_and_arithmetic_decoders_agree(name: str) -> None:
+    """The lookup-table decoder and the plain shift/scale decoder give the same bits."""
+    rx_t, rx_a = CODEC.receiver(), CODEC.receiver(tables=False)
+    msg = CODEC.db.get_message_by_name(name)
+    fid = CODEC.frame_id(name)
+
+    @SETTINGS
+    @given(payload=st.binary(min_size=msg.length, max_size=msg.length))
+    def check(payload: bytes) -> None:
+        buf = bytearray(payload)
+        buf[1] &= 0xF0
+        e2e_p01_protect(buf, CODEC.data_id(name), increment_counter=False)
+        rx_t.resync()
+        rx_a.resync()
+        a, b = rx_t.decode(fid, bytes(buf)), rx_a.decode(fid, bytes(buf))
+        assert a.ok and b.ok and all(_same(x, y) for x, y in zip(a.values, b.values))
+
+    check()
