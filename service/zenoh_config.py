@@ -96,7 +96,8 @@ _TYPES: dict[str, str] = {
 
 
 def _check_type(key: str, value: Any, kind: str) -> Any:
-    bad = ConfigError(f"zenoh: {key!r} must be a {kind}, got {value!r}")
+    phrase = {"bool": "true or false", "str": "a string", "int": "an integer"}.get(kind, kind)
+    bad = ConfigError(f"zenoh: {key!r} must be {phrase}, got {value!r}")
     if kind == "bool":
         if not isinstance(value, bool):
             raise bad
