@@ -1,0 +1,547 @@
+"""The simulated drive ECU on a CAN bus: `DriveSimulation` + the fluxtrack codec + a clock.
+
+    ecu = SimEcu(load_scenario("im-load-step"), bus, EcuSettings(clock="lockstep", feedback="sensorless"))
+    summary = ecu.run(stop_event)          # EcuSummary; ecu.record holds the per-sample arrays
+
+Per sample k (the project's timing convention, see sim_ecu/drive.py): `measure()`, then the
+frames of sample k go out in this order: DRIVE_ENCODER, SIM_TRUTH, DRIVE_SAMPLE (the sample
+last: it is what makes the estimator step, and the encoder speed must already be there).
+With `fd` and `batch` N (1..7) the samples go in DRIVE_SAMPLE_FD frames of N rows (16-bit
+resolution, with SEQ = k of the first row); DRIVE_ENCODER and SIM_TRUTH then go once per
+frame, for its newest sample, so a 10 kHz stream costs 3 frames per N samples instead of 3N.
+DRIVE_STATUS (U_DC, T_S, MACHINE, MODE, FAULT) goes before sample 0 and then every
+GenMsgCycleTime (100 ms) of *sample* time. Then `actuate(feedback)` computes the voltage of
+[t_k, t_k + T_s):
+
+- sensored: the true plant state (feedback None);
+- sensorless: the latest accepted EST_STATE / EST_STATE_FD row of this drive (W_M, THETA_E and,
+  induction only, PSI_R), decoded and E2E-checked by the codec; rejected frames are counted and
+  never used. Until the first estimate arrives (the estimator is in INIT and the service does
+  not publish), the drive runs on its start-up assumption: the scenario's initial speed, the
+  initial flux / rotor angle, induction flux = the controller's psi_ref (premagnetised);
+- compensation: tau_L feed-forward = TAU_L of EST_LOAD when the DBC has it, else of EST_PARAMS
+  page 1 (every 100 ms only).
+
+Clocks (`EcuSettings.clock`):
+
+- fast: no pacing; frames as fast as the loop runs; received estimates are used as they come.
+- realtime: sample k is due at t0 + k T_s on the wall clock (T_s: the scenario's, or the
+  `T_s` override, which re-samples plant and controller); a frame goes out when its newest
+  sample is due, so FD batches go every N T_s. The voltage after sample k uses the freshest
+  estimate received by then (normally of sample k-1: the one-period delay a real drive with a
+  remote estimator has; with batches, of the previous batch). Lateness = send time - due time;
+  a deadline miss is a frame sent more than one frame period (N T_s) late. The schedule is
+  absolute: a late frame is followed by the next ones at once (catch-up), never skipped.
+  Classic CAN carries one sample per frame: use FD batching above ~5-8 kS/s.
+- lockstep: after sending sample k the ECU waits for the estimate of sample k (EST_STATE_FD by
+  SEQ; classic EST_STATE has no sequence number: the first one accepted after sending k is
+  taken as k's) before it actuates and sends k+1, so the closed loop is the offline runner's,
+  whatever the speed of the machines. Bounded: `lockstep_timeout_s` once estimates flow (a
+  timeout is counted and the last estimate held), `startup_wait_s` per sample before the first
+  estimate (the estimator's INIT samples are never published). Lockstep needs batch = 1.
+
+Stop: at the end of the scenario (or `duration`), or when `stop` is set (SIGINT/SIGTERM in the
+CLI). The bus belongs to the caller.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import can
+import numpy as np
+
+from service.machines import ConfigError
+from sim_ecu.drive import MEAS_FIELDS, N_MEAS, DriveSimulation
+from sim_ecu.foc import Feedback
+from sim_ecu.scenario import Scenario
+
+CLOCKS = ("fast", "realtime", "lockstep")
+FEEDBACKS = ("sensored", "sensorless")
+MODE_IDS = {"sensored": 2, "sensorless": 3, "lockstep": 4}  # DRIVE_STATUS.MODE value table
+MACHINE_IDS = {"induction": 0, "pmsm": 1}
+FAULT_NONE, FAULT_ESTIMATE_LOST = 0, 7
+_SQRT3 = math.sqrt(3.0)
+_M = {name: i for i, name in enumerate(MEAS_FIELDS)}
+
+
+@dataclass(frozen=True)
+class EcuSettings:
+    """Runtime settings of the sim ECU (SI: seconds).
+
+    drive_id 0..15; clock fast|realtime|lockstep; feedback sensored|sensorless; compensation:
+    tau_L feed-forward from the estimator; fd: CAN FD bus (DRIVE_SAMPLE_FD); batch: rows per FD
+    frame (1..7, 1 on classic); truth: send SIM_TRUTH; lockstep_timeout_s / startup_wait_s: see
+    the module doc; stale_s: sensorless, no estimate for this long -> DRIVE_STATUS.FAULT =
+    estimate_lost; record: keep per-sample arrays (`SimEcu.record`); progress_every: call the
+    progress callback every this many samples.
+    """
+
+    drive_id: int = 0
+    clock: str = "fast"
+    feedback: str = "sensored"
+    compensation: bool = False
+    fd: bool = False
+    batch: int = 1
+    truth: bool = True
+    lockstep_timeout_s: float = 1.0
+    startup_wait_s: float = 0.02
+    stale_s: float = 0.1
+    record: bool = False
+    progress_every: int = 0
+
+    def validate(self) -> None:
+        if not isinstance(self.drive_id, int) or not 0 <= self.drive_id <= 15:
+            raise ConfigError(f"drive id must be 0..15, got {self.drive_id!r}")
+        if self.clock not in CLOCKS:
+            raise ConfigError(f"clock must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
+        if self.feedback not in FEEDBACKS:
+            raise ConfigError(f"feedback must be one of {', '.join(FEEDBACKS)}, got {self.feedback!r}")
+        if not isinstance(self.batch, int) or not 1 <= self.batch <= 7:
+            raise ConfigError(f"batch must be 1..7 samples per DRIVE_SAMPLE_FD frame, got {self.batch!r}")
+        if self.batch > 1 and not self.fd:
+            raise ConfigError("batch > 1 needs a CAN FD bus (--fd): classic CAN carries one sample per frame")
+        if self.batch > 1 and self.clock == "lockstep":
+            raise ConfigError("lockstep needs batch = 1 (the estimate of sample k is awaited before k+1 is computed)")
+        for name in ("lockstep_timeout_s", "startup_wait_s", "stale_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be a positive number of seconds, got {v!r}")
+
+
+@dataclass
+class EcuSummary:
+    """Counts of one run. Times in s; lateness only in realtime; latency: receive time of an
+    estimate minus the send time of its sample (FD: matched by SEQ; classic: the newest sample
+    sent before it)."""
+
+    samples: int = 0
+    frames: int = 0
+    est_received: int = 0
+    est_rejected: int = 0
+    est_stale: int = 0
+    est_used: int = 0
+    rejected_by_kind: dict[str, int] = field(default_factory=dict)
+    lockstep_timeouts: int = 0
+    startup_waits: int = 0
+    deadline_misses: int = 0
+    worst_lateness_s: float = 0.0
+    lateness_p50_s: float = math.nan
+    lateness_p99_s: float = math.nan
+    latency_p50_s: float = math.nan
+    latency_p99_s: float = math.nan
+    send_errors: int = 0
+    saturated: int = 0
+    feedback_rejected: int = 0
+    service_e2e_errors: int | None = None
+    service_state: int | None = None
+    wall_s: float = 0.0
+    interrupted: bool = False
+
+    def line(self, clock: str = "") -> str:
+        """The one-line summary the CLI prints."""
+        parts = [f"samples {self.samples}", f"frames {self.frames}",
+                 f"EST_STATE received {self.est_received}, rejected {self.est_rejected}"]
+        if self.est_stale:
+            parts.append(f"stale {self.est_stale}")
+        if clock == "realtime":
+            parts.append(f"deadline misses {self.deadline_misses} (worst lateness {self.worst_lateness_s * 1e6:.0f} us)")
+        if clock == "lockstep":
+            parts.append(f"lockstep timeouts {self.lockstep_timeouts} (startup waits {self.startup_waits})")
+        if self.send_errors:
+            parts.append(f"send errors {self.send_errors}")
+        if self.saturated:
+            parts.append(f"saturated {self.saturated}")
+        parts.append(f"{self.wall_s:.2f} s wall")
+        if self.interrupted:
+            parts.append("interrupted")
+        return "sim-ecu: " + ", ".join(parts)
+
+    def as_dict(self) -> dict[str, Any]:
+        out = {k: v for k, v in self.__dict__.items()}
+        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in out.items()}
+
+
+@dataclass
+class EcuRecord:
+    """Per-sample arrays of a recorded run (N samples).
+
+    meas: [N, N_MEAS] in sim_ecu.drive.MEAS_FIELDS order (measurement and truth of sample k);
+    est: [N, 3] the estimate of sample k as received (w_M rad/s, theta_e rad, psi_r Wb; NaN:
+    none received for k); fb: [N, 4] the feedback actuate() used after sample k (w_M, theta_e,
+    tau_L_ff, psi_r; NaN row: sensored); t_send: wall time (perf_counter) the sample's frame
+    went out; t_rx: wall time its estimate was received (NaN: none); params [N, 3] true R_s,
+    L_s, J in effect."""
+
+    meas: np.ndarray
+    est: np.ndarray
+    fb: np.ndarray
+    t_send: np.ndarray
+    t_rx: np.ndarray
+    params: np.ndarray
+    n: int = 0
+
+    @classmethod
+    def empty(cls, n: int) -> "EcuRecord":
+        nan = lambda *s: np.full(s, np.nan)  # noqa: E731
+        return cls(meas=nan(n, N_MEAS), est=nan(n, 3), fb=nan(n, 4), t_send=nan(n), t_rx=nan(n), params=nan(n, 3))
+
+    def trimmed(self) -> "EcuRecord":
+        n = self.n
+        return EcuRecord(self.meas[:n], self.est[:n], self.fb[:n], self.t_send[:n], self.t_rx[:n], self.params[:n], n)
+
+    def trajectory(self, scenario: Scenario):
+        """The true trajectory of the recorded samples (sim_ecu.drive.Trajectory)."""
+        from sim_ecu.drive import Trajectory
+
+        r = self.trimmed()
+        return Trajectory.from_rows(scenario, r.meas, r.params)
+
+    def save(self, path) -> None:
+        r = self.trimmed()
+        np.savez(path, meas=r.meas, est=r.est, fb=r.fb, t_send=r.t_send, t_rx=r.t_rx, params=r.params,
+                 fields=np.array(MEAS_FIELDS))
+
+    @classmethod
+    def load(cls, path) -> "EcuRecord":
+        with np.load(path) as z:
+            return cls(z["meas"], z["est"], z["fb"], z["t_send"], z["t_rx"], z["params"], int(z["meas"].shape[0]))
+
+
+def startup_feedback(sim: DriveSimulation) -> Feedback:
+    """What a sensorless drive assumes before its first estimate: the scenario's initial speed and
+    angle (induction: premagnetised rotor flux on the alpha axis at the controller's psi_ref)."""
+    sc = sim.scenario
+    init = sc.initial
+    if sim.machine_type == "induction":
+        return Feedback(w_M=init.w_M, theta_e=0.0, psi_r=sim.gains.psi_ref)
+    th = math.remainder(sc.params.n_p * init.theta_M, 2 * math.pi)
+    return Feedback(w_M=init.w_M, theta_e=th)
+
+
+class SimEcu:
+    """One simulated drive on a bus (see the module doc). The bus is the caller's."""
+
+    def __init__(self, scenario: Scenario, bus: can.BusABC, settings: EcuSettings = EcuSettings(), *,
+                 seed: int | None = None, codec=None,
+                 progress: Callable[[int, int, "EcuSummary"], None] | None = None) -> None:
+        from dbc.codec import Codec
+
+        settings.validate()
+        self.scenario = scenario
+        self.bus = bus
+        self.s = settings
+        # load the compiled kernels before any clock starts (a throw-away sample)
+        warm = DriveSimulation(scenario, seed=seed)
+        warm.measure()
+        warm.actuate(None)
+        self.sim = DriveSimulation(scenario, seed=seed)
+        self.n = self.sim.n_samples
+        self.codec = codec if codec is not None else Codec.load(settings.drive_id)
+        if self.codec.drive_id != settings.drive_id:
+            raise ConfigError(f"codec is for drive {self.codec.drive_id}, settings say drive {settings.drive_id}")
+        self.rx = self.codec.receiver()
+        self.summary = EcuSummary()
+        self.record = EcuRecord.empty(self.n) if settings.record else None
+        self._progress = progress
+        self._is_im = self.sim.machine_type == "induction"
+        c = self.codec
+        self._enc = {name: c.encoder(name) for name in
+                     ("DRIVE_SAMPLE", "DRIVE_SAMPLE_FD", "DRIVE_ENCODER", "SIM_TRUTH", "DRIVE_STATUS")}
+        # one reusable Message per id: python-can copies or serialises on send
+        self._msg = {name: can.Message(arbitration_id=c.frame_id(name), is_extended_id=False,
+                                       is_fd=c.is_fd(name), bitrate_switch=c.is_fd(name),
+                                       data=bytes(c.length(name)))
+                     for name in self._enc}
+        self.id_state = c.frame_id("EST_STATE")
+        self.id_state_fd = c.frame_id("EST_STATE_FD")
+        self.id_params = c.frame_id("EST_PARAMS")
+        self.id_status = c.frame_id("EST_STATUS")
+        self.has_est_load = "EST_LOAD" in c.names
+        self.id_load = c.frame_id("EST_LOAD") if self.has_est_load else -1
+        cyc = c.cycle_time_s("DRIVE_STATUS") or 0.1
+        self._status_every = max(1, int(round(cyc / self.sim.T_s)))
+        self._fault = FAULT_NONE
+        # the estimate state (what sensorless control uses)
+        self._fb0 = startup_feedback(self.sim)
+        self._w = self._fb0.w_M
+        self._th = self._fb0.theta_e
+        self._psi = self._fb0.psi_r
+        self._tau_ff = 0.0
+        self._est_seq = -1          # sample the latest accepted estimate belongs to
+        self._est_wall = -math.inf  # perf_counter of its arrival
+        self._k_sent = -1           # newest sample sent
+        self._t_sent: list[float] = [0.0] * self.n if self.record is None else []
+        self._lat: list[float] = []
+        self._late: list[float] = []
+
+    # ------------------------------------------------------------------ sending
+    def _send(self, name: str, data: bytes) -> None:
+        msg = self._msg[name]
+        msg.data = data
+        msg.dlc = len(data)
+        try:
+            self.bus.send(msg)
+            self.summary.frames += 1
+        except (can.CanError, OSError):
+            self.summary.send_errors += 1
+
+    def _send_status(self) -> None:
+        sim = self.sim
+        mode = MODE_IDS["lockstep"] if self.s.clock == "lockstep" else MODE_IDS[self.s.feedback]
+        data = self._enc["DRIVE_STATUS"].encode(sim.scenario.U_DC, sim.T_s, MACHINE_IDS[sim.machine_type], mode,
+                                                self._fault)
+        self._send("DRIVE_STATUS", data)
+
+    # ------------------------------------------------------------------ receiving
+    def _on_frame(self, msg: can.Message, now: float) -> bool:
+        """Handle one received frame; True when it was an accepted estimate."""
+        fid = msg.arbitration_id
+        if fid == self.id_state or fid == self.id_state_fd:
+            r = self.rx.decode(fid, msg.data, msg.is_fd)
+            sm = self.summary
+            if not r.ok:
+                sm.est_rejected += 1
+                k = r.kind.name
+                sm.rejected_by_kind[k] = sm.rejected_by_kind.get(k, 0) + 1
+                return False
+            if fid == self.id_state:
+                seq = self._k_sent
+                w, th, psi = r[1]
+                n_rows = 1
+            else:
+                rows = r[5]
+                n_rows = len(rows)
+                seq = r[1][1] + n_rows - 1
+                w, th, psi = rows[-1]
+            sm.est_received += n_rows
+            if seq <= self._est_seq:
+                sm.est_stale += 1
+                return False
+            self._w, self._th = w, th
+            self._psi = psi if self._is_im else None
+            self._est_seq = seq
+            self._est_wall = now
+            rec = self.record
+            if 0 <= seq < self.n:
+                t_sent = rec.t_send[seq] if rec is not None else self._t_sent[seq]
+                self._lat.append(now - t_sent)
+                if rec is not None:
+                    if fid == self.id_state:
+                        rec.est[seq] = (w, th, psi)
+                    else:
+                        s0 = seq - n_rows + 1
+                        for j, row in enumerate(rows):
+                            if 0 <= s0 + j < self.n:
+                                rec.est[s0 + j] = row
+                    rec.t_rx[seq] = now
+            return True
+        if fid == self.id_load and self.s.compensation:
+            r = self.rx.decode(fid, msg.data, msg.is_fd)
+            if r.ok:
+                self._tau_ff = r[1][0]
+            return False
+        if fid == self.id_params and self.s.compensation and not self.has_est_load:
+            r = self.rx.decode(fid, msg.data, msg.is_fd)
+            if r.ok and r[1][3] is not None:
+                self._tau_ff = r[1][3]
+            return False
+        if fid == self.id_status:
+            r = self.rx.decode(fid, msg.data, msg.is_fd)
+            if r.ok:
+                self.summary.service_state = int(r[1][0])
+                self.summary.service_e2e_errors = int(r[1][2])
+        return False
+
+    def _drain(self) -> None:
+        recv = self.bus.recv
+        pc = time.perf_counter
+        while True:
+            msg = recv(0.0)
+            if msg is None:
+                return
+            self._on_frame(msg, pc())
+
+    def _wait_until(self, t_due: float) -> None:
+        """Receive (and use) frames until perf_counter() >= t_due."""
+        recv = self.bus.recv
+        pc = time.perf_counter
+        while True:
+            rem = t_due - pc()
+            if rem <= 0:
+                return
+            msg = recv(rem)
+            if msg is not None:
+                self._on_frame(msg, pc())
+
+    def _wait_estimate(self, k: int) -> None:
+        """Lockstep: receive until the estimate of sample k is in, bounded."""
+        started = self._est_seq >= 0
+        limit = self.s.lockstep_timeout_s if started else self.s.startup_wait_s
+        recv = self.bus.recv
+        pc = time.perf_counter
+        t_end = pc() + limit
+        while self._est_seq < k:
+            rem = t_end - pc()
+            if rem <= 0:
+                if started:
+                    self.summary.lockstep_timeouts += 1
+                else:
+                    self.summary.startup_waits += 1
+                return
+            msg = recv(rem)
+            if msg is not None:
+                self._on_frame(msg, pc())
+
+    # ------------------------------------------------------------------ the loop
+    def _feedback(self, m_vals) -> Feedback | None:
+        s = self.s
+        if s.feedback == "sensored":
+            if not s.compensation:
+                return None
+            psi = math.hypot(m_vals[_M["psi_r_alpha"]], m_vals[_M["psi_r_beta"]]) if self._is_im else None
+            return Feedback(m_vals[_M["w_M"]], m_vals[_M["theta_e"]], self._tau_ff, psi)
+        if self._est_seq >= 0:
+            self.summary.est_used += 1
+        return Feedback(self._w, self._th, self._tau_ff if s.compensation else 0.0, self._psi)
+
+    def run(self, stop: threading.Event | None = None, duration: float | None = None) -> EcuSummary:
+        """Run the scenario (or its first `duration` s) until done or `stop` is set."""
+        s, sim, sm = self.s, self.sim, self.summary
+        n = self.n if duration is None else min(self.n, int(round(duration / sim.T_s)))
+        rec = self.record
+        fd, batch = s.fd, s.batch
+        clock = s.clock
+        realtime, lockstep = clock == "realtime", clock == "lockstep"
+        sensorless = s.feedback == "sensorless"
+        enc_sample = self._enc["DRIVE_SAMPLE"].encode
+        enc_fd = self._enc["DRIVE_SAMPLE_FD"].encode_batch
+        enc_encoder = self._enc["DRIVE_ENCODER"].encode
+        enc_truth = self._enc["SIM_TRUTH"].encode
+        send = self._send
+        truth = s.truth
+        T_s = sim.T_s
+        frame_T = T_s * batch
+        status_every = self._status_every
+        progress_every = s.progress_every if self._progress is not None else 0
+        pidx = [sim._mod.PARAM_INDEX[p] for p in ("R_s", "L_s", "J")] if rec is not None else None
+        stale_s = s.stale_s
+        pc = time.perf_counter
+        i_a_i, i_b_i, u_a_i, u_b_i = _M["i_alpha"], _M["i_beta"], _M["u_alpha"], _M["u_beta"]
+        w_enc_i, th_enc_i = _M["w_M_enc"], _M["theta_M_enc"]
+        psi_a_i, psi_b_i, th_i, tau_i = _M["psi_r_alpha"], _M["psi_r_beta"], _M["theta_e"], _M["tau_L"]
+        rows: list[tuple[float, float, float, float]] = []
+        stop_set = stop.is_set if stop is not None else (lambda: False)
+        t_sent = self._t_sent
+        wall0 = pc()
+        t0 = wall0 + 0.001  # the first sample is due 1 ms from now
+        k = 0
+        try:
+            while k < n:
+                if stop_set():
+                    sm.interrupted = True
+                    break
+                if k % status_every == 0:
+                    if sensorless and self._est_seq >= 0 and pc() - self._est_wall > stale_s and not lockstep:
+                        self._fault = FAULT_ESTIMATE_LOST
+                    else:
+                        self._fault = FAULT_NONE
+                    self._send_status()
+                v = sim._measure_values()  # the tuple behind measure(): no per-sample objects
+                i_al, i_be = v[i_a_i], v[i_b_i]
+                i_b = 0.5 * (_SQRT3 * i_be - i_al)  # inverse amplitude-invariant Clarke
+                last_of_frame = not fd or len(rows) + 1 == batch or k == n - 1
+                if fd:
+                    rows.append((i_al, i_b, v[u_a_i], v[u_b_i]))
+                if last_of_frame:
+                    if realtime:
+                        due = t0 + k * T_s
+                        self._wait_until(due)
+                        late = pc() - due
+                        self._late.append(late)
+                        if late > frame_T:
+                            sm.deadline_misses += 1
+                    send("DRIVE_ENCODER", enc_encoder(v[w_enc_i], v[th_enc_i]))
+                    if truth:
+                        send("SIM_TRUTH", enc_truth(v[psi_a_i], v[psi_b_i], v[th_i], v[tau_i]))
+                    first = k
+                    if fd:
+                        first = k - len(rows) + 1
+                        send("DRIVE_SAMPLE_FD", enc_fd(first, rows))
+                        rows = []
+                    else:
+                        send("DRIVE_SAMPLE", enc_sample(i_al, i_b, v[u_a_i], v[u_b_i]))
+                    now = pc()
+                    self._k_sent = k
+                    if rec is not None:
+                        rec.t_send[first:k + 1] = now
+                    else:
+                        t_sent[k] = now
+                    if lockstep:
+                        self._wait_estimate(k)
+                    elif not realtime:
+                        self._drain()
+                fb = self._feedback(v)
+                if rec is not None:
+                    rec.meas[k] = v
+                    rec.params[k] = sim._p[pidx]
+                    if fb is not None:
+                        rec.fb[k] = (fb.w_M, fb.theta_e, fb.tau_L_ff, math.nan if fb.psi_r is None else fb.psi_r)
+                    rec.n = k + 1
+                sim.actuate(fb)
+                k += 1
+                sm.samples = k
+                if progress_every and k % progress_every == 0:
+                    self._progress(k, n, sm)
+            if not lockstep and not stop_set():
+                # the estimate of the last sample(s): give the receiver a moment, then count
+                self._wait_until(pc() + min(0.05, 50 * frame_T))
+        finally:
+            sm.wall_s = pc() - wall0
+            self._finish()
+        if self._progress is not None and progress_every:
+            self._progress(sm.samples, n, sm)
+        return sm
+
+    def _finish(self) -> None:
+        sm = self.summary
+        sm.saturated = sum(e.saturated for e in self._enc.values())
+        sm.feedback_rejected = self.sim.rejected_feedback
+        if self._late:
+            a = np.asarray(self._late)
+            sm.worst_lateness_s = float(a.max())
+            sm.lateness_p50_s = float(np.percentile(a, 50))
+            sm.lateness_p99_s = float(np.percentile(a, 99))
+        if self._lat:
+            a = np.asarray(self._lat)
+            sm.latency_p50_s = float(np.percentile(a, 50))
+            sm.latency_p99_s = float(np.percentile(a, 99))
+
+
+def bench_ecu_loop(n: int = 20000, batch: int = 5, repeats: int = 3) -> dict[str, float]:
+    """Median microseconds per sample of the ECU loop (clock fast, sensored) over a `virtual` bus
+    with nobody listening: classic (`classic_sample_us`) and FD batches of `batch`
+    (`fd_sample_us`). The 10 kHz real-time budget is 100 us per sample."""
+    import statistics
+
+    from sim_ecu.scenario import load_scenario
+
+    sc = load_scenario("im-load-step")
+    sc = sc.shortened(n * sc.T_s)
+    out: dict[str, float] = {}
+    for label, fd, b in (("classic", False, 1), ("fd", True, batch)):
+        times = []
+        for _ in range(repeats):
+            bus = can.Bus(interface="virtual", channel=f"bench-ecu-{label}", receive_own_messages=False, fd=fd)
+            try:
+                ecu = SimEcu(sc, bus, EcuSettings(fd=fd, batch=b))
+                summ = ecu.run()
+                times.append(summ.wall_s / summ.samples * 1e6)
+            finally:
+                bus.shutdown()
+        out[f"{label}_sample_us"] = statistics.median(times)
+    return out
