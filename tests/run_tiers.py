@@ -64,7 +64,8 @@ def vcan_available() -> tuple[bool, str]:
         return True, "vcan0 exists"
     if os.geteuid() != 0 or shutil.which("ip") is None:
         return False, "no vcan0, and creating one needs root and iproute2"
-    subprocess.call(["modprobe", "vcan"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    if shutil.which("modprobe"):
+        subprocess.call(["modprobe", "vcan"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     made = subprocess.call(["ip", "link", "add", "dev", "vcan0", "type", "vcan"],
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) == 0
     if not made:
