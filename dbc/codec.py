@@ -485,27 +485,31 @@ def _bounds(sig: can_db.Signal) -> tuple[float, float]:
 
 # ---------------------------------------------------------------- receiving
 
-_HANDLER_TEMPLATE = '''
-def make(sup, reject, reject_format, reject_count, reject_seq, _check, _from_bytes, _unpack, _new, _D, _bytearray, _len, OK, _RejectKind{tables}):
-    def handle(data, is_fd):
-        if _len(data) != {length} or {fd_test}:
-            return reject_format(data, is_fd)
-        if type(data) is not _bytearray:
-            data = _bytearray(data)
-        if not _check(data, {data_id}):
-            return reject()
+# Body of one message's receive path; names ending in {s} are bound per message. Every path returns.
+_BODY_TEMPLATE = """\
+if _len(data) != {length} or {fd_test}:
+    return reject_format{s}(data, is_fd)
+if type(data) is not _bytearray:
+    data = _bytearray(data)
+if not _check(data, {data_id}):
+    return reject{s}()
 {lines}
 {count_check}
-        c = data[1] & 15
-        if c == sup.next:
-            sup.next = c + 1 if c != {last} else 0
-            return _new(_D, ({name!r}, {values}, c, 0, OK, {rows}))
-        status, lost = sup.check(c)
-        if status.__class__ is _RejectKind:
-            return reject_seq(status, c)
-        return _new(_D, ({name!r}, {values}, c, lost, status, {rows}))
-    return handle
-'''
+c = data[1] & 15
+if c == sup{s}.next:
+    sup{s}.next = c + 1 if c != {last} else 0
+    return _new(_D, ({name!r}, {values}, c, 0, OK, {rows}))
+status, lost = sup{s}.check(c)
+if status.__class__ is _RejectKind:
+    return reject_seq{s}(status, c)
+return _new(_D, ({name!r}, {values}, c, lost, status, {rows}))
+"""
+_SHARED = ("_check", "_from_bytes", "_new", "_D", "_bytearray", "_len", "OK", "_RejectKind")
+_PER_MESSAGE = ("sup", "reject", "reject_format", "reject_count", "reject_seq", "_unpack")
+
+
+def _indent(src: str, n: int) -> str:
+    return "".join(" " * n + line + "\n" if line.strip() else "" for line in src.splitlines())
 
 
 class Receiver:
@@ -518,19 +522,28 @@ class Receiver:
         self._counts: dict[RejectKind, int] = {k: 0 for k in RejectKind}
         self._sup: dict[str, CounterSupervisor] = {}
         handlers: dict[int, Callable[[Any, bool], Decoded | Rejection]] = {}
-        for name, info in codec._info.items():
+        inline: list[tuple[int, str]] = []  # (wire id, body) of the per-sample fast messages
+        scope: dict[str, Any] = dict(zip(_SHARED, (e2e_p01_check, int.from_bytes, tuple.__new__, Decoded,
+                                                    bytearray, len, E2EStatus.OK, RejectKind)))
+        for i, (name, info) in enumerate(codec._info.items()):
             sup = self._sup[name] = CounterSupervisor(max_delta, resync_frames)
-            handlers[info.wire_id] = (self._fast_handler(info, sup) if info.layout is not None and info.e2e
-                                      else self._slow_handler(info, sup))
-        get = handlers.get
-        unknown = self._unknown
-
-        def decode(frame_id: int, data: bytes | bytearray, is_fd: bool = False) -> Decoded | Rejection:
-            h = get(frame_id)
-            if h is None:
-                return unknown(frame_id, data)
-            return h(data, is_fd)
-
+            if info.layout is not None and info.e2e:
+                body = self._fast_body(info, sup, f"_{i}", scope)
+                handlers[info.wire_id] = self._compile(f"def handle(data, is_fd):\n{_indent(body, 4)}",
+                                                       "handle", name, scope)
+                if codec.per_sample(name):
+                    inline.append((info.wire_id, body))
+            else:
+                handlers[info.wire_id] = self._slow_handler(info, sup)
+        scope["_get"], scope["_unknown"] = handlers.get, self._unknown
+        # One function for the per-sample messages: their bodies inline behind an id compare
+        # (no second call per frame), everything else through the handler table.
+        src = "def decode(frame_id, data, is_fd=False):\n"
+        for wire_id, body in inline:
+            src += f"    if frame_id == {wire_id}:\n{_indent(body, 8)}"
+        src += ("    h = _get(frame_id)\n    if h is None:\n        return _unknown(frame_id, data)\n"
+                "    return h(data, is_fd)\n")
+        decode = self._compile(src, "decode", "decode", scope)
         self.decode = decode  # a closure: no attribute look-ups per frame
 
     def decode(self, frame_id: int, data: bytes | bytearray, is_fd: bool = False) -> Decoded | Rejection:  # noqa: F811
@@ -584,7 +597,17 @@ class Receiver:
 
     # -------------------------------------------------------- handlers
 
-    def _fast_handler(self, info: _MsgInfo, sup: CounterSupervisor) -> Callable[[Any, bool], Decoded | Rejection]:
+    @staticmethod
+    def _compile(src: str, func: str, label: str, scope: dict[str, Any]) -> Callable[..., Any]:
+        """exec generated source in a closure factory whose arguments are the names in `scope`."""
+        names = list(scope)
+        factory = f"def make({', '.join(names)}):\n{_indent(src, 4)}    return {func}\n"
+        ns: dict[str, Any] = {}
+        exec(compile(factory, f"<dbc.codec receive {label}>", "exec"), ns)  # noqa: S102 - our own generated source
+        return ns["make"](*(scope[n] for n in names))
+
+    def _fast_body(self, info: _MsgInfo, sup: CounterSupervisor, sfx: str, scope: dict[str, Any]) -> str:
+        """The receive-path source of a compiled message; its bindings are added to `scope`."""
         lay = info.layout
         assert lay is not None
         tables: dict[str, tuple] = {}
@@ -598,22 +621,20 @@ class Receiver:
                 n_expr = f"((b{f.start // 8} >> {f.start % 8}) & {f.mask})"
             else:
                 n_expr = f"((v >> {f.start}) & {f.mask})"
-            count_check = (f"        n_rows = {n_expr}\n"
-                           f"        if not 1 <= n_rows <= {lay.n_rows}:\n"
-                           f"            return reject_count(n_rows)")
+            count_check = (f"n_rows = {n_expr}\n"
+                           f"if not 1 <= n_rows <= {lay.n_rows}:\n"
+                           f"    return reject_count{sfx}(n_rows)")
             rows = f"{rows}[:n_rows]"
-        src = _HANDLER_TEMPLATE.format(
-            length=lay.length, fd_test="not is_fd" if lay.is_fd else "is_fd", data_id=info.data_id,
-            lines="\n".join("        " + ln for ln in lines), count_check=count_check,
-            last=COUNTER_MODULO - 1, name=lay.name, values=values, rows=rows,
-            tables="".join(", " + t for t in tables),
-        )
-        scope: dict[str, Any] = {}
-        exec(compile(src, f"<dbc.codec receive {lay.name}>", "exec"), scope)  # noqa: S102 - our own generated source
+        lines = [ln.replace("_unpack(", f"_unpack{sfx}(") for ln in lines]
         r = self._rejectors(info)
-        return scope["make"](sup, r["reject"], r["reject_format"], r["reject_count"], r["reject_seq"],
-                             e2e_p01_check, int.from_bytes, struct.Struct(fmt).unpack_from if fmt else None,
-                             tuple.__new__, Decoded, bytearray, len, E2EStatus.OK, RejectKind, *tables.values())
+        scope.update({f"sup{sfx}": sup, f"_unpack{sfx}": struct.Struct(fmt).unpack_from if fmt else None,
+                      **{f"{k}{sfx}": r[k] for k in ("reject", "reject_format", "reject_count", "reject_seq")},
+                      **tables})
+        return _BODY_TEMPLATE.format(
+            length=lay.length, fd_test="not is_fd" if lay.is_fd else "is_fd", data_id=info.data_id,
+            lines="\n".join(lines), count_check=count_check, s=sfx,
+            last=COUNTER_MODULO - 1, name=lay.name, values=values, rows=rows,
+        )
 
     def _slow_handler(self, info: _MsgInfo, sup: CounterSupervisor) -> Callable[[Any, bool], Decoded | Rejection]:
         r = self._rejectors(info)
