@@ -326,7 +326,7 @@ class Trajectory:
         if self.R_s is not None and self.L_s is not None and self.J is not None:
             cols += [self.R_s, self.L_s, self.J]
             header += ",R_s,L_s,J"
-        np.savetxt(path, np.column_stack(cols), delimiter=",", header=header, comments="", fmt="%.10g")
+        np.savetxt(path, np.column_stack(cols), delimiter=",", header=header, comments="", fmt="%.17g")
 
     def to_sample_batch(self):
         """The measured part as a service SampleBatch (encoder speed as w_M_meas)."""

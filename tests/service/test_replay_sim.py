@@ -59,8 +59,8 @@ def test_lossless_csv_of_the_in_loop_run_replays_to_identical_estimates(request,
 
 
 def test_trajectory_to_csv_replays_within_its_print_precision(im_case, tmp_path):
-    """Trajectory.to_csv prints 10 significant digits and phase currents (inverse Clarke), so
-    the replay matches the in-loop run only to that precision, not bit-exactly."""
+    """Trajectory.to_csv prints 17 significant digits (lossless) but phase currents (inverse
+    Clarke), so the replay matches the in-loop run to the rounding of Clarke and back."""
     sc, machine = im_case
     r = run_closed_loop(sc, "ekf", "sensored")
     csv = tmp_path / "traj.csv"
@@ -68,8 +68,8 @@ def test_trajectory_to_csv_replays_within_its_print_precision(im_case, tmp_path)
     out = tmp_path / "est.csv"
     replay.replay(csv, machine, "ekf", out)
     back = samples_io.read_estimates_csv(out)
-    assert np.max(np.abs(back["w_M_hat"] - r.est.w_M)) < 1e-4  # rad/s
-    assert np.max(np.abs(back["psi_r_alpha_hat"] - r.est.psi_r_ab[:, 0])) < 1e-6  # Wb
+    assert np.max(np.abs(back["w_M_hat"] - r.est.w_M)) < 1e-8  # rad/s
+    assert np.max(np.abs(back["psi_r_alpha_hat"] - r.est.psi_r_ab[:, 0])) < 1e-10  # Wb
 
 
 def _can_frames(codec, r, fd: bool):
