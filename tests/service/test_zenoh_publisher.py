@@ -7,7 +7,6 @@ import math
 import socket
 import threading
 import time
-from dataclasses import replace
 from typing import Any, Callable, Iterator
 
 import pytest
