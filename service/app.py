@@ -160,6 +160,7 @@ class DrivePipe:
         self.w_M_meas: float | None = None
         self.u_dc: float | None = None
         self._INITIAL = E2EStatus.INITIAL
+        self._fd_seen = False
         self._e2e_base = 0
         self._lost_base = 0
         self._rej_base = 0
@@ -227,6 +228,12 @@ class DrivePipe:
             return
         sup.decoded += 1
         seq = r[1][1]
+        if not self._fd_seen:
+            # the first batch: its 32-bit SEQ numbers the samples from now on (a classic stream
+            # before it was numbered from its 4-bit counters, which SEQ knows nothing about)
+            self._fd_seen = True
+            if seq <= self.seq:
+                self.seq = seq - 1
         conv, T_s, w = self.convert_row, self.T_s, self.w_M_meas
         batch = self.fd_out != "off"
         rows_out = [] if batch else None
