@@ -21,12 +21,13 @@ FIXED = {
     "EST_PARAMS": {"R_S", "L_S", "J", "TAU_L", "LAMBDA"},
     "EST_STATUS": {"STATE", "ALGORITHM", "E2E_ERRORS", "SAMPLES_LOST", "REJECTED", "SPEED_REF"},
     "EST_COMMAND": {"ALGORITHM", "RESET", "TRACKING", "COUNTER", "CRC"},
+    "EST_LOAD": {"TAU_L", "TAU_M", "COUNTER", "CRC"},
     "DRIVE_SAMPLE_FD": {"SEQ", "COUNTER", "CRC"} | {f"{b}_{k}" for b in ("I_A", "I_B", "U_ALPHA", "U_BETA") for k in range(7)},
     "EST_STATE_FD": {"SEQ", "COUNTER", "CRC"} | {f"{b}_{k}" for b in ("W_M", "THETA_E", "PSI_R") for k in range(7)},
 }
 UNITS = {"I_A": "A", "I_B": "A", "U_ALPHA": "V", "U_BETA": "V", "U_DC": "V", "T_S": "s", "W_M": "rad/s",
          "THETA_M": "rad", "THETA_E": "rad", "PSI_R": "Wb", "PSI_R_ALPHA": "Wb", "PSI_R_BETA": "Wb",
-         "TAU_L": "Nm", "R_S": "Ohm", "L_S": "H", "J": "kg.m2"}
+         "TAU_L": "Nm", "TAU_M": "Nm", "R_S": "Ohm", "L_S": "H", "J": "kg.m2"}
 FD_DLC = {0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64}
 
 
@@ -72,7 +73,7 @@ def test_cycle_times_and_per_sample(codec: Codec) -> None:
     for name in ("DRIVE_STATUS", "EST_STATUS", "EST_PARAMS"):
         assert codec.cycle_time_s(name) == pytest.approx(0.1)
         assert not codec.per_sample(name)
-    for name in ("DRIVE_SAMPLE", "DRIVE_ENCODER", "SIM_TRUTH", "EST_STATE"):
+    for name in ("DRIVE_SAMPLE", "DRIVE_ENCODER", "SIM_TRUTH", "EST_STATE", "EST_LOAD"):
         assert codec.per_sample(name) and codec.cycle_time_s(name) is None
     assert codec.cycle_time_s("EST_COMMAND") is None and not codec.per_sample("EST_COMMAND")
 
@@ -112,6 +113,13 @@ def test_ranges_cover_the_requirements(codec: Codec) -> None:
     for name, sig in (("EST_STATE", "THETA_E"), ("SIM_TRUTH", "THETA_E"), ("DRIVE_ENCODER", "THETA_M")):
         s = codec.db.get_message_by_name(name).get_signal_by_name(sig)
         assert s.minimum < -3.1416 and s.maximum > 3.1415
+    # EST_LOAD feeds the speed loop: +-800 N m at 0.001 N m or finer, the first signal TAU_L
+    load = codec.db.get_message_by_name("EST_LOAD")
+    assert codec.signal_names("EST_LOAD")[0] == "TAU_L"
+    for sig in ("TAU_L", "TAU_M"):
+        s = load.get_signal_by_name(sig)
+        assert s.is_signed and s.scale <= 0.001 and s.minimum <= -800 and s.maximum >= 800
+        assert (1 << (s.length - 1)) * s.scale >= 800  # the raw bits hold the range
 
 
 def test_ids_of_all_drives_are_distinct_and_per_sample_frames_win_arbitration() -> None:
@@ -129,7 +137,12 @@ def test_ids_of_all_drives_are_distinct_and_per_sample_frames_win_arbitration() 
     ecu_per_sample = ["DRIVE_SAMPLE", "DRIVE_SAMPLE_FD", "DRIVE_ENCODER", "SIM_TRUTH"]
     others = [n for n in c0.names if n not in ecu_per_sample]
     # lowest id wins: every drive's per-sample ECU frames beat every other fluxtrack frame
-    assert max(Codec.load(15).frame_id(n) for n in ecu_per_sample) < min(c0.frame_id(n) for n in others)
+    c15 = Codec.load(15)
+    assert max(c15.frame_id(n) for n in ecu_per_sample) < min(c0.frame_id(n) for n in others)
+    # EST_LOAD (speed-loop feed-forward, every sample) beats the 100 ms frames and commands of every drive
+    slow = [n for n in c0.names if c0.cycle_time_s(n) is not None] + ["EST_COMMAND"]
+    assert c15.frame_id("EST_LOAD") < min(c0.frame_id(n) for n in slow)
+    assert {"EST_STATUS", "EST_PARAMS"} <= set(slow)
 
 
 def test_bad_drive_id_and_bad_paths() -> None:
