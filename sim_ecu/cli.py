@@ -110,6 +110,13 @@ def build(args: argparse.Namespace):
         scenario = scenario.shortened(min(float(args.duration), float(scenario.duration)))
     if scenario.n_samples < 1:
         raise ConfigError(f"scenario {scenario.name!r}: no samples to run (duration {scenario.duration} s)")
+    for opt, path in (("--truth-out", args.truth_out), ("--record-out", args.record_out), ("--summary", args.summary)):
+        if path and path != "-":
+            from pathlib import Path
+
+            parent = Path(path).resolve().parent
+            if not parent.is_dir():
+                raise ConfigError(f"{opt} {path}: directory {parent} does not exist")
     kw, in_process = _bus_config(args)
     fd = bool(kw.get("fd", False))
     batch = args.batch if args.batch is not None else (5 if fd and args.clock != "lockstep" else 1)

@@ -1,0 +1,249 @@
+"""The sim ECU on a python-can `virtual` bus, in one process: the frames it sends (decoded by the
+real codec, E2E checked) carry the plant's trajectory within CAN quantisation, in the DBC's
+order; sensorless feedback takes EST_STATE and rejects corrupted ones; bad input fails first."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from dbc.codec import Codec
+from service.machines import ConfigError
+from sim_ecu.drive import run as run_sensored
+from sim_ecu.ecu import EcuSettings, SimEcu
+from sim_ecu.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+SQRT3 = math.sqrt(3.0)
+
+
+def _bus(name: str, fd: bool = False) -> can.BusABC:
+    return can.Bus(interface="virtual", channel=name, receive_own_messages=False, fd=fd)
+
+
+def _collect(bus: can.BusABC) -> list[can.Message]:
+    out = []
+    while (m := bus.recv(0.0)) is not None:
+        out.append(m)
+    return out
+
+
+@pytest.mark.parametrize("fd,batch", [(False, 1), (True, 5)])
+def test_frames_carry_the_trajectory(request, fd, batch):
+    sc = load_scenario("pmsm-load-step").shortened(0.05)
+    ref = run_sensored(sc)  # the same plant, sensored, no bus
+    ch = f"ecu-{request.node.name}"
+    tx, listener = _bus(ch, fd), _bus(ch, fd)
+    try:
+        summ = SimEcu(sc, tx, EcuSettings(fd=fd, batch=batch)).run()
+        msgs = _collect(listener)
+    finally:
+        tx.shutdown()
+        listener.shutdown()
+    c = Codec.load(0)
+    rx = c.receiver()
+    n = sc.n_samples
+    assert summ.samples == n
+    assert summ.frames == len(msgs)
+    rows, enc, truth, status = [], [], [], []
+    for m in msgs:
+        r = rx.decode(m.arbitration_id, m.data, m.is_fd)
+        assert r.ok, r.detail
+        if r.name == "DRIVE_SAMPLE":
+            rows.append(r.values)
+        elif r.name == "DRIVE_SAMPLE_FD":
+            assert r.values[1] == len(rows)  # SEQ = index of the first row
+            rows.extend(r.rows)
+        elif r.name == "DRIVE_ENCODER":
+            enc.append(r.values)
+        elif r.name == "SIM_TRUTH":
+            truth.append(r.values)
+        elif r.name == "DRIVE_STATUS":
+            status.append(r.values)
+    assert rx.stats().e2e_errors == 0 and rx.stats().lost == 0
+    assert len(rows) == n
+    rows = np.array(rows)
+    i_al, i_be = ref.i_s_ab[:, 0], ref.i_s_ab[:, 1]
+    i_b = 0.5 * (SQRT3 * i_be - i_al)
+    lsb_i, lsb_u = (0.005, 0.02) if fd else (0.025, 0.125)
+    assert np.max(np.abs(rows[:, 0] - i_al)) <= lsb_i / 2 + 1e-9
+    assert np.max(np.abs(rows[:, 1] - i_b)) <= lsb_i / 2 + 1e-9
+    assert np.max(np.abs(rows[:, 2:4] - ref.u_s_ab)) <= lsb_u / 2 + 1e-9
+    # encoder + truth once per frame (FD: for the frame's newest sample)
+    last = np.arange(batch - 1, n, batch) if batch > 1 else np.arange(n)
+    if batch > 1 and last[-1] != n - 1:
+        last = np.append(last, n - 1)
+    assert len(enc) == len(truth) == len(last)
+    assert np.max(np.abs(np.array(enc)[:, 0] - ref.w_M_enc[last])) <= 0.0001 / 2 + 1e-9
+    tr = np.array(truth)
+    assert np.max(np.abs(tr[:, 3] - ref.tau_L[last])) <= 0.02 / 2 + 1e-9
+    assert np.max(np.abs(tr[:, 2] - ref.theta_e[last])) <= 0.0008 / 2 + 1e-9
+    # DRIVE_STATUS before sample 0 and every 100 ms of sample time: U_DC, T_S, MACHINE pmsm, MODE sensored
+    assert len(status) == math.ceil(n / round(0.1 / sc.T_s))
+    u_dc, T_s, machine, mode, fault = status[0]
+    assert abs(u_dc - sc.U_DC) <= 0.01 and abs(T_s - sc.T_s) < 1e-7 and machine == 1 and mode == 2 and fault == 0
+
+
+def test_frame_order_encoder_truth_then_sample(request):
+    sc = load_scenario("im-load-step").shortened(0.002)
+    ch = f"ecu-{request.node.name}"
+    tx, listener = _bus(ch), _bus(ch)
+    try:
+        SimEcu(sc, tx, EcuSettings()).run()
+        names = [Codec.load(0).message_name(m.arbitration_id) for m in _collect(listener)]
+    finally:
+        tx.shutdown()
+        listener.shutdown()
+    assert names[0] == "DRIVE_STATUS"
+    assert names[1:] == ["DRIVE_ENCODER", "SIM_TRUTH", "DRIVE_SAMPLE"] * sc.n_samples
+
+
+class _Estimator(threading.Thread):
+    """A stand-in service: answers each DRIVE_SAMPLE with an EST_STATE whose values are given by
+    `answer(k)`; `corrupt(k)` flips a payload bit (the CRC must catch it)."""
+
+    def __init__(self, bus, answer, corrupt=lambda k: False):
+        super().__init__(daemon=True)
+        self.bus, self.answer, self.corrupt = bus, answer, corrupt
+        c = Codec.load(0)
+        self.enc = c.encoder("EST_STATE")
+        self.id_sample = c.frame_id("DRIVE_SAMPLE")
+        self.stop = threading.Event()
+        self.k = 0
+
+    def run(self):
+        while not self.stop.is_set():
+            m = self.bus.recv(0.05)
+            if m is None or m.arbitration_id != self.id_sample:
+                continue
+            data = bytearray(self.enc.encode(*self.answer(self.k)))
+            if self.corrupt(self.k):
+                data[5] ^= 0x10
+            self.bus.send(can.Message(arbitration_id=self.enc.frame_id, data=data, is_extended_id=False))
+            self.k += 1
+
+
+def test_lockstep_sensorless_uses_est_state_and_rejects_bad_crc(request):
+    """Feed the true speed/angle back as EST_STATE (quantised) with every 10th frame corrupted:
+    the ECU must count 1 in 10 rejected, never use those, and hold the previous estimate."""
+    sc = load_scenario("pmsm-load-step").shortened(0.03)
+    ref = run_sensored(sc)
+    ch = f"ecu-{request.node.name}"
+    ecu_bus, svc_bus = _bus(ch), _bus(ch)
+    est = _Estimator(svc_bus, lambda k: (ref.w_M[k], ref.theta_e[k], 0.1), corrupt=lambda k: k % 10 == 9)
+    est.start()
+    try:
+        ecu = SimEcu(sc, ecu_bus, EcuSettings(clock="lockstep", feedback="sensorless", record=True,
+                                               lockstep_timeout_s=0.02))
+        summ = ecu.run()
+    finally:
+        est.stop.set()
+        est.join(2)
+        ecu_bus.shutdown()
+        svc_bus.shutdown()
+    n = sc.n_samples
+    assert summ.samples == n
+    assert summ.est_rejected == n // 10 and summ.rejected_by_kind == {"BAD_CRC": n // 10}
+    assert summ.lockstep_timeouts == n // 10  # the rejected one never counts as the answer
+    rec = ecu.record
+    good = np.array([k % 10 != 9 for k in range(n)])
+    assert np.all(np.isnan(rec.est[~good, 0]))
+    assert np.max(np.abs(rec.est[good, 0] - ref.w_M[good])) <= 0.001 + 1e-9
+    # feedback after a rejected frame = the previous (k-1) estimate
+    k_bad = np.flatnonzero(~good)
+    assert np.allclose(rec.fb[k_bad, 0], rec.est[k_bad - 1, 0])
+
+
+def test_sensorless_start_up_feedback_before_any_estimate(request):
+    sc = load_scenario("im-load-step").shortened(0.005)
+    ch = f"ecu-{request.node.name}"
+    bus = _bus(ch)
+    try:
+        ecu = SimEcu(sc, bus, EcuSettings(clock="lockstep", feedback="sensorless", record=True, startup_wait_s=0.001))
+        summ = ecu.run()
+    finally:
+        bus.shutdown()
+    assert summ.startup_waits == sc.n_samples and summ.est_received == 0
+    # nobody answers: the drive holds its start-up assumption (at rest, flux on alpha at psi_ref)
+    assert np.all(ecu.record.fb[:, 0] == sc.initial.w_M) and np.all(ecu.record.fb[:, 1] == 0.0)
+    assert np.all(ecu.record.fb[:, 3] == ecu.sim.gains.psi_ref)
+
+
+def test_settings_are_validated():
+    for bad in (dict(clock="slow"), dict(feedback="encoder"), dict(batch=3), dict(fd=True, batch=8),
+                dict(fd=True, batch=2, clock="lockstep"), dict(lockstep_timeout_s=0.0), dict(drive_id=16)):
+        with pytest.raises(ConfigError):
+            EcuSettings(**bad).validate()
+
+
+def _cli(*args, env=None, timeout=60):
+    return subprocess.run([sys.executable, "-m", "service.cli", "sim-ecu", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT, env=env)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--scenario", "no-such-scenario"], "unknown scenario"),
+    (["--duration", "-1"], "--duration"),
+    (["--batch", "3"], "batch > 1 needs a CAN FD bus"),
+    (["-i", "socketcan", "-c", "nosuchcan7"], "cannot open CAN bus"),
+    (["--truth-out", "/nonexistent-dir/t.csv"], "does not exist"),
+])
+def test_cli_bad_input_one_line_error(args, needle):
+    r = _cli(*args, "--clock", "fast")
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("fluxtrack sim-ecu: error:") and needle in lines[0], r.stderr
+    assert "samples" not in r.stdout  # no run summary: nothing ran
+
+
+def test_cli_bad_scenario_toml(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("[scenario]\nmachine = 'im-paper'\nduration = 0.1\nU_DC = 560.0\nbogus = 1\n")
+    r = _cli("--scenario", str(p), "--clock", "fast")
+    assert r.returncode == 2 and "bogus" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    p.write_text("[scenario\n")
+    r = _cli("--scenario", str(p), "--clock", "fast")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_cli_default_in_process_bus_prints_and_writes_truth(tmp_path):
+    env = {k: v for k, v in __import__("os").environ.items() if not k.startswith("CAN_")}
+    env["HOME"] = str(tmp_path)  # no python-can config file
+    out = tmp_path / "truth.csv"
+    r = _cli("--clock", "fast", "--duration", "0.05", "--truth-out", str(out), env=env)
+    assert r.returncode == 0, r.stderr
+    assert "virtual" in r.stderr
+    assert "DRIVE_SAMPLE" in r.stdout and "sim-ecu: samples 500, frames 1501" in r.stdout
+    data = np.loadtxt(out, delimiter=",", skiprows=1)
+    ref = run_sensored(load_scenario("im-load-step").shortened(0.05))
+    assert data.shape[0] == 500
+    assert np.allclose(data[:, 8], ref.w_M)  # the CSV's w_M column is the plant's
+
+
+@pytest.mark.parametrize("bad", [["--scenario", "no-such-scenario"], ["--truth-out", "/nonexistent-dir/t.csv"],
+                                 ["--batch", "9", "--fd"], ["--T-s", "0.01"]])
+def test_cli_bad_input_sends_nothing(request, bad):
+    """In process, on a virtual bus with a listener: the error comes before the first frame."""
+    import argparse
+
+    from sim_ecu import cli
+
+    ch = f"ecu-{request.node.name}"
+    listener = _bus(ch, fd=True)
+    try:
+        p = argparse.ArgumentParser()
+        cli.add_arguments(p)
+        args = p.parse_args(["-i", "virtual", "-c", ch, "--clock", "fast", *bad])
+        with pytest.raises(ConfigError) as ei:
+            cli.run(args)
+        assert "\n" not in str(ei.value)
+        assert listener.recv(0.05) is None
+    finally:
+        listener.shutdown()
