@@ -389,6 +389,10 @@ def _run_processes(plan: DemoPlan, bus: dict[str, Any], how: str, args: argparse
             ecu_out = ecu.stdout.read() if ecu.stdout else ""
             if rc != 0:
                 raise ConfigError(f"the sim ECU failed (status {rc}): {' | '.join(lines[-3:]) or ecu_out.strip()}")
+            if svc.poll() is not None:
+                print(f"fluxtrack demo: error: the service exited with status {svc.returncode} during the run "
+                      f"(see {out / 'serve.log'})", file=sys.stderr)
+                return 1
         finally:
             if bar is not None:
                 bar.close()

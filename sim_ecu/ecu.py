@@ -19,8 +19,8 @@ GenMsgCycleTime (100 ms) of *sample* time. Then `actuate(feedback)` computes the
   never used. Until the first estimate arrives (the estimator is in INIT and the service does
   not publish), the drive runs on its start-up assumption: the scenario's initial speed, the
   initial flux / rotor angle, induction flux = the controller's psi_ref (premagnetised);
-- compensation: tau_L feed-forward = TAU_L of EST_LOAD when the DBC has it, else of EST_PARAMS
-  page 1 (every 100 ms only).
+- compensation: tau_L feed-forward = TAU_L of EST_LOAD (per sample) once one has arrived, before
+  that (or with a DBC without it) TAU_L of EST_PARAMS page 1 (every 100 ms only).
 
 Clocks (`EcuSettings.clock`):
 
@@ -263,6 +263,7 @@ class SimEcu:
         self.id_status = c.frame_id("EST_STATUS")
         self.has_est_load = "EST_LOAD" in c.names
         self.id_load = c.frame_id("EST_LOAD") if self.has_est_load else -1
+        self._load_seen = False  # EST_PARAMS' TAU_L is used until the first EST_LOAD arrives
         cyc = c.cycle_time_s("DRIVE_STATUS") or 0.1
         self._status_every = max(1, int(round(cyc / self.sim.T_s)))
         self._fault = FAULT_NONE
@@ -344,8 +345,9 @@ class SimEcu:
             r = self.rx.decode(fid, msg.data, msg.is_fd)
             if r.ok:
                 self._tau_ff = r[1][0]
+                self._load_seen = True
             return False
-        if fid == self.id_params and self.s.compensation and not self.has_est_load:
+        if fid == self.id_params and self.s.compensation and not self._load_seen:
             r = self.rx.decode(fid, msg.data, msg.is_fd)
             if r.ok and r[1][3] is not None:
                 self._tau_ff = r[1][3]
