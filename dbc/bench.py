@@ -49,7 +49,7 @@ def bench_codec(n: int = 10000, repeats: int = 9) -> dict[str, float]:
         fid, fd = codec.frame_id(name), codec.is_fd(name)
         # Frames with consecutive counters, decoded in order: every one is a real OK frame (a
         # repeated frame would be rejected early and flatter the figure).
-        frames = _frames(codec, name, 15 * 64)
+        frames = _frames(codec, name, 16 * 64)
         one = frames[1]
         rx = codec.receiver()
         receivers.append(rx)

@@ -1,6 +1,7 @@
 """fluxtrack frame codec: the DBC (via cantools) + compiled fast paths + AUTOSAR E2E P01.
 
     codec = Codec.load(drive_id=0)            # dbc/fluxtrack.dbc + dbc/fluxtrack_fd.dbc
+    Codec.load(drive_id=0, counter_modulo=15) # strict AUTOSAR P01 peers: E2E counter 0..14
     codec.db                                  # the cantools Database (the reference)
     codec.drive_id, codec.names               # 0..15; message names
     codec.frame_id("DRIVE_SAMPLE")            # wire id for this drive (DBC id + drive_id)
@@ -39,6 +40,11 @@ numbers.
 Wire ids: drive d sends/receives every message at DBC id + d (base ids are multiples of 0x10).
 E2E data id = the wire id (or E2EDataID + d when the DBC sets that attribute).
 
+E2E counter: +1 per frame and encoder, all 16 values, wrapping 15 -> 0 (the contract;
+`counter_modulo=16`, the default). `counter_modulo=15` serves strict AUTOSAR P01 peers: the
+counter runs 0..14 (what `e2e_p01_protect(increment_counter=True)` produces) and a received 15
+is WRONG_SEQUENCE. Sender and receiver must agree; the CRC is the same in both modes.
+
 Receiver checks, in order: known id (else UNKNOWN_ID, or FOREIGN_DRIVE for another drive's
 fluxtrack id), FD flag (NOT_FD / NOT_CLASSIC), length (BAD_LENGTH), CRC (BAD_CRC; a payload sent
 under another id or drive lands here too: masquerade), content (DECODE_ERROR: N_SAMPLES outside
@@ -65,8 +71,9 @@ import cantools.database.can as can_db
 from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
 from dbc import DBC_DIR
-from dbc.e2e import (COUNTER_MODULO, DEFAULT_MAX_DELTA, DEFAULT_RESYNC_FRAMES, E2E_KINDS,
-                     CounterSupervisor, E2EStatus, RejectKind)
+from dbc.e2e import (AUTOSAR_COUNTER_MODULO, COUNTER_MODULO, DEFAULT_MAX_DELTA, DEFAULT_RESYNC_FRAMES,
+                     E2E_KINDS, CounterSupervisor, E2EStatus, RejectKind, crc_p01, protect_next)
+from dbc.e2e import check as check_crc
 from dbc.layout import COUNT_SIGNAL, E2E_SIGNALS, LayoutError, MessageLayout, decode_source, encode_source, layout_of
 
 __all__ = ["Codec", "Encoder", "Receiver", "Decoded", "Rejection", "RejectKind", "E2EStatus",
@@ -184,10 +191,14 @@ class Codec:
     """The fluxtrack DBC for one drive id; makes encoders and receivers (see the module doc)."""
 
     def __init__(self, db: can_db.Database, drive_id: int = 0, *, max_delta: int = DEFAULT_MAX_DELTA,
-                 resync_frames: int = DEFAULT_RESYNC_FRAMES) -> None:
+                 resync_frames: int = DEFAULT_RESYNC_FRAMES, counter_modulo: int = COUNTER_MODULO) -> None:
         if not isinstance(drive_id, int) or not 0 <= drive_id < N_DRIVES:
             raise CodecError(f"drive id must be 0..{N_DRIVES - 1}, not {drive_id!r}")
-        CounterSupervisor(max_delta, resync_frames)  # validates both
+        try:
+            CounterSupervisor(max_delta, resync_frames, counter_modulo)  # validates all three
+        except ValueError as exc:
+            raise CodecError(str(exc)) from None
+        self.counter_modulo = counter_modulo
         self.db = db
         self.drive_id = drive_id
         self.max_delta = max_delta
@@ -200,15 +211,20 @@ class Codec:
 
     @classmethod
     def load(cls, drive_id: int = 0, paths: Sequence[Path | str] | None = None, *,
-             max_delta: int = DEFAULT_MAX_DELTA, resync_frames: int = DEFAULT_RESYNC_FRAMES) -> Codec:
-        """Load the DBC file(s) (default: ours) for `drive_id`; the parsed DBC is cached."""
+             max_delta: int = DEFAULT_MAX_DELTA, resync_frames: int = DEFAULT_RESYNC_FRAMES,
+             counter_modulo: int = COUNTER_MODULO) -> Codec:
+        """Load the DBC file(s) (default: ours) for `drive_id`; the parsed DBC is cached.
+
+        counter_modulo: 16 (E2E counter 0..15, the contract) or 15 (strict AUTOSAR P01 peers:
+        0..14, 15 invalid), for encoders and receivers alike.
+        """
         ps = tuple(str(p) for p in (paths if paths else DEFAULT_PATHS))
         try:
             db = _load_db(ps)
         except (OSError, cantools.database.UnsupportedDatabaseFormatError, ValueError) as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise CodecError(f"cannot load DBC {', '.join(ps)}: {first}") from None
-        return cls(db, drive_id, max_delta=max_delta, resync_frames=resync_frames)
+        return cls(db, drive_id, max_delta=max_delta, resync_frames=resync_frames, counter_modulo=counter_modulo)
 
     def _add(self, msg: can_db.Message) -> None:
         if msg.is_extended_frame or msg.frame_id & DRIVE_ID_MASK or msg.frame_id + DRIVE_ID_MASK > MAX_STANDARD_ID:
@@ -293,7 +309,7 @@ class Codec:
         return self._get(name).layout is not None
 
     def encoder(self, name: str) -> Encoder:
-        return Encoder(self._get(name))
+        return Encoder(self._get(name), self.counter_modulo)
 
     def receiver(self, max_delta: int | None = None, resync_frames: int | None = None, *,
                  tables: bool = True) -> Receiver:
@@ -318,8 +334,9 @@ def _has_e2e(msg: can_db.Message) -> bool:
 class Encoder:
     """Encodes one message for one sender; owns its E2E counter and saturation count."""
 
-    def __init__(self, info: _MsgInfo) -> None:
+    def __init__(self, info: _MsgInfo, counter_modulo: int = COUNTER_MODULO) -> None:
         self._info = info
+        self.counter_modulo = counter_modulo
         self.name = info.name
         self.frame_id = info.wire_id
         self.data_id = info.data_id
@@ -329,7 +346,7 @@ class Encoder:
         self.row_names = info.row_names
         self.n_rows = info.layout.n_rows if info.layout is not None else 0
         self.saturated = 0
-        self._c = COUNTER_MODULO - 1  # previous counter: the first frame carries 0
+        self._c = counter_modulo - 1  # previous counter: the first frame carries 0
         self._sent = False
         self._page = 0
         lay = info.layout
@@ -343,8 +360,16 @@ class Encoder:
 
     def _compile(self, lay: MessageLayout) -> Callable[..., bytes]:
         epilogue = []
-        if lay.e2e:
+        if lay.e2e and self.counter_modulo == AUTOSAR_COUNTER_MODULO:
+            # the C library increments 0..14 itself (the previous counter is in buf[1])
             epilogue += [f"_protect(buf, {self.data_id})", "self._c = buf[1] & 15"]
+        elif lay.e2e:
+            # 0..15: the library's own increment (its cheapest call: a keyword argument costs
+            # ~0.3 us) agrees with ours except after 14 and 15
+            epilogue += ["if self._c < 14:", f"    _protect(buf, {self.data_id})",
+                         "else:", "    buf[1] = (buf[1] & 240) | (15 if self._c == 14 else 0)",
+                         f"    _protect(buf, {self.data_id}, increment_counter=False)",
+                         "self._c = buf[1] & 15"]
         epilogue += ["self._sent = True", "if n:", "    self.saturated += n", "return bytes(buf)"]
         src, fmt = encode_source(lay, f"encode_{lay.name}", "self._c" if lay.e2e else "0", epilogue)
         scope: dict[str, Any] = {
@@ -439,8 +464,7 @@ class Encoder:
     def _finish(self, data: bytes) -> bytes:
         buf = bytearray(data)
         if self._info.e2e:
-            e2e_p01_protect(buf, self.data_id)
-            self._c = buf[1] & 15
+            self._c = protect_next(buf, self.data_id, self._c, self.counter_modulo)
         self._sent = True
         return bytes(buf)
 
@@ -492,19 +516,20 @@ if _len(data) != {length} or {fd_test}:
 if type(data) is not _bytearray:
     data = _bytearray(data)
 if not _check(data, {data_id}):
-    return reject{s}()
+    if data[1] & 15 != 15 or _crc(data, {data_id}) != data[0]:  # the C check refuses counter 15
+        return reject{s}()
 {lines}
 {count_check}
 c = data[1] & 15
 if c == sup{s}.next:
-    sup{s}.next = c + 1 if c != {last} else 0
+    sup{s}.next = {advance}
     return _new(_D, ({name!r}, {values}, c, 0, OK, {rows}))
 status, lost = sup{s}.check(c)
 if status.__class__ is _RejectKind:
     return reject_seq{s}(status, c)
 return _new(_D, ({name!r}, {values}, c, lost, status, {rows}))
 """
-_SHARED = ("_check", "_from_bytes", "_new", "_D", "_bytearray", "_len", "OK", "_RejectKind")
+_SHARED = ("_check", "_crc", "_from_bytes", "_new", "_D", "_bytearray", "_len", "OK", "_RejectKind")
 _PER_MESSAGE = ("sup", "reject", "reject_format", "reject_count", "reject_seq", "_unpack")
 
 
@@ -518,15 +543,16 @@ class Receiver:
     def __init__(self, codec: Codec, max_delta: int = DEFAULT_MAX_DELTA,
                  resync_frames: int = DEFAULT_RESYNC_FRAMES, *, tables: bool = True) -> None:
         self.codec = codec
+        self.counter_modulo = codec.counter_modulo
         self._use_tables = tables  # lookup tables for small scaled fields (False: arithmetic)
         self._counts: dict[RejectKind, int] = {k: 0 for k in RejectKind}
         self._sup: dict[str, CounterSupervisor] = {}
         handlers: dict[int, Callable[[Any, bool], Decoded | Rejection]] = {}
         inline: list[tuple[int, str]] = []  # (wire id, body) of the per-sample fast messages
-        scope: dict[str, Any] = dict(zip(_SHARED, (e2e_p01_check, int.from_bytes, tuple.__new__, Decoded,
+        scope: dict[str, Any] = dict(zip(_SHARED, (e2e_p01_check, crc_p01, int.from_bytes, tuple.__new__, Decoded,
                                                     bytearray, len, E2EStatus.OK, RejectKind)))
         for i, (name, info) in enumerate(codec._info.items()):
-            sup = self._sup[name] = CounterSupervisor(max_delta, resync_frames)
+            sup = self._sup[name] = CounterSupervisor(max_delta, resync_frames, codec.counter_modulo)
             if info.layout is not None and info.e2e:
                 body = self._fast_body(info, sup, f"_{i}", scope)
                 handlers[info.wire_id] = self._compile(f"def handle(data, is_fd):\n{_indent(body, 4)}",
@@ -633,7 +659,8 @@ class Receiver:
         return _BODY_TEMPLATE.format(
             length=lay.length, fd_test="not is_fd" if lay.is_fd else "is_fd", data_id=info.data_id,
             lines="\n".join(lines), count_check=count_check, s=sfx,
-            last=COUNTER_MODULO - 1, name=lay.name, values=values, rows=rows,
+            advance=("(c + 1) & 15" if self.counter_modulo == 16 else f"c + 1 if c != {self.counter_modulo - 1} else 0"),
+            name=lay.name, values=values, rows=rows,
         )
 
     def _slow_handler(self, info: _MsgInfo, sup: CounterSupervisor) -> Callable[[Any, bool], Decoded | Rejection]:
@@ -652,7 +679,7 @@ class Receiver:
                 data = bytearray(data)
             except (TypeError, ValueError):
                 return r["reject_format"](data, is_fd)
-            if e2e and not e2e_p01_check(data, data_id):
+            if e2e and not check_crc(data, data_id):
                 return r["reject"]()
             try:
                 d = msg.decode(bytes(data), decode_choices=False, scaling=True, allow_truncated=False)

@@ -2,34 +2,49 @@
 
 Frame layout (every fluxtrack message): byte 0 = CRC-8 SAE J1850 over the data id (mode BOTH:
 low byte, then high byte) and bytes 1..n-1; low nibble of byte 1 = the alive counter, +1 per
-frame, 0..14, wrapping 14 -> 0. The value 15 is invalid: that is AUTOSAR P01, and it is what the
-C implementation (`autosar-e2e`, `e2e_p01_protect(increment_counter=True)`) produces, so any
-client using that library interoperates. Data id = the frame id on the wire (see codec.py).
+frame of that message, **all 16 values, wrapping 15 -> 0** (the project's contract). Data id =
+the frame id on the wire (see codec.py).
+
+Strict AUTOSAR P01 peers count 0..14 and treat 15 as invalid (that is what the C implementation
+`autosar-e2e` does with `e2e_p01_protect(increment_counter=True)`): `counter_modulo=15`
+(`AUTOSAR_COUNTER_MODULO`) on the codec / the supervisor gives exactly that behaviour. The CRC is
+the same in both modes; only the counter sequence differs.
 
     protect(buf, data_id)            CRC into buf[0] (counter already in buf[1]); buf is a bytearray
-    check(data, data_id) -> bool     CRC right? (bytes or bytearray; False for < 2 bytes)
-    CounterSupervisor(max_delta=3, resync_frames=3).check(counter) -> (status, lost)
+    protect_next(buf, data_id, prev, modulo=16) -> int   counter after `prev` into buf[1], then CRC
+    next_counter(prev, modulo=16) -> int                 (prev + 1) mod modulo (prev -1: first frame, 0)
+    check(data, data_id) -> bool     CRC right, any counter? (bytes or bytearray; False for < 2 bytes)
+    crc_p01(data, data_id) -> int    the CRC itself (e2e_p01_check refuses counter 15: see there)
+    CounterSupervisor(max_delta=3, resync_frames=3, modulo=16).check(counter) -> (status, lost)
 
-Counter supervision (per message and sender), delta = (counter - last accepted) mod 15:
+Counter supervision (per message and sender), delta = (counter - last accepted) mod `modulo`:
     first frame, or first after reset()        INITIAL        (used)
     delta 1                                    OK             (used)
     delta 2..max_delta                         OK_SOME_LOST   (used; lost = delta - 1)
     delta 0                                    REPEATED       (rejected)
-    delta > max_delta (incl. backwards), 15    WRONG_SEQUENCE (rejected)
+    delta > max_delta (incl. backwards)        WRONG_SEQUENCE (rejected)
+    counter >= modulo (15 with modulo 15)      WRONG_SEQUENCE (rejected)
 After a WRONG_SEQUENCE the reference is kept (a stray old frame does not derail the stream);
 when `resync_frames` consecutive frames are in sequence with each other (each delta 1..max_delta
 from the previous one) but not with the reference, the receiver adopts them: the last of them is
-delivered as INITIAL. A frame that fails the CRC never reaches the supervisor.
+delivered as INITIAL. A frame that fails the CRC never reaches the supervisor. A gap of `modulo`
+frames or more aliases (a gap of exactly 16 looks like REPEATED, 17 like OK): the service calls
+`resync()` after a receive timeout; FD batches carry a 32-bit SEQ for exact gaps.
 """
 
 from __future__ import annotations
 
 import enum
+import functools
 
+from e2e.crc import calculate_crc8
 from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
-COUNTER_MODULO = 15
-"""Counter values 0..14 (AUTOSAR P01); 15 is invalid."""
+COUNTER_MODULO = 16
+"""Default: counter values 0..15, wrapping 15 -> 0 (the fluxtrack contract)."""
+AUTOSAR_COUNTER_MODULO = 15
+"""Strict AUTOSAR P01: counter values 0..14, 15 is invalid."""
+COUNTER_MODULI = (AUTOSAR_COUNTER_MODULO, COUNTER_MODULO)
 
 DEFAULT_MAX_DELTA = 3
 DEFAULT_RESYNC_FRAMES = 3
@@ -48,7 +63,7 @@ class RejectKind(enum.Enum):
 
     BAD_CRC = "bad_crc"  # CRC wrong: corrupted, or a masquerade (payload of another id/drive)
     REPEATED = "repeated"  # same counter as the last accepted frame
-    WRONG_SEQUENCE = "wrong_sequence"  # counter jumped beyond max_delta, backwards, or 15
+    WRONG_SEQUENCE = "wrong_sequence"  # counter jumped beyond max_delta, backwards, or >= the modulo
     BAD_LENGTH = "bad_length"  # length differs from the DBC
     UNKNOWN_ID = "unknown_id"  # not a fluxtrack frame id of any drive
     FOREIGN_DRIVE = "foreign_drive"  # a fluxtrack message of another drive id
@@ -68,13 +83,49 @@ def protect(buf: bytearray, data_id: int) -> None:
     e2e_p01_protect(buf, data_id, increment_counter=False)
 
 
+def next_counter(prev: int, modulo: int = COUNTER_MODULO) -> int:
+    """The counter after `prev` (0 for the first frame: prev = modulo - 1 or -1)."""
+    return 0 if prev < 0 else (prev + 1) % modulo
+
+
+def protect_next(buf: bytearray, data_id: int, prev: int, modulo: int = COUNTER_MODULO) -> int:
+    """Put the counter after `prev` into the low nibble of buf[1], the CRC into buf[0]; return it.
+
+    The C library increments mod 15 itself, and its call without keyword arguments is the
+    cheapest one (a keyword costs ~0.3 us): it is used wherever its increment is ours.
+    """
+    c = next_counter(prev, modulo)
+    buf[1] = (buf[1] & 0xF0) | (prev & 15)
+    if 0 <= prev < 14:  # (prev + 1) % 15 == (prev + 1) % 16
+        e2e_p01_protect(buf, data_id)
+    else:
+        buf[1] = (buf[1] & 0xF0) | c
+        e2e_p01_protect(buf, data_id, increment_counter=False)
+    return c
+
+
+@functools.lru_cache(maxsize=4096)
+def _data_id_state(data_id: int) -> int:
+    """CRC register after the data id bytes (mode BOTH), as E2E P01 chains Crc_CalculateCRC8."""
+    return calculate_crc8(bytes([(data_id >> 8) & 0xFF]), calculate_crc8(bytes([data_id & 0xFF]), 0xFF, False), False)
+
+
+def crc_p01(data: bytes | bytearray, data_id: int) -> int:
+    """The P01 CRC of `data` (bytes 1..n-1) for `data_id`, from the library's own CRC-8 routine.
+
+    `e2e_p01_check` also judges the counter (it returns False for counter 15, invalid in
+    AUTOSAR P01), so frames with counter 15 have their CRC checked through this.
+    """
+    return calculate_crc8(bytes(data[1:]), _data_id_state(data_id), False) ^ 0xFF
+
+
 def check(data: bytes | bytearray, data_id: int) -> bool:
-    """True when buf[0] is the P01 CRC of `data` for `data_id` (False for frames under 2 bytes)."""
+    """True when buf[0] is the P01 CRC of `data` for `data_id`, any counter 0..15 (False under 2 bytes)."""
     if len(data) < 2:
         return False
     if type(data) is not bytearray:
         data = bytearray(data)  # the C check wants a mutable buffer
-    return e2e_p01_check(data, data_id)
+    return e2e_p01_check(data, data_id) or (data[1] & 15 == 15 and crc_p01(data, data_id) == data[0])
 
 
 class CounterSupervisor:
@@ -82,17 +133,21 @@ class CounterSupervisor:
 
     `next` is the counter that continues the sequence with delta 1 (-1 while initial or
     resynchronising): the codec's compiled fast path accepts `counter == next` inline as OK and
-    sets `next = (counter + 1) % 15`, which is exactly what `check` would do; every other
-    counter goes through `check`.
+    sets `next = (counter + 1) % modulo`, which is exactly what `check` would do; every other
+    counter goes through `check`. `modulo`: 16 (0..15, the default) or 15 (strict AUTOSAR P01).
     """
 
-    __slots__ = ("max_delta", "resync_frames", "next", "resyncs", "lost", "_held", "_cand", "_chain")
+    __slots__ = ("max_delta", "resync_frames", "modulo", "next", "resyncs", "lost", "_held", "_cand", "_chain")
 
-    def __init__(self, max_delta: int = DEFAULT_MAX_DELTA, resync_frames: int = DEFAULT_RESYNC_FRAMES) -> None:
-        if not 1 <= max_delta <= COUNTER_MODULO - 2:
-            raise ValueError(f"max_delta must be 1..{COUNTER_MODULO - 2}, not {max_delta}")
+    def __init__(self, max_delta: int = DEFAULT_MAX_DELTA, resync_frames: int = DEFAULT_RESYNC_FRAMES,
+                 modulo: int = COUNTER_MODULO) -> None:
+        if modulo not in COUNTER_MODULI:
+            raise ValueError(f"counter modulo must be 16 (0..15) or 15 (AUTOSAR P01, 0..14), not {modulo!r}")
+        if not 1 <= max_delta <= modulo - 2:
+            raise ValueError(f"max_delta must be 1..{modulo - 2}, not {max_delta}")
         if resync_frames < 1:
             raise ValueError(f"resync_frames must be >= 1, not {resync_frames}")
+        self.modulo = modulo
         self.max_delta = max_delta
         self.resync_frames = resync_frames
         self.resyncs = 0  # resynchronisations after WRONG_SEQUENCE
@@ -113,10 +168,10 @@ class CounterSupervisor:
     def reference(self) -> int | None:
         """Counter of the last accepted frame (None while initial)."""
         exp = self._expected()
-        return None if exp < 0 else (exp - 1) % COUNTER_MODULO
+        return None if exp < 0 else (exp - 1) % self.modulo
 
     def _accept(self, counter: int) -> None:
-        self.next = (counter + 1) % COUNTER_MODULO
+        self.next = (counter + 1) % self.modulo
         self._held = -1
         self._cand = None
         self._chain = 0
@@ -124,7 +179,8 @@ class CounterSupervisor:
     def check(self, counter: int) -> tuple[E2EStatus | RejectKind, int]:
         """Judge `counter` (of a frame whose CRC is right): (status or RejectKind, frames lost)."""
         exp = self._expected()
-        if not 0 <= counter < COUNTER_MODULO:
+        m = self.modulo
+        if not 0 <= counter < m:
             if self._cand is not None:  # an invalid counter breaks any resync chain
                 self._cand, self._chain = None, 0
                 self.next, self._held = exp, -1
@@ -132,7 +188,7 @@ class CounterSupervisor:
         if exp < 0:
             self._accept(counter)
             return E2EStatus.INITIAL, 0
-        delta = (counter - exp + 1) % COUNTER_MODULO
+        delta = (counter - exp + 1) % m
         if delta == 0:
             return RejectKind.REPEATED, 0
         if delta <= self.max_delta:
@@ -142,7 +198,7 @@ class CounterSupervisor:
             self.lost += delta - 1
             return E2EStatus.OK_SOME_LOST, delta - 1
         # Out of sequence with the reference: maybe the start of a new sequence.
-        if self._cand is not None and 1 <= (counter - self._cand) % COUNTER_MODULO <= self.max_delta:
+        if self._cand is not None and 1 <= (counter - self._cand) % m <= self.max_delta:
             self._chain += 1
         else:
             self._chain = 1

@@ -5,7 +5,9 @@ from __future__ import annotations
 import pytest
 
 from dbc.codec import Codec, Decoded, E2EStatus, RejectKind, Rejection
-from dbc.e2e import COUNTER_MODULO, CounterSupervisor, check, protect
+from e2e.p01 import e2e_p01_check, e2e_p01_protect
+
+from dbc.e2e import AUTOSAR_COUNTER_MODULO, COUNTER_MODULO, CounterSupervisor, check, crc_p01, protect
 
 CODEC = Codec.load()
 FID = CODEC.frame_id("DRIVE_SAMPLE")
@@ -35,9 +37,74 @@ def test_crc_is_p01_over_data_id_both_then_payload() -> None:
         assert check(data, FID) and not check(data, FID + 1)
 
 
-def test_encoder_counter_runs_0_to_14_and_wraps() -> None:
-    got = [f[1] & 15 for f in frames(40)]
-    assert got == [i % COUNTER_MODULO for i in range(40)]
+def test_encoder_counter_runs_0_to_15_and_wraps() -> None:
+    assert COUNTER_MODULO == 16
+    assert [f[1] & 15 for f in frames(40)] == [i % 16 for i in range(40)]
+    par = CODEC.encoder("EST_PARAMS")  # the cantools path counts alike
+    assert [par.encode(1, 0.1, 0.1, 0, 1, 0)[1] & 15 for _ in range(40)] == [i % 16 for i in range(40)]
+    data = frames(40)
+    for f in data:  # the CRC of every counter, 15 included, is the P01 CRC
+        assert f[0] == crc8_p01(bytes([FID & 0xFF, FID >> 8]) + f[1:]) == crc_p01(f, FID)
+
+
+def test_counter_15_frames_pass_the_crc_check_and_only_with_the_right_crc() -> None:
+    f15 = frames(16)[15]
+    assert f15[1] & 15 == 15
+    assert not e2e_p01_check(bytearray(f15), FID)  # the C check refuses 15 (invalid in AUTOSAR P01)
+    assert check(f15, FID) and not check(f15, FID + 1)
+    rx = CODEC.receiver()
+    for bit in range(64):
+        bad = bytearray(f15)
+        bad[bit // 8] ^= 1 << (bit % 8)
+        assert rx.decode(FID, bytes(bad)).kind is RejectKind.BAD_CRC, bit
+    r = rx.decode(FID, f15)
+    assert r.ok and r.counter == 15
+
+
+def test_strict_autosar_option_counts_0_to_14_like_the_c_library() -> None:
+    strict = Codec.load(counter_modulo=AUTOSAR_COUNTER_MODULO)
+    got = frames(40, codec=strict)
+    assert [f[1] & 15 for f in got] == [i % 15 for i in range(40)]
+    # a strict P01 sender: the C library increments the counter itself (14 -> 0)
+    ref = bytearray(got[0])
+    for f in got[1:]:
+        nxt = bytearray(f)
+        nxt[1] = (nxt[1] & 0xF0) | (ref[1] & 15)
+        e2e_p01_protect(nxt, FID)
+        assert bytes(nxt) == f
+        ref = nxt
+    rx = strict.receiver()
+    statuses = [rx.decode(FID, x) for x in got[12:17]]  # counters 12, 13, 14, 0, 1
+    assert [s.status for s in statuses] == [E2EStatus.INITIAL] + [E2EStatus.OK] * 4
+    f15 = frames(16)[15]  # a 0..15 sender's counter 15: invalid for a strict receiver
+    rx.resync()
+    assert rx.decode(FID, frames(15)[14]).ok
+    assert rx.decode(FID, f15).kind is RejectKind.WRONG_SEQUENCE
+    with pytest.raises(ValueError, match="counter modulo must be 16"):
+        Codec.load(counter_modulo=8)
+
+
+@pytest.mark.parametrize("modulo", [16, 15])
+def test_lost_frames_counted_across_the_wrap(modulo: int) -> None:
+    codec = Codec.load(counter_modulo=modulo)
+    f = frames(40, codec=codec)
+    for start in range(modulo - 4, modulo):
+        rx = codec.receiver()
+        assert rx.decode(FID, f[start]).ok
+        r = rx.decode(FID, f[start + 3])  # across the wrap for every start
+        assert r.ok and r.status is E2EStatus.OK_SOME_LOST and r.lost == 2, (modulo, start)
+        r = rx.decode(FID, f[start + 4])
+        assert r.ok and r.status is E2EStatus.OK and r.counter == (start + 4) % modulo
+        assert rx.stats().lost == 2
+
+
+def test_gap_of_16_frames_aliases_as_documented() -> None:
+    f = frames(40)
+    rx = CODEC.receiver()
+    assert rx.decode(FID, f[3]).ok
+    assert rx.decode(FID, f[19]).kind is RejectKind.REPEATED  # 16 later: the same counter
+    r = rx.decode(FID, f[20])  # 17 later: looks like the next frame
+    assert r.ok and r.status is E2EStatus.OK and r.lost == 0
 
 
 def test_every_single_bit_flip_is_a_bad_crc() -> None:
@@ -68,7 +135,7 @@ def test_repeated_frame_never_passes() -> None:
     assert rx.decode(FID, f[2]).status is E2EStatus.OK
 
 
-@pytest.mark.parametrize("start", [0, 11, 12, 13])
+@pytest.mark.parametrize("start", [0, 12, 13, 14])
 def test_skipped_frames_are_counted_across_the_wrap(start: int) -> None:
     f = frames(40)
     rx = CODEC.receiver()  # default max_delta 3: up to 2 lost frames tolerated
@@ -82,11 +149,11 @@ def test_skipped_frames_are_counted_across_the_wrap(start: int) -> None:
     assert rx.stats().lost == 3 and not rx.stats().rejected
 
 
-def test_wrap_14_to_0_is_in_sequence() -> None:
-    f = frames(17)
+def test_wrap_15_to_0_is_in_sequence() -> None:
+    f = frames(18)
     rx = CODEC.receiver()
-    statuses = [rx.decode(FID, x) for x in f[13:17]]  # counters 13, 14, 0, 1
-    assert [s.counter for s in statuses] == [13, 14, 0, 1]
+    statuses = [rx.decode(FID, x) for x in f[14:18]]  # counters 14, 15, 0, 1
+    assert [s.counter for s in statuses] == [14, 15, 0, 1]
     assert [s.status for s in statuses] == [E2EStatus.INITIAL, E2EStatus.OK, E2EStatus.OK, E2EStatus.OK]
 
 
@@ -193,12 +260,13 @@ def test_slow_messages_through_cantools() -> None:
     assert rx.decode(CODEC.frame_id("EST_PARAMS"), bytes(bad_page)).kind is RejectKind.DECODE_ERROR
 
 
-def test_supervisor_model() -> None:
+@pytest.mark.parametrize("modulo", [16, 15])
+def test_supervisor_model(modulo: int) -> None:
     """CounterSupervisor against a straightforward reading of the rules, on random streams."""
     import random
     rng = random.Random(1)
     for max_delta in (1, 2, 3, 6):
-        sup = CounterSupervisor(max_delta, resync_frames=2)
+        sup = CounterSupervisor(max_delta, resync_frames=2, modulo=modulo)
         ref = None
         for _ in range(3000):
             c = rng.randrange(16)
@@ -207,10 +275,10 @@ def test_supervisor_model() -> None:
                 assert status is E2EStatus.INITIAL
                 ref = c
                 continue
-            if c == 15:
+            if c >= modulo:
                 assert status is RejectKind.WRONG_SEQUENCE
                 continue
-            d = (c - ref) % 15
+            d = (c - ref) % modulo
             if d == 0:
                 assert status is RejectKind.REPEATED
             elif d <= max_delta:
