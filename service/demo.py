@@ -164,6 +164,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--algorithm", default=None, metavar="NAME", help="estimator (default: the machine type's default)")
     parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                         help="lockstep: deterministic, equals the offline runner (default); realtime: paced at T_s")
+    parser.add_argument("--T-s", dest="T_s", type=float, default=None, metavar="S",
+                        help="sample period overriding the scenario's (e.g. 1e-3: 1 kHz on classic CAN in realtime)")
     parser.add_argument("--fd", action="store_true", help="CAN FD: DRIVE_SAMPLE_FD / EST_STATE_FD (16-bit samples, SEQ)")
     parser.add_argument("--batch", type=int, default=None, metavar="N", help="realtime + FD: samples per frame (default 5)")
     parser.add_argument("--compensation", action="store_true", help="PMSM: load feed-forward from the estimator")
@@ -198,6 +200,10 @@ def _plan(args: argparse.Namespace) -> DemoPlan:
         raise ConfigError(f"--duration must be a positive number of seconds, got {dur}")
     if dur is None and sc.name == DEFAULT_SCENARIO:
         dur = DEFAULT_DURATION
+    if args.T_s is not None:
+        if not (math.isfinite(args.T_s) and 0 < args.T_s <= 6.5e-3):
+            raise ConfigError(f"--T-s must be in (0, 6.5e-3] s, got {args.T_s}")
+        sc = replace(sc, T_s=float(args.T_s))
     if dur is not None:
         sc = sc.shortened(min(dur, sc.duration))
     mtype = sc.params.type
@@ -314,7 +320,7 @@ def _ecu_argv(plan: DemoPlan, bus: dict[str, Any], record: Path, summary: Path, 
     argv = [sys.executable, "-m", "service.cli", "sim-ecu", "--scenario", sc.source or sc.name,
             "--duration", repr(sc.duration), "--clock", plan.clock, "--feedback", "sensorless",
             "-i", bus["interface"], "-c", bus["channel"], "--record-out", str(record), "--summary", str(summary),
-            "--progress", str(progress), "--batch", str(plan.batch)]
+            "--progress", str(progress), "--batch", str(plan.batch), "--T-s", repr(sc.T_s)]
     if plan.fd:
         argv.append("--fd")
     if plan.compensation:

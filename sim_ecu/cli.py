@@ -197,6 +197,9 @@ def run(args: argparse.Namespace) -> int:
         if printer is not None:
             printer.close()
         raise
+    from service.app import _enlarge_udp_buffer
+
+    _enlarge_udp_buffer(bus)  # udp_multicast: our own echoes + the estimates must not overflow 208 kB
     stop = threading.Event()
 
     def on_signal(signum: int, frame: Any) -> None:
