@@ -87,6 +87,7 @@ class ImFilter(Estimator):
         c[K.CF_N_VALID] = max(1.0, round(t.t_valid / self.T_s))
         c[K.CF_N_DEGR] = max(1.0, round(t.t_degraded / self.T_s))
         c[K.CF_HIST] = 1.0 if self._tracking else 0.0
+        c[K.CF_FADE] = 1.0 if t.fading == "prediction" else 0.0
         return c
 
     # --- Estimator API ------------------------------------------------------------------
@@ -281,7 +282,7 @@ class ImStfPso(ImStf):
 
     def _start_round(self, sync: bool) -> None:
         self._rounds_at = int(self.st[K.ST_HCNT])
-        if not self._filter_ok():
+        if not self._filter_ok() or (self.st[K.ST_SPEED_REF] == 2.0 and self.tuning.pso.estimate_ref == "hold"):
             self.skipped_rounds += 1
             return
         anchor = np.array([self.p[P_RS], self.p[P_LS], self.p[P_J]])

@@ -13,7 +13,8 @@ The step implements, for sample k (voltage u_k over [t_{k-1}, t_k), current i_k 
      lambda0 = tr N / tr M; single factor lambda = max(1, lambda0); multiple factors
      lambda_i = max(1, alpha_i c), c = tr N / sum_i alpha_i M_ii (M_ii the diagonal of
      F P F^T H^T H, non-zero on the two current rows only); all capped at lam_max;
-  4. P(k|k-1) = Lambda F P F^T (+ Q): single factor exactly lambda F P F^T; multiple factors
+  4. P(k|k-1) = Lambda F P F^T + Q (``CF_FADE`` = 1: Lambda (F P F^T + Q), with M and N of
+     step 3 then M = H (F P F^T + Q) H^T, N = V - beta R); single factor exactly lambda F P F^T; multiple factors
      either Lambda^{1/2} F P F^T Lambda^{1/2} (default, symmetric PSD by construction) or the
      paper's Lambda F P F^T followed by (P + P^T)/2 (``CF_SYM`` = 1);
   5. EKF gain K = P H^T (H P H^T + R)^-1, x += K gamma, Joseph form
@@ -59,6 +60,7 @@ CF_R0, CF_R1 = 20, 21
 CF_NIS_LO, CF_NIS_HI, CF_NIS_A = 22, 23, 24
 CF_N_INIT, CF_N_VALID, CF_N_DEGR = 25, 26, 27
 CF_HIST = 28
+CF_FADE = 29  # 0: the paper's (Lambda on F P F^T, N = V - H Q H^T - beta R); 1: on F P F^T + Q (N = V - beta R)
 N_CF = 32
 
 # --- hist: one row per accepted sample (the PSO window) ---------------------------------------
@@ -271,7 +273,14 @@ def _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc):
             v00 = (rho * v00 + g0 * g0) * inv
             v01 = (rho * v01 + g0 * g1) * inv
             v11 = (rho * v11 + g1 * g1) * inv
-        trN = v00 + v11 - cfg[CF_Q] - cfg[CF_Q + 1] - cfg[CF_BETA] * (cfg[CF_R0] + cfg[CF_R1])
+        fade_q = cfg[CF_FADE] != 0.0
+        if fade_q:
+            # fading on the whole prediction F P F^T + Q: well conditioned when Q >> F P F^T
+            for i in range(nx):
+                Pp[i, i] += cfg[CF_Q + i]
+            trN = v00 + v11 - cfg[CF_BETA] * (cfg[CF_R0] + cfg[CF_R1])
+        else:
+            trN = v00 + v11 - cfg[CF_Q] - cfg[CF_Q + 1] - cfg[CF_BETA] * (cfg[CF_R0] + cfg[CF_R1])
         cap = cfg[CF_LAM_MAX]
         if cfg[CF_MULTI] == 0.0:
             trM = Pp[0, 0] + Pp[1, 1]
@@ -297,6 +306,7 @@ def _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc):
                 if li > lam_max:
                     lam_max = li
     else:
+        fade_q = False
         st[ST_LAM0] = 1.0
 
     # 3. P(k|k-1) = Lambda F P F^T + Q
@@ -319,8 +329,9 @@ def _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc):
                 s = 0.5 * (Pp[i, j] + Pp[j, i])
                 Pp[i, j] = s
                 Pp[j, i] = s
-    for i in range(nx):
-        Pp[i, i] += cfg[CF_Q + i]
+    if not fade_q:
+        for i in range(nx):
+            Pp[i, i] += cfg[CF_Q + i]
 
     # 4. gain, update (Joseph form)
     R0, R1 = cfg[CF_R0], cfg[CF_R1]

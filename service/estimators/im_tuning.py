@@ -16,12 +16,14 @@ from service.estimators.pso import PsoSettings, default_pso_settings
 from service.machines import ConfigError, InductionMachineParams
 
 # Assumptions of the derivation (documented constants, not scenario fits).
-CURRENT_NOISE_FRAC = 0.005  # current-sensor noise std as a fraction of its full scale
-SENSOR_FULL_SCALE = 2.5  # sensor full scale in units of the rated peak current i_n
+SENSOR_FULL_SCALE = 2.5  # current-sensor range +-2.5 i_n (rated peak current: overload headroom)
+ADC_BITS = 12  # converter resolution over that range
+NOISE_LSB = 4.0  # analog noise std (Hall sensor, layout) in converter LSBs: it dominates quantisation
 DEAD_TIME_VOLT_FRAC = 0.01  # inverter voltage error (dead time, drops) / rated peak voltage u_n
 R_S_UNCERTAINTY = 0.2  # relative stator-resistance uncertainty (temperature)
 R_R_UNCERTAINTY = 0.3  # relative rotor-resistance uncertainty (temperature)
 L_M_UNCERTAINTY = 0.1  # relative magnetising-inductance uncertainty (saturation)
+FADING_FALSE_ALARM = 1e-6  # STF: per-sample probability that a nominal residual triggers fading
 LOAD_SURPRISE_FRAC = 0.5  # 5-state: unmodelled load per sample, as a fraction of tau_n
 LOAD_CHANGE_TIME = 0.1  # 6-state: a change of tau_n is expected within this time (s)
 TORQUE_MODEL_FRAC = 0.05  # 6-state: torque-model error on the speed row (fraction of tau_n)
@@ -49,6 +51,7 @@ class ImFilterTuning:
     alphas: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
     sym: str = "sqrt"
     lam_max: float = 100.0
+    fading: str = "paper"
     discretisation: str = "heun"
     tau_L_state: bool = True
     x0: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -87,6 +90,8 @@ class ImFilterTuning:
             raise ConfigError(f"tuning.sym must be 'sqrt' or 'paper', got {self.sym!r}")
         if self.discretisation not in DISCRETISATIONS:
             raise ConfigError(f"tuning.discretisation must be 'euler' or 'heun', got {self.discretisation!r}")
+        if self.fading not in ("paper", "prediction"):
+            raise ConfigError(f"tuning.fading must be 'paper' or 'prediction', got {self.fading!r}")
         if not self.lam_max >= 1.0:
             raise ConfigError(f"tuning.lam_max must be >= 1, got {self.lam_max}")
         if len(self.x0) < nx:
@@ -100,7 +105,9 @@ def default_im_tuning(params: InductionMachineParams, T_s: float, tau_L_state: b
     With i_n, u_n, w_M_n, tau_n the rating, w_m_n = n_p w_M_n, psi_n the rated rotor flux
     (u_n / w_m_n * L_m / L_s) and sigma L_s the transient inductance:
 
-    - R (A^2): current-sensor noise, 0.5 % of a full scale of 2.5 i_n, per axis.
+    - R (A^2): current-sensor noise per axis from the measurement chain's resolution: a range of
+      +-2.5 i_n on a 12-bit converter, LSB = 5 i_n / 4096, analog noise 4 LSB std plus the
+      quantisation LSB^2/12: sigma_i = 4.0 LSB = 0.49 % i_n (paper machine: 0.098 A).
     - Q current rows: the voltage the model does not know, per sample, through the transient
       inductance: du^2 = (1 % u_n)^2 (dead time, device drops) + (20 % R_s i_n)^2 (stator
       resistance); Q_i = (du T_s / (sigma L_s))^2.
@@ -111,7 +118,11 @@ def default_im_tuning(params: InductionMachineParams, T_s: float, tau_L_state: b
       5-state (the paper's form, load as process noise): Q_w = (0.5 tau_n T_s n_p / J)^2.
     - P0: currents as R, flux (0.5 psi_n)^2, speed (0.1 w_m_n)^2, load tau_n^2 (the filter
       starts at zero current, flux and speed).
-    - STF: rho = 0.95, beta = 1.2 (the paper's), a single fading factor capped at 100.
+    - STF: rho = 0.95 (the paper's); beta from a false-alarm rate: the newest residual enters V
+      with weight a = 1/(1 + rho), and alone exceeds beta tr R with probability
+      exp(-beta R / (a S)), S = R + Q_i; beta = a ln(1/1e-6) (R + Q_i)/R (paper machine: 8.9;
+      the paper's 1.2 with a correct R fades on ~20 % of nominal samples and diverges at 2 rad/s).
+      A single fading factor capped at 10.
     - Health: NIS averaged over 20 ms, in band below 6 (3x its chi-square mean of 2).
     - PSO: ``pso.default_pso_settings`` (bounds 0.5x..2x the nominal R_s, L_s, J).
     """
@@ -122,7 +133,8 @@ def default_im_tuning(params: InductionMachineParams, T_s: float, tau_L_state: b
     sigma_Ls = params.sigma * params.L_s
     psi_n = rated_flux(params)
     w_m_n = r.w_M_n * n_p
-    sig_i = CURRENT_NOISE_FRAC * SENSOR_FULL_SCALE * r.i_n
+    lsb = 2.0 * SENSOR_FULL_SCALE * r.i_n / 2**ADC_BITS
+    sig_i = math.sqrt((NOISE_LSB * lsb) ** 2 + lsb**2 / 12.0)
     R = sig_i**2
     du2 = (DEAD_TIME_VOLT_FRAC * r.u_n) ** 2 + (R_S_UNCERTAINTY * params.R_s * r.i_n) ** 2
     q_i = du2 * (T_s / sigma_Ls) ** 2
@@ -138,8 +150,13 @@ def default_im_tuning(params: InductionMachineParams, T_s: float, tau_L_state: b
         q_w = (LOAD_SURPRISE_FRAC * acc_n) ** 2
         Q = (q_i, q_i, q_psi, q_psi, q_w)
         P0 = (R, R, (0.5 * psi_n) ** 2, (0.5 * psi_n) ** 2, (0.1 * w_m_n) ** 2)
+    # V(k) weighs the newest residual by a = 1/(1 + rho); alone it exceeds beta tr R with
+    # probability exp(-beta R / (a S)) (chi-square, 2 dof, S ~ R + Q_i the nominal residual variance)
+    rho = 0.95
+    beta = (1.0 / (1.0 + rho)) * math.log(1.0 / FADING_FALSE_ALARM) * (R + q_i) / R
     tun = ImFilterTuning(
-        P0=P0, Q=Q, R=(R, R), discretisation=discretisation, tau_L_state=tau_L_state,
+        P0=P0, Q=Q, R=(R, R), rho=rho, beta=beta, lam_max=10.0, discretisation=discretisation,
+        tau_L_state=tau_L_state,
         pso=default_pso_settings(params, T_s, sig_i),
     )
     tun.validate()

@@ -63,7 +63,13 @@ class PsoSettings:
     window, period: samples in the fitness window and between rounds; lo, hi: bounds (ohm,
     H, kg m^2); v_frac: v_max as a fraction of (hi - lo); i_scale (A), w_scale (electrical
     rad/s): normalisation of the two fitness terms; prior_std: relative prior width per
-    round; immigrants: fraction of the swarm restarted at random points each round; mode: "sync" or "thread"; parallel: prange over the particles.
+    round; immigrants: fraction of the swarm restarted at random points each round; fit_psi0:
+    fit the window's initial rotor flux (closed form) instead of trusting the filter's; j_min_dw:
+    J is taken up only from windows whose speed reference spans at least this much (electrical
+    rad/s; 0: always); estimate_ref: without an encoder speed the reference is the filter's own
+    estimate, which depends on the tracked parameters (R_s and speed are jointly unobservable
+    near standstill): "hold" skips those rounds (measured: "track" diverges on im-stf-paper),
+    "track" runs them anyway; mode: "sync" or "thread"; parallel: prange over the particles.
     """
 
     n_particles: int = 50
@@ -74,7 +80,7 @@ class PsoSettings:
     c2: float = 2.05
     gamma: float = 0.2
     window: int = 1000
-    period: int = 1000
+    period: int = 250
     lo: tuple[float, float, float] = (0.0, 0.0, 0.0)
     hi: tuple[float, float, float] = (0.0, 0.0, 0.0)
     nominal: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -83,6 +89,9 @@ class PsoSettings:
     w_scale: float = 1.0
     prior_std: float = 0.1
     immigrants: float = 0.2
+    fit_psi0: bool = True
+    j_min_dw: float = 0.0
+    estimate_ref: str = "hold"
     seed: int = 0
     mode: str = "sync"
     parallel: bool = False
@@ -99,6 +108,8 @@ class PsoSettings:
             raise ConfigError("pso: c1 + c2 must exceed 4 for the constriction factor")
         if self.window < 10 or self.period < 1:
             raise ConfigError("pso: window must be >= 10 samples and period >= 1")
+        if self.estimate_ref not in ("hold", "track"):
+            raise ConfigError(f"pso.estimate_ref must be 'hold' or 'track', got {self.estimate_ref!r}")
         if self.mode not in ("sync", "thread"):
             raise ConfigError(f"pso.mode must be 'sync' or 'thread', got {self.mode!r}")
         for a, b in zip(self.lo, self.hi):
@@ -107,30 +118,50 @@ class PsoSettings:
 
 
 def default_pso_settings(params: InductionMachineParams | None, T_s: float, sig_i: float) -> PsoSettings:
-    """The paper's swarm, bounds 0.5x..2x the nominal (R_s, L_s, J), window N = 1000 samples,
-    a round every window, s_i = the current-sensor noise std (A), s_w = 1 % of the rated
+    """The paper's swarm, bounds 0.5x..2x the nominal (R_s, L_s, J) (L_s: at least the value where
+    sigma is half the nominal), window N = 1000 samples,
+    a round every N/4 samples (overlapping windows: a parameter jump is seen 4x sooner than with
+    one round per window; measured on im-stf-paper: R_s settles in 0.10 s instead of 0.17 s), s_i = the current-sensor noise std (A), s_w = 1 % of the rated
     electrical speed (rad/s)."""
     if params is None:
         return PsoSettings()
     nom = (params.R_s, params.L_s, params.J)
-    w_m_n = params.nominal().w_M_n * params.n_p
+    r = params.nominal()
+    w_m_n = r.w_M_n * params.n_p
+    s = PsoSettings()
+    # J shows only where the drive accelerates the rotor: a window must see at least the speed
+    # change the rated torque makes over a quarter of it (load steps under speed control move the
+    # speed far less, and a constant-load fit would read them as inertia)
+    j_min_dw = params.n_p * r.tau_n * s.window * T_s / (4.0 * params.J)
+    # with L_m and L_r fixed, L_s < L_m^2 / L_r would make sigma negative (no machine): the lower
+    # L_s bound keeps at least half the nominal leakage, sigma >= sigma_n / 2
+    lo = [0.5 * v for v in nom]
+    lo[1] = max(lo[1], params.L_m**2 / (params.L_r * (1.0 - 0.5 * params.sigma)))
     return PsoSettings(
-        lo=tuple(0.5 * v for v in nom), hi=tuple(2.0 * v for v in nom), nominal=nom,
-        i_scale=float(sig_i), w_scale=0.01 * w_m_n,
+        lo=tuple(lo), hi=tuple(2.0 * v for v in nom), nominal=nom,
+        i_scale=float(sig_i), w_scale=0.01 * w_m_n, j_min_dw=float(j_min_dw),
     )
 
 
 # --- compiled fitness and round ---------------------------------------------------------------
 # cfg vector of the round
 C_GAMMA, C_IS2, C_WS2, C_PRIOR, C_DISC, C_CHI, C_WMAX, C_WMIN, C_C1, C_C2 = range(10)
-N_C = 10
+C_PSI0 = 10  # 1: fit the window's initial rotor flux (closed form, see fitness)
+C_IT0, C_ITN = 11, 12  # first iteration of this call, iterations of the whole round (inertia schedule)
+N_C = 13
 
 
 @njit(cache=True, nogil=True)
 def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarray, n: int,
             cfg: np.ndarray, anchor: np.ndarray, nom: np.ndarray) -> float:
     """Fitness of (R_s, L_s, J) = (th0, th1, th2) on the window rows win[0:n] (im_kernels.H_*
-    columns: u_a u_b i_a i_b w_ref x0..x5). Allocation-free."""
+    columns: u_a u_b i_a i_b w_ref x0..x5). Allocation-free.
+
+    With cfg[C_PSI0] the window's initial rotor flux is fitted too, in closed form: with the
+    speed sequence given the electrical model is linear in (i, psi), so the simulated current is
+    i_hat(k) + G(k) d for a start-flux correction d, G(k) = d i_hat(k) / d psi_r_ab(0) propagated
+    beside the model (forward Euler: a sensitivity needs no second-order accuracy). The best d
+    leaves the residual sum |e|^2 - b^T A^-1 b, A = sum G^T G, b = sum G^T e."""
     R_s, L_s, J = th0, th1, th2
     R_r, L_r, L_m, n_p, B, T = pfix[P_RR], pfix[P_LR], pfix[P_LM], pfix[P_NP], pfix[P_B], pfix[P_TS]
     sig = 1.0 - L_m * L_m / (L_s * L_r)
@@ -152,6 +183,15 @@ def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarra
     sbb = 0.0
     g = T * n_p / J
     h = 0.5 * T
+    fit_psi0 = cfg[C_PSI0] != 0.0
+    b0 = 0.0  # b = sum_k G_k^T e_k, A = sum_k G_k^T G_k (initial-flux projection)
+    b1 = 0.0
+    a00 = 0.0
+    a01 = 0.0
+    a11 = 0.0
+    # sensitivity states to psi_a(0) (x*) and psi_b(0) (y*)
+    xia, xib, xpa, xpb = 0.0, 0.0, 1.0, 0.0
+    yia, yib, ypa, ypb = 0.0, 0.0, 0.0, 1.0
     for k in range(1, n):
         w = win[k - 1, 4]
         S += kt * (pa * ib - pb * ia) - B * w / n_p
@@ -178,12 +218,40 @@ def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarra
         ea = win[k, 2] - ia
         eb = win[k, 3] - ib
         e_i += ea * ea + eb * eb
+        if fit_psi0:
+            wp = win[k - 1, 4]
+            q0 = -xi * xia + etr * xpa + eta * wp * xpb
+            q1 = -xi * xib + etr * xpb - eta * wp * xpa
+            q2 = lmtr * xia - itr * xpa - wp * xpb
+            q3 = lmtr * xib - itr * xpb + wp * xpa
+            xia += T * q0
+            xib += T * q1
+            xpa += T * q2
+            xpb += T * q3
+            q0 = -xi * yia + etr * ypa + eta * wp * ypb
+            q1 = -xi * yib + etr * ypb - eta * wp * ypa
+            q2 = lmtr * yia - itr * ypa - wp * ypb
+            q3 = lmtr * yib - itr * ypb + wp * ypa
+            yia += T * q0
+            yib += T * q1
+            ypa += T * q2
+            ypb += T * q3
+            b0 += xia * ea + xib * eb
+            b1 += yia * ea + yib * eb
+            a00 += xia * xia + xib * xib
+            a01 += xia * yia + xib * yib
+            a11 += yia * yia + yib * yib
         r = win[k, 4] - (w0 + g * S)
         b = g * k
         srr += r * r
         srb += r * b
         sbb += b * b
     e_w = srr - srb * srb / sbb if sbb > 0.0 else srr
+    if fit_psi0:
+        det = a00 * a11 - a01 * a01
+        if det > 1e-12 * a00 * a11:
+            # least-squares initial-flux correction: the residual left after the best psi_r(0)
+            e_i -= (a11 * b0 * b0 - 2.0 * a01 * b0 * b1 + a00 * b1 * b1) / det
     if not math.isfinite(e_i) or not math.isfinite(e_w):
         return 1e300
     f = e_i / cfg[C_IS2] + cfg[C_GAMMA] * e_w / cfg[C_WS2]
@@ -214,8 +282,9 @@ def _pso_round_impl(pos, vel, pbest, pbest_f, gbest, fbuf, r1, r2, lo, hi, vmax,
         gbest[d] = pbest[gi, d]
     chi, c1, c2 = cfg[C_CHI], cfg[C_C1], cfg[C_C2]
     wmax, wmin = cfg[C_WMAX], cfg[C_WMIN]
+    it0, itn = cfg[C_IT0], cfg[C_ITN]
     for it in range(iters):
-        w = wmax - (wmax - wmin) * it / iters
+        w = wmax - (wmax - wmin) * (it0 + it) / itn
         for i in prange(S):
             for d in range(3):
                 v = chi * (w * vel[i, d] + c1 * r1[it, i, d] * (pbest[i, d] - pos[i, d])
@@ -277,6 +346,7 @@ class Swarm:
         self.cfg[C_CHI] = s.chi
         self.cfg[C_WMAX], self.cfg[C_WMIN] = s.w_max, s.w_min
         self.cfg[C_C1], self.cfg[C_C2] = s.c1, s.c2
+        self.cfg[C_PSI0] = 1.0 if s.fit_psi0 else 0.0
         self.started = False
         self.rounds = 0
 
@@ -308,11 +378,16 @@ class Swarm:
         self.rng.random(out=self.r1)
         self.rng.random(out=self.r2)
         self.cfg[C_DISC] = float(disc)
+        n = win.shape[0]
         fn = pso_round_parallel if self.s.parallel else pso_round
+        self.cfg[C_IT0], self.cfg[C_ITN] = 0.0, float(self.s.iter_max)
         gf = fn(self.pos, self.vel, self.pbest, self.pbest_f, self.gbest, self.fbuf, self.r1, self.r2,
-                self.lo, self.hi, self.vmax, self.cfg, pfix, win, win.shape[0], anchor, self.nom)
+                self.lo, self.hi, self.vmax, self.cfg, pfix, win, n, anchor, self.nom)
         self.rounds += 1
-        return self.gbest.copy(), float(gf)
+        theta = self.gbest.copy()
+        if self.s.j_min_dw > 0.0 and np.ptp(win[:, 4]) < self.s.j_min_dw:
+            theta[2] = anchor[2]  # J is not observable in this window: keep it
+        return theta, float(gf)
 
 
 class ImParamTracker:

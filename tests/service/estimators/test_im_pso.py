@@ -1,6 +1,7 @@
 """PSO parameter tracking on data from the sim_ecu plant (not the estimator's own model)."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -14,16 +15,11 @@ from sim_ecu.drive import run
 from sim_ecu.scenario import load_scenario
 
 
-def _no_dead_time(sc):
-    # the inverter's dead-time error acts on the currents like extra resistance; without it the
-    # true R_s is the value to recover
-    return dataclasses.replace(sc, noise=dataclasses.replace(sc.noise, dead_time_voltage=0.0))
-
-
 @pytest.fixture(scope="module")
 def traj():
-    """im-stf-paper to 4.5 s without dead time: R_s jumps to 1.2x at 3 s (steady 80 rad/s)."""
-    return run(_no_dead_time(load_scenario("im-stf-paper").shortened(4.5)), seed=2)
+    """im-stf-paper to 3 s (ideal inverter): R_s and J jump to 1.2x at 1.5 s (2 rad/s), the speed
+    steps to 80 rad/s at 2 s."""
+    return run(load_scenario("im-stf-paper").shortened(3.0), seed=2)
 
 
 def _window(tr, k0, N, ref_params=None):
@@ -50,8 +46,8 @@ def test_recovers_stator_parameters_from_a_wrong_start(traj):
     k0 = int(2.7 / traj.T_s)
     win, p = _window(traj, k0, 1000)
     sw = Swarm(_settings(traj, n_particles=30, iter_max=60, prior_std=0.0))
-    theta, _ = sw.round(win, p, np.array([1.6 * pr.R_s, 0.7 * pr.L_s, pr.J]), 1)
-    assert theta[0] == pytest.approx(pr.R_s, rel=0.05)
+    theta, _ = sw.round(win, p, np.array([1.6 * pr.R_s, 0.7 * pr.L_s, traj.J[k0]]), 1)
+    assert theta[0] == pytest.approx(traj.R_s[k0], rel=0.05)  # 1.2x the nominal since 1.5 s
     assert theta[1] == pytest.approx(pr.L_s, rel=0.02)
 
 
@@ -61,8 +57,8 @@ def test_recovers_inertia_across_a_speed_step(traj):
     k0 = int(2.05 / traj.T_s)
     win, p = _window(traj, k0, 3000)
     sw = Swarm(_settings(traj, n_particles=30, iter_max=60, prior_std=0.0))
-    theta, _ = sw.round(win, p, np.array([pr.R_s, pr.L_s, 1.8 * pr.J]), 1)
-    assert theta[2] == pytest.approx(pr.J, rel=0.05)
+    theta, _ = sw.round(win, p, np.array([traj.R_s[k0], pr.L_s, 1.8 * pr.J]), 1)
+    assert theta[2] == pytest.approx(traj.J[k0], rel=0.05)  # 1.2x the nominal since 1.5 s
 
 
 def test_deterministic_given_seed(traj):
@@ -75,30 +71,97 @@ def test_deterministic_given_seed(traj):
     assert not np.array_equal(r[0][0], r[2][0])
 
 
-def test_stf_pso_follows_the_R_s_jump_and_batch_equals_step(traj):
+def test_stf_pso_follows_the_R_s_and_J_jumps_and_batch_equals_step(traj):
     pr, T_s = traj.scenario.params, traj.T_s
     tun = default_im_tuning(pr, T_s)
     tun = with_changes(tun, pso=dataclasses.replace(tun.pso, n_particles=16, iter_max=25))
-    k0 = int(2.6 / T_s)
-    sl = slice(k0, None)
-    b = SampleBatch(t=traj.t[sl], i_s_ab=traj.i_s_ab[sl], u_s_ab=traj.u_s_ab[sl], w_M_meas=traj.w_M_enc[sl])
+    b = SampleBatch(t=traj.t, i_s_ab=traj.i_s_ab, u_s_ab=traj.u_s_ab, w_M_meas=traj.w_M_enc)
     f = ImStfPso(pr, T_s, tun)
     eb = f.run_batch(b)
-    t = traj.t[sl]
-    after = t > 4.0  # within 1 s of the 3 s jump
-    err = eb.R_s[after] / traj.R_s[sl][after] - 1.0
-    assert np.abs(err).max() < 0.05
-    assert eb.R_s[t < 3.0][-1] == pytest.approx(pr.R_s, rel=0.05)
+    t = traj.t
+    before = (t > 1.0) & (t < 1.5)
+    assert np.abs(eb.R_s[before] / pr.R_s - 1.0).max() < 0.05
+    # R_s within 5 % of its new value within 0.3 s of the jump (a tracker that lags fails),
+    # J within 5 % once the 2 -> 80 rad/s step has shown it (J is invisible at constant speed)
+    after = t > 1.8
+    assert np.abs(eb.R_s[after] / traj.R_s[after] - 1.0).max() < 0.05
+    late = t > 2.5
+    assert np.abs(eb.J[late] / traj.J[late] - 1.0).max() < 0.05
+    assert eb.J[(t > 1.5) & (t < 1.99)] == pytest.approx(pr.J)  # constant speed: J held
     assert np.all(eb.extra["speed_ref"] == SpeedReference.ENCODER)
-    # per-sample step in sync mode gives the same estimates (first 5000 samples: 2 rounds)
+    # per-sample step in sync mode gives the same estimates (from 0.4 s: warm-up + 4 rounds)
     g = ImStfPso(pr, T_s, tun)
-    n = 5000
+    n = 6000
     for k in range(n):
         e = g.step(Sample(b.t[k], k, tuple(b.i_s_ab[k]), tuple(b.u_s_ab[k]), float(b.w_M_meas[k])))
         assert e.w_m == eb.w_m[k] and e.R_s == eb.R_s[k]
+    assert g.tracker.swarm.rounds >= 4
     assert e.speed_ref == SpeedReference.ENCODER
     f.close()
     g.close()
+
+
+def test_initial_flux_fit_makes_the_fitness_blind_to_a_wrong_start_flux(traj):
+    """The window's currents are linear in its initial flux: with fit_psi0 the fitness hardly
+    changes when the recorded start flux is off by 0.05 Wb; without it, it grows many times."""
+    from service.estimators.pso import C_DISC, fitness
+
+    pr = traj.scenario.params
+    win, p = _window(traj, int(2.7 / traj.T_s), 1000)
+    th = np.array([traj.R_s[-1], pr.L_s, traj.J[-1]])
+    f = {}
+    for fit in (True, False):
+        sw = Swarm(_settings(traj, fit_psi0=fit, prior_std=0.0))
+        sw.cfg[C_DISC] = 1.0  # Heun, as the filter
+        for off in (0.0, 0.05):
+            w = win.copy()
+            w[0, 7] += off
+            w[0, 8] -= off
+            f[fit, off] = fitness(th[0], th[1], th[2], p, w, w.shape[0], sw.cfg, th, sw.nom)
+    assert f[True, 0.05] == pytest.approx(f[True, 0.0], rel=0.02)
+    assert f[False, 0.05] > 10.0 * f[False, 0.0]
+    assert f[True, 0.0] <= f[False, 0.0]
+
+
+def test_stator_parameters_from_a_window_recorded_with_the_wrong_R_s(traj):
+    """The filter that recorded the window ran with the nominal R_s (true: 1.2x): its start flux
+    is off, and without the initial-flux fit the estimate lands far from the truth."""
+    pr = traj.scenario.params
+    k0 = int(2.7 / traj.T_s)
+    win, p = _window(traj, k0, 1000)
+    anchor = np.array([pr.R_s, pr.L_s, traj.J[k0]])
+    est = {fit: Swarm(_settings(traj, n_particles=30, iter_max=60, prior_std=0.0, fit_psi0=fit)).round(
+        win, p, anchor, 1)[0] for fit in (True, False)}
+    assert est[True][0] == pytest.approx(traj.R_s[k0], rel=0.02)
+    assert abs(est[False][0] / traj.R_s[k0] - 1.0) > 0.05
+
+
+def test_inertia_held_where_the_speed_does_not_change(traj):
+    pr = traj.scenario.params
+    win, p = _window(traj, int(1.0 / traj.T_s), 1000)  # steady 2 rad/s
+    s = _settings(traj, n_particles=10, iter_max=10)
+    assert s.j_min_dw > np.ptp(win[:, 4])
+    theta, _ = Swarm(s).round(win, p, np.array([pr.R_s, pr.L_s, 1.7 * pr.J]), 1)
+    assert theta[2] == 1.7 * pr.J
+    theta, _ = Swarm(dataclasses.replace(s, j_min_dw=0.0)).round(win, p, np.array([pr.R_s, pr.L_s, 1.7 * pr.J]), 1)
+    assert theta[2] != 1.7 * pr.J
+
+
+def test_no_tracking_on_its_own_speed_estimate_by_default(traj):
+    """Without an encoder the reference would be the filter's own speed: rounds are held."""
+    pr, T_s = traj.scenario.params, traj.T_s
+    tun = default_im_tuning(pr, T_s)
+    tun = with_changes(tun, pso=dataclasses.replace(tun.pso, n_particles=8, iter_max=5))
+    n = 8000
+    b = SampleBatch(t=traj.t[:n], i_s_ab=traj.i_s_ab[:n], u_s_ab=traj.u_s_ab[:n])
+    f = ImStfPso(pr, T_s, tun)
+    eb = f.run_batch(b)
+    assert f.tracker.swarm.rounds == 0 and f.skipped_rounds > 0
+    assert np.all(eb.R_s == pr.R_s) and np.all(eb.extra["speed_ref"] == SpeedReference.ESTIMATE)
+    g = ImStfPso(pr, T_s, with_changes(tun, pso=dataclasses.replace(tun.pso, estimate_ref="track")))
+    g.run_batch(b)
+    assert g.tracker.swarm.rounds > 0
+    assert math.isfinite(g.tracker.swarm.gbest[0])
 
 
 def test_thread_mode_runs_beside_the_filter(traj):
@@ -106,14 +169,15 @@ def test_thread_mode_runs_beside_the_filter(traj):
     tun = default_im_tuning(pr, T_s)
     tun = with_changes(tun, pso=dataclasses.replace(tun.pso, n_particles=10, iter_max=10, mode="thread"))
     f = ImStfPso(pr, T_s, tun)
-    k0 = int(2.6 / T_s)
+    k0 = int(0.5 / T_s)
     try:
         for k in range(k0, k0 + 6000):
-            e = f.step(Sample(traj.t[k], k, tuple(traj.i_s_ab[k]), tuple(traj.u_s_ab[k])))
+            e = f.step(Sample(traj.t[k], k, tuple(traj.i_s_ab[k]), tuple(traj.u_s_ab[k]), float(traj.w_M_enc[k])))
         assert f.tracker.wait_idle(10.0)
-        e = f.step(Sample(traj.t[k0 + 6000], 0, tuple(traj.i_s_ab[k0 + 6000]), tuple(traj.u_s_ab[k0 + 6000])))
+        k = k0 + 6000
+        e = f.step(Sample(traj.t[k], 0, tuple(traj.i_s_ab[k]), tuple(traj.u_s_ab[k]), float(traj.w_M_enc[k])))
         assert f.tracker.swarm.rounds >= 1
-        assert e.speed_ref == SpeedReference.ESTIMATE
+        assert e.speed_ref == SpeedReference.ENCODER
         assert e.R_s != pr.R_s or e.L_s != pr.L_s  # a result was taken up
     finally:
         f.close()
