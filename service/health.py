@@ -1,0 +1,362 @@
+"""Estimator health supervision, on the service loop (never inside the filter maths).
+
+Checks, run every `check_every` samples (the per-sample cost is two additions):
+- NIS: the mean of the last `window` NIS values against the chi-square band of the mean of
+  `window` independent chi-square(2) values, chi2.ppf(a/2, 2N)/N .. chi2.ppf(1 - a/2, 2N)/N
+  (a = nis_alpha). Above the band: the model no longer explains the currents (alarm). Below
+  the band is reported (counter `nis_low`), not an alarm: it means a conservative tuning (R
+  larger than the sensor noise), not divergence -- the shipped IM and PMSM tunings sit there.
+- Covariance (of the active states: a state with zero variance, e.g. the PMSM's frozen dR_s, is
+  left out): finite, symmetric (|P - P^T| <= sym_tol max|P|), smallest eigenvalue > 0,
+  condition number <= cond_max.
+- Speed plausibility, when samples carry an encoder speed: the mean |w_M - w_M_meas| over the
+  window <= max(speed_tol_abs, speed_tol_frac w_M_n). This is the only check that sees a wrong
+  pole-pair count: n_p does not enter the electrical model, the filter estimates w_m exactly and
+  reports w_M = w_m / n_p wrong, with a perfectly white innovation.
+- Convergence: after a reset, not VALID within t_retry counts as an alarm.
+
+An alarm is a check failing for t_detect (consecutive checks). Policy (state machine):
+
+    OK --alarm--> DEGRADED (action RESET: the loop resets the filter)
+    DEGRADED --clear for t_clear, filter VALID--> OK
+    DEGRADED --alarm again--> FALLBACK (action FALLBACK: the loop switches to fallback[algorithm])
+                              or FAULT when there is no fallback for the algorithm
+    FALLBACK --clear--> OK (on the fallback algorithm)       FALLBACK --alarm--> FAULT
+    FAULT: every t_fault_retry, action RESET (the service never gives up); clear -> OK.
+
+Published state: OK passes the estimator's own state; DEGRADED/FALLBACK make it at least
+DEGRADED; FAULT makes it FAULT. So no estimate is published as VALID from the first alarm on.
+
+    mon = HealthMonitor(HealthSettings(), T_s, "stf-pso", w_M_n, covariance=covariance_of(est))
+    act = mon.observe(e, sample.w_M_meas)   # NONE / RESET / FALLBACK (then mon.switched(...))
+    state = mon.publish_state(e.state)
+    mon.status()                            # {"health", "reason", "algorithm", counters...}
+
+`HealthGuard(est, params, T_s, algorithm, settings)` wraps an estimator with the monitor and
+carries out the actions itself (step -> Estimate with the published state); the fault
+experiments (service/faults/health_faults.py) use it, and so can the service loop.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from service.estimators.base import Estimate, Estimator, EstimatorState, Sample
+
+NONE, RESET, FALLBACK = 0, 1, 2
+
+DEFAULT_FALLBACK: Mapping[str, str] = {"stf-pso": "stf", "stf": "ekf", "pmsm-ekf-mech": "pmsm-ekf"}
+
+
+class Health(enum.IntEnum):
+    OK = 0
+    DEGRADED = 1
+    FALLBACK = 2
+    FAULT = 3
+
+
+@dataclass(frozen=True)
+class HealthSettings:
+    """Health checks and fallback policy. Times in s, rates as fractions.
+
+    check_every: samples between checks; window: samples in the NIS / speed means (a multiple
+    of check_every); nis_alpha: two-sided tail probability of the chi-square band of the mean;
+    sym_tol: relative asymmetry allowed in P; cond_max: largest condition number of P;
+    speed_tol_frac / speed_tol_abs: encoder plausibility bound (fraction of w_M_n / rad/s);
+    t_detect: a check must fail this long to raise an alarm; t_clear: alarm-free time (filter
+    VALID) to return to OK; t_retry: after an action, an alarm or no VALID within this time
+    escalates; t_fault_retry: period of the reset retries in FAULT; fallback: algorithm ->
+    the algorithm to switch to."""
+
+    check_every: int = 50
+    window: int = 200
+    nis_alpha: float = 1e-3
+    sym_tol: float = 1e-6
+    cond_max: float = 1e12
+    speed_tol_frac: float = 0.05
+    speed_tol_abs: float = 2.0
+    t_detect: float = 0.02
+    t_clear: float = 0.2
+    t_retry: float = 0.5
+    t_fault_retry: float = 5.0
+    fallback: Mapping[str, str] = field(default_factory=lambda: dict(DEFAULT_FALLBACK))
+
+    def validate(self) -> None:
+        from service.machines import ConfigError
+
+        if not (isinstance(self.check_every, int) and self.check_every >= 1):
+            raise ConfigError(f"health.check_every must be an integer >= 1, got {self.check_every!r}")
+        if not (isinstance(self.window, int) and self.window >= self.check_every and self.window % self.check_every == 0):
+            raise ConfigError(f"health.window must be a multiple of check_every ({self.check_every}), got {self.window!r}")
+        if not 0.0 < self.nis_alpha < 1.0:
+            raise ConfigError(f"health.nis_alpha must lie in (0, 1), got {self.nis_alpha!r}")
+        for name in ("sym_tol", "cond_max", "speed_tol_frac", "speed_tol_abs", "t_detect", "t_clear", "t_retry", "t_fault_retry"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"health.{name} must be a positive number, got {v!r}")
+
+
+def nis_band(window: int, alpha: float = 1e-3, dof: int = 2) -> tuple[float, float]:
+    """Two-sided band of the mean of `window` independent chi-square(dof) values."""
+    from scipy.stats import chi2
+
+    k = dof * window
+    return float(chi2.ppf(alpha / 2, k) / window), float(chi2.ppf(1 - alpha / 2, k) / window)
+
+
+def covariance_of(est: Any) -> Callable[[], np.ndarray] | None:
+    """A getter of the estimator's current covariance (IM filters: `.covariance`, PMSM: `.P`)."""
+    if hasattr(type(est), "covariance"):
+        return lambda: est.covariance
+    if hasattr(type(est), "P") and isinstance(getattr(type(est), "P"), property):
+        return lambda: est.P
+    return None
+
+
+def check_covariance(P: np.ndarray, sym_tol: float = 1e-6, cond_max: float = 1e12) -> str | None:
+    """None when P is healthy, else a one-line reason. States with zero variance are left out."""
+    if not np.all(np.isfinite(P)):
+        return "covariance not finite"
+    d = np.diag(P)
+    act = d != 0.0
+    if not act.all():
+        P = P[np.ix_(act, act)]
+    if P.size == 0:
+        return "covariance empty"
+    scale = float(np.max(np.abs(P)))
+    asym = float(np.max(np.abs(P - P.T)))
+    if asym > sym_tol * scale:
+        return f"covariance asymmetric ({asym / scale:.1e} relative)"
+    ev = np.linalg.eigvalsh(0.5 * (P + P.T))
+    if not ev[0] > 0.0:
+        return f"covariance not positive definite (smallest eigenvalue {ev[0]:.2e})"
+    cond = ev[-1] / ev[0]
+    if cond > cond_max:
+        return f"covariance ill-conditioned (condition number {cond:.1e} > {cond_max:.0e})"
+    return None
+
+
+class HealthMonitor:
+    """Health checks and the fallback policy of one estimator (see the module docstring)."""
+
+    COUNTERS = ("checks", "alarms", "resets", "fallbacks", "faults", "nis_high", "nis_low", "cov_bad",
+                "speed_mismatch", "not_converged", "recoveries")
+
+    def __init__(self, settings: HealthSettings, T_s: float, algorithm: str, w_M_n: float,
+                 covariance: Callable[[], np.ndarray] | None = None) -> None:
+        settings.validate()
+        self.settings = s = settings
+        self.T_s = float(T_s)
+        self.algorithm = algorithm
+        self.covariance = covariance
+        self.nis_lo, self.nis_hi = nis_band(s.window, s.nis_alpha)
+        self.speed_tol = max(s.speed_tol_abs, s.speed_tol_frac * w_M_n)
+        self.every = s.check_every
+        self._blocks = s.window // s.check_every
+        self._n_detect = max(1, math.ceil(s.t_detect / (s.check_every * self.T_s) - 1e-9))
+        self._nis_ring = np.zeros(self._blocks)
+        self._err_ring = np.full(self._blocks, np.nan)
+        self._ring_i = 0
+        self._ring_n = 0
+        # hot-path accumulators
+        self.k = 0
+        self._n = 0
+        self._nis_acc = 0.0
+        self._err_acc = 0.0
+        self._err_n = 0
+        for c in self.COUNTERS:
+            setattr(self, c, 0)
+        self.state = Health.OK
+        self.reason = ""
+        self.last_problem = ""
+        self._fail_run = 0
+        self._ok_since = 0  # sample index since which no check failed and the filter was VALID
+        self._action_at = -1  # sample index of the last action
+        self._valid_since_action = False
+        self.nis_mean = math.nan
+        self.speed_err = math.nan
+
+    # ---- hot path ----------------------------------------------------------------------------
+    def observe(self, e: Estimate, w_M_meas: float | None = None) -> int:
+        """Account for one estimate; returns NONE, RESET or FALLBACK (what the loop must do)."""
+        self.k += 1
+        self._n += 1
+        self._nis_acc += e.nis
+        if w_M_meas is not None:
+            self._err_acc += abs(e.w_M - w_M_meas)
+            self._err_n += 1
+        if self._n < self.every:
+            return NONE
+        return self._check(e)
+
+    # ---- decimated -----------------------------------------------------------------------------
+    def _check(self, e: Estimate) -> int:
+        s = self.settings
+        self.checks += 1
+        i = self._ring_i
+        self._nis_ring[i] = self._nis_acc / self._n
+        self._err_ring[i] = self._err_acc / self._err_n if self._err_n == self._n else math.nan
+        self._ring_i = (i + 1) % self._blocks
+        self._ring_n = min(self._ring_n + 1, self._blocks)
+        self._n = 0
+        self._nis_acc = self._err_acc = 0.0
+        self._err_n = 0
+        problem = None
+        validish = e.state in (EstimatorState.VALID, EstimatorState.DEGRADED)
+        if not validish:
+            # INIT/CONVERGING: the NIS and P are not meaningful yet; only time can fail
+            if self._action_at >= 0 and not self._valid_since_action and \
+                    (self.k - self._action_at) * self.T_s > s.t_retry:
+                problem = "not converged within t_retry after the last action"
+                self.not_converged += 1
+            self._ring_n = 0  # the window restarts once the filter is valid
+        else:
+            if self._action_at >= 0:
+                self._valid_since_action = True
+            if self._ring_n == self._blocks:
+                self.nis_mean = float(self._nis_ring.mean())
+                if self.nis_mean > self.nis_hi:
+                    problem = f"mean NIS {self.nis_mean:.2f} over {s.window} samples above the chi-square band ({self.nis_hi:.2f})"
+                    self.nis_high += 1
+                elif self.nis_mean < self.nis_lo:
+                    self.nis_low += 1
+                if problem is None and not np.isnan(self._err_ring).any():
+                    self.speed_err = float(self._err_ring.mean())
+                    if self.speed_err > self.speed_tol:
+                        problem = (f"speed {self.speed_err:.1f} rad/s off the encoder "
+                                   f"(mean over {s.window} samples, limit {self.speed_tol:.1f})")
+                        self.speed_mismatch += 1
+            if problem is None and self.covariance is not None:
+                problem = check_covariance(self.covariance(), s.sym_tol, s.cond_max)
+                if problem is not None:
+                    self.cov_bad += 1
+        return self._policy(problem, e.state is EstimatorState.VALID)
+
+    def _policy(self, problem: str | None, valid: bool) -> int:
+        s = self.settings
+        if problem is not None:
+            self._fail_run += 1
+            self.last_problem = problem
+        else:
+            self._fail_run = 0
+        if problem is not None or not valid:
+            self._ok_since = self.k
+        alarm = self._fail_run >= self._n_detect
+        st = self.state
+        if st == Health.OK:
+            if alarm:
+                self.alarms += 1
+                return self._act(Health.DEGRADED, RESET, problem)
+            return NONE
+        if st == Health.FAULT:
+            if not alarm and valid and (self.k - self._ok_since) * self.T_s >= s.t_clear:
+                self.recoveries += 1
+                self.state, self.reason = Health.OK, ""
+                return NONE
+            if (self.k - self._action_at) * self.T_s >= s.t_fault_retry:
+                return self._act(Health.FAULT, RESET, self.reason)
+            return NONE
+        # DEGRADED or FALLBACK: the last action is being judged
+        if alarm:
+            self.alarms += 1
+            if st == Health.DEGRADED and s.fallback.get(self.algorithm):
+                return self._act(Health.FALLBACK, FALLBACK, problem)
+            self.faults += 1
+            return self._act(Health.FAULT, RESET, problem)
+        if valid and (self.k - self._ok_since) * self.T_s >= s.t_clear:
+            self.recoveries += 1
+            self.state, self.reason = Health.OK, ""
+        return NONE
+
+    def _act(self, state: Health, action: int, problem: str | None) -> int:
+        self.state = state
+        if problem:
+            self.reason = problem
+        self._fail_run = 0
+        self._action_at = self.k
+        self._valid_since_action = False
+        self._ring_n = 0
+        self._ok_since = self.k
+        if action == RESET:
+            self.resets += 1
+        elif action == FALLBACK:
+            self.fallbacks += 1
+        return action
+
+    # ---- loop side ------------------------------------------------------------------------------
+    @property
+    def fallback_algorithm(self) -> str | None:
+        return self.settings.fallback.get(self.algorithm)
+
+    def switched(self, algorithm: str, covariance: Callable[[], np.ndarray] | None) -> None:
+        """The loop carried out FALLBACK (or an operator switched the algorithm)."""
+        self.algorithm = algorithm
+        self.covariance = covariance
+
+    def publish_state(self, est_state: EstimatorState) -> EstimatorState:
+        st = self.state
+        if st == Health.OK:
+            return est_state
+        if st == Health.FAULT:
+            return EstimatorState.FAULT
+        return est_state if est_state >= EstimatorState.DEGRADED else EstimatorState.DEGRADED
+
+    def counters(self) -> dict[str, int]:
+        return {c: int(getattr(self, c)) for c in self.COUNTERS}
+
+    def status(self) -> dict[str, Any]:
+        """For EST_STATUS / zenoh / logs: state, one-line reason, algorithm, figures, counters."""
+        return {"health": self.state.name.lower(), "reason": self.reason, "algorithm": self.algorithm,
+                "nis_mean": None if math.isnan(self.nis_mean) else round(self.nis_mean, 3),
+                "nis_band": [round(self.nis_lo, 3), round(self.nis_hi, 3)],
+                "speed_err": None if math.isnan(self.speed_err) else round(self.speed_err, 3),
+                **self.counters()}
+
+
+class HealthGuard:
+    """An estimator under a HealthMonitor that carries out RESET and FALLBACK itself.
+
+    step(sample) -> the estimate with the published state; `events` lists (sample index, what).
+    Duck-types the parts of `Estimator` the offline runner uses (step, reset, close)."""
+
+    def __init__(self, est: Estimator, params: Any, T_s: float, algorithm: str,
+                 settings: HealthSettings | None = None, w_M_n: float | None = None) -> None:
+        self.est = est
+        self.params = params
+        self.T_s = float(T_s)
+        w_M_n = w_M_n if w_M_n is not None else params.nominal().w_M_n
+        self.monitor = HealthMonitor(settings or HealthSettings(), T_s, algorithm, w_M_n, covariance_of(est))
+        self.events: list[tuple[int, str]] = []
+
+    @property
+    def algorithm(self) -> str:
+        return self.monitor.algorithm
+
+    def step(self, sample: Sample) -> Estimate:
+        e = self.est.step(sample)
+        mon = self.monitor
+        act = mon.observe(e, sample.w_M_meas)
+        if act == RESET:
+            self.est.reset()
+            self.events.append((mon.k, f"reset ({mon.state.name.lower()}: {mon.reason})"))
+        elif act == FALLBACK:
+            from service.estimators.base import create
+
+            new = mon.fallback_algorithm
+            self.est.close()
+            self.est = create(new, self.params, self.T_s)
+            mon.switched(new, covariance_of(self.est))
+            self.events.append((mon.k, f"fallback to {new} ({mon.reason})"))
+        st = mon.publish_state(e.state)
+        return e if st is e.state else replace(e, state=st)
+
+    def reset(self) -> None:
+        self.est.reset()
+
+    def close(self) -> None:
+        self.est.close()
