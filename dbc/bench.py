@@ -11,6 +11,10 @@ so that a busy machine slows all of them alike; the figures are the medians over
     decode_ratio, encode_ratio   cantools / fast
     fd_cantools_decode_us, fd_fast_decode_e2e_us, fd_decode_ratio   DRIVE_SAMPLE_FD (7 samples;
                             per frame, so per sample divide by 7)
+    fast_decode_batch_us_per_frame   Receiver.decode_batch (numba: E2E CRC + counter supervision +
+                            values) over BATCH_FRAMES consecutive DRIVE_SAMPLE frames, per frame
+    batch_decode_ratio      cantools_decode_us / fast_decode_batch_us_per_frame
+    fd_fast_decode_batch_us_per_frame, fd_batch_decode_ratio   the same for DRIVE_SAMPLE_FD
     loop_overhead_us        the bare timing loop (included in every figure)
 """
 
@@ -21,7 +25,11 @@ import statistics
 import time
 from typing import Callable
 
+import numpy as np
+
 from dbc.codec import Codec
+
+BATCH_FRAMES = 16 * 640  # a whole number of counter cycles: the array decodes in a loop, all OK
 
 
 def _time_us(fn: Callable[[], object], n: int) -> float:
@@ -58,6 +66,15 @@ def bench_codec(n: int = 10000, repeats: int = 9) -> dict[str, float]:
             decode(fid, f, fd)
         contenders[f"{prefix}cantools_decode_us"] = lambda m=msg, d=one: m.decode(d, decode_choices=False)
         contenders[f"{prefix}fast_decode_e2e_us"] = lambda dec=decode, f=fid, x=fd, nx=nxt: dec(f, nx(), x)
+        big = frames * (BATCH_FRAMES // len(frames))
+        ids = np.full(len(big), fid, np.int64)
+        arr = np.frombuffer(b"".join(big), np.uint8).reshape(len(big), -1)
+        rx_b = codec.receiver()
+        receivers.append(rx_b)
+        flags = np.full(len(big), fd)
+        assert rx_b.decode_batch(ids, arr, is_fd=flags).ok.all()  # compiled (cached) and warm
+        contenders[f"{prefix}fast_decode_batch_us_per_frame"] = (
+            lambda r=rx_b, i=ids, a=arr, x=flags: r.decode_batch(i, a, is_fd=x))
     msg = codec.db.get_message_by_name("DRIVE_SAMPLE")
     vals = {"CRC": 0, "COUNTER": 3, "I_A": 1.25, "I_B": -2.5, "U_ALPHA": 120.0, "U_BETA": -60.0}
     enc = codec.encoder("DRIVE_SAMPLE").encode
@@ -67,7 +84,10 @@ def bench_codec(n: int = 10000, repeats: int = 9) -> dict[str, float]:
     runs: dict[str, list[float]] = {k: [] for k in contenders}
     for _ in range(repeats):
         for k, fn in contenders.items():
-            runs[k].append(_time_us(fn, n if not k.startswith("fd_") else max(n // 4, 1)))
+            if "batch" in k:
+                runs[k].append(_time_us(fn, max(n // 2000, 2)) / BATCH_FRAMES)
+            else:
+                runs[k].append(_time_us(fn, n if not k.startswith("fd_") else max(n // 4, 1)))
     for rx in receivers:  # every benchmarked frame was accepted
         s = rx.stats()
         assert not s.rejected and not s.lost, s
@@ -75,9 +95,11 @@ def bench_codec(n: int = 10000, repeats: int = 9) -> dict[str, float]:
     out["decode_ratio"] = out["cantools_decode_us"] / out["fast_decode_e2e_us"]
     out["encode_ratio"] = out["cantools_encode_us"] / out["fast_encode_e2e_us"]
     out["fd_decode_ratio"] = out["fd_cantools_decode_us"] / out["fd_fast_decode_e2e_us"]
+    out["batch_decode_ratio"] = out["cantools_decode_us"] / out["fast_decode_batch_us_per_frame"]
+    out["fd_batch_decode_ratio"] = out["fd_cantools_decode_us"] / out["fd_fast_decode_batch_us_per_frame"]
     return out
 
 
 if __name__ == "__main__":
     for k, v in bench_codec().items():
-        print(f"{k:24s} {v:8.3f}")
+        print(f"{k:34s} {v:8.3f}")

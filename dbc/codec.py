@@ -64,10 +64,11 @@ import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import cantools
 import cantools.database.can as can_db
+import numpy as np
 from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
 from dbc import DBC_DIR
@@ -76,7 +77,7 @@ from dbc.e2e import (AUTOSAR_COUNTER_MODULO, COUNTER_MODULO, DEFAULT_MAX_DELTA, 
 from dbc.e2e import check as check_crc
 from dbc.layout import COUNT_SIGNAL, E2E_SIGNALS, LayoutError, MessageLayout, decode_source, encode_source, layout_of
 
-__all__ = ["Codec", "Encoder", "Receiver", "Decoded", "Rejection", "RejectKind", "E2EStatus",
+__all__ = ["Codec", "Encoder", "Receiver", "Decoded", "BatchDecoded", "Rejection", "RejectKind", "E2EStatus",
            "ReceiverStats", "CodecError", "DEFAULT_PATHS", "N_DRIVES", "DRIVE_ID_MASK"]
 
 DEFAULT_PATHS: tuple[Path, ...] = (DBC_DIR / "fluxtrack.dbc", DBC_DIR / "fluxtrack_fd.dbc")
@@ -109,6 +110,20 @@ class Decoded(tuple):
 
 # Bypass the tuple subclass' Python-level construction on the hot path.
 _new_decoded = functools.partial(tuple.__new__, Decoded)
+
+
+class BatchDecoded(NamedTuple):
+    """Result of `Receiver.decode_batch` (unpacks as values, kind, counter, lost)."""
+
+    values: np.ndarray  # [N, K] float64, signal_names order of each frame's message, NaN unused
+    kind: np.ndarray  # [N] int8: 0 OK, 1 OK_SOME_LOST, 2 INITIAL, 3 NOT_BATCHED, < 0 rejected
+    counter: np.ndarray  # [N] int8, -1 when the frame was rejected before the counter was read
+    lost: np.ndarray  # [N] int32, frames lost before this one (OK_SOME_LOST)
+
+    @property
+    def ok(self) -> np.ndarray:
+        """[N] bool: accepted frames (OK, OK_SOME_LOST, INITIAL)."""
+        return (self.kind >= 0) & (self.kind <= 2)
 
 
 @dataclass(frozen=True, slots=True)
@@ -544,6 +559,7 @@ class Receiver:
                  resync_frames: int = DEFAULT_RESYNC_FRAMES, *, tables: bool = True) -> None:
         self.codec = codec
         self.counter_modulo = codec.counter_modulo
+        self._batch: dict[str, Any] | None = None  # decode_batch tables, built on first use
         self._use_tables = tables  # lookup tables for small scaled fields (False: arithmetic)
         self._counts: dict[RejectKind, int] = {k: 0 for k in RejectKind}
         self._sup: dict[str, CounterSupervisor] = {}
@@ -696,6 +712,96 @@ class Receiver:
             return _new_decoded((info.name, values, c, lost, status, None))
 
         return handle
+
+    # -------------------------------------------------------- batches
+
+    def _batch_tables(self) -> dict[str, Any]:
+        """Per-message layout arrays for the batch kernel (built on the first decode_batch)."""
+        from dbc import batch as B
+        infos = list(self.codec._info.values())
+        m_n = len(infos)
+        f_max = max((len(i.layout.fields) for i in infos if i.layout is not None), default=1)
+        t: dict[str, Any] = {
+            "by_wire": np.full(MAX_STANDARD_ID + 1, -1, np.int16), "by_base": np.full(MAX_STANDARD_ID + 1, -1, np.int16),
+            "msg_len": np.zeros(m_n, np.int64), "msg_fd": np.zeros(m_n, np.bool_),
+            "msg_data_id": np.zeros(m_n, np.int64), "msg_batched": np.zeros(m_n, np.bool_),
+            "msg_nf": np.zeros(m_n, np.int64), "f_start": np.zeros((m_n, f_max), np.int64),
+            "f_len": np.zeros((m_n, f_max), np.int64), "f_signed": np.zeros((m_n, f_max), np.bool_),
+            "f_scale": np.zeros((m_n, f_max)), "f_offset": np.zeros((m_n, f_max)),
+            "msg_count_f": np.full(m_n, -1, np.int64), "msg_n_scalars": np.zeros(m_n, np.int64),
+            "msg_per_row": np.ones(m_n, np.int64),
+        }
+        for m, info in enumerate(infos):
+            t["by_wire"][info.wire_id] = m
+            t["by_base"][info.base_id] = m
+            t["msg_len"][m], t["msg_fd"][m] = info.message.length, bool(info.message.is_fd)
+            t["msg_data_id"][m] = info.data_id
+            lay = info.layout
+            if lay is None or not info.e2e or any(f.length > B.MAX_FIELD_BITS for f in lay.fields):
+                continue
+            t["msg_batched"][m] = True
+            t["msg_nf"][m] = len(lay.fields)
+            for k, f in enumerate(lay.fields):
+                t["f_start"][m, k], t["f_len"][m, k], t["f_signed"][m, k] = f.start, f.length, f.signed
+                t["f_scale"][m, k], t["f_offset"][m, k] = f.scale, f.offset
+            t["msg_n_scalars"][m] = len(lay.scalar_names)
+            if lay.row_names:
+                t["msg_per_row"][m] = len(lay.row_names)
+            if lay.has_count:
+                t["msg_count_f"][m] = lay.signal_names.index(COUNT_SIGNAL)
+        t["width"] = f_max
+        return t
+
+    def decode_batch(self, frame_ids: Any, data: Any, lengths: Any = None, is_fd: Any = None) -> BatchDecoded:
+        """Many frames at once, in order, with the per-frame semantics (compiled, numba).
+
+        frame_ids[N] (ints), data[N, W] uint8 (row i = frame i, zero padded), lengths[N]
+        (default W), is_fd[N] (default lengths > 8). Returns BatchDecoded(values[N, K] float64
+        in signal_names order, NaN where unused, K = the most signals of a message present; kind[N] int8: 0 OK, 1 OK_SOME_LOST, 2 INITIAL,
+        3 NOT_BATCHED (multiplexed EST_PARAMS: decode it with `decode`), < 0 a rejection
+        (`dbc.batch.KIND_OF_CODE`); counter[N] int8 (-1 when not read); lost[N] int32).
+        Counter state and rejection counts are shared with `decode`. ValueError for bad shapes.
+        """
+        from dbc import batch as B
+        if self._batch is None:
+            self._batch = self._batch_tables()
+        t = self._batch
+        fids = np.ascontiguousarray(frame_ids, dtype=np.int64)
+        buf = np.ascontiguousarray(data, dtype=np.uint8)
+        if fids.ndim != 1 or buf.ndim != 2 or buf.shape[0] != fids.shape[0] or buf.shape[1] < 2:
+            raise ValueError(f"decode_batch wants frame_ids[N] and data[N, W >= 2], got {fids.shape} and {buf.shape}")
+        n, w = buf.shape
+        lens = np.full(n, w, np.int64) if lengths is None else np.ascontiguousarray(lengths, dtype=np.int64)
+        if lens.shape != (n,) or (n and (lens.min() < 0 or lens.max() > w)):
+            raise ValueError(f"decode_batch: lengths must be {n} values in 0..{w}")
+        fd = lens > 8 if is_fd is None else np.ascontiguousarray(is_fd, dtype=np.bool_)
+        if fd.shape != (n,):
+            raise ValueError(f"decode_batch: is_fd must be {n} flags")
+        sups = list(self._sup.values())
+        st = np.array([(s.next, s._held, -1 if s._cand is None else s._cand, s._chain, s.lost, s.resyncs)
+                       for s in sups], dtype=np.int64)
+        # K: the widest message present (a DRIVE_SAMPLE log needs 4 columns, not the FD batch's 30)
+        present = t["by_wire"][np.clip(fids, 0, MAX_STANDARD_ID)] if n else np.zeros(0, np.int16)
+        present = present[(present >= 0) & (fids >= 0) & (fids <= MAX_STANDARD_ID)]
+        width = max(int(t["msg_nf"][present].max()) if present.size else 0, 1)
+        values = np.full((n, width), np.nan)
+        kind = np.empty(n, np.int8)
+        counter = np.empty(n, np.int8)
+        lost = np.empty(n, np.int32)
+        s0 = sups[0]
+        B.decode_frames(fids, buf, lens, fd, t["by_wire"], t["by_base"], t["msg_len"], t["msg_fd"],
+                        t["msg_data_id"], t["msg_batched"], t["msg_nf"], t["f_start"], t["f_len"], t["f_signed"],
+                        t["f_scale"], t["f_offset"], t["msg_count_f"], t["msg_n_scalars"], t["msg_per_row"],
+                        st, s0.max_delta, s0.resync_frames, s0.modulo, B.CRC8_TABLE, values, kind, counter, lost)
+        for s, row in zip(sups, st.tolist()):
+            s.next, s._held, cand, s._chain, s.lost, s.resyncs = row
+            s._cand = None if cand < 0 else cand
+        rejected = kind[kind < 0]
+        if rejected.size:
+            for code, cnt in enumerate(np.bincount(-rejected.astype(np.int64)).tolist()):
+                if cnt:
+                    self._counts[B.KIND_OF_CODE[-code]] += cnt
+        return BatchDecoded(values, kind, counter, lost)
 
     # -------------------------------------------------------- state
 
