@@ -200,10 +200,15 @@ def test_registered_by_name_with_the_paper_default():
 
 
 def test_resistance_state_removes_the_dead_time_speed_bias():
-    # sensored run of the paper scenario (1 V dead time); loaded steady state at 300 r/min
-    from sim_ecu.drive import run
+    # sensored run of the paper scenario with a 1 V dead-time error added (the paper's own
+    # scenario has an ideal inverter); loaded steady state at 300 r/min
+    from dataclasses import replace
 
-    traj = run("pmsm-inertia-paper")
+    from sim_ecu.drive import run
+    from sim_ecu.scenario import load_scenario
+
+    sc = load_scenario("pmsm-inertia-paper")
+    traj = run(replace(sc, noise=replace(sc.noise, dead_time_voltage=1.0)))
     batch = traj.to_sample_batch()
     late = batch.t > 0.6
     Rs = P.R_s
