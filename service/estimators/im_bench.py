@@ -1,6 +1,8 @@
 """Benchmarks of the induction-machine estimators (called by ``service/bench.py``).
 
-``bench_im()`` returns medians: ``stf_step_us`` (one 5-state STF kernel call from Python),
+``bench_im()`` returns medians: ``stf_step_us`` (one 5-state STF kernel call from Python on the
+filter's single ``mem`` array, as ``ImFilter.step`` makes it; ``stf_step_6args_us`` the same step
+with the six arrays passed separately),
 ``replay_samples_per_s`` (``filter_run`` over a batch), ``pso_round_s`` (one 50 x 200 round on
 a 1000-sample window, serial and ``pso_round_parallel_s`` with prange), and the reference
 points ``numpy_ekf_step_us`` (a plain numpy EKF step on the same model, ``NumpyImEkf``) and
@@ -148,9 +150,19 @@ def bench_im(quick: bool = False) -> dict[str, float]:
         for k in range(n):
             step(st, P, scr, cfg, p, hist, ia[k], ib[k], ua[k], ub[k], nan)
 
+    mem = f.mem
+    mstep = K.mem_step
+    mstep(mem, 0.0, 0.0, 0.0, 0.0, nan)
+
+    def run_mem_steps(n):
+        for k in range(n):
+            mstep(mem, ia[k], ib[k], ua[k], ub[k], nan)
+
     res: dict[str, float] = {}
     f.reset()
-    res["stf_step_us"] = _median_time(run_steps, n_step) * 1e6
+    res["stf_step_us"] = _median_time(run_mem_steps, n_step) * 1e6
+    f.reset()
+    res["stf_step_6args_us"] = _median_time(run_steps, n_step) * 1e6
 
     n_rep = 20000 if quick else 100000
     out = np.empty((n_rep, K.N_O))

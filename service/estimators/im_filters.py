@@ -55,13 +55,18 @@ class ImFilter(Estimator):
         tuning.validate()
         self.tuning = tuning
         self.nx = tuning.nx
-        self.p = pack_params(params, self.T_s)
-        self.cfg = self._build_cfg(tuning)
-        self.st = np.zeros(K.N_ST)
-        self.P = np.zeros((6, 6))
-        self.scr = np.zeros((K.N_SCR, 6, 6))
         n_hist = tuning.pso.window if self._tracking else 1
-        self.hist = np.zeros((n_hist, K.N_H))
+        # one array for everything the kernels touch (im_kernels.M_*); the attributes are views
+        self.mem = np.zeros(K.mem_size(n_hist))
+        m = self.mem
+        self.st = m[K.M_ST:K.M_P]
+        self.P = m[K.M_P:K.M_SCR].reshape(6, 6)
+        self.scr = m[K.M_SCR:K.M_CF].reshape(K.N_SCR, 6, 6)
+        self.cfg = m[K.M_CF:K.M_PAR]
+        self.p = m[K.M_PAR:K.M_HIST]
+        self.hist = m[K.M_HIST:].reshape(n_hist, K.N_H)
+        self.p[:] = pack_params(params, self.T_s)
+        self.cfg[:] = self._build_cfg(tuning)
         self.tracker: ImParamTracker | None = None
         self.reset()
 
@@ -141,8 +146,7 @@ class ImFilter(Estimator):
             u_a, u_b = float(sample.u_s_ab[0]), float(sample.u_s_ab[1])
         except (TypeError, ValueError, IndexError):
             i_a = i_b = u_a = u_b = math.nan
-        code = K.filter_step(self.st, self.P, self.scr, self.cfg, self.p, self.hist, i_a, i_b, u_a, u_b,
-                             self._w_enc(sample.w_M_meas))
+        code = K.mem_step(self.mem, i_a, i_b, u_a, u_b, self._w_enc(sample.w_M_meas))
         if code == 0:
             self._after_accepted()
         return self._estimate(sample.t, sample.seq)
@@ -322,7 +326,9 @@ class ImStfPso(ImStf):
             self.tracker.close()
 
 
-# Measured on im-stf-paper (with dead time): stf-pso improves the low-speed flux but its
-# speed error in the 2->80 transition is 2-10x the STF's (R_s absorbs the dead-time error);
-# the plain STF is the robust default until the tracker models the inverter error.
-set_default("induction", "stf")
+# Measured (sensored runs, service.metrics, see the stf-pso tuning notes): on im-stf-paper
+# stf-pso with the encoder as the tracker's speed reference beats the EKF/STF in every segment
+# but the 2 rad/s one (0.206 vs 0.192 rad/s RMS: the windows that straddle the R_s/J jump), by
+# 2.3/0.14 rad/s across the 2 -> 80 step; on im-load-step (3 V dead time) it halves the EKF's
+# error in every segment. Without an encoder it holds its parameters and equals the STF.
+set_default("induction", "stf-pso")

@@ -429,6 +429,41 @@ def _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc):
     return 0
 
 
+# --- mem: one preallocated array holding everything a filter owns (one argument per call) --
+# [st N_ST | P 6x6 | scr N_SCR x 6 x 6 | cfg N_CF | p N_P | hist rows x N_H]; the Python side keeps
+# numpy views of the parts (im_filters), the compiled side slices the same views
+M_ST = 0
+M_P = M_ST + N_ST
+M_SCR = M_P + 36
+M_CF = M_SCR + N_SCR * 36
+M_PAR = M_CF + N_CF
+M_HIST = M_PAR + 9
+
+
+def mem_size(hist_rows: int) -> int:
+    return M_HIST + hist_rows * N_H
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _views(mem):
+    n_hist = (mem.shape[0] - M_HIST) // N_H
+    st = mem[M_ST:M_P]
+    P = mem[M_P:M_SCR].reshape((6, 6))
+    scr = mem[M_SCR:M_CF].reshape((N_SCR, 6, 6))
+    cfg = mem[M_CF:M_PAR]
+    p = mem[M_PAR:M_HIST]
+    hist = mem[M_HIST:M_HIST + n_hist * N_H].reshape((n_hist, N_H))
+    return st, P, scr, cfg, p, hist
+
+
+@njit(cache=True, nogil=True)
+def mem_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float, w_m_enc: float) -> int:
+    """filter_step on the parts of one ``mem`` array (the per-sample call: one array argument
+    instead of six keeps numba's argument unboxing off the hot path)."""
+    st, P, scr, cfg, p, hist = _views(mem)
+    return _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc)
+
+
 # Columns of the batch output
 O_X = 0  # 0..5
 O_LAM, O_NIS, O_STATE, O_REF, O_CODE = 6, 7, 8, 9, 10
