@@ -26,6 +26,9 @@
         ...    # .status: E2EStatus.OK / OK_SOME_LOST (lost > 0) / INITIAL; batches: .rows
     else:      # Rejection: .kind (RejectKind) .frame_id .name .detail (one line)
         ...
+    res = rx.decode_batch(frame_ids, data)    # many frames at once (numba), same semantics and state:
+    values, kind, counter, lost = res         # values[N, K] (NaN unused), kind[N] int8 (dbc/batch.py codes),
+    res.ok                                    # counter[N], lost[N]; kind 3 = NOT_BATCHED (EST_PARAMS: use decode)
     rx.stats()                                # ReceiverStats: per RejectKind, lost, resyncs
     rx.resync(name=None)                      # forget counters (e.g. after a timeout)
 
@@ -69,11 +72,12 @@ from typing import Any, Callable, NamedTuple
 import cantools
 import cantools.database.can as can_db
 import numpy as np
+from e2e.crc import calculate_crc8
 from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
 from dbc import DBC_DIR
 from dbc.e2e import (AUTOSAR_COUNTER_MODULO, COUNTER_MODULO, DEFAULT_MAX_DELTA, DEFAULT_RESYNC_FRAMES,
-                     E2E_KINDS, CounterSupervisor, E2EStatus, RejectKind, crc_p01, protect_next)
+                     E2E_KINDS, CounterSupervisor, E2EStatus, RejectKind, _data_id_state, protect_next)
 from dbc.e2e import check as check_crc
 from dbc.layout import COUNT_SIGNAL, E2E_SIGNALS, LayoutError, MessageLayout, decode_source, encode_source, layout_of
 
@@ -531,7 +535,7 @@ if _len(data) != {length} or {fd_test}:
 if type(data) is not _bytearray:
     data = _bytearray(data)
 if not _check(data, {data_id}):
-    if data[1] & 15 != 15 or _crc(data, {data_id}) != data[0]:  # the C check refuses counter 15
+    if data[1] & 15 != 15 or _crc8(data[1:], {id_state}, False) ^ 255 != data[0]:  # the C check refuses 15
         return reject{s}()
 {lines}
 {count_check}
@@ -544,7 +548,7 @@ if status.__class__ is _RejectKind:
     return reject_seq{s}(status, c)
 return _new(_D, ({name!r}, {values}, c, lost, status, {rows}))
 """
-_SHARED = ("_check", "_crc", "_from_bytes", "_new", "_D", "_bytearray", "_len", "OK", "_RejectKind")
+_SHARED = ("_check", "_crc8", "_from_bytes", "_new", "_D", "_bytearray", "_len", "OK", "_RejectKind")
 _PER_MESSAGE = ("sup", "reject", "reject_format", "reject_count", "reject_seq", "_unpack")
 
 
@@ -565,7 +569,7 @@ class Receiver:
         self._sup: dict[str, CounterSupervisor] = {}
         handlers: dict[int, Callable[[Any, bool], Decoded | Rejection]] = {}
         inline: list[tuple[int, str]] = []  # (wire id, body) of the per-sample fast messages
-        scope: dict[str, Any] = dict(zip(_SHARED, (e2e_p01_check, crc_p01, int.from_bytes, tuple.__new__, Decoded,
+        scope: dict[str, Any] = dict(zip(_SHARED, (e2e_p01_check, calculate_crc8, int.from_bytes, tuple.__new__, Decoded,
                                                     bytearray, len, E2EStatus.OK, RejectKind)))
         for i, (name, info) in enumerate(codec._info.items()):
             sup = self._sup[name] = CounterSupervisor(max_delta, resync_frames, codec.counter_modulo)
@@ -673,7 +677,7 @@ class Receiver:
                       **{f"{k}{sfx}": r[k] for k in ("reject", "reject_format", "reject_count", "reject_seq")},
                       **tables})
         return _BODY_TEMPLATE.format(
-            length=lay.length, fd_test="not is_fd" if lay.is_fd else "is_fd", data_id=info.data_id,
+            id_state=_data_id_state(info.data_id), length=lay.length, fd_test="not is_fd" if lay.is_fd else "is_fd", data_id=info.data_id,
             lines="\n".join(lines), count_check=count_check, s=sfx,
             advance=("(c + 1) & 15" if self.counter_modulo == 16 else f"c + 1 if c != {self.counter_modulo - 1} else 0"),
             name=lay.name, values=values, rows=rows,

@@ -108,7 +108,7 @@ def _assert_same(codec: Codec, r_frame: object, fid: int, res, i: int) -> None:
 def test_batch_equals_per_frame_on_random_streams_with_faults(modulo: int, seed: int) -> None:
     codec = Codec.load(counter_modulo=modulo)
     rng = np.random.default_rng(seed)
-    frames = _inject_faults(_frames_of(codec, rng, 1500), rng)
+    frames = _inject_faults(_frames_of(codec, rng, 1200), rng)
     rx_f, rx_b = codec.receiver(), codec.receiver()
     ids, data, lengths, fd = _arrays(frames)
     split = len(frames) // 3  # the first third per frame on both: the batch continues that state

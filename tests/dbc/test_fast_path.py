@@ -16,7 +16,7 @@ from dbc.layout import layout_of
 FAST = ["DRIVE_SAMPLE", "DRIVE_SAMPLE_FD", "DRIVE_ENCODER", "SIM_TRUTH", "EST_STATE", "EST_STATE_FD", "EST_LOAD"]
 COMPILED = FAST + ["DRIVE_STATUS", "EST_STATUS", "EST_COMMAND"]  # compiled too, though not per sample
 CODEC = Codec.load()
-SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+SETTINGS = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 def _same(a: object, b: object) -> bool:

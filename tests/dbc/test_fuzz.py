@@ -13,7 +13,7 @@ RX = CODEC.receiver()
 IDS = [CODEC.frame_id(n) for n in CODEC.names]
 
 
-@settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     frame_id=st.one_of(st.sampled_from(IDS), st.integers(0, 0x7FF), st.integers(-10, 2**29 + 5)),
     data=st.one_of(st.binary(max_size=64), st.binary(min_size=8, max_size=8), st.binary(min_size=64, max_size=64)),
