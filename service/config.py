@@ -179,7 +179,7 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
             else:
                 raise ConfigError(f"{where}: missing 'machine' (a machine TOML path or an inline table)")
             algo = d.get("algorithm")
-            if algo is not None and algo not in ALGORITHM_IDS:
+            if algo is not None and (not isinstance(algo, str) or algo not in ALGORITHM_IDS):
                 raise ConfigError(f"{where}.algorithm must be one of {', '.join(ALGORITHM_IDS)}, got {algo!r}")
             tuning = d.get("tuning", {})
             if not isinstance(tuning, dict):
@@ -260,7 +260,12 @@ def load_config(path: str | Path | None = None, params: str | Path | None = None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: malformed TOML: {exc}") from None
     override = load_machine(params) if params is not None else None
-    return config_from_dict(data, source=str(p), base_dir=p.resolve().parent, params_override=override)
+    try:
+        return config_from_dict(data, source=str(p), base_dir=p.resolve().parent, params_override=override)
+    except ConfigError:
+        raise
+    except (TypeError, KeyError, AttributeError, IndexError) as exc:  # a value of the wrong shape
+        raise ConfigError(f"{p}: invalid config ({type(exc).__name__}: {exc})") from None
 
 
 def apply_overrides(cfg: ServiceConfig, bus: Mapping[str, Any] | None = None,

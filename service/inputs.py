@@ -180,7 +180,7 @@ def _refs_table(where: str, table: Any, kinds: dict[str, tuple[str, ...]], defau
     if not isinstance(table, dict):
         raise ConfigError(f"{where} must be a table")
     kind = table.get("kind", default_kind)
-    if kind not in kinds:
+    if not isinstance(kind, str) or kind not in kinds:
         raise ConfigError(f"{where}.kind must be one of {', '.join(kinds)}, got {kind!r}")
     allowed = set(kinds[kind]) | {"kind"} | set(extra)
     unknown = sorted(set(table) - allowed)

@@ -193,7 +193,7 @@ def machine_from_dict(data: dict[str, Any], where: str = "machine") -> MachinePa
         raise ConfigError(f"{where}: expected a table")
     data = dict(data)
     mtype = data.pop("type", None)
-    if mtype not in _MACHINE_KEYS:
+    if not isinstance(mtype, str) or mtype not in _MACHINE_KEYS:
         raise ConfigError(f"{where}.type must be 'induction' or 'pmsm', got {mtype!r}")
     cls = _MACHINE_KEYS[mtype]
     allowed = _init_field_names(cls)
@@ -242,6 +242,8 @@ def spec_from_dict(data: dict[str, Any], source: str = "<dict>") -> MachineSpec:
         raise ConfigError(f"{source}: unknown table {unknown[0]!r} (expected machine, rating, sample)")
     if "machine" not in data:
         raise ConfigError(f"{source}: missing [machine] table")
+    if not isinstance(data["machine"], dict):
+        raise ConfigError(f"{source}: [machine] must be a table, got {data['machine']!r}")
     machine = dict(data["machine"])
     if "rating" in data:
         machine["rating"] = data["rating"]

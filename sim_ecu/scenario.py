@@ -221,6 +221,8 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         return scenario_from_dict(data, name=path.stem, base_dir=path.parent, source=str(path))
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
+    except (TypeError, KeyError, AttributeError, IndexError) as exc:  # a value of the wrong shape
+        raise ConfigError(f"{path}: invalid scenario ({type(exc).__name__}: {exc})") from None
 
 
 _TOP = {"scenario", "machine", "rating", "initial", "speed", "load", "parameter_steps", "noise",
@@ -262,6 +264,9 @@ def _profile(table: dict, where: str, extra: set[str] = frozenset()) -> Profile:
     _check_keys(table, {"initial", "steps", "ramps"} | set(extra), where)
     initial = _num(table, "initial", where, 0.0)
     steps, ramps = [], []
+    for key in ("steps", "ramps"):
+        if not isinstance(table.get(key, []), list):
+            raise ConfigError(f"{where}.{key} must be an array of tables, got {table[key]!r}")
     for i, st in enumerate(table.get("steps", [])):
         w = f"{where}.steps[{i}]"
         if not isinstance(st, dict):
