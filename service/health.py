@@ -60,12 +60,14 @@ class Health(enum.IntEnum):
     FAULT = 3
 
 
+_OK = Health.OK
+
 @dataclass(frozen=True)
 class HealthSettings:
     """Health checks and fallback policy. Times in s, rates as fractions.
 
     check_every: samples between checks; window: samples in the NIS / speed means (a multiple
-    of check_every); nis_alpha: two-sided tail probability of the chi-square band of the mean;
+    of check_every); cov_every: the covariance is checked every cov_every-th check; nis_alpha: two-sided tail probability of the chi-square band of the mean;
     sym_tol: relative asymmetry allowed in P; cond_max: largest condition number of P;
     speed_tol_frac / speed_tol_abs: encoder plausibility bound (fraction of w_M_n / rad/s);
     t_detect: a check must fail this long to raise an alarm; t_clear: alarm-free time (filter
@@ -75,6 +77,7 @@ class HealthSettings:
 
     check_every: int = 50
     window: int = 200
+    cov_every: int = 4
     nis_alpha: float = 1e-3
     sym_tol: float = 1e-6
     cond_max: float = 1e12
@@ -93,6 +96,8 @@ class HealthSettings:
             raise ConfigError(f"health.check_every must be an integer >= 1, got {self.check_every!r}")
         if not (isinstance(self.window, int) and self.window >= self.check_every and self.window % self.check_every == 0):
             raise ConfigError(f"health.window must be a multiple of check_every ({self.check_every}), got {self.window!r}")
+        if not (isinstance(self.cov_every, int) and self.cov_every >= 1):
+            raise ConfigError(f"health.cov_every must be an integer >= 1, got {self.cov_every!r}")
         if not 0.0 < self.nis_alpha < 1.0:
             raise ConfigError(f"health.nis_alpha must lie in (0, 1), got {self.nis_alpha!r}")
         for name in ("sym_tol", "cond_max", "speed_tol_frac", "speed_tol_abs", "t_detect", "t_clear", "t_retry", "t_fault_retry"):
@@ -120,19 +125,20 @@ def covariance_of(est: Any) -> Callable[[], np.ndarray] | None:
 
 def check_covariance(P: np.ndarray, sym_tol: float = 1e-6, cond_max: float = 1e12) -> str | None:
     """None when P is healthy, else a one-line reason. States with zero variance are left out."""
-    if not np.all(np.isfinite(P)):
+    d = P.diagonal()
+    if not np.isfinite(P).all():
         return "covariance not finite"
-    d = np.diag(P)
-    act = d != 0.0
-    if not act.all():
+    if d.min() == 0.0:
+        act = d != 0.0
+        if not act.any():
+            return "covariance empty"
         P = P[np.ix_(act, act)]
-    if P.size == 0:
-        return "covariance empty"
-    scale = float(np.max(np.abs(P)))
-    asym = float(np.max(np.abs(P - P.T)))
+    PT = P.T
+    scale = np.abs(P).max()
+    asym = np.abs(P - PT).max()
     if asym > sym_tol * scale:
         return f"covariance asymmetric ({asym / scale:.1e} relative)"
-    ev = np.linalg.eigvalsh(0.5 * (P + P.T))
+    ev = np.linalg.eigvalsh(P)  # reads one triangle: the symmetric part within sym_tol
     if not ev[0] > 0.0:
         return f"covariance not positive definite (smallest eigenvalue {ev[0]:.2e})"
     cond = ev[-1] / ev[0]
@@ -184,14 +190,14 @@ class HealthMonitor:
     # ---- hot path ----------------------------------------------------------------------------
     def observe(self, e: Estimate, w_M_meas: float | None = None) -> int:
         """Account for one estimate; returns NONE, RESET or FALLBACK (what the loop must do)."""
-        self.k += 1
-        self._n += 1
+        self._n = n = self._n + 1
         self._nis_acc += e.nis
         if w_M_meas is not None:
             self._err_acc += abs(e.w_M - w_M_meas)
             self._err_n += 1
-        if self._n < self.every:
+        if n < self.every:
             return NONE
+        self.k += n
         return self._check(e)
 
     # ---- decimated -----------------------------------------------------------------------------
@@ -231,7 +237,7 @@ class HealthMonitor:
                         problem = (f"speed {self.speed_err:.1f} rad/s off the encoder "
                                    f"(mean over {s.window} samples, limit {self.speed_tol:.1f})")
                         self.speed_mismatch += 1
-            if problem is None and self.covariance is not None:
+            if problem is None and self.covariance is not None and self.checks % s.cov_every == 0:
                 problem = check_covariance(self.covariance(), s.sym_tol, s.cond_max)
                 if problem is not None:
                     self.cov_bad += 1
@@ -340,7 +346,17 @@ class HealthGuard:
     def step(self, sample: Sample) -> Estimate:
         e = self.est.step(sample)
         mon = self.monitor
-        act = mon.observe(e, sample.w_M_meas)
+        # observe() inlined: the per-sample part is two additions
+        mon._n = n = mon._n + 1
+        mon._nis_acc += e.nis
+        w = sample.w_M_meas
+        if w is not None:
+            mon._err_acc += abs(e.w_M - w)
+            mon._err_n += 1
+        if n < mon.every:
+            return e if mon.state is _OK else self._published(e)
+        mon.k += n
+        act = mon._check(e)
         if act == RESET:
             self.est.reset()
             self.events.append((mon.k, f"reset ({mon.state.name.lower()}: {mon.reason})"))
@@ -352,7 +368,10 @@ class HealthGuard:
             self.est = create(new, self.params, self.T_s)
             mon.switched(new, covariance_of(self.est))
             self.events.append((mon.k, f"fallback to {new} ({mon.reason})"))
-        st = mon.publish_state(e.state)
+        return self._published(e)
+
+    def _published(self, e: Estimate) -> Estimate:
+        st = self.monitor.publish_state(e.state)
         return e if st is e.state else replace(e, state=st)
 
     def reset(self) -> None:

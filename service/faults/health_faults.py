@@ -14,7 +14,8 @@ fault onset. Figures per case:
     valid        fraction of samples published VALID
     alarms, final health
 
-    bench_health(n) -> {"step_us", "guarded_us", "overhead"}   (medians; the hot-path cost)
+    bench_health(n) -> {"step_us", "guarded_us", "overhead", "pipeline_us", ...}  (medians, us/sample;
+        pipeline = decode DRIVE_SAMPLE -> Sample -> step -> encode EST_STATE, the service's path without I/O)
 """
 
 from __future__ import annotations
@@ -161,7 +162,32 @@ def bench_health(n: int = 20000, repeats: int = 5, algorithm: str = "stf") -> di
             out.append((time.perf_counter() - t0) / len(samples) * 1e6)
             est.close()
     a, b = statistics.median(plain), statistics.median(guarded)
-    return {"step_us": round(a, 3), "guarded_us": round(b, 3), "overhead": round(b / a - 1.0, 4)}
+    # the service's per-sample path without bus I/O: decode DRIVE_SAMPLE -> Sample -> step -> encode EST_STATE
+    from dbc.codec import Codec
+
+    codec = Codec.load(0)
+    enc_in = codec.encoder("DRIVE_SAMPLE")
+    frames = [enc_in.encode(s.i_s_ab[0], (2 * s.i_s_ab[1] * 0.8660254037844386 - s.i_s_ab[0]) / 2, *s.u_s_ab) for s in samples]
+    fid = enc_in.frame_id
+    pipe = {"plain": [], "guarded": []}
+    for _ in range(repeats):
+        for label in ("plain", "guarded"):
+            est = create(algorithm, sc.params, T_s)
+            step = est.step if label == "plain" else HealthGuard(est, sc.params, T_s, algorithm).step
+            rx = codec.receiver()
+            decode = rx.decode
+            out = codec.encoder("EST_STATE").encode
+            t0 = time.perf_counter()
+            for k, data in enumerate(frames):
+                r = decode(fid, data, False)
+                v = r[1]
+                e = step(Sample(k * T_s, k, (v[0], (v[0] + 2.0 * v[1]) * 0.5773502691896258), (v[2], v[3]), samples[k].w_M_meas))
+                out(e.w_M, e.theta_e, e.psi_r)
+            pipe[label].append((time.perf_counter() - t0) / len(frames) * 1e6)
+            est.close()
+    c, d = statistics.median(pipe["plain"]), statistics.median(pipe["guarded"])
+    return {"step_us": round(a, 3), "guarded_us": round(b, 3), "overhead": round(b / a - 1.0, 4),
+            "pipeline_us": round(c, 3), "pipeline_guarded_us": round(d, 3), "pipeline_overhead": round(d / c - 1.0, 4)}
 
 
 def results_rows(results: Sequence[HealthResult]) -> list[dict]:

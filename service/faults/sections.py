@@ -121,10 +121,12 @@ def health_cost(quick: bool) -> SectionResult:
     for algo in ("stf", "pmsm-ekf"):
         b = H.bench_health(n=5000 if quick else 20000, repeats=3 if quick else 5, algorithm=algo)
         rows.append({"algorithm": algo, "step (us/sample)": b["step_us"], "step + health (us/sample)": b["guarded_us"],
-                     "overhead": f"{100 * b['overhead']:.1f} %"})
+                     "overhead": f"{100 * b['overhead']:.1f} %", "pipeline (us/sample)": b["pipeline_us"],
+                     "pipeline + health": b["pipeline_guarded_us"], "pipeline overhead": f"{100 * b['pipeline_overhead']:.1f} %"})
     return SectionResult("Health supervision cost (hot path)", rows,
                          ["Medians of the per-sample time over recorded samples; health adds two additions per sample "
-                          "and the checks (eigenvalues of P) every check_every samples."])
+                          "and the checks every check_every samples (eigenvalues of P every cov_every-th). 'pipeline': decode "
+                          "DRIVE_SAMPLE -> Sample -> step -> encode EST_STATE, the service's per-sample path without bus I/O."])
 
 
 register(Section("e2e", e2e_detection, 3.0))
