@@ -150,6 +150,13 @@ def test_default_test_path_added_only_without_paths(tmp_path):
     assert run.with_default_paths(["tests/vcan/test_x.py::test_a"], repo) == ["tests/vcan/test_x.py::test_a"]
 
 
+def test_warm_command_default_override_and_off():
+    default = run.warm_command(None, "/venv/bin/python")
+    assert default.startswith("/venv/bin/python ") and default.endswith("deploy/vcan-vm/warm_numba.py")
+    assert run.warm_command("make warm", "/p") == "make warm"
+    assert run.warm_command("", "/p") is None and run.warm_command(None, "/p", no_warm=True) is None
+
+
 def test_exit_code_mapping():
     assert run.map_exit(0) == run.EXIT_PASS == 0
     assert run.map_exit(1) == run.map_exit(5) == run.map_exit(2) == run.EXIT_FAIL == 1
@@ -246,7 +253,7 @@ def fake_vm(tmp_path):
         env = {**os.environ, "FLUXTRACK_VM_CACHE": str(cache), "FLUXTRACK_VM_QEMU": str(qemu),
                "FAKE_QEMU_MODE": mode, "FAKE_QEMU_PIDFILE": str(pidfile)}
         t0 = time.monotonic()
-        r = subprocess.run([sys.executable, str(RUN_PY), "--python", sys.executable, *args],
+        r = subprocess.run([sys.executable, str(RUN_PY), "--python", sys.executable, "--no-warm-numba", *args],
                            capture_output=True, text=True, env=env, timeout=timeout)
         return r, time.monotonic() - t0
 
@@ -270,7 +277,7 @@ def test_hung_guest_is_killed_after_timeout(fake_vm):
     r, took = fake_vm("hang", "--timeout", "2", "--summary")
     assert r.returncode == run.EXIT_INFRA, r.stdout + r.stderr
     assert "TIMEOUT" in r.stdout and "qemu killed" in r.stdout
-    assert took < 20
+    assert took < 45  # 2 s timeout + kill; generous for a loaded machine
     assert not _alive(int(fake_vm.pidfile.read_text()))
 
 

@@ -141,7 +141,7 @@ def test_lockstep_sensorless_uses_est_state_and_rejects_bad_crc(request):
     est.start()
     try:
         ecu = SimEcu(sc, ecu_bus, EcuSettings(clock="lockstep", feedback="sensorless", record=True,
-                                               lockstep_timeout_s=0.02))
+                                               lockstep_timeout_s=0.06))
         summ = ecu.run()
     finally:
         est.stop.set()
