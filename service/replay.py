@@ -116,7 +116,8 @@ def replay(path: str | Path, params_path: str | Path, algorithm: str | None, out
     """The whole command as a function: read, estimate, write; returns (estimates, recording, metrics rows)."""
     spec = load_machine(params_path)
     name = algorithm or est_base.default_name(spec.params.type)
-    estimator = est_base.create(name, spec.params, spec.T_s)  # ConfigError on unknown / wrong machine type
+    # ConfigError on unknown / wrong machine type; realtime=False: deterministic (stf-pso rounds inline)
+    estimator = est_base.create(name, spec.params, spec.T_s, realtime=False)
     try:
         rec = read_recording(path, spec.params, spec.T_s, jitter_tol, drive_id)
         est = run_estimator(estimator, rec)

@@ -162,7 +162,8 @@ def run_closed_loop(scenario, algorithm: str, variant: str = "sensored", seed: i
     T_s = float(scenario.T_s)
     n = scenario.n_samples
     sim = DriveSimulation(scenario, seed=seed)
-    est = estimator if estimator is not None else est_base.create(algorithm, scenario.params, T_s)
+    # realtime=False: offline, deterministic (stf-pso rounds inline, as replay does)
+    est = estimator if estimator is not None else est_base.create(algorithm, scenario.params, T_s, realtime=False)
     t = np.empty(n)
     truth = {k: np.empty(n) for k in ("w_M", "w_m", "theta_e", "tau_L", "w_M_ref", "R_s", "L_s", "J")}
     truth["psi_r_ab"] = np.empty((n, 2))

@@ -130,23 +130,41 @@ class Estimator(ABC):
     """Base of every estimator: pure computation, no I/O.
 
     Subclasses set `name` and `machine_type`, and are registered with `@register`.
+    realtime: the estimator runs in a real-time sample loop (the service): work that would
+    block a sample (the stf-pso rounds) goes to a worker thread. False (offline runner, replay,
+    tests): everything inline, deterministic. `create` defaults to True, direct construction
+    to False.
     """
 
     name: ClassVar[str]
     machine_type: ClassVar[MachineType]
 
-    def __init__(self, params: MachineParams, T_s: float, tuning: Any | None = None) -> None:
+    def __init__(self, params: MachineParams, T_s: float, tuning: Any | None = None, *,
+                 realtime: bool = False) -> None:
         if params.type != self.machine_type:
             raise ConfigError(
                 f"algorithm {self.name!r} is for {self.machine_type} machines, not {params.type}"
             )
         self.params = params
         self.T_s = float(T_s)
+        self.realtime = bool(realtime)
 
     @abstractmethod
     def step(self, sample: Sample) -> Estimate:
         """Consume one sample, return the estimate at its time. Never raises on bad numbers:
         a non-finite sample is rejected and counted, and the last good state is kept."""
+
+    @abstractmethod
+    def coast(self, n: int, u_s_ab: tuple[float, float]) -> Estimate:
+        """Advance n sample periods by prediction only (missing samples): no measurement
+        update, the covariance grows by the model (P = F P F^T + Q per period), the voltage
+        u_s_ab (V, the last good sample's) held. Returns the estimate at the end (t and seq
+        advanced by n from the last sample). Its state is VALID only if the estimator was
+        VALID and the speed and angle standard deviations stay within the estimator's VALID
+        bound (IM: ImFilterTuning.coast_*, PMSM: PmsmTuning.theta_sigma_max / coast_w_frac);
+        else DEGRADED (INIT/CONVERGING stay as they were). The caller's supervision decides
+        what is published. coast(0) changes nothing; a non-finite voltage is rejected and
+        counted (state kept, reported at most DEGRADED). n < 0: ValueError."""
 
     @abstractmethod
     def run_batch(self, batch: SampleBatch) -> EstimateBatch:
@@ -167,6 +185,16 @@ class Estimator(ABC):
 
     def close(self) -> None:
         """Release workers (the PSO tracker); a no-op for most estimators."""
+
+    @property
+    def tracking(self) -> bool:
+        """Online parameter tracking (stf-pso's PSO rounds) currently on."""
+        return False
+
+    def set_tracking(self, on: bool) -> bool:
+        """Turn online parameter tracking on or off (EST_COMMAND TRACKING); returns the state it
+        is in afterwards (`tracking`): always False for an estimator without a tracker."""
+        return False
 
 
 _REGISTRY: dict[str, type[Estimator]] = {}
@@ -201,15 +229,20 @@ def default_name(machine_type: MachineType) -> str:
     return _DEFAULTS[machine_type]
 
 
-def create(name: str | None, params: MachineParams, T_s: float, tuning: Any | None = None) -> Estimator:
-    """Create an estimator by name (None: the best default for the machine type)."""
+def create(name: str | None, params: MachineParams, T_s: float, tuning: Any | None = None, *,
+           realtime: bool = True) -> Estimator:
+    """Create an estimator by name (None: the best default for the machine type).
+
+    realtime (default True: the service's sample loop): stf-pso runs its PSO rounds in a worker
+    thread unless the tuning says ``pso.mode = "sync"``; False (offline runner, replay): inline
+    and deterministic unless the tuning says ``"thread"``. See `Estimator`."""
     _load_builtin()
     if name is None:
         name = _DEFAULTS[params.type]
     cls = _REGISTRY.get(name)
     if cls is None:
         raise ConfigError(f"unknown algorithm {name!r}; choose from {', '.join(names(params.type))}")
-    return cls(params, T_s, tuning)
+    return cls(params, T_s, tuning, realtime=realtime)
 
 
 Factory = Callable[[MachineParams, float], Estimator]

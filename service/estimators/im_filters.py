@@ -43,9 +43,11 @@ class ImFilter(Estimator):
     machine_type = "induction"
     _stf = False
     _tracking = False
+    _tracking_on = False
 
-    def __init__(self, params: InductionMachineParams, T_s: float, tuning: ImFilterTuning | None = None) -> None:
-        super().__init__(params, T_s, tuning)
+    def __init__(self, params: InductionMachineParams, T_s: float, tuning: ImFilterTuning | None = None, *,
+                 realtime: bool = False) -> None:
+        super().__init__(params, T_s, tuning, realtime=realtime)
         if not (math.isfinite(self.T_s) and 0.0 < self.T_s < 1.0):
             raise ConfigError(f"T_s must be a sample period in seconds (0 < T_s < 1), got {T_s!r}")
         if tuning is None:
@@ -93,6 +95,9 @@ class ImFilter(Estimator):
         c[K.CF_N_DEGR] = max(1.0, round(t.t_degraded / self.T_s))
         c[K.CF_HIST] = 1.0 if self._tracking else 0.0
         c[K.CF_FADE] = 1.0 if t.fading == "prediction" else 0.0
+        w_m_n = self.params.nominal().w_M_n * self.params.n_p
+        c[K.CF_COAST_W2] = (t.coast_w_frac * w_m_n) ** 2
+        c[K.CF_COAST_TH2] = t.coast_theta_sigma**2
         return c
 
     # --- Estimator API ------------------------------------------------------------------
@@ -108,6 +113,7 @@ class ImFilter(Estimator):
         for i, v in enumerate(self.tuning.P0):
             self.P[i, i] = v
         self._rounds_at = 0
+        self._t_last, self._seq_last = 0.0, -1
 
     def set_params(self, params: InductionMachineParams) -> None:
         if not isinstance(params, InductionMachineParams):
@@ -149,7 +155,30 @@ class ImFilter(Estimator):
         code = K.mem_step(self.mem, i_a, i_b, u_a, u_b, self._w_enc(sample.w_M_meas))
         if code == 0:
             self._after_accepted()
+        self._t_last, self._seq_last = sample.t, sample.seq
         return self._estimate(sample.t, sample.seq)
+
+    def coast(self, n: int, u_s_ab: tuple[float, float]) -> Estimate:
+        """Prediction only over n missing samples with u_s_ab held (see `Estimator.coast`).
+        VALID bound: sigma(w_m) <= tuning.coast_w_frac * w_m_n, sigma(theta_e) <=
+        tuning.coast_theta_sigma. The PSO window restarts after the gap (no round on a window
+        that spans it)."""
+        n = int(n)
+        if n < 0:
+            raise ValueError(f"coast: n must be >= 0 samples, got {n}")
+        try:
+            u_a, u_b = float(u_s_ab[0]), float(u_s_ab[1])
+        except (TypeError, ValueError, IndexError):
+            u_a = u_b = math.nan
+        K.mem_coast(self.mem, n, u_a, u_b)
+        self._t_last += n * self.T_s
+        self._seq_last += n
+        return self._estimate(self._t_last, self._seq_last)
+
+    @property
+    def coasted(self) -> int:
+        """Samples bridged by `coast` since the last reset."""
+        return int(self.st[K.ST_COAST_N])
 
     def _after_accepted(self) -> None:
         """Hook for the tracker (between samples)."""
@@ -163,7 +192,7 @@ class ImFilter(Estimator):
             tau_L=float(self._tau_L(i_a, i_b, pa, pb, w_m, st[5])),
             R_s=float(self.p[P_RS]), L_s=float(self.p[P_LS]), J=float(self.p[P_J]),
             lam=float(st[K.ST_LAM]), nis=float(st[K.ST_NIS]), state=_HEALTH[int(st[K.ST_OUT_STATE])],
-            speed_ref=_SPEED_REF[int(st[K.ST_SPEED_REF])] if self._tracking else SpeedReference.NONE,
+            speed_ref=_SPEED_REF[int(st[K.ST_SPEED_REF])] if self._tracking_on else SpeedReference.NONE,
         )
 
     def _tau_L(self, i_a, i_b, pa, pb, w_m, x5):
@@ -187,6 +216,8 @@ class ImFilter(Estimator):
         L_s = np.empty(n)
         J = np.empty(n)
         self._run_chunks(i_s, u_s, w_enc, out, R_s, L_s, J)
+        if n:
+            self._t_last, self._seq_last = float(batch.t[-1]), self._seq_last + n
         return self._batch_result(np.asarray(batch.t, dtype=np.float64), out, R_s, L_s, J)
 
     def _run_chunks(self, i_s, u_s, w_enc, out, R_s, L_s, J) -> None:
@@ -203,7 +234,7 @@ class ImFilter(Estimator):
             tau_L = x[:, 5].copy()
         else:
             tau_L = 1.5 * pr.n_p * pr.L_m / pr.L_r * (psi[:, 0] * x[:, 1] - psi[:, 1] * x[:, 0]) - pr.B * w_m / pr.n_p
-        ref = out[:, K.O_REF].astype(np.int8) if self._tracking else np.zeros(len(t), np.int8)
+        ref = out[:, K.O_REF].astype(np.int8) if self._tracking_on else np.zeros(len(t), np.int8)
         return EstimateBatch(
             t=t, w_M=w_m / pr.n_p, w_m=w_m, theta_e=np.arctan2(psi[:, 1], psi[:, 0]), psi_r_ab=psi,
             tau_L=tau_L, R_s=R_s, L_s=L_s, J=J, lam=out[:, K.O_LAM].copy(), nis=out[:, K.O_NIS].copy(),
@@ -232,18 +263,27 @@ class ImStfPso(ImStf):
     """STF whose R_s, L_s, J are tracked online by the dynamic PSO (``pso.ImParamTracker``).
 
     A round runs every ``tuning.pso.period`` accepted samples once ``window`` samples are
-    recorded, on the last ``window`` samples. ``mode="sync"``: inline, deterministic (step and
-    run_batch give the same results); ``mode="thread"``: a worker thread, the result applied
-    at the first sample after it finishes (run_batch always runs rounds inline, like sync).
+    recorded, on the last ``window`` samples (never on a window spanning a `coast` gap).
+    ``mode="sync"``: inline, deterministic (step and run_batch give the same results);
+    ``mode="thread"``: a worker thread (the numba round runs without the GIL), the result
+    applied at the first sample after it finishes; a round due while the worker is still busy
+    is dropped and counted (``dropped_rounds``). run_batch always runs rounds inline, like sync.
+    ``tuning.pso.mode = "auto"`` (default): thread when created for real time (``create``'s
+    default), sync otherwise. ``set_tracking(False)`` stops the rounds (the parameters stay at
+    their last tracked values); tracking is on after construction and kept over ``reset``.
     """
 
     name = "stf-pso"
-    _tracking = True
+    _tracking = True  # has a tracker (the service reads it); `tracking` says whether it is on
 
-    def __init__(self, params: InductionMachineParams, T_s: float, tuning: ImFilterTuning | None = None) -> None:
-        super().__init__(params, T_s, tuning)
+    def __init__(self, params: InductionMachineParams, T_s: float, tuning: ImFilterTuning | None = None, *,
+                 realtime: bool = False) -> None:
+        super().__init__(params, T_s, tuning, realtime=realtime)
         self.tuning.pso.validate()
-        self.tracker = ImParamTracker(self.tuning.pso)
+        m = self.tuning.pso.mode
+        self._mode = ("thread" if self.realtime else "sync") if m == "auto" else m
+        self._tracking_on = True
+        self.tracker = ImParamTracker(self.tuning.pso, self._mode)
         self._win = np.zeros_like(self.hist)
         self.skipped_rounds = 0
 
@@ -251,7 +291,22 @@ class ImStfPso(ImStf):
         super().reset(x0)
         if self.tracker is not None:
             self.tracker.close()
-            self.tracker = ImParamTracker(self.tuning.pso)
+            self.tracker = ImParamTracker(self.tuning.pso, self._mode)
+
+    @property
+    def tracking(self) -> bool:
+        return self._tracking_on
+
+    def set_tracking(self, on: bool) -> bool:
+        self._tracking_on = bool(on)
+        if not self._tracking_on and self.tracker is not None:
+            self.tracker.poll()  # a round already in flight is not taken up
+        return self._tracking_on
+
+    @property
+    def dropped_rounds(self) -> int:
+        """Thread mode: rounds due while the worker was still busy (snapshot dropped)."""
+        return self.tracker.dropped if self.tracker is not None else 0
 
     @property
     def mode(self) -> str:
@@ -261,6 +316,7 @@ class ImStfPso(ImStf):
     def mode(self, value: str) -> None:
         if value not in ("sync", "thread"):
             raise ConfigError(f"stf-pso mode must be 'sync' or 'thread', got {value!r}")
+        self._mode = value
         self.tracker.mode = value
 
     def _window(self) -> np.ndarray:
@@ -274,10 +330,11 @@ class ImStfPso(ImStf):
         s = self.tuning.pso
         # warm-up: the whole window after the flux has converged (5 T_r) and the filter is VALID
         warm = s.window + int(round(5.0 * self.params.T_r / self.T_s))
-        return max(warm, self._rounds_at + s.period)
+        # after a coast gap the ring holds non-contiguous samples until a whole window has passed
+        return max(warm, self._rounds_at + s.period, int(self.st[K.ST_GAP_AT]) + s.window)
 
     def _round_due(self) -> bool:
-        return int(self.st[K.ST_HCNT]) >= self._next_round()
+        return self._tracking_on and int(self.st[K.ST_HCNT]) >= self._next_round()
 
     def _filter_ok(self) -> bool:
         # VALID or DEGRADED: a parameter change is what drives the NIS out of band, and
@@ -302,7 +359,7 @@ class ImStfPso(ImStf):
         tr = self.tracker
         if tr.mode == "thread":
             res = tr.poll()
-            if res is not None:
+            if res is not None and self._tracking_on:
                 self.set_tracked(*res[0])
         if self._round_due():
             self._start_round(sync=tr.mode == "sync")

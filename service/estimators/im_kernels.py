@@ -49,8 +49,13 @@ ST_HIDX = 19  # history ring write index
 ST_HCNT = 20  # samples written to the ring
 ST_OUT_STATE = 21  # health reported with this sample (DEGRADED for a rejected sample)
 ST_SPEED_REF = 22  # SpeedReference of the last sample (1 encoder, 2 estimate)
+ST_COAST_N = 23  # samples bridged by coast() (prediction only)
 ST_LAMI = 24  # 24..29 per-state fading factors
-N_ST = 32
+ST_GAP_AT = 30  # ST_HCNT at the last coast: history rows before it are not contiguous with the rest
+ST_COAST_PHI = 31  # flux angle advanced by coasting since the last measurement (voltage hold frame)
+ST_U_PREV = 32  # 32, 33: voltage of the last accepted sample
+ST_DU2 = 34  # average |u_k - u_{k-1}|^2 (V^2): how far a held voltage is off per sample
+N_ST = 40
 
 # --- cfg: filter settings ----------------------------------------------------------------
 CF_NX, CF_DISC, CF_STF, CF_RHO, CF_BETA, CF_SYM, CF_LAM_MAX, CF_MULTI = range(8)
@@ -61,6 +66,8 @@ CF_NIS_LO, CF_NIS_HI, CF_NIS_A = 22, 23, 24
 CF_N_INIT, CF_N_VALID, CF_N_DEGR = 25, 26, 27
 CF_HIST = 28
 CF_FADE = 29  # 0: the paper's (Lambda on F P F^T, N = V - H Q H^T - beta R); 1: on F P F^T + Q (N = V - beta R)
+CF_COAST_W2 = 30  # VALID bound of a coasted estimate: var(w_m) ((electrical rad/s)^2)
+CF_COAST_TH2 = 31  # ... and var(theta_e) of the rotor-flux angle (rad^2)
 N_CF = 32
 
 # --- hist: one row per accepted sample (the PSO window) ---------------------------------------
@@ -371,6 +378,13 @@ def _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc):
         st[ST_OUT_STATE] = DEGRADED if st[ST_HEALTH] >= VALID else st[ST_HEALTH]
         return 2
     st[ST_V00], st[ST_V01], st[ST_V11] = v00, v01, v11
+    if st[ST_K] > 0.0:
+        dua = u_a - st[ST_U_PREV]
+        dub = u_b - st[ST_U_PREV + 1]
+        st[ST_DU2] += cfg[CF_NIS_A] * (dua * dua + dub * dub - st[ST_DU2])
+    st[ST_U_PREV] = u_a
+    st[ST_U_PREV + 1] = u_b
+    st[ST_COAST_PHI] = 0.0
     st[ST_K] += 1.0
     st[ST_NIS] = nis
     st[ST_LAM] = lam_max
@@ -462,6 +476,104 @@ def mem_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float, w_
     instead of six keeps numba's argument unboxing off the hot path)."""
     st, P, scr, cfg, p, hist = _views(mem)
     return _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _coast(st, P, scr, cfg, p, n, u_a, u_b):
+    nx = int(cfg[CF_NX])
+    h = st[ST_HEALTH]
+    if n <= 0:
+        return 0
+    if not (math.isfinite(u_a) and math.isfinite(u_b)):
+        st[ST_REJ] += 1.0
+        st[ST_OUT_STATE] = DEGRADED if h >= VALID else h
+        return 1
+    F = scr[S_F]
+    FP = scr[S_FP]
+    Ps = scr[S_PSAVE]
+    vec = scr[S_VEC]
+    xs = vec[0]
+    xp = vec[1]
+    x1 = vec[2]
+    x = st[ST_X:ST_X + 6]
+    for i in range(nx):
+        xs[i] = x[i]
+        for j in range(nx):
+            Ps[i, j] = P[i, j]
+    disc = int(cfg[CF_DISC])
+    T = p[P_TS]
+    R_r, L_r, L_m = p[P_RR], p[P_LR], p[P_LM]
+    phi = st[ST_COAST_PHI]
+    # the held voltage is off by about the sample-to-sample voltage change (per axis du2 / 2):
+    # current process noise of the hold, (T_s du / (sigma L_s))^2 per sample
+    sLs = p[P_LS] - L_m * L_m / L_r
+    q_hold = 0.5 * st[ST_DU2] * (T / sLs) ** 2
+    for _ in range(n):
+        # the drive's voltage turns with the field: hold it in the rotor-flux frame, i.e. turn
+        # the last voltage by the flux angle advanced since (w_s from the flux equation)
+        pa, pb = x[2], x[3]
+        r2 = pa * pa + pb * pb
+        if r2 > 0.0:
+            dpa = L_m * R_r / L_r * x[0] - R_r / L_r * pa - x[4] * pb
+            dpb = L_m * R_r / L_r * x[1] - R_r / L_r * pb + x[4] * pa
+            phi += T * (pa * dpb - pb * dpa) / r2
+        c, sn = math.cos(phi), math.sin(phi)
+        ua = c * u_a - sn * u_b
+        ub = sn * u_a + c * u_b
+        # prediction only: x = f(x, u), P = F P F^T + Q (no fading: there is no residual)
+        _predict(x, ua, ub, p, nx, disc, xp, F, scr[S_A1], scr[S_A2], scr[S_G], x1, True)
+        for i in range(nx):
+            for j in range(nx):
+                s = 0.0
+                for m in range(nx):
+                    s += F[i, m] * P[m, j]
+                FP[i, j] = s
+        for i in range(nx):
+            for j in range(i, nx):
+                s = 0.0
+                for m in range(nx):
+                    s += FP[i, m] * F[j, m]
+                if i == j:
+                    s += cfg[CF_Q + i] + (q_hold if i < 2 else 0.0)
+                P[i, j] = s
+                P[j, i] = s
+        for i in range(nx):
+            x[i] = xp[i]
+    if not _all_finite(x, P, nx):
+        for i in range(nx):
+            x[i] = xs[i]
+            for j in range(nx):
+                P[i, j] = Ps[i, j]
+        st[ST_RESTORED] += 1.0
+        st[ST_OUT_STATE] = DEGRADED if h >= VALID else h
+        return 2
+    st[ST_COAST_N] += n
+    st[ST_COAST_PHI] = phi
+    st[ST_GAP_AT] = st[ST_HCNT]
+    st[ST_LAM] = 1.0
+    # reported state: VALID only if it was and the speed and flux-angle variances stay in bound
+    out = h
+    if h >= VALID:
+        pa, pb = x[2], x[3]
+        r2 = pa * pa + pb * pb
+        var_th = (pb * pb * P[2, 2] - 2.0 * pa * pb * P[2, 3] + pa * pa * P[3, 3]) / (r2 * r2) if r2 > 0.0 else math.inf
+        ok = P[4, 4] <= cfg[CF_COAST_W2] and var_th <= cfg[CF_COAST_TH2]
+        out = VALID if (h == VALID and ok) else DEGRADED
+    st[ST_OUT_STATE] = out
+    return 0
+
+
+@njit(cache=True, nogil=True)
+def mem_coast(mem: np.ndarray, n: int, u_a: float, u_b: float) -> int:
+    """Advance n sample periods by prediction only with the voltage (u_a, u_b) held in the
+    rotor-flux frame (turned by the predicted flux angle: the drive's voltage rotates with the
+    field; held in the stationary frame it would be wrong by w_s T_s per sample); P grows by
+    F P F^T + Q per period. Returns 0, 1 (non-finite voltage: nothing done) or 2 (the result went
+    non-finite: undone). Sets ST_OUT_STATE: VALID only if the filter was VALID and
+    var(w_m) <= cfg[CF_COAST_W2] and var(theta_e) <= cfg[CF_COAST_TH2] afterwards, else
+    DEGRADED (INIT/CONVERGING stay). The internal health is left to the next measurement."""
+    st, P, scr, cfg, p, _ = _views(mem)
+    return _coast(st, P, scr, cfg, p, n, u_a, u_b)
 
 
 # Columns of the batch output

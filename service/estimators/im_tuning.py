@@ -9,7 +9,7 @@ scenarios, so the same code serves any motor given only a machine TOML and T_s.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 from service.estimators.im_model import DISCRETISATIONS, rated_flux
 from service.estimators.pso import PsoSettings, default_pso_settings
@@ -41,6 +41,9 @@ class ImFilterTuning:
     nis_tau (s) must stay in [nis_lo, nis_hi]; t_init, t_valid, t_degraded (s) are the INIT
     duration, the in-band time before VALID and the out-of-band time before DEGRADED.
     pso: the parameter tracker (used by ``stf-pso`` only).
+    Coasting (``Estimator.coast``, prediction only over missing samples): the coasted estimate
+    stays VALID only while sigma(w_m) <= coast_w_frac * w_m_n (the rated electrical speed) and
+    sigma(theta_e) <= coast_theta_sigma (rad, rotor-flux angle); beyond either it is DEGRADED.
     """
 
     P0: tuple[float, ...]
@@ -61,6 +64,8 @@ class ImFilterTuning:
     t_init: float = 0.01
     t_valid: float = 0.05
     t_degraded: float = 0.05
+    coast_w_frac: float = 0.02
+    coast_theta_sigma: float = 0.2
     pso: PsoSettings = field(default_factory=PsoSettings)
 
     @property
@@ -96,6 +101,12 @@ class ImFilterTuning:
             raise ConfigError(f"tuning.lam_max must be >= 1, got {self.lam_max}")
         if len(self.x0) < nx:
             raise ConfigError(f"tuning.x0 needs {nx} values")
+        for name in ("coast_w_frac", "coast_theta_sigma"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
+                raise ConfigError(f"tuning.{name} must be a positive number, got {v!r}")
+        if not isinstance(self.pso, PsoSettings):
+            raise ConfigError(f"tuning.pso must be PsoSettings (or a table of its fields), got {type(self.pso).__name__}")
 
 
 def default_im_tuning(params: InductionMachineParams, T_s: float, tau_L_state: bool = True,
@@ -176,7 +187,17 @@ def paper_im_tuning(params: InductionMachineParams | None = None, T_s: float = 1
 
 
 def with_changes(tuning: ImFilterTuning, **changes) -> ImFilterTuning:
-    """A copy with some fields replaced, validated."""
+    """A copy with some fields replaced, validated. ``pso`` may be a dict of PsoSettings fields
+    (a ``[drive.tuning.pso]`` table): they replace those of the current ``tuning.pso``."""
+    pso = changes.get("pso")
+    if isinstance(pso, dict):
+        known = {f.name for f in fields(PsoSettings)}
+        bad = sorted(set(pso) - known)
+        if bad:
+            raise ConfigError(f"tuning.pso: unknown key {bad[0]!r}")
+        conv = {k: tuple(v) if isinstance(v, list) else v for k, v in pso.items()}
+        changes["pso"] = replace(tuning.pso, **conv)
+        changes["pso"].validate()
     t = replace(tuning, **changes)
     t.validate()
     return t

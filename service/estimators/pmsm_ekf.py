@@ -54,6 +54,7 @@ def _fill_config(mem: np.ndarray, params: PmsmParams, T_s: float, tuning: PmsmTu
     mem[kn.C_DOB_FILTER_TAU] = 1.0 if tuning.dob_filter_tau else 0.0
     mem[kn.C_R_MIN] = tuning.R_min
     mem[kn.C_R_MAX] = tuning.R_max
+    mem[kn.C_COAST_W2] = (tuning.coast_w_frac * params.n_p * params.nominal().w_M_n) ** 2
     # Q: currents diagonal; [w_e, theta_e] as integrated white acceleration (per-step q_w)
     Q = np.zeros((kn.NX, kn.NX))
     Q[0, 0] = Q[1, 1] = tuning.q_i
@@ -72,14 +73,16 @@ class _PmsmEkfBase(Estimator):
     _tau_column: ClassVar[int]
     _tau_index: ClassVar[int]
 
-    def __init__(self, params: PmsmParams, T_s: float, tuning: Any | None = None) -> None:
-        super().__init__(params, T_s, tuning)
+    def __init__(self, params: PmsmParams, T_s: float, tuning: Any | None = None, *,
+                 realtime: bool = False) -> None:
+        super().__init__(params, T_s, tuning, realtime=realtime)
         if not (math.isfinite(self.T_s) and 0.0 < self.T_s < 1.0):
             raise ConfigError(f"T_s must be a period in seconds (0 < T_s < 1), got {T_s!r}")
         self.tuning: PmsmTuning = resolve_tuning(params, self.T_s, tuning)
         self.mem = np.zeros(kn.MEM_SIZE)
         _fill_config(self.mem, params, self.T_s, self.tuning)
         kn.pmsm_reset(self.mem)
+        self._t_last, self._seq_last = 0.0, -1
 
     # --- Estimator API ---------------------------------------------------------------------
     def reset(self, x0: Sequence[float] | None = None) -> None:
@@ -93,14 +96,17 @@ class _PmsmEkfBase(Estimator):
         else:
             self.mem[kn.X00:kn.X00 + 4] = self.tuning.x0
         kn.pmsm_reset(self.mem)
+        self._t_last, self._seq_last = 0.0, -1
 
     def set_params(self, params: PmsmParams) -> None:
         if not isinstance(params, PmsmParams):
             raise ConfigError(f"algorithm {self.name!r} needs PMSM parameters, not {getattr(params, 'type', params)!r}")
         self.params = params
-        state = self.mem[kn.X0:kn.MEM_SIZE].copy()
+        state = self.mem[kn.X0:kn.C_COAST_W2].copy()
+        tail = self.mem[kn.S_COAST_N:].copy()
         _fill_config(self.mem, params, self.T_s, self.tuning)
-        self.mem[kn.X0:kn.MEM_SIZE] = state
+        self.mem[kn.X0:kn.C_COAST_W2] = state
+        self.mem[kn.S_COAST_N:] = tail
 
     @property
     def rejected(self) -> int:
@@ -113,18 +119,46 @@ class _PmsmEkfBase(Estimator):
         except (TypeError, ValueError, IndexError):
             i_a = i_b = u_a = u_b = math.nan
         rc = kn.pmsm_step(self.mem, i_a, i_b, u_a, u_b)
-        m = self.mem
-        health = int(m[kn.S_HEALTH])
+        health = int(self.mem[kn.S_HEALTH])
         if rc != 0:
             state = EstimatorState.INIT if health == kn.ST_INIT else EstimatorState.DEGRADED
         else:
             state = EstimatorState(health)
+        self._t_last, self._seq_last = sample.t, sample.seq
+        return self._estimate(sample.t, sample.seq, state)
+
+    def coast(self, n: int, u_s_ab: tuple[float, float]) -> Estimate:
+        """Prediction only over n missing samples with u_s_ab held (see `Estimator.coast`).
+        VALID bound: sigma(theta_e) <= tuning.theta_sigma_max and sigma(w_e) <=
+        tuning.coast_w_frac * w_e_n."""
+        n = int(n)
+        if n < 0:
+            raise ValueError(f"coast: n must be >= 0 samples, got {n}")
+        try:
+            u_a, u_b = float(u_s_ab[0]), float(u_s_ab[1])
+        except (TypeError, ValueError, IndexError):
+            u_a = u_b = math.nan
+        rc = kn.pmsm_coast(self.mem, n, u_a, u_b)
+        if rc < 0:
+            health = int(self.mem[kn.S_HEALTH])
+            rc = kn.ST_DEGRADED if health >= kn.ST_VALID else health
+        self._t_last += n * self.T_s
+        self._seq_last += n
+        return self._estimate(self._t_last, self._seq_last, EstimatorState(rc))
+
+    @property
+    def coasted(self) -> int:
+        """Samples bridged by `coast` since construction."""
+        return int(self.mem[kn.S_COAST_N])
+
+    def _estimate(self, t: float, seq: int, state: EstimatorState) -> Estimate:
+        m = self.mem
         w_e = float(m[kn.X0 + 2])
         th = float(m[kn.X0 + 3])
         psi_f = self.params.psi_f
         return Estimate(
-            t=float(sample.t),
-            seq=int(sample.seq),
+            t=float(t),
+            seq=int(seq),
             w_M=w_e / self.params.n_p,
             w_m=w_e,
             theta_e=th,
@@ -145,6 +179,8 @@ class _PmsmEkfBase(Estimator):
         out = np.empty((n, kn.N_OUT))
         health_before = int(self.mem[kn.S_HEALTH])
         kn.pmsm_run(self.mem, i_ab, u_ab, out)
+        if n:
+            self._t_last, self._seq_last = float(batch.t[-1]), self._seq_last + n
         state = out[:, kn.O_STATE].astype(np.int8)
         # rejected samples before the first good one are INIT, as in `step`
         if health_before == kn.ST_INIT:

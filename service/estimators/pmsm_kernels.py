@@ -74,7 +74,12 @@ W_M = W_FP + NXX
 W_BX = W_M + NXX
 W_BP = W_BX + NX
 W_K = W_BP + NXX
-MEM_SIZE = W_K + 2 * NX
+C_COAST_W2 = W_K + 2 * NX  # VALID bound of a coasted estimate: var(w_e) ((electrical rad/s)^2)
+S_COAST_N = C_COAST_W2 + 1  # samples bridged by pmsm_coast
+S_COAST_PHI = S_COAST_N + 1  # rotor angle advanced by coasting since the last measurement
+S_U_PREV = S_COAST_N + 2  # 2 values: voltage of the last accepted sample
+S_DU2 = S_COAST_N + 4  # average |u_k - u_{k-1}|^2 (V^2): how far a held voltage is off per sample
+MEM_SIZE = S_COAST_N + 5
 
 # output columns of the batch kernel
 O_W_E, O_TH, O_TAU_DOB, O_TAU_MECH, O_W_MECH, O_NIS, O_STATE, O_TAU_M, O_I_A, O_I_B, O_DR = range(11)
@@ -216,6 +221,14 @@ def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -
             mem[P0 + i] = mem[W_BP + i]
         mem[S_REJ] += 1.0
         return 1
+    # voltage statistics for coasting (held-voltage error)
+    if mem[S_N_OK] > 0.0:
+        dua = u_a - mem[S_U_PREV]
+        dub = u_b - mem[S_U_PREV + 1]
+        mem[S_DU2] += mem[C_NIS_ALPHA] * (dua * dua + dub * dub - mem[S_DU2])
+    mem[S_U_PREV] = u_a
+    mem[S_U_PREV + 1] = u_b
+    mem[S_COAST_PHI] = 0.0
     # health
     n_ok = mem[S_N_OK] + 1.0
     mem[S_N_OK] = n_ok
@@ -233,6 +246,91 @@ def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -
         mem[S_HEALTH] = ST_VALID
     _observers(mem)
     return 0
+
+
+@njit(cache=True, nogil=True)
+def pmsm_coast(mem: np.ndarray, n: int, u_a: float, u_b: float) -> int:
+    """Prediction only over n sample periods with (u_a, u_b) held in the rotor frame (turned by
+    the predicted angle advance since the last measurement): x = phi(x, u), P = F P F^T + Q +
+    the held voltage's current noise (T_s du / L_s)^2 per period, the load observers advanced on the predicted estimate (keeps their time
+    alignment for the next derivative). Returns the reported state: VALID only if the health
+    was VALID and afterwards var(theta_e) <= C_TH_VAR_MAX and var(w_e) <= C_COAST_W2, else
+    DEGRADED (INIT/CONVERGING as they were); -1 for a non-finite voltage or result (nothing
+    changed, counted as rejected). n <= 0: nothing changes. The health itself is left to the next
+    measurement."""
+    h = int(mem[S_HEALTH])
+    if n <= 0:
+        return h
+    if not (math.isfinite(u_a) and math.isfinite(u_b)):
+        mem[S_REJ] += 1.0
+        return -1
+    for i in range(NX):
+        mem[W_BX + i] = mem[X0 + i]
+    for i in range(NXX):
+        mem[W_BP + i] = mem[P0 + i]
+    x = mem[X0:X0 + NX]
+    P = mem[P0:P0 + NXX].reshape((NX, NX))
+    xp = mem[W_XP:W_XP + NX]
+    F = mem[W_F:W_F + NXX].reshape((NX, NX))
+    FP = mem[W_FP:W_FP + NXX].reshape((NX, NX))
+    Q = mem[Q0:Q0 + NXX].reshape((NX, NX))
+    nx = NX if (Q[4, 4] > 0.0 or P[4, 4] > 0.0) else NX - 1
+    n_obs = W_XP - D_W_PREV  # both observers' states (contiguous); W_K is free while coasting
+    for i in range(n_obs):
+        mem[W_K + i] = mem[D_W_PREV + i]
+    T = mem[C_T_S]
+    # held-voltage error, per axis du2 / 2, through L_s: extra current process noise per sample
+    q_hold = 0.5 * mem[S_DU2] * (T / mem[C_L_S]) ** 2
+    phi = mem[S_COAST_PHI]
+    for _ in range(n):
+        # the drive's voltage turns with the rotor: hold it in the rotor frame
+        phi += x[2] * T
+        c, sn = math.cos(phi), math.sin(phi)
+        ua = c * u_a - sn * u_b
+        ub = sn * u_a + c * u_b
+        transition(x, ua, ub, mem[C_R_S], mem[C_L_S], mem[C_PSI_F], mem[C_T_S], int(mem[C_METHOD]),
+                   mem[C_R_MIN], mem[C_R_MAX], xp, F)
+        for i in range(nx):
+            for j in range(nx):
+                acc = 0.0
+                for k in range(nx):
+                    acc += F[i, k] * P[k, j]
+                FP[i, j] = acc
+        for i in range(nx):
+            for j in range(i + 1):
+                acc = Q[i, j]
+                for k in range(nx):
+                    acc += FP[i, k] * F[j, k]
+                if i == j and i < 2:
+                    acc += q_hold
+                P[i, j] = acc
+                P[j, i] = acc
+        for i in range(nx):
+            x[i] = xp[i]
+        _observers(mem)
+    ok = True
+    for i in range(NX):
+        if not math.isfinite(x[i]):
+            ok = False
+    for i in range(NXX):
+        if not math.isfinite(mem[P0 + i]):
+            ok = False
+    if not ok:
+        for i in range(NX):
+            mem[X0 + i] = mem[W_BX + i]
+        for i in range(NXX):
+            mem[P0 + i] = mem[W_BP + i]
+        for i in range(n_obs):
+            mem[D_W_PREV + i] = mem[W_K + i]
+        mem[S_REJ] += 1.0
+        return -1
+    mem[S_COAST_N] += n
+    mem[S_COAST_PHI] = phi
+    if h == ST_VALID or h == ST_DEGRADED:
+        if h == ST_VALID and P[3, 3] <= mem[C_TH_VAR_MAX] and P[2, 2] <= mem[C_COAST_W2]:
+            return ST_VALID
+        return ST_DEGRADED
+    return h
 
 
 @njit(cache=True, nogil=True)

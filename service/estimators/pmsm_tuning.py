@@ -67,6 +67,9 @@ class PmsmTuning:
     w_o_mech: mechanical-observer double pole (rad/s)
     q_R: dR_s random-walk variance per step (ohm^2); P0_R: its initial variance (ohm^2);
     R_min, R_max: limits of R_s + dR_s (ohm). q_R = P0_R = 0: the paper's 4-state EKF.
+    coast_w_frac: a coasted estimate (prediction only over missing samples) stays VALID only
+    while sigma(w_e) <= coast_w_frac * w_e_n (rated electrical speed) and sigma(theta_e) <=
+    theta_sigma_max; beyond either it is DEGRADED.
     """
 
     method: str
@@ -88,6 +91,7 @@ class PmsmTuning:
     R_max: float = math.inf
     dob_filter_tau: bool = True
     p_floor: float = 1e-14
+    coast_w_frac: float = 0.02
 
     def __post_init__(self) -> None:
         if self.method not in ("exact", "euler"):
@@ -105,7 +109,7 @@ class PmsmTuning:
                     raise ConfigError(f"tuning.{f.name} must be finite numbers, got {v!r}")
                 if f.name != "x0" and e < 0:
                     raise ConfigError(f"tuning.{f.name} must be >= 0, got {v!r}")
-        for name in ("r_i", "T_i", "w_o_mech", "nis_window"):
+        for name in ("r_i", "T_i", "w_o_mech", "nis_window", "coast_w_frac"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"tuning.{name} must be > 0, got {getattr(self, name)!r}")
 

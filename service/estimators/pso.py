@@ -69,7 +69,10 @@ class PsoSettings:
     rad/s; 0: always); estimate_ref: without an encoder speed the reference is the filter's own
     estimate, which depends on the tracked parameters (R_s and speed are jointly unobservable
     near standstill): "hold" skips those rounds (measured: "track" diverges on im-stf-paper),
-    "track" runs them anyway; mode: "sync" or "thread"; parallel: prange over the particles.
+    "track" runs them anyway; mode: "sync" (rounds inline: deterministic, blocks the sample
+    loop ~0.17 s per round), "thread" (a worker thread: the real-time choice) or "auto" (thread
+    for an estimator created for real time, sync otherwise: ``base.create(..., realtime=)``);
+    parallel: prange over the particles.
     """
 
     n_particles: int = 50
@@ -93,7 +96,7 @@ class PsoSettings:
     j_min_dw: float = 0.0
     estimate_ref: str = "hold"
     seed: int = 0
-    mode: str = "sync"
+    mode: str = "auto"
     parallel: bool = False
 
     @property
@@ -110,8 +113,8 @@ class PsoSettings:
             raise ConfigError("pso: window must be >= 10 samples and period >= 1")
         if self.estimate_ref not in ("hold", "track"):
             raise ConfigError(f"pso.estimate_ref must be 'hold' or 'track', got {self.estimate_ref!r}")
-        if self.mode not in ("sync", "thread"):
-            raise ConfigError(f"pso.mode must be 'sync' or 'thread', got {self.mode!r}")
+        if self.mode not in ("auto", "sync", "thread"):
+            raise ConfigError(f"pso.mode must be 'auto', 'sync' or 'thread', got {self.mode!r}")
         for a, b in zip(self.lo, self.hi):
             if not 0.0 < a < b:
                 raise ConfigError("pso: bounds must satisfy 0 < lo < hi")
@@ -394,15 +397,16 @@ class ImParamTracker:
     """Runs swarm rounds on window snapshots, inline (``sync``) or in a worker thread.
 
     ``submit(win, pfix, anchor, disc)`` starts a round (thread mode: if the worker is idle,
-    else the snapshot is dropped; sync mode: runs now). ``poll()`` returns the newest finished
+    else the snapshot is dropped and counted in ``dropped``; sync mode: runs now). ``poll()`` returns the newest finished
     (theta, fitness) once, or None. Results are handed over through a one-slot mailbox; the
     filter applies them between samples.
     """
 
-    def __init__(self, s: PsoSettings) -> None:
+    def __init__(self, s: PsoSettings, mode: str | None = None) -> None:
         self.s = s
         self.swarm = Swarm(s)
-        self.mode = s.mode
+        mode = s.mode if mode is None else mode
+        self.mode = "sync" if mode == "auto" else mode  # a tracker on its own: deterministic
         self._result: tuple[np.ndarray, float] | None = None
         self._lock = threading.Lock()
         self._busy = threading.Event()
