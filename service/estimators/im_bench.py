@@ -245,3 +245,52 @@ def bench_im(quick: bool = False) -> dict[str, float]:
 if __name__ == "__main__":  # pragma: no cover
     for k, v in bench_im().items():
         print(f"{k:26s} {v:.4g}")
+
+
+def bench_stf_pso_realtime(n: int = 20000, quick: bool = False) -> dict[str, float]:
+    """Per-sample cost of ``Estimator.step`` (from Python, as the service calls it) while PSO
+    rounds run: ``stf``, ``stf-pso`` in thread mode (the real-time default of ``create``) and in
+    sync mode, fed at full speed with samples of the sim plant (im-stf-paper with the encoder
+    speed, so that rounds are due every ``period`` samples once warmed up). Returns median,
+    p99, mean and max (us) per variant, the rounds finished / dropped in thread mode, and
+    ``thread_vs_stf_median`` / ``thread_vs_stf_p99``."""
+    from service.estimators.base import Sample, create
+    from sim_ecu.drive import run
+    from sim_ecu.scenario import load_scenario
+
+    if quick:
+        n = min(n, 5000)
+    sc = load_scenario("im-stf-paper")
+    warm = 6000  # past the tracker's warm-up (window + 5 T_r)
+    tr = run(sc.shortened((warm + n + 1) * sc.T_s), seed=1)
+    samples = [Sample(float(tr.t[k]), k, (float(tr.i_s_ab[k, 0]), float(tr.i_s_ab[k, 1])),
+                      (float(tr.u_s_ab[k, 0]), float(tr.u_s_ab[k, 1])), float(tr.w_M_enc[k]))
+               for k in range(warm + n)]
+    res: dict[str, float] = {}
+    clock = time.perf_counter_ns
+    for key, name, realtime in (("stf", "stf", True), ("stf_pso_thread", "stf-pso", True),
+                                ("stf_pso_sync", "stf-pso", False)):
+        est = create(name, sc.params, sc.T_s, realtime=realtime)
+        dt = np.empty(n)
+        try:
+            step = est.step
+            for k in range(warm):
+                step(samples[k])
+            for j in range(n):
+                s = samples[warm + j]
+                t0 = clock()
+                step(s)
+                dt[j] = clock() - t0
+            if name == "stf-pso":
+                res[f"{key}_rounds"] = float(est.tracker.swarm.rounds)
+                res[f"{key}_dropped"] = float(est.dropped_rounds)
+        finally:
+            est.close()
+        dt *= 1e-3
+        res[f"{key}_step_median_us"] = float(np.median(dt))
+        res[f"{key}_step_p99_us"] = float(np.percentile(dt, 99))
+        res[f"{key}_step_mean_us"] = float(dt.mean())
+        res[f"{key}_step_max_us"] = float(dt.max())
+    res["thread_vs_stf_median"] = res["stf_pso_thread_step_median_us"] / res["stf_step_median_us"]
+    res["thread_vs_stf_p99"] = res["stf_pso_thread_step_p99_us"] / res["stf_step_p99_us"]
+    return res

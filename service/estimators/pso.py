@@ -46,6 +46,7 @@ tests, replay and the offline runner).
 from __future__ import annotations
 
 import math
+import os
 import threading
 from dataclasses import dataclass
 
@@ -423,6 +424,13 @@ class ImParamTracker:
             self._thread.start()
 
     def _worker(self) -> None:
+        # the sample loop must win any competition for a core: the worker runs at the lowest
+        # priority (Linux: setpriority on the thread id affects this thread only; no privilege
+        # needed to lower it). A round then takes longer when the machine is busy, never a sample.
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+        except (AttributeError, OSError):  # pragma: no cover - not Linux
+            pass
         while True:
             self._wake.wait()
             self._wake.clear()
