@@ -1,7 +1,9 @@
-"""The PMSM paper's six figures, measured on a trajectory (and a closed-loop runner for them).
+"""The PMSM paper's six figures, measured on a trajectory.
 
 `paper_figures` needs only arrays, so the offline scenario runner can call it on any run of
-a start from standstill to w_ref followed by a load step at t_load. Definitions (speeds in
+a start from standstill to w_ref followed by a load step at t_load; `figures_of_run` and
+`load_estimate_figures` take a `service.scenario.run_closed_loop` result (the project's one
+closed loop: variant "sensorless" = no feed-forward, "sensorless-comp" = TAU_L feed-forward). Definitions (speeds in
 r/min in the result, mechanical):
 
 - speed peak / overshoot: max of the TRUE speed before the load step; overshoot (peak - ref)/ref.
@@ -95,52 +97,26 @@ def paper_figures(t: np.ndarray, w_M: np.ndarray, w_M_hat: np.ndarray, theta_e: 
     }
 
 
-def run_closed_loop(scenario: Any = "pmsm-inertia-paper", algorithm: str | None = "pmsm-ekf",
-                    feed_forward: bool = False, seed: int | None = None, duration: float | None = None,
-                    tuning: Any = None) -> dict[str, np.ndarray]:
-    """Sensorless FOC on `sim_ecu.drive.DriveSimulation`, fed by the estimator's speed and angle
-    (algorithm None: sensored, the estimator runs open loop beside it); with feed_forward the
-    published TAU_L goes to the speed loop as tau_L_ff. Returns per-sample arrays."""
-    from service.estimators.base import Sample, create
-    from sim_ecu.drive import DriveSimulation
-    from sim_ecu.foc import Feedback
-    from sim_ecu.scenario import load_scenario
-
-    sc = load_scenario(scenario) if isinstance(scenario, str) else scenario
-    sim = DriveSimulation(sc, seed=seed)
-    est = create(algorithm or "pmsm-ekf", sc.params, sc.T_s, tuning)
-    n = sim.n_samples if duration is None else min(sim.n_samples, int(round(duration / sc.T_s)))
-    cols = ("t", "w_M", "w_M_hat", "theta_e", "theta_e_hat", "tau_L", "tau_L_hat", "w_M_ref", "state")
-    out = {c: np.empty(n) for c in cols}
-    for k in range(n):
-        m = sim.measure()
-        e = est.step(Sample(m.t, m.k, m.i_s_ab, m.u_s_ab))
-        row = (m.t, m.w_M, e.w_M, m.theta_e, e.theta_e, m.tau_L, e.tau_L, m.w_M_ref, int(e.state))
-        for c, v in zip(cols, row):
-            out[c][k] = v
-        if algorithm is None:
-            sim.actuate(None)
-        else:
-            sim.actuate(Feedback(e.w_M, e.theta_e, e.tau_L if feed_forward else 0.0))
-    return out
-
-
-def figures_of_run(run: dict[str, np.ndarray], t_load: float = 0.4) -> dict[str, float]:
-    """`paper_figures` of a `run_closed_loop` result (w_ref: the reference at t_load)."""
-    k = int(np.searchsorted(run["t"], t_load))
-    w_ref = float(run["w_M_ref"][max(0, k - 1)])
-    return paper_figures(run["t"], run["w_M"], run["w_M_hat"], run["theta_e"], run["theta_e_hat"],
+def figures_of_run(run: Any, t_load: float = 0.4) -> dict[str, float]:
+    """`paper_figures` of a closed-loop run (`service.scenario.run_closed_loop`'s `RunResult`;
+    w_ref: the reference at t_load)."""
+    t = run.t
+    k = int(np.searchsorted(t, t_load))
+    w_ref = float(run.truth["w_M_ref"][max(0, k - 1)])
+    return paper_figures(t, run.truth["w_M"], run.est.w_M, run.truth["theta_e"], run.est.theta_e,
                          w_ref, t_load)
 
 
-def load_estimate_figures(run: dict[str, np.ndarray], t_load: float = 0.4, settle: float = 0.1) -> dict[str, float]:
-    """Published TAU_L against the true load from t_load + settle to the end: mean error (% of
-    the step) and standard deviation (N m, noise)."""
-    m = run["t"] >= t_load + settle
-    step = float(run["tau_L"][m].mean())
-    err = run["tau_L_hat"][m] - run["tau_L"][m]
+def load_estimate_figures(run: Any, t_load: float = 0.4, settle: float = 0.1) -> dict[str, float]:
+    """Published TAU_L against the true load from t_load + settle to the end of a `RunResult`:
+    mean error (% of the step) and standard deviation (N m, noise)."""
+    m = run.t >= t_load + settle
+    tau = run.truth["tau_L"][m]
+    tau_hat = run.est.tau_L[m]
+    step = float(tau.mean())
+    err = tau_hat - tau
     return {"tau_L_err_pct": 100.0 * float(err.mean()) / step if step else math.nan,
-            "tau_L_noise_Nm": float(run["tau_L_hat"][m].std())}
+            "tau_L_noise_Nm": float(tau_hat.std())}
 
 
 def markdown_table(ours: dict[str, dict[str, float]]) -> str:
@@ -157,9 +133,11 @@ def markdown_table(ours: dict[str, dict[str, float]]) -> str:
 
 
 if __name__ == "__main__":
+    from service.scenario import run_closed_loop  # the one closed loop (no import cycle: lazy)
+
     runs = {
-        "EKF": run_closed_loop(feed_forward=False),
-        "EKF+DOB ff": run_closed_loop(feed_forward=True),
-        "EKF+mech ff": run_closed_loop(algorithm="pmsm-ekf-mech", feed_forward=True),
+        "EKF": run_closed_loop("pmsm-inertia-paper", "pmsm-ekf", "sensorless"),
+        "EKF+DOB ff": run_closed_loop("pmsm-inertia-paper", "pmsm-ekf", "sensorless-comp"),
+        "EKF+mech ff": run_closed_loop("pmsm-inertia-paper", "pmsm-ekf-mech", "sensorless-comp"),
     }
     print(markdown_table({k: {**figures_of_run(v), **load_estimate_figures(v)} for k, v in runs.items()}))

@@ -9,9 +9,10 @@ import pytest
 from service.estimators.base import SampleBatch
 from service.estimators.disturbance import DisturbanceObserver, MechanicalObserver, mech_observer_gains
 from service.estimators.pmsm_ekf import PmsmEkf, PmsmEkfMech
-from service.estimators.pmsm_figures import figures_of_run, run_closed_loop
+from service.estimators.pmsm_figures import figures_of_run, load_estimate_figures
 from service.estimators.pmsm_tuning import derive_tuning
 from service.machines import PmsmParams, Rating
+from service.scenario import run_closed_loop
 from sim_ecu.foc import Feedback, FocController
 from sim_ecu.plants.pmsm import PmsmPlant
 from sim_ecu.scenario import load_scenario
@@ -96,9 +97,11 @@ def test_observers_on_the_ekf_estimate_recover_the_load_step(load_run, cls):
 
 
 def test_feed_forward_cuts_the_speed_dip_in_closed_loop():
-    no_ff = figures_of_run(run_closed_loop("pmsm-inertia-paper", feed_forward=False, duration=0.5))
-    ff = figures_of_run(run_closed_loop("pmsm-inertia-paper", feed_forward=True, duration=0.5))
-    assert ff["speed_dip_rpm"] < 0.8 * no_ff["speed_dip_rpm"]
+    no_ff = run_closed_loop("pmsm-inertia-paper", "pmsm-ekf", "sensorless", duration=0.5)
+    ff = run_closed_loop("pmsm-inertia-paper", "pmsm-ekf", "sensorless-comp", duration=0.5)
+    assert figures_of_run(ff)["speed_dip_rpm"] < 0.8 * figures_of_run(no_ff)["speed_dip_rpm"]
+    # the feed-forward is the published load estimate: it tracks the step (within 10 %)
+    assert abs(load_estimate_figures(ff, settle=0.05)["tau_L_err_pct"]) < 10.0
 
 
 def test_feed_forward_brings_the_speed_back_sooner_without_dead_time():
@@ -106,8 +109,8 @@ def test_feed_forward_brings_the_speed_back_sooner_without_dead_time():
     # so); the recovery claim is checked on the same scenario with an ideal inverter
     sc = load_scenario("pmsm-inertia-paper")
     sc = dataclasses.replace(sc, noise=dataclasses.replace(sc.noise, dead_time_voltage=0.0))
-    no_ff = figures_of_run(run_closed_loop(sc, feed_forward=False))
-    ff = figures_of_run(run_closed_loop(sc, feed_forward=True))
+    no_ff = figures_of_run(run_closed_loop(sc, "pmsm-ekf", "sensorless"))
+    ff = figures_of_run(run_closed_loop(sc, "pmsm-ekf", "sensorless-comp"))
     assert ff["speed_dip_rpm"] < 0.6 * no_ff["speed_dip_rpm"]
     assert ff["back_at_rated_s"] < no_ff["back_at_rated_s"]
     assert ff["load_step_recovery_s"] < no_ff["load_step_recovery_s"]
