@@ -61,6 +61,12 @@ def _im(quick: bool) -> dict[str, Any]:
     return bench_im(quick=quick)
 
 
+def _im_realtime(quick: bool) -> dict[str, Any]:
+    from service.estimators.im_bench import bench_stf_pso_realtime
+
+    return bench_stf_pso_realtime(quick=quick)
+
+
 def _pmsm(quick: bool) -> dict[str, Any]:
     from service.estimators.pmsm_bench import bench_pmsm
 
@@ -81,6 +87,7 @@ PARTS: list[Part] = [
     Part("codec", _codec, "frame codec (fast path vs cantools)"),
     Part("plant", _plant, "sim ECU plant + FOC"),
     Part("im", _im, "induction-machine filters and PSO"),
+    Part("im-rt", _im_realtime, "stf-pso per-step cost while PSO rounds run (thread vs sync)"),
     Part("pmsm", _pmsm, "PMSM EKF"),
     Part("service", _service, "service between processes, and a bare echo"),
     Part("zenoh", lambda quick: {}, "zenoh publishing cost (needs the service figure)"),

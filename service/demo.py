@@ -147,7 +147,7 @@ def can_path_run(scenario, algorithm: str | None, fd: bool = False, seed: int | 
     from sim_ecu.ecu import startup_feedback
 
     algorithm = algorithm or default_name(scenario.params.type)
-    inner = create(algorithm, scenario.params, scenario.T_s)
+    inner = create(algorithm, scenario.params, scenario.T_s, realtime=False)
     est = CanPathEstimator(inner, fd, startup_feedback(DriveSimulation(scenario, seed=seed)), quantise=quantise)
     try:
         return run_closed_loop(scenario, algorithm, "sensorless", seed=seed, estimator=est)
