@@ -88,6 +88,7 @@ def guest_script(*, repo: str, python: str, rundir: str, numba_cache: str,
         "PYTHONFAULTHANDLER": "1",       # SIGABRT from the in-guest timeout dumps tracebacks
         "FLUXTRACK_IN_VCAN_VM": "1",
         "FLUXTRACK_VCAN_CHANNEL": "vcan0",
+        "FLUXTRACK_VM_RUNDIR": rundir,   # read-write: tests may leave logs here for the host
     }
     env.update(extra_env or {})
     lines = [
@@ -140,6 +141,16 @@ def map_exit(pytest_rc: int | None, user_selection: bool = False) -> int:
     if pytest_rc == 5 and user_selection:
         return EXIT_PASS
     return EXIT_PASS if pytest_rc == 0 else EXIT_FAIL
+
+
+def warm_command(given: str | None, python: str, no_warm: bool = False) -> str | None:
+    """The host-side numba warm-up command: ``given`` (--warm-numba / FLUXTRACK_VM_WARM_CMD; ''
+    means none), else the default ``<python> deploy/vcan-vm/warm_numba.py``."""
+    if no_warm:
+        return None
+    if given is not None:
+        return given.strip() or None
+    return shlex.join([python, str(HERE / "warm_numba.py")])
 
 
 def read_exit_code(rundir: Path) -> int | None:
@@ -265,7 +276,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warm-numba", metavar="CMD", default=os.environ.get("FLUXTRACK_VM_WARM_CMD"),
                     help="shell command run on the host first with the guest's NUMBA_CPU_NAME/"
                          "NUMBA_CACHE_DIR, to fill the numba cache so the slow guest does not JIT "
-                         "(env FLUXTRACK_VM_WARM_CMD)")
+                         "(env FLUXTRACK_VM_WARM_CMD; default: <python> deploy/vcan-vm/warm_numba.py, "
+                         "which calls every kernel the vcan tier uses; '' or --no-warm-numba: none)")
+    ap.add_argument("--no-warm-numba", action="store_true", help="skip the host-side numba warm-up")
     ap.add_argument("--summary", action="store_true",
                     help="don't stream the console; print only a one-line summary (and the "
                          "pytest log tail on failure)")
@@ -307,11 +320,12 @@ def main(argv: list[str] | None = None) -> int:
         guest_timeout=max(a.timeout - BOOT_ALLOWANCE, a.timeout / 2)))
 
     t_start = time.monotonic()
-    if a.warm_numba:
+    warm_cmd = warm_command(a.warm_numba, python, no_warm=a.no_warm_numba)
+    if warm_cmd:
         env = dict(os.environ, NUMBA_CPU_NAME="generic", NUMBA_CACHE_DIR=str(numba_cache))
         env.pop("NUMBA_CPU_FEATURES", None)
         tw = time.monotonic()
-        r = subprocess.run(a.warm_numba, shell=True, cwd=repo, env=env,
+        r = subprocess.run(warm_cmd, shell=True, cwd=repo, env=env,
                            stdout=subprocess.DEVNULL if a.summary else None, stderr=subprocess.STDOUT)
         print(f"vcan-vm: numba warm-up rc {r.returncode} in {time.monotonic() - tw:.1f}s", flush=True)
 
