@@ -165,8 +165,8 @@ class HealthMonitor:
         self.every = s.check_every
         self._blocks = s.window // s.check_every
         self._n_detect = max(1, math.ceil(s.t_detect / (s.check_every * self.T_s) - 1e-9))
-        self._nis_ring = np.zeros(self._blocks)
-        self._err_ring = np.full(self._blocks, np.nan)
+        self._nis_ring = [0.0] * self._blocks  # plain floats: cheaper than numpy at this size
+        self._err_ring = [math.nan] * self._blocks
         self._ring_i = 0
         self._ring_n = 0
         # hot-path accumulators
@@ -225,14 +225,15 @@ class HealthMonitor:
             if self._action_at >= 0:
                 self._valid_since_action = True
             if self._ring_n == self._blocks:
-                self.nis_mean = float(self._nis_ring.mean())
+                self.nis_mean = sum(self._nis_ring) / self._blocks
                 if self.nis_mean > self.nis_hi:
                     problem = f"mean NIS {self.nis_mean:.2f} over {s.window} samples above the chi-square band ({self.nis_hi:.2f})"
                     self.nis_high += 1
                 elif self.nis_mean < self.nis_lo:
                     self.nis_low += 1
-                if problem is None and not np.isnan(self._err_ring).any():
-                    self.speed_err = float(self._err_ring.mean())
+                err = sum(self._err_ring) / self._blocks  # NaN when a block had no encoder speed
+                if problem is None and err == err:
+                    self.speed_err = err
                     if self.speed_err > self.speed_tol:
                         problem = (f"speed {self.speed_err:.1f} rad/s off the encoder "
                                    f"(mean over {s.window} samples, limit {self.speed_tol:.1f})")

@@ -123,8 +123,9 @@ def bit_errors(frames: Sequence[Frame], k: int, limit: int | None = None, seed: 
                 und_rx += 1
         if progress is not None:
             progress(len(pats))
-    return DetectionCount(f"{k}-bit", trials, und_crc, und_rx, payloads=len(frames) - 1,
-                          exhaustive=limit is None, expected_crc=0.0, expected_rx=0.0)
+    und, tot = syndrome_undetected(k, frames[0]) if k <= 3 else (None, None)
+    return DetectionCount(f"{k}-bit", trials, und_crc, und_rx, payloads=len(frames) - 1, exhaustive=limit is None,
+                          expected_crc=None if und is None else und / tot, expected_rx=0.0 if und == 0 else None)
 
 
 def syndrome_undetected(k: int, frame: Frame | None = None) -> tuple[int, int]:

@@ -28,6 +28,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+SQRT3 = 3.0 ** 0.5
+
 from service.health import HealthGuard, HealthSettings
 
 
@@ -140,8 +142,9 @@ def run_cases(quick: bool = False, settings: HealthSettings | None = None,
 
 
 def bench_health(n: int = 20000, repeats: int = 5, algorithm: str = "stf") -> dict[str, float]:
-    """Per-sample cost of est.step alone and under HealthGuard (same recorded samples, us,
-    medians over `repeats`), and their ratio - 1 (the hot-path overhead of health supervision)."""
+    """Per-sample cost of est.step alone and under HealthGuard (same recorded samples, us), and
+    the median ratio - 1 of interleaved 500-sample chunks (the hot-path overhead of health);
+    the same for the pipeline decode DRIVE_SAMPLE -> Sample -> step -> encode EST_STATE."""
     from service.estimators.base import Sample, create
     from service.scenario import load, run_closed_loop
 
@@ -151,43 +154,50 @@ def bench_health(n: int = 20000, repeats: int = 5, algorithm: str = "stf") -> di
     samples = [Sample(float(rec.t[k]), k, (float(rec.meas["i_s_ab"][k, 0]), float(rec.meas["i_s_ab"][k, 1])),
                       (float(rec.meas["u_s_ab"][k, 0]), float(rec.meas["u_s_ab"][k, 1])),
                       float(rec.meas["w_M_enc"][k])) for k in range(len(rec.t))]
-    plain, guarded = [], []
-    for _ in range(repeats):
-        for label, out in (("plain", plain), ("guarded", guarded)):
-            est = create(algorithm, sc.params, T_s)
-            step = est.step if label == "plain" else HealthGuard(est, sc.params, T_s, algorithm).step
-            t0 = time.perf_counter()
-            for s in samples:
-                step(s)
-            out.append((time.perf_counter() - t0) / len(samples) * 1e6)
-            est.close()
-    a, b = statistics.median(plain), statistics.median(guarded)
-    # the service's per-sample path without bus I/O: decode DRIVE_SAMPLE -> Sample -> step -> encode EST_STATE
     from dbc.codec import Codec
 
     codec = Codec.load(0)
     enc_in = codec.encoder("DRIVE_SAMPLE")
-    frames = [enc_in.encode(s.i_s_ab[0], (2 * s.i_s_ab[1] * 0.8660254037844386 - s.i_s_ab[0]) / 2, *s.u_s_ab) for s in samples]
     fid = enc_in.frame_id
-    pipe = {"plain": [], "guarded": []}
-    for _ in range(repeats):
-        for label in ("plain", "guarded"):
-            est = create(algorithm, sc.params, T_s)
-            step = est.step if label == "plain" else HealthGuard(est, sc.params, T_s, algorithm).step
-            rx = codec.receiver()
-            decode = rx.decode
-            out = codec.encoder("EST_STATE").encode
-            t0 = time.perf_counter()
-            for k, data in enumerate(frames):
-                r = decode(fid, data, False)
-                v = r[1]
-                e = step(Sample(k * T_s, k, (v[0], (v[0] + 2.0 * v[1]) * 0.5773502691896258), (v[2], v[3]), samples[k].w_M_meas))
-                out(e.w_M, e.theta_e, e.psi_r)
-            pipe[label].append((time.perf_counter() - t0) / len(frames) * 1e6)
-            est.close()
-    c, d = statistics.median(pipe["plain"]), statistics.median(pipe["guarded"])
-    return {"step_us": round(a, 3), "guarded_us": round(b, 3), "overhead": round(b / a - 1.0, 4),
-            "pipeline_us": round(c, 3), "pipeline_guarded_us": round(d, 3), "pipeline_overhead": round(d / c - 1.0, 4)}
+    frames = [enc_in.encode(s.i_s_ab[0], (SQRT3 * s.i_s_ab[1] - s.i_s_ab[0]) / 2, *s.u_s_ab) for s in samples]
+    enc_out = codec.encoder("EST_STATE").encode
+
+    def pipeline(step, decode, lo, hi):
+        for k in range(lo, hi):
+            v = decode(fid, frames[k], False)[1]
+            e = step(Sample(k * T_s, k, (v[0], (v[0] + 2.0 * v[1]) / SQRT3), (v[2], v[3]), samples[k].w_M_meas))
+            enc_out(e.w_M, e.theta_e, e.psi_r)
+
+    def direct(step, decode, lo, hi):
+        for k in range(lo, hi):
+            step(samples[k])
+
+    out: dict[str, float] = {}
+    chunk = 500
+    for label, body in (("", direct), ("pipeline_", pipeline)):
+        # plain and guarded interleaved chunk by chunk (the machine is shared: load drifts)
+        ratios, t_plain, t_guard = [], [], []
+        for _ in range(repeats):
+            a = create(algorithm, sc.params, T_s)
+            b = create(algorithm, sc.params, T_s)
+            guard = HealthGuard(b, sc.params, T_s, algorithm)
+            da, db = codec.receiver().decode, codec.receiver().decode
+            for lo in range(0, len(samples), chunk):
+                hi = min(len(samples), lo + chunk)
+                t0 = time.perf_counter()
+                body(a.step, da, lo, hi)
+                t1 = time.perf_counter()
+                body(guard.step, db, lo, hi)
+                t2 = time.perf_counter()
+                t_plain.append((t1 - t0) / (hi - lo))
+                t_guard.append((t2 - t1) / (hi - lo))
+                ratios.append((t2 - t1) / (t1 - t0))
+            a.close()
+            guard.close()
+        out[f"{label}step_us" if label == "" else "pipeline_us"] = round(statistics.median(t_plain) * 1e6, 3)
+        out["guarded_us" if label == "" else "pipeline_guarded_us"] = round(statistics.median(t_guard) * 1e6, 3)
+        out["overhead" if label == "" else "pipeline_overhead"] = round(statistics.median(ratios) - 1.0, 4)
+    return out
 
 
 def results_rows(results: Sequence[HealthResult]) -> list[dict]:

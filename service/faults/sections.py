@@ -11,8 +11,14 @@ def _rate_row(c: E.DetectionCount) -> dict:
     def exp(p):
         return "-" if p is None else f"{100 * p:.4f} %"
 
-    crc_ok = "-" if c.expected_crc is None or c.expected_crc == 0 else (
-        "yes" if E.binomial_consistent(c.undetected_crc, c.trials, c.expected_crc) else "NO")
+    if c.expected_crc is None:
+        crc_ok = "-"
+    elif c.exhaustive:  # an exact count: the measured patterns must be exactly the predicted ones
+        crc_ok = "yes (exact)" if c.undetected_crc == round(c.expected_crc * c.trials) else "NO"
+    elif c.expected_crc == 0:
+        crc_ok = "yes" if c.undetected_crc == 0 else "NO"
+    else:
+        crc_ok = "yes" if E.binomial_consistent(c.undetected_crc, c.trials, c.expected_crc) else "NO"
     return {
         "corruption": c.kind + (" (exhaustive)" if c.exhaustive else ""), "payloads": c.payloads, "trials": c.trials,
         "undetected, CRC only": c.undetected_crc, "rate CRC only [95 % CI]": E.fmt_rate(c.undetected_crc, c.trials),
@@ -44,7 +50,7 @@ def e2e_detection(quick: bool) -> SectionResult:
         "exhaustive decode count). The CRC verdict does not depend on the payload (linear code); the counter adds the "
         "payload dependence. On a real bus CAN's own CRC-15 (HD 6) catches wire errors first; E2E guards the path beyond.",
         "Random payload: theory 2^-8 (CRC only) and 3/16 x 2^-8 (a random counter nibble passes for 3 of 16 values: "
-        "delta 1..max_delta). Burst: 9..64 bits, theory per burst length (2^-7 at 9 bits, 2^-8 above). "
+        "delta 1..max_delta). k-bit theory: the fraction of k-bit patterns with zero syndrome (by linearity). Burst: 9..64 bits, theory per burst length (2^-7 at 9 bits, 2^-8 above). "
         "'consistent': measured count inside the 99.9 % binomial band of the theory.",
     ]
     return SectionResult("E2E: detection of corrupted frames", rows, notes)
