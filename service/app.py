@@ -16,6 +16,7 @@ every estimator built.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import queue
@@ -27,10 +28,13 @@ from dataclasses import replace
 from typing import Any, Callable, Sequence
 
 import can
+import numpy as _np
 
 from service.bus import add_bus_arguments, bus_kwargs_from_args, open_bus
 from service.config import DriveSettings, ServiceConfig, apply_overrides, load_config
-from service.estimators.base import ALGORITHM_IDS, Estimate, EstimatorState, Sample, SpeedReference
+from service.estimators.base import (ALGORITHM_IDS, Estimate, EstimatorState, Sample, SampleBatch,
+                                     SpeedReference)
+from service.frame_io import frame_io
 from service.logs import event, flush as flush_logs, setup_logging
 from service.machines import ConfigError
 from service.publish.base import Publisher, StatusSnapshot
@@ -38,7 +42,11 @@ from service.supervision import COAST, RESET, DriveSupervisor, finite_estimate, 
 
 _ALGO_BY_ID = {v: k for k, v in ALGORITHM_IDS.items()}
 _INPUT_MESSAGES = ("DRIVE_SAMPLE", "DRIVE_SAMPLE_FD", "DRIVE_ENCODER", "DRIVE_STATUS", "EST_COMMAND")
-_OUTPUT_MESSAGES = ("EST_STATE", "EST_STATE_FD", "EST_PARAMS", "EST_STATUS", "SIM_TRUTH")
+_OUTPUT_MESSAGES = ("EST_STATE", "EST_STATE_FD", "EST_PARAMS", "EST_STATUS", "EST_LOAD", "SIM_TRUTH")
+_HEALTH = tuple(EstimatorState)  # by value
+_hypot = math.hypot
+_SPEED_REFS = tuple(SpeedReference)
+Handler = Callable[[int, bytes, bool, float], None]  # (arbitration_id, data, is_fd, t_rx)
 
 
 # ------------------------------------------------------------------------------ CLI
@@ -65,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = replace(cfg, zenoh=replace(cfg.zenoh, enabled=False))
     svc = Service(cfg)
     svc.open()
+    svc.manage_gc()
     stop = threading.Event()
 
     def on_signal(signum: int, frame: Any) -> None:
@@ -170,6 +179,7 @@ class DrivePipe:
         self.enc_params = enc("EST_PARAMS")
         self.enc_status = enc("EST_STATUS")
         self.fd_out = svc.cfg.publish.fd
+        self.use_run_batch = True  # FD rows through Estimator.run_batch (False: one step per row)
         self.id_state, self.id_state_fd = self.enc_state.frame_id, self.enc_state_fd.frame_id
         self.id_params, self.id_status = self.enc_params.frame_id, self.enc_status.frame_id
         m = d.input
@@ -188,8 +198,9 @@ class DrivePipe:
             self.source = ForeignSource(m, load_dbc(m.dbc), self.T_s, self.sup.reject)
 
     # ---- frame handlers (hot path) ---------------------------------------------------------
-    def handlers(self, commands: bool) -> dict[int, Callable[[can.Message], None]]:
-        out: dict[int, Callable[[can.Message], None]] = {}
+    def handlers(self, commands: bool) -> dict[int, Handler]:
+        """Frame id -> handler(arbitration_id, data, is_fd, t_rx); t_rx: the reception timestamp (s)."""
+        out: dict[int, Handler] = {}
         if self.source is None:
             fid = self.codec.frame_id
             out[fid("DRIVE_SAMPLE")] = self.on_sample
@@ -204,10 +215,10 @@ class DrivePipe:
             out[self.codec.frame_id("EST_COMMAND")] = self.on_command
         return out
 
-    def on_sample(self, msg: can.Message) -> None:
+    def on_sample(self, fid: int, data: bytes, is_fd: bool, t_rx: float) -> None:
         sup = self.sup
         sup.frames_in += 1
-        r = self.decode(msg.arbitration_id, msg.data, msg.is_fd)
+        r = self.decode(fid, data, is_fd)
         if not r.ok:
             sup.reject(r.kind.name, r.detail)
             return
@@ -216,13 +227,13 @@ class DrivePipe:
         disc = r[4] is self._INITIAL and self.seq >= 0
         self.seq += 1 + lost
         i_s_ab, u_s_ab = self.convert(r[1])
-        self.step(Sample(self.seq * self.T_s, self.seq, i_s_ab, u_s_ab, self.w_M_meas), lost, disc, msg.timestamp)
-        self.publish_last(msg.timestamp)
+        self.step(Sample(self.seq * self.T_s, self.seq, i_s_ab, u_s_ab, self.w_M_meas), lost, disc, t_rx)
+        self.publish_last(t_rx)
 
-    def on_sample_fd(self, msg: can.Message) -> None:
+    def on_sample_fd(self, fid: int, data: bytes, is_fd: bool, t_rx: float) -> None:
         sup = self.sup
         sup.frames_in += 1
-        r = self.decode(msg.arbitration_id, msg.data, msg.is_fd)
+        r = self.decode(fid, data, is_fd)
         if not r.ok:
             sup.reject(r.kind.name, r.detail)
             return
@@ -236,8 +247,14 @@ class DrivePipe:
                 self.seq = seq - 1
         conv, T_s, w = self.convert_row, self.T_s, self.w_M_meas
         batch = self.fd_out != "off"
+        rows = r[5]
+        if batch and self.use_run_batch and len(rows) > 1 and seq > self.seq:
+            rows_out = self._step_rows(seq, rows, t_rx)
+            if rows_out:
+                self.publish_batch(rows_out, t_rx)
+            return
         rows_out = [] if batch else None
-        for row in r[5]:
+        for row in rows:
             if seq <= self.seq:  # a batch overlapping what we already have
                 sup.reject("WRONG_SEQUENCE", f"DRIVE_SAMPLE_FD row {seq} after {self.seq}")
                 seq += 1
@@ -245,30 +262,89 @@ class DrivePipe:
             gap = seq - self.seq - 1 if self.seq >= 0 else 0
             self.seq = seq
             i_s_ab, u_s_ab = conv(row)
-            e = self.step(Sample(seq * T_s, seq, i_s_ab, u_s_ab, w), gap, False, msg.timestamp)
+            e = self.step(Sample(seq * T_s, seq, i_s_ab, u_s_ab, w), gap, False, t_rx)
             if e is not None:
                 if batch:
                     rows_out.append(e)
                 else:
-                    self.publish_last(msg.timestamp)
+                    self.publish_last(t_rx)
             seq += 1
         if batch and rows_out:
-            self.publish_batch(rows_out, msg.timestamp)
+            self.publish_batch(rows_out, t_rx)
 
-    def on_foreign(self, msg: can.Message) -> None:
+    def _step_rows(self, seq0: int, rows: Sequence[Sequence[float]], t_rx: float) -> list[Estimate]:
+        """A batch of consecutive new samples seq0.. through `Estimator.run_batch` (one compiled
+        call instead of one `step` per row; the same estimates). Supervision per row exactly as
+        `step`: the first row carries the gap; a non-finite row resets the estimator and the rows
+        after it are stepped one by one from the reset state, as they would have been."""
+        sup, est, T_s, w = self.sup, self.est, self.T_s, self.w_M_meas
+        n = len(rows)
+        conv = self.convert_row
+        pairs = [conv(row) for row in rows]
+        gap = seq0 - self.seq - 1 if self.seq >= 0 else 0
+        act = sup.on_sample(gap, False, t_rx)
+        if act:
+            if act == COAST:
+                coast(est, gap, self.last_u)
+            elif act == RESET:
+                est.reset()
+        t = [(seq0 + k) * T_s for k in range(n)]
+        b = est.run_batch(SampleBatch(
+            t=_np.array(t), i_s_ab=_np.array([p[0] for p in pairs]), u_s_ab=_np.array([p[1] for p in pairs]),
+            w_M_meas=None if w is None else _np.full(n, w)))
+        w_M, w_m, psi = b.w_M.tolist(), b.w_m.tolist(), b.psi_r_ab.tolist()
+        tau_L, R_s, L_s, J = b.tau_L.tolist(), b.R_s.tolist(), b.L_s.tolist(), b.J.tolist()
+        lam, nis, state = b.lam.tolist(), b.nis.tolist(), b.state.tolist()
+        ref = b.extra.get("speed_ref")
+        ref = ref.tolist() if ref is not None else [0] * n
+        # the IM filters' step takes the angle of the rotor flux with math.atan2 (np.arctan2 may
+        # differ in the last bit); the PMSM filters' angle is a state
+        theta = None if est.params.type == "induction" else b.theta_e.tolist()
+        out: list[Estimate] = []
+        atan2 = math.atan2
+        for k in range(n):
+            seq = seq0 + k
+            self.seq = seq
+            if k:
+                sup.on_sample(0, False, t_rx)  # consecutive, same reception: always STEP
+            pa, pb = psi[k]
+            e = Estimate(t[k], seq, w_M[k], w_m[k], atan2(pb, pa) if theta is None else theta[k], (pa, pb),
+                         tau_L[k], R_s[k], L_s[k], J[k],
+                         lam[k], nis[k], _HEALTH[state[k]], _SPEED_REFS[ref[k]])
+            self.last_u = pairs[k][1]
+            if not finite_estimate(e):
+                sup.on_nonfinite()
+                est.reset()
+                self.last = None
+                for j in range(k + 1, n):  # from the reset state, as `step` would have gone on
+                    self.seq = seq0 + j
+                    i_s_ab, u_s_ab = pairs[j]
+                    e = self.step(Sample(t[j], seq0 + j, i_s_ab, u_s_ab, w), 0, False, t_rx)
+                    if e is not None:
+                        out.append(e)
+                return out
+            state_k = sup.publish_state(e.state)
+            if state_k is not e.state:
+                e = replace(e, state=state_k)
+            sup.state = state_k
+            self.last = e
+            out.append(e)
+        return out
+
+    def on_foreign(self, fid: int, data: bytes, is_fd: bool, t_rx: float) -> None:
         sup = self.sup
         sup.frames_in += 1
-        s = self.source.feed(msg.arbitration_id, msg.data, msg.timestamp)
+        s = self.source.feed(fid, data, t_rx)
         if s is None:
             return
         sup.decoded += 1
         gap = s.seq - self.seq - 1 if self.seq >= 0 else 0
         self.seq = s.seq
-        self.step(s, gap, False, msg.timestamp)
-        self.publish_last(msg.timestamp)
+        self.step(s, gap, False, t_rx)
+        self.publish_last(t_rx)
 
-    def on_encoder(self, msg: can.Message) -> None:
-        r = self.decode(msg.arbitration_id, msg.data, msg.is_fd)
+    def on_encoder(self, fid: int, data: bytes, is_fd: bool, t_rx: float) -> None:
+        r = self.decode(fid, data, is_fd)
         self.sup.frames_in += 1
         if r.ok:
             self.sup.decoded += 1
@@ -276,8 +352,8 @@ class DrivePipe:
         else:
             self.sup.reject(r.kind.name, r.detail)
 
-    def on_drive_status(self, msg: can.Message) -> None:
-        r = self.decode(msg.arbitration_id, msg.data, msg.is_fd)
+    def on_drive_status(self, fid: int, data: bytes, is_fd: bool, t_rx: float) -> None:
+        r = self.decode(fid, data, is_fd)
         self.sup.frames_in += 1
         if not r.ok:
             self.sup.reject(r.kind.name, r.detail)
@@ -291,8 +367,8 @@ class DrivePipe:
             self._warned_T_s = True
             event(self.svc.log, "t_s_mismatch", 30, drive=self.id, drive_T_s=T_s, configured_T_s=self.T_s)
 
-    def on_command(self, msg: can.Message) -> None:
-        r = self.decode(msg.arbitration_id, msg.data, msg.is_fd)
+    def on_command(self, fid: int, data: bytes, is_fd: bool, t_rx: float) -> None:
+        r = self.decode(fid, data, is_fd)
         self.sup.frames_in += 1
         if not r.ok:
             self.sup.reject(r.kind.name, r.detail)
@@ -337,7 +413,8 @@ class DrivePipe:
         sup = self.sup
         if may_publish_on_can(e.state):
             if svc.can_out:
-                svc.send(self.id_state, self.enc_state.encode(e.w_M, e.theta_e, e.psi_r), False)
+                pa, pb = e.psi_r_ab
+                svc.send(self.id_state, self.enc_state.encode(e.w_M, e.theta_e, _hypot(pa, pb)), False)
             sup.published += 1
         else:
             sup.suppressed += 1
@@ -371,7 +448,7 @@ class DrivePipe:
             sup.late += 1
 
     def _send_fd(self, run: list[Estimate]) -> None:
-        data = self.enc_state_fd.encode_batch(run[0].seq, [(e.w_M, e.theta_e, e.psi_r) for e in run])
+        data = self.enc_state_fd.encode_batch(run[0].seq, [(e.w_M, e.theta_e, _hypot(*e.psi_r_ab)) for e in run])
         self.svc.send(self.id_state_fd, data, True)
 
     # ---- commands (CAN or zenoh, always on the loop thread) ----------------------------------
@@ -486,7 +563,9 @@ class Service:
         self.recorder = None
         self.commands: "queue.SimpleQueue[tuple[int, dict[str, Any]]]" = queue.SimpleQueue()
         self.service_counters = {"unknown_id": 0, "foreign_drive": 0, "ignored": 0, "send_errors": 0}
-        self._handlers: dict[int, Callable[[can.Message], None]] = {}
+        self._handlers: dict[int, Handler] = {}
+        self.io: Any = None
+        self._gc_managed = False
         self._ignore: set[int] = set()
         self._closed = False
         self.started = time.time()
@@ -499,7 +578,7 @@ class Service:
             self._handlers.update(d.handlers(cfg.publish.commands))
             for name in _OUTPUT_MESSAGES + _INPUT_MESSAGES:
                 fid = d.codec.frame_id(name)
-                if fid not in self._handlers:
+                if name in d.codec.names and fid not in self._handlers:
                     self._ignore.add(fid)  # our own outputs (echoed by udp_multicast), SIM_TRUTH, ...
         if cfg.log.record:
             from service.recorder import Recorder
@@ -511,6 +590,8 @@ class Service:
                 kwargs.setdefault("can_filters", self.can_filters())
             self.bus = open_bus(kwargs)
             _enlarge_udp_buffer(self.bus)
+        # own outputs and other ignored ids are skipped before any decoding where the bus allows
+        self.io = frame_io(self.bus, self._ignore, self.service_counters, want_msg=self.recorder is not None)
         if self._make_publishers and cfg.zenoh.enabled:
             from service.publish.zenoh_pub import ZenohPublisher
 
@@ -519,7 +600,19 @@ class Service:
                                                   command_handler=self._zenoh_command))
         event(self.log, "started", drives=",".join(f"{d.id}:{d.algorithm}" for d in self.drives),
               bus=_describe_bus(self.cfg.bus), record=cfg.log.record or "-",
-              zenoh=bool(self.publishers), can_out=self.can_out)
+              zenoh=bool(self.publishers), can_out=self.can_out, fast_io=self.io.fast)
+
+    def manage_gc(self) -> None:
+        """For a process that is this service (`fluxtrack serve`): the start-up heap (numba,
+        cantools, zenoh) is moved out of the cyclic collector's view (`gc.freeze`), automatic
+        collections are made rare, and the loop collects at its status ticks instead (young
+        generations every tick, all every ~1 s), so that no collection lands on a sample.
+        Per-sample objects are acyclic and freed by reference counting. Process-wide: not for
+        a service embedded in another program (tests, demo)."""
+        gc.collect()
+        gc.freeze()
+        gc.set_threshold(100_000, 1_000, 1_000)
+        self._gc_managed = True
 
     def can_filters(self) -> list[dict[str, Any]]:
         """Kernel filters: the input messages of all 16 drive ids (mask 0x7F0), so frames of
@@ -555,22 +648,25 @@ class Service:
         next_params = t0 + params_T
         next_report = t0 + report_T if report_T else math.inf
         next_tick = min(next_status, next_params, t_end)
-        recv = bus.recv
+        recv = self.io.recv
         stop_set = stop.is_set
         timeout = min(0.05, status_T / 2)
+        gc_every = max(1, round(1.0 / status_T))  # a young-generation sweep per status tick, a full one per ~1 s
+        ticks = 0
         try:
             while not stop_set():
-                msg = recv(timeout)
-                if msg is not None:
+                r = recv(timeout)
+                if r is not None:
+                    fid = r[0]
                     if rec is not None:
-                        rec.add(msg)
-                    h = get(msg.arbitration_id)
+                        rec.add(r[4])
+                    h = get(fid)
                     if h is not None:
-                        h(msg)
-                    elif msg.arbitration_id in ignore:
+                        h(fid, r[1], r[2], r[3])
+                    elif fid in ignore:
                         sc["ignored"] += 1
                     else:
-                        self._unknown(msg)
+                        self._unknown(r)
                 now = mono()
                 if now < next_tick:
                     continue
@@ -589,6 +685,9 @@ class Service:
                         d.send_status(s)
                     if rec is not None:
                         rec.flush()
+                    if self._gc_managed:
+                        ticks += 1
+                        gc.collect(2 if ticks % gc_every == 0 else 1)
                     if now >= next_report:
                         next_report = now + report_T
                         for s in snaps:
@@ -600,16 +699,15 @@ class Service:
 
     def send(self, frame_id: int, data: bytes, is_fd: bool) -> None:
         try:
-            self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False,
-                                      is_fd=is_fd, bitrate_switch=is_fd), timeout=0.001)
+            self.io.send(frame_id, data, is_fd)
         except (can.CanError, OSError) as exc:
             sc = self.service_counters
             sc["send_errors"] += 1
             if sc["send_errors"] in (1, 10, 100, 1000) or sc["send_errors"] % 10000 == 0:
                 event(self.log, "send_error", 30, count=sc["send_errors"], error=" ".join(str(exc).split()))
 
-    def _unknown(self, msg: can.Message) -> None:
-        loc = self.drives[0].codec.locate(msg.arbitration_id) if not msg.is_extended_id else None
+    def _unknown(self, r: tuple) -> None:
+        loc = self.drives[0].codec.locate(r[0]) if not r[5] else None
         key = "foreign_drive" if loc is not None else "unknown_id"
         self.service_counters[key] += 1
 

@@ -170,8 +170,10 @@ def _start_serve(ns: PrivateNetns, tmp: Path, fd: bool, tag: str) -> tuple[subpr
             "--algorithm", "stf", "--no-zenoh", "--summary", str(summary), "--ready-file", str(ready)]
     if fd:
         argv.append("--fd")
+    err = open(tmp / f"{tag}.err", "w")
     with ns.entered():
-        proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err)
+    err.close()
     deadline = time.monotonic() + 60
     while not ready.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.02)
@@ -188,6 +190,10 @@ def _stop_serve(proc: subprocess.Popen, summary: Path) -> dict[str, Any]:
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait(5)
+    if not summary.exists():
+        err = summary.with_suffix(".err")
+        tail = err.read_text().strip().splitlines()[-3:] if err.exists() else []
+        raise RuntimeError(f"fluxtrack serve exited {proc.returncode} without a summary: {' | '.join(tail)}")
     return json.loads(summary.read_text())["drives"]["0"]
 
 

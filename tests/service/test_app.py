@@ -162,3 +162,141 @@ def test_cli_reports_config_errors_with_exit_2(kit, tmp_path, capsys):
     assert main(["serve", "--config", str(bad), "--params", machine, "-i", "virtual"]) == 2
     err = capsys.readouterr().err
     assert "fluxtrack serve: error:" in err and "unknown key 'coast'" in err
+
+
+class _Recorder:
+    """A Publisher that keeps every estimate it is given."""
+
+    def __init__(self):
+        self.estimates = []
+
+    def publish_estimate(self, drive_id, estimate):
+        self.estimates.append(estimate)
+
+    def publish_params(self, drive_id, estimate):
+        pass
+
+    def publish_status(self, status):
+        pass
+
+    def close(self):
+        pass
+
+
+def _fd_frames(tr, n, drive_id=0, skip=()):
+    """DRIVE_SAMPLE_FD batches of 7 (row k = sample k); batches starting at a seq in `skip` left out."""
+    from dbc.codec import Codec
+
+    enc = Codec.load(drive_id).encoder("DRIVE_SAMPLE_FD")
+    i_al, i_be, u = tr.i_s_ab[:, 0], tr.i_s_ab[:, 1], tr.u_s_ab
+    i_b = 0.5 * (-i_al + math.sqrt(3) * i_be)
+    out = []
+    for k in range(0, n, 7):
+        rows = [(i_al[j], i_b[j], u[j, 0], u[j, 1]) for j in range(k, min(k + 7, n))]
+        data = enc.encode_batch(k, rows)
+        if k not in skip:
+            out.append((enc.frame_id, data))
+    return out
+
+
+def _send_fd(kit, s, frames):
+    for fid, data in frames:
+        n = s.handled()
+        s.ecu.send(kit.msg(fid, data, is_fd=True))
+        assert kit.wait_for(lambda: s.handled() > n, 5.0, step=0.0002)
+
+
+@pytest.mark.parametrize("machine", ["im", "pmsm"])
+def test_fd_batches_through_run_batch_equal_one_step_per_row(kit, serve_virtual, im_trajectory,
+                                                              pmsm_trajectory, machine):
+    """The FD path runs a batch through Estimator.run_batch: every estimate (and what supervision
+    counts) is the same as stepping row by row, across a gap that is coasted."""
+    params = None if machine == "im" else str(kit.ROOT / "sim_ecu/machines/pmsm-paper.toml")
+    tr = im_trajectory if machine == "im" else pmsm_trajectory
+    frames = _fd_frames(tr, 2100, skip=(700,))  # one batch (7 samples) lost: coasted
+    runs = []
+    for batched in (True, False):
+        s = serve_virtual(load_config(params=params), algorithm="stf" if machine == "im" else "pmsm-ekf")
+        rec = _Recorder()
+        s.svc.publishers.append(rec)
+        s.drive(0).use_run_batch = batched
+        _send_fd(kit, s, frames)
+        assert kit.wait_for(lambda: len(rec.estimates) >= 2093)
+        c = s.drive(0).sup.counters()
+        c.pop("late")  # wall-clock dependent
+        runs.append((rec.estimates, c))
+    (a, ca), (b, cb) = runs
+    assert len(a) == len(b) == 2100 - 7
+    assert a == b  # dataclass equality: every field, every row
+    assert ca == cb and ca["coasted"] == 7 and ca["samples"] == 2093
+
+
+# an estimator registered only here: the STF, with a non-finite estimate for chosen samples
+_NAN_SEQS: set[int] = set()
+
+
+def _nan_estimator():
+    from service.estimators.base import register
+    from service.estimators.im_filters import ImStf
+
+    class NanAt(ImStf):
+        name = "test-nan-at"
+
+        def step(self, sample):
+            e = super().step(sample)
+            return replace(e, w_M=math.nan) if sample.seq in _NAN_SEQS else e
+
+        def run_batch(self, batch):
+            b = super().run_batch(batch)
+            seq = np.rint(b.t / self.T_s).astype(int)
+            b.w_M[np.isin(seq, list(_NAN_SEQS))] = math.nan
+            return b
+
+    from service.estimators import base
+
+    return base._REGISTRY.get("test-nan-at") or register(NanAt)
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_a_non_finite_estimate_is_never_published(kit, serve_virtual, im_trajectory, monkeypatch, fd):
+    from service.estimators.base import ALGORITHM_IDS
+
+    _nan_estimator()
+    monkeypatch.setitem(ALGORITHM_IDS, "test-nan-at", 99)
+    bad = 1003  # inside a batch (1001..1007) on the FD path
+    _NAN_SEQS.clear()
+    _NAN_SEQS.add(bad)
+    import tomllib
+    from service.config import DEFAULT_CONFIG, config_from_dict
+
+    data = tomllib.loads(DEFAULT_CONFIG.read_text())
+    data["supervision"]["fault_cycles"] = 10**6  # a stall of the test machine is not a fault here
+    s = serve_virtual(config_from_dict(data, "nan.toml", DEFAULT_CONFIG.parent), algorithm="test-nan-at")
+    rec = _Recorder()
+    s.svc.publishers.append(rec)
+    n = 1400
+    if fd:
+        _send_fd(kit, s, _fd_frames(im_trajectory, n))
+    else:
+        s.send(kit.sample_frames(im_trajectory, stop=n))
+    assert kit.wait_for(lambda: len(rec.estimates) >= n - 1)
+    s.drain()
+    d = s.drive(0)
+    assert d.sup.samples == n and d.sup.nonfinite == 1 and d.sup.resets == 1
+    seqs = [e.seq for e in rec.estimates]
+    assert bad not in seqs and len(seqs) == n - 1  # every other sample has its estimate
+    assert all(math.isfinite(e.w_M) and math.isfinite(e.theta_e) for e in rec.estimates)
+    # on CAN: nothing for the bad sample; the estimator restarts (INIT suppressed) after it
+    after = [e for e in rec.estimates if e.seq > bad]
+    assert after[0].state.name == "INIT" and after[0].seq == bad + 1
+    published = [e for e in rec.estimates if e.state.name in ("VALID", "CONVERGING")]
+    if fd:
+        from dbc.codec import Codec
+
+        rx = Codec.load(0).receiver()
+        rows = [row for m in s.received if m.arbitration_id == 0x150
+                for row in rx.decode(m.arbitration_id, m.data, True).rows]
+        assert len(rows) == len(published) == d.sup.published
+    else:
+        assert len(_est_states(s.received, EST_STATE_0)) == len(published) == d.sup.published
+    assert rec.estimates[-1].state.name in ("CONVERGING", "VALID")  # recovered after the reset
