@@ -180,6 +180,7 @@ class DrivePipe:
         self.enc_status = enc("EST_STATUS")
         self.fd_out = svc.cfg.publish.fd
         self.use_run_batch = True  # FD rows through Estimator.run_batch (False: one step per row)
+        self.params_overrides: dict[str, float] = {}
         self.id_state, self.id_state_fd = self.enc_state.frame_id, self.enc_state_fd.frame_id
         self.id_params, self.id_status = self.enc_params.frame_id, self.enc_status.frame_id
         m = d.input
@@ -489,6 +490,24 @@ class DrivePipe:
                 self.tracking = tracking
                 event(log, "tracking", drive=self.id, source=source, on=tracking)
 
+    def set_params(self, values: dict[str, float], source: str = "zenoh") -> bool:
+        """Machine parameter overrides (SI, names of the machine's fields) for this drive's
+        estimator, between samples; also kept for an algorithm switched to later. False (counted,
+        logged) when they do not make a valid machine."""
+        sup = self.sup
+        sup.commands += 1
+        try:
+            new = override_params(self.settings.spec.params, values)
+        except (ConfigError, ValueError) as exc:
+            sup.commands_rejected += 1
+            event(self.svc.log, "command_rejected", 30, drive=self.id, source=source, reason=str(exc))
+            return False
+        self.est.set_params(new)
+        self.settings = replace(self.settings, spec=replace(self.settings.spec, params=new))
+        self.params_overrides.update(values)
+        event(self.svc.log, "params", drive=self.id, source=source, **values)
+        return True
+
     # ---- periodic ----------------------------------------------------------------------------
     def send_params(self) -> None:
         e = self.last
@@ -527,6 +546,20 @@ class DrivePipe:
             self.svc.send(self.id_status, data, False)
         for p in self.svc.publishers:
             p.publish_status(snap)
+
+
+def override_params(params: Any, values: dict[str, float]) -> Any:
+    """`params` (frozen machine parameters) with `values` replaced; ValueError for a name the
+    machine type does not have, ConfigError (a ValueError) for a result the machine rules reject
+    (e.g. L_m >= L_s)."""
+    from dataclasses import fields
+
+    names = {f.name for f in fields(params) if f.init and f.name not in ("n_p", "rating")}
+    bad = sorted(set(values) - names)
+    if bad:
+        raise ValueError(f"{bad[0]!r} is not a parameter of a {params.type} machine "
+                         f"(expected one of {', '.join(sorted(names))})")
+    return replace(params, **{k: float(v) for k, v in values.items()})
 
 
 def _warm_up(est: Any, T_s: float) -> None:
@@ -713,8 +746,17 @@ class Service:
 
     # ---- commands from zenoh (their thread) -> the loop ----------------------------------------
     def _zenoh_command(self, drive_id: int, cmd: dict[str, Any]) -> dict[str, Any]:
+        """zenoh's command handler (runs on a zenoh thread): validated commands are queued for the
+        loop, which applies them between samples. `params` overrides are checked here against the
+        drive's current machine (names of its type, the machine's own rules) so that a bad one is
+        answered with an error; the loop checks them again when it applies them."""
         if cmd.get("cmd") == "params":
-            raise ValueError("params commands are not supported by serve; restart with --params")
+            d = next((x for x in self.drives if x.id == drive_id), None)
+            if d is None:
+                raise ValueError(f"drive {drive_id} is not served")
+            override_params(d.settings.spec.params, cmd["values"])  # raises ValueError / ConfigError
+            self.commands.put((drive_id, {"cmd": "params", "values": dict(cmd["values"])}))
+            return {"queued": "params", "values": dict(cmd["values"])}
         self.commands.put((drive_id, cmd))
         return {"queued": cmd.get("cmd")}
 
@@ -729,13 +771,16 @@ class Service:
                 d.command(reset=True, source="zenoh")
             elif cmd["cmd"] == "algorithm":
                 d.command(algorithm=cmd["name"], source="zenoh")
+            elif cmd["cmd"] == "params":
+                d.set_params(cmd["values"], source="zenoh")
 
     def _config_for(self, drive_id: int) -> dict[str, Any]:
         d = next((x for x in self.drives if x.id == drive_id), None)
         if d is None:
             return {}
         return {"drive": drive_id, "algorithm": d.algorithm, "T_s": d.T_s, "decimation": d.decimation,
-                "machine": d.settings.spec.params.type, "config": self.cfg.source, "bus": _describe_bus(self.cfg.bus)}
+                "machine": d.settings.spec.params.type, "config": self.cfg.source, "bus": _describe_bus(self.cfg.bus),
+                "params_overrides": dict(d.params_overrides)}
 
     # ---- reporting and shutdown -----------------------------------------------------------------
     def _log_status(self, s: StatusSnapshot) -> None:

@@ -300,3 +300,41 @@ def test_a_non_finite_estimate_is_never_published(kit, serve_virtual, im_traject
     else:
         assert len(_est_states(s.received, EST_STATE_0)) == len(published) == d.sup.published
     assert rec.estimates[-1].state.name in ("CONVERGING", "VALID")  # recovered after the reset
+
+
+def test_zenoh_params_commands_are_validated_and_applied_on_the_loop(kit, serve_virtual, im_trajectory):
+    """What zenoh's thread does with {"cmd": "params"}: validate (JSON schema, then against the
+    drive's machine), queue; the loop applies it between samples and the estimates use it."""
+    from service.machines import ConfigError
+    from service.publish.zenoh_payloads import validate_command
+
+    s = serve_virtual()
+    d = s.drive(0)
+    frames = kit.sample_frames(im_trajectory, stop=260)
+    s.send(frames[:200])
+    R_s0, L_s0 = d.est.params.R_s, d.est.params.L_s
+    # rejected before queueing: a PMSM-only name, a machine the rules reject, an unserved drive
+    with pytest.raises(ValueError, match="psi_f"):
+        s.svc._zenoh_command(0, validate_command(b'{"cmd": "params", "values": {"psi_f": 0.2}}'))
+    with pytest.raises(ConfigError, match="L_m"):
+        s.svc._zenoh_command(0, validate_command(b'{"cmd": "params", "values": {"L_s": 0.01}}'))
+    with pytest.raises(ValueError, match="drive 7"):
+        s.svc._zenoh_command(7, validate_command(b'{"cmd": "params", "values": {"R_s": 1.0}}'))
+    assert s.svc.commands.empty()
+    new_R_s = round(R_s0 * 1.3, 6)
+    reply = s.svc._zenoh_command(0, validate_command(
+        f'{{"cmd": "params", "values": {{"R_s": {new_R_s}}}}}'.encode()))
+    assert reply == {"queued": "params", "values": {"R_s": new_R_s}}
+    assert kit.wait_for(lambda: d.est.params.R_s == new_R_s)  # applied by the loop at its next tick
+    assert d.est.params.L_s == L_s0 and d.params_overrides == {"R_s": new_R_s}
+    assert s.svc._config_for(0)["params_overrides"] == {"R_s": new_R_s}
+    rec = _Recorder()
+    s.svc.publishers.append(rec)
+    s.send(frames[200:])
+    assert kit.wait_for(lambda: len(rec.estimates) >= 60)
+    assert all(e.R_s == new_R_s for e in rec.estimates)
+    # an algorithm switched to afterwards keeps the override
+    s.svc.commands.put((0, {"cmd": "algorithm", "name": "ekf"}))
+    assert kit.wait_for(lambda: d.algorithm == "ekf")
+    assert d.est.params.R_s == new_R_s
+    assert d.sup.commands_rejected == 0
