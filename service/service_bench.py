@@ -11,13 +11,24 @@ says which; the figures are then not comparable with a real bus).
 Measurements (the feeder plays the drive ECU, the service runs as `fluxtrack serve`):
   service_samples_per_s   classic DRIVE_SAMPLE, STF, windowed (at most `window` samples in
                           flight, paced by the EST_STATE replies): the sustained rate with no loss
-  service_fd_samples_per_s  the same with DRIVE_SAMPLE_FD batches of 7 samples (EST_STATE_FD out)
+  service_fd_samples_per_s  the same with DRIVE_SAMPLE_FD batches of 7 samples (EST_STATE_FD out);
+                          window `fd_window` samples (default 32 frames in flight, as classic)
   service_latency_p50_us / _p99_us  at 1 kHz, the service's own figure: frame reception
                           timestamp -> EST_STATE sent (its latency ring)
   roundtrip_p50_us / _p99_us  the same run seen by the feeder (send -> reply received)
   echo_samples_per_s      a bare python-can process that answers each DRIVE_SAMPLE with one frame
   throughput_vs_echo      service / echo
   samples_lost            lost + rejected samples reported by the service over all runs (must be 0)
+  service_cpu_us_per_sample / service_fd_cpu_us_per_sample / echo_cpu_us_per_sample
+                          CPU time (user + system, /proc) of the serve / echo process per sample
+                          during the measured part: what the service costs, independent of how
+                          busy the machine is (throughput on a shared machine is not)
+  loadavg                 the 1-minute load average at the start and end of the bench
+
+Warm-up: each serve process is started, fed 301 samples (through the estimator's INIT) and only
+then measured; the echo gets the same feeder code on the same bus in the same repeat.
+`rt_priority`: run serve and echo alike under `chrt -f N` (SCHED_FIFO; root) to see what the
+scheduler contributes to the latency tail on a loaded machine.
 """
 
 from __future__ import annotations
@@ -164,9 +175,16 @@ def _feed_paced(bus: can.BusABC, frames, rate_hz: float) -> list[float]:
     return rtt
 
 
-def _start_serve(ns: PrivateNetns, tmp: Path, fd: bool, tag: str) -> tuple[subprocess.Popen, Path]:
+def _cpu_s(pid: int) -> float:
+    """CPU time (user + system, s) of a process so far."""
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _start_serve(ns: PrivateNetns, tmp: Path, fd: bool, tag: str,
+                 prefix: list[str] | None = None) -> tuple[subprocess.Popen, Path]:
     summary, ready = tmp / f"{tag}.json", tmp / f"{tag}.ready"
-    argv = [sys.executable, "-m", "service.cli", "serve", "-i", "udp_multicast", "-c", UDP_CHANNEL,
+    argv = list(prefix or []) + [sys.executable, "-m", "service.cli", "serve", "-i", "udp_multicast", "-c", UDP_CHANNEL,
             "--algorithm", "stf", "--no-zenoh", "--summary", str(summary), "--ready-file", str(ready)]
     if fd:
         argv.append("--fd")
@@ -197,11 +215,16 @@ def _stop_serve(proc: subprocess.Popen, summary: Path) -> dict[str, Any]:
     return json.loads(summary.read_text())["drives"]["0"]
 
 
-def bench_service(n: int = 20000, repeats: int = 3, window: int = 32, latency_samples: int = 5000) -> dict[str, Any]:
+def bench_service(n: int = 20000, repeats: int = 3, window: int = 32, latency_samples: int = 5000,
+                  fd_window: int | None = None, rt_priority: int | None = None) -> dict[str, Any]:
     """Run the measurements described in the module docstring; medians over `repeats`."""
     if not netns_usable():
         return _bench_virtual(n, window)
-    out: dict[str, list[float]] = {k: [] for k in ("svc", "fd", "echo", "p50", "p99", "rtt50", "rtt99")}
+    fd_window = fd_window or 7 * window
+    prefix = ["chrt", "-f", str(rt_priority)] if rt_priority else None
+    load0 = os.getloadavg()[0]
+    out: dict[str, list[float]] = {k: [] for k in ("svc", "fd", "echo", "p50", "p99", "rtt50", "rtt99",
+                                                   "cpu_svc", "cpu_fd", "cpu_echo")}
     lost = 0
     # one continuous stream per run: the warm-up (through the estimator's INIT) and then the
     # measured part, so that counters and SEQ continue as from a real drive
@@ -219,17 +242,21 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 32, latency_sa
             try:
                 for r in range(repeats):
                     for fd in (False, True):
-                        proc, summary = _start_serve(ns, tmp, fd, f"s{r}{int(fd)}")
+                        proc, summary = _start_serve(ns, tmp, fd, f"s{r}{int(fd)}", prefix)
+                        win = fd_window if fd else window
                         # through INIT, estimates flowing
-                        _feed_windowed(bus, warm_fd if fd else warm, 7 if fd else 1, window,
+                        _feed_windowed(bus, warm_fd if fd else warm, 7 if fd else 1, win,
                                        {0x150} if fd else {0x140})
-                        dt, _ = _feed_windowed(bus, fd_frames if fd else classic, 7 if fd else 1, window,
+                        c0 = _cpu_s(proc.pid)
+                        dt, _ = _feed_windowed(bus, fd_frames if fd else classic, 7 if fd else 1, win,
                                                {0x150} if fd else {0x140})
+                        c1 = _cpu_s(proc.pid)
                         d = _stop_serve(proc, summary)
                         lost += d["counters"]["samples_lost"] + d["counters"]["rejected"]
                         out["fd" if fd else "svc"].append((n_fd if fd else n) / dt)
+                        out["cpu_fd" if fd else "cpu_svc"].append((c1 - c0) / (n_fd if fd else n) * 1e6)
                     # latency at 1 kHz
-                    proc, summary = _start_serve(ns, tmp, False, f"l{r}")
+                    proc, summary = _start_serve(ns, tmp, False, f"l{r}", prefix)
                     _feed_paced(bus, warm, 2000.0)
                     rtt = _feed_paced(bus, classic[:latency_samples], 1000.0)  # > the latency ring
                     d = _stop_serve(proc, summary)
@@ -241,10 +268,12 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 32, latency_sa
                         out["rtt99"].append(rtt[int(0.99 * (len(rtt) - 1))])
                     # bare echo on the same bus
                     with ns.entered():
-                        echo = subprocess.Popen([sys.executable, "-c", _ECHO, UDP_CHANNEL],
+                        echo = subprocess.Popen(list(prefix or []) + [sys.executable, "-c", _ECHO, UDP_CHANNEL],
                                                 stdout=subprocess.PIPE, text=True)
                     echo.stdout.readline()
+                    c0 = _cpu_s(echo.pid)
                     dt, _ = _feed_windowed(bus, classic, 1, window, {0x140})
+                    out["cpu_echo"].append((_cpu_s(echo.pid) - c0) / n * 1e6)
                     bus.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))
                     echo.communicate(timeout=10)
                     out["echo"].append(n / dt)
@@ -264,7 +293,11 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 32, latency_sa
         "echo_samples_per_s": round(med["echo"]),
         "throughput_vs_echo": round(med["svc"] / med["echo"], 2),
         "samples_lost": lost,
-        "n": n, "repeats": repeats, "window": window,
+        "service_cpu_us_per_sample": round(med["cpu_svc"], 1),
+        "service_fd_cpu_us_per_sample": round(med["cpu_fd"], 1),
+        "echo_cpu_us_per_sample": round(med["cpu_echo"], 1),
+        "loadavg": [round(load0, 2), round(os.getloadavg()[0], 2)],
+        "n": n, "repeats": repeats, "window": window, "fd_window": fd_window, "rt_priority": rt_priority,
     }
 
 
@@ -301,4 +334,5 @@ def _bench_virtual(n: int, window: int) -> dict[str, Any]:
 
 if __name__ == "__main__":
     print(json.dumps(bench_service(int(sys.argv[1]) if len(sys.argv) > 1 else 20000,
-                                   repeats=int(sys.argv[2]) if len(sys.argv) > 2 else 3), indent=1))
+                                   repeats=int(sys.argv[2]) if len(sys.argv) > 2 else 3,
+                                   rt_priority=int(sys.argv[3]) if len(sys.argv) > 3 else None), indent=1))
