@@ -41,6 +41,7 @@ from service.publish.base import Publisher, StatusSnapshot
 from service.supervision import COAST, RESET, DriveSupervisor, finite_estimate, may_publish_on_can
 
 _ALGO_BY_ID = {v: k for k, v in ALGORITHM_IDS.items()}
+_CAN_RTR_FLAG = 0x40000000  # linux/can.h; python-can adds CAN_EFF_FLAG itself ("extended": False)
 _INPUT_MESSAGES = ("DRIVE_SAMPLE", "DRIVE_SAMPLE_FD", "DRIVE_ENCODER", "DRIVE_STATUS", "EST_COMMAND")
 _OUTPUT_MESSAGES = ("EST_STATE", "EST_STATE_FD", "EST_PARAMS", "EST_STATUS", "EST_LOAD", "SIM_TRUTH")
 _HEALTH = tuple(EstimatorState)  # by value
@@ -481,12 +482,14 @@ class DrivePipe:
             event(log, "reset", drive=self.id, source=source)
         if tracking is not None and tracking != self.tracking:
             fn = getattr(self.est, "set_tracking", None)
-            if fn is None:
+            # Estimator.set_tracking returns the state it is in afterwards (always False for an
+            # estimator without a tracker)
+            got = fn(tracking) if fn is not None else None
+            if fn is None or (got is not None and bool(got) != tracking):
                 sup.commands_rejected += 1
                 event(log, "command_rejected", 30, drive=self.id, source=source,
                       reason=f"{self.algorithm} has no parameter tracking switch")
             else:
-                fn(tracking)
                 self.tracking = tracking
                 event(log, "tracking", drive=self.id, source=source, on=tracking)
 
@@ -659,7 +662,9 @@ class Service:
                 if key in seen:
                     continue
                 seen.add(key)
-                out.append({"can_id": key, "can_mask": 0x7F0 if d.source is None else 0x7FF, "extended": False})
+                # CAN_RTR_FLAG in the mask: remote frames with our ids stay out too
+                out.append({"can_id": key, "can_mask": (0x7F0 if d.source is None else 0x7FF) | _CAN_RTR_FLAG,
+                            "extended": False})
         return out
 
     # ---- the loop ----------------------------------------------------------------------------
