@@ -21,7 +21,7 @@ FIXED = {
     "EST_PARAMS": {"R_S", "L_S", "J", "TAU_L", "LAMBDA"},
     "EST_STATUS": {"STATE", "ALGORITHM", "E2E_ERRORS", "SAMPLES_LOST", "REJECTED", "SPEED_REF"},
     "EST_COMMAND": {"ALGORITHM", "RESET", "TRACKING", "COUNTER", "CRC"},
-    "EST_LOAD": {"TAU_L", "TAU_M", "COUNTER", "CRC"},
+    "EST_LOAD": {"STATE", "TAU_L", "TAU_M", "COUNTER", "CRC"},
     "DRIVE_SAMPLE_FD": {"SEQ", "COUNTER", "CRC"} | {f"{b}_{k}" for b in ("I_A", "I_B", "U_ALPHA", "U_BETA") for k in range(7)},
     "EST_STATE_FD": {"SEQ", "COUNTER", "CRC"} | {f"{b}_{k}" for b in ("W_M", "THETA_E", "PSI_R") for k in range(7)},
 }
@@ -82,6 +82,10 @@ def test_value_tables_match_the_estimator_interface(codec: Codec) -> None:
     st = codec.db.get_message_by_name("EST_STATUS")
     assert {int(k): str(v) for k, v in st.get_signal_by_name("STATE").choices.items()} == \
         {s.value: s.name.lower() for s in EstimatorState}
+    # EST_LOAD (the per-sample acknowledgement) carries the same state table
+    ld = codec.db.get_message_by_name("EST_LOAD").get_signal_by_name("STATE")
+    assert {int(k): str(v) for k, v in ld.choices.items()} == {s.value: s.name.lower() for s in EstimatorState}
+    assert (ld.start, ld.length, ld.is_signed) == (12, 4, False)
     algo = {str(v): int(k) for k, v in st.get_signal_by_name("ALGORITHM").choices.items()}
     assert algo.pop("none") == 0
     assert algo == {k.replace("-", "_"): v for k, v in ALGORITHM_IDS.items()}
@@ -113,9 +117,10 @@ def test_ranges_cover_the_requirements(codec: Codec) -> None:
     for name, sig in (("EST_STATE", "THETA_E"), ("SIM_TRUTH", "THETA_E"), ("DRIVE_ENCODER", "THETA_M")):
         s = codec.db.get_message_by_name(name).get_signal_by_name(sig)
         assert s.minimum < -3.1416 and s.maximum > 3.1415
-    # EST_LOAD feeds the speed loop: +-800 N m at 0.001 N m or finer, the first signal TAU_L
+    # EST_LOAD feeds the speed loop: +-800 N m at 0.001 N m or finer; the codec's value order is
+    # by start bit (STATE 12|4 first), so consumers index by name
     load = codec.db.get_message_by_name("EST_LOAD")
-    assert codec.signal_names("EST_LOAD")[0] == "TAU_L"
+    assert codec.signal_names("EST_LOAD") == ("STATE", "TAU_L", "TAU_M")
     for sig in ("TAU_L", "TAU_M"):
         s = load.get_signal_by_name(sig)
         assert s.is_signed and s.scale <= 0.001 and s.minimum <= -800 and s.maximum >= 800
