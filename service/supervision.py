@@ -15,6 +15,13 @@ which health state an estimate may be published with:
 While no sample arrives at all, `tick(now)` turns the reported state to DEGRADED after
 coast_cycles periods and FAULT after fault_cycles periods of silence.
 
+Lockstep (`lockstep = True`, set by the service from DRIVE_STATUS.MODE = lockstep): the ECU waits
+for our reply to each sample before it computes the next one, so wall-clock silence is not a gap
+(a slow estimator step, a PSO round or a loaded machine would otherwise fault the estimator, its
+reset suppresses the replies, and the ECU waits again: a livelock). Gaps are then judged by the
+sample counter / SEQ only, and `tick` does not report silence. Realtime and unknown modes keep
+the wall-time supervision: that is what protects a real drive.
+
 Latency (frame reception -> EST_STATE sent) goes into a fixed ring (no allocation per sample);
 percentiles are computed only when a status is built.
 """
@@ -87,6 +94,7 @@ class DriveSupervisor:
         self.started = self.last_rx
         self.had_sample = False
         self.silent_state: EstimatorState | None = None
+        self.lockstep = False               # DRIVE_STATUS.MODE = lockstep: no wall-time supervision
         self.state = EstimatorState.INIT    # state of the last published estimate
         self._rate_t = time.monotonic()
         self._rate_n = 0
@@ -112,7 +120,9 @@ class DriveSupervisor:
         processing stalls are never mistaken for missing data. Returns STEP, COAST (coast `gap`
         samples first) or RESET (reset the estimator first)."""
         silence = t_rx - self.last_rx
-        if silence < 0.0:  # timestamps from another clock (replayed logs): judge by counters only
+        if silence < 0.0 or self.lockstep:
+            # timestamps from another clock (replayed logs), or a lockstep ECU that waits for us:
+            # judge by counters only
             silence = 0.0
         self.last_rx = t_rx
         self.silent_state = None
@@ -152,6 +162,9 @@ class DriveSupervisor:
 
     def tick(self, now: float) -> None:
         """At status time (now: wall time, s, the bus timestamps' clock): silence -> DEGRADED -> FAULT."""
+        if self.lockstep:  # the ECU waits for our reply: silence says nothing about the drive
+            self.silent_state = None
+            return
         silence = now - self.last_rx
         if silence >= self.fault_s:
             self.silent_state = EstimatorState.FAULT

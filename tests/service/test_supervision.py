@@ -71,3 +71,22 @@ def test_latency_ring_is_fixed_size():
     last = np.array([(k % 100) for k in range(1000 - 64, 1000)], float)
     assert p["p50"] == round(float(np.percentile(last, 50)), 1)
     assert p["max"] == last.max()
+
+
+def test_lockstep_silence_is_not_a_gap_but_the_counter_still_is():
+    """A lockstep ECU waits for our reply: wall-time silence must neither reset the estimator nor
+    be reported as FAULT; a gap by counter still is judged as one. Leaving lockstep brings the
+    wall-time supervision back."""
+    sup = _sup()
+    sup.lockstep = True
+    sup.state = S.VALID
+    sup.tick(100.0 + 5000 * T_s)
+    assert sup.current_state is S.VALID
+    assert sup.on_sample(0, False, 100.0 + 5001 * T_s) == STEP  # 0.5 s later: no reset
+    assert sup.resets == 0
+    assert sup.on_sample(4, False, 100.0 + 5002 * T_s) == COAST
+    assert sup.on_sample(2000, False, 100.0 + 5003 * T_s) == RESET and sup.resets == 1
+    sup.lockstep = False
+    sup.tick(100.0 + 9000 * T_s)
+    assert sup.current_state is S.FAULT
+    assert sup.on_sample(0, False, 100.0 + 9001 * T_s) == RESET
