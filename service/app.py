@@ -45,6 +45,7 @@ _CAN_RTR_FLAG = 0x40000000  # linux/can.h; python-can adds CAN_EFF_FLAG itself (
 _INPUT_MESSAGES = ("DRIVE_SAMPLE", "DRIVE_SAMPLE_FD", "DRIVE_ENCODER", "DRIVE_STATUS", "EST_COMMAND")
 _OUTPUT_MESSAGES = ("EST_STATE", "EST_STATE_FD", "EST_PARAMS", "EST_STATUS", "EST_LOAD", "SIM_TRUTH")
 _HEALTH = tuple(EstimatorState)  # by value
+_MODE_LOCKSTEP = 4  # DRIVE_STATUS.MODE value table: "lockstep"
 _hypot = math.hypot
 _SPEED_REFS = tuple(SpeedReference)
 Handler = Callable[[int, bytes, bool, float], None]  # (arbitration_id, data, is_fd, t_rx)
@@ -179,6 +180,12 @@ class DrivePipe:
         self.enc_state_fd = enc("EST_STATE_FD")
         self.enc_params = enc("EST_PARAMS")
         self.enc_status = enc("EST_STATUS")
+        # EST_LOAD: one per processed sample (FD: per batch), whatever the state -- the lockstep
+        # ECU's acknowledgement; None with a DBC that has no EST_LOAD
+        self.enc_load = enc("EST_LOAD") if "EST_LOAD" in self.codec.names else None
+        self.id_load = self.enc_load.frame_id if self.enc_load is not None else -1
+        self.last_i = (0.0, 0.0)  # i_s_ab of the last processed sample (A), for TAU_M
+        self.k_tau = torque_constant(d.spec.params)
         self.fd_out = svc.cfg.publish.fd
         self.use_run_batch = True  # FD rows through Estimator.run_batch (False: one step per row)
         self.params_overrides: dict[str, float] = {}
@@ -250,10 +257,12 @@ class DrivePipe:
         conv, T_s, w = self.convert_row, self.T_s, self.w_M_meas
         batch = self.fd_out != "off"
         rows = r[5]
+        seq_before = self.seq
         if batch and self.use_run_batch and len(rows) > 1 and seq > self.seq:
             rows_out = self._step_rows(seq, rows, t_rx)
             if rows_out:
                 self.publish_batch(rows_out, t_rx)
+            self.send_load()
             return
         rows_out = [] if batch else None
         for row in rows:
@@ -271,8 +280,11 @@ class DrivePipe:
                 else:
                     self.publish_last(t_rx)
             seq += 1
-        if batch and rows_out:
-            self.publish_batch(rows_out, t_rx)
+        if batch:
+            if rows_out:
+                self.publish_batch(rows_out, t_rx)
+            if self.seq != seq_before:  # one EST_LOAD per batch, for its newest sample
+                self.send_load()
 
     def _step_rows(self, seq0: int, rows: Sequence[Sequence[float]], t_rx: float) -> list[Estimate]:
         """A batch of consecutive new samples seq0.. through `Estimator.run_batch` (one compiled
@@ -314,6 +326,7 @@ class DrivePipe:
                          tau_L[k], R_s[k], L_s[k], J[k],
                          lam[k], nis[k], _HEALTH[state[k]], _SPEED_REFS[ref[k]])
             self.last_u = pairs[k][1]
+            self.last_i = pairs[k][0]
             if not finite_estimate(e):
                 sup.on_nonfinite()
                 est.reset()
@@ -364,6 +377,8 @@ class DrivePipe:
         names = self.codec.signal_names("DRIVE_STATUS")
         vals = dict(zip(names, r[1]))
         self.u_dc = vals.get("U_DC")
+        # lockstep: the ECU waits for our reply, wall-time silence is no gap (supervision.py)
+        self.sup.lockstep = vals.get("MODE") == _MODE_LOCKSTEP
         T_s = vals.get("T_S")
         if T_s and abs(T_s - self.T_s) > 0.01 * self.T_s and not getattr(self, "_warned_T_s", False):
             self._warned_T_s = True
@@ -391,6 +406,7 @@ class DrivePipe:
                 self.est.reset()
         e = self.est.step(s)
         self.last_u = s.u_s_ab
+        self.last_i = s.i_s_ab
         if not finite_estimate(e):
             sup.on_nonfinite()
             self.est.reset()
@@ -403,12 +419,34 @@ class DrivePipe:
         self.last = e
         return e
 
+    def send_load(self) -> None:
+        """EST_LOAD of the newest processed sample: STATE = its published state (FAULT when it
+        gave no estimate), TAU_L / TAU_M only while that state is converging or valid (else 0)."""
+        if self.enc_load is None or not self.svc.can_out:
+            return
+        e = self.last
+        if e is None or e.seq != self.seq:
+            self.svc.send(self.id_load, self.enc_load.encode(int(self.sup.state), 0.0, 0.0), False)
+            return
+        state = e.state
+        tau_L = tau_M = 0.0
+        if may_publish_on_can(state):
+            tau_L = e.tau_L if math.isfinite(e.tau_L) else 0.0
+            pa, pb = e.psi_r_ab
+            i_a, i_b = self.last_i
+            tau_M = self.k_tau * (pa * i_b - pb * i_a)
+            if not math.isfinite(tau_M):
+                tau_M = 0.0
+        self.svc.send(self.id_load, self.enc_load.encode(int(state), tau_L, tau_M), False)
+
     def publish_last(self, t_rx: float) -> None:
         e = self.last
         if e is None or e.seq != self.seq:
+            self.send_load()  # no estimate for this sample (non-finite): still acknowledged
             return
         self._dec += 1
         if self._dec < self.decimation:
+            self.send_load()
             return
         self._dec = 0
         svc = self.svc
@@ -420,6 +458,7 @@ class DrivePipe:
             sup.published += 1
         else:
             sup.suppressed += 1
+        self.send_load()  # after EST_STATE of the same sample
         for p in svc.publishers:
             p.publish_estimate(self.id, e)
         dt = time.time() - t_rx
@@ -506,6 +545,7 @@ class DrivePipe:
             event(self.svc.log, "command_rejected", 30, drive=self.id, source=source, reason=str(exc))
             return False
         self.est.set_params(new)
+        self.k_tau = torque_constant(new)
         self.settings = replace(self.settings, spec=replace(self.settings.spec, params=new))
         self.params_overrides.update(values)
         event(self.svc.log, "params", drive=self.id, source=source, **values)
@@ -549,6 +589,15 @@ class DrivePipe:
             self.svc.send(self.id_status, data, False)
         for p in self.svc.publishers:
             p.publish_status(snap)
+
+
+def torque_constant(params: Any) -> float:
+    """k with tau_M = k (psi_r_alpha i_beta - psi_r_beta i_alpha) (N m per Wb A): 1.5 n_p for a
+    PMSM (its psi_r_ab is psi_f on the rotor axis, so this is 1.5 n_p psi_f i_q), 1.5 n_p L_m / L_r
+    for an induction machine (rotor flux and stator current)."""
+    if params.type == "induction":
+        return 1.5 * params.n_p * params.L_m / params.L_r
+    return 1.5 * params.n_p
 
 
 def override_params(params: Any, values: dict[str, float]) -> Any:
@@ -626,8 +675,18 @@ class Service:
                 kwargs.setdefault("can_filters", self.can_filters())
             self.bus = open_bus(kwargs)
             _enlarge_udp_buffer(self.bus)
-        # own outputs and other ignored ids are skipped before any decoding where the bus allows
-        self.io = frame_io(self.bus, self._ignore, self.service_counters, want_msg=self.recorder is not None)
+        # own outputs and other ignored ids are skipped before any decoding where the bus allows;
+        # the guard keeps the bus alive (error frames, ENOBUFS, interface down: reopened with backoff)
+        from service.bus_guard import service_guard
+
+        def reopen() -> can.BusABC:
+            b = open_bus(kwargs)
+            _enlarge_udp_buffer(b)
+            return b
+
+        self.io = service_guard(self, lambda b: frame_io(b, self._ignore, self.service_counters,
+                                                         want_msg=self.recorder is not None),
+                                kwargs if self._own_bus else None, reopen if self._own_bus else None)
         if self._make_publishers and cfg.zenoh.enabled:
             from service.publish.zenoh_pub import ZenohPublisher
 
@@ -829,7 +888,7 @@ class Service:
                 errors.append(f"estimator: {exc}")
         if self.bus is not None and self._own_bus:
             try:
-                self.bus.shutdown()
+                self.io.shutdown() if self.io is not None else self.bus.shutdown()  # the guard's current bus
             except Exception as exc:
                 errors.append(f"bus: {exc}")
         s = self.summary()
