@@ -19,8 +19,9 @@ GenMsgCycleTime (100 ms) of *sample* time. Then `actuate(feedback)` computes the
   never used. Until the first estimate arrives (the estimator is in INIT and the service does
   not publish), the drive runs on its start-up assumption: the scenario's initial speed, the
   initial flux / rotor angle, induction flux = the controller's psi_ref (premagnetised);
-- compensation: tau_L feed-forward = TAU_L of EST_LOAD (per sample) once one has arrived, before
-  that (or with a DBC without it) TAU_L of EST_PARAMS page 1 (every 100 ms only).
+- compensation: tau_L feed-forward = TAU_L of EST_LOAD (per sample) when its STATE is converging
+  or valid (else the last such value is held); before the first EST_LOAD (or with a DBC without
+  it) TAU_L of EST_PARAMS page 1 (every 100 ms only).
 
 Clocks (`EcuSettings.clock`):
 
@@ -33,12 +34,16 @@ Clocks (`EcuSettings.clock`):
   a deadline miss is a frame sent more than one frame period (N T_s) late. The schedule is
   absolute: a late frame is followed by the next ones at once (catch-up), never skipped.
   Classic CAN carries one sample per frame: use FD batching above ~5-8 kS/s.
-- lockstep: after sending sample k the ECU waits for the estimate of sample k (EST_STATE_FD by
-  SEQ; classic EST_STATE has no sequence number: the first one accepted after sending k is
-  taken as k's) before it actuates and sends k+1, so the closed loop is the offline runner's,
-  whatever the speed of the machines. Bounded: `lockstep_timeout_s` once estimates flow (a
-  timeout is counted and the last estimate held), `startup_wait_s` per sample before the first
-  estimate (the estimator's INIT samples are never published). Lockstep needs batch = 1.
+- lockstep: after sending sample k the ECU waits for the service's answer to sample k before it
+  actuates and sends k+1, so the closed loop is the offline runner's, whatever the speed of the
+  machines. The answer is the first EST_LOAD accepted after sending k: the service sends one
+  for every processed sample whatever its state (EST_STATE only while converging/valid), so a
+  healthy service answers every sample, also in INIT and after a reset. The feedback comes from
+  EST_STATE (classic: the one accepted after sending k is k's, it precedes k's EST_LOAD;
+  EST_STATE_FD by SEQ) when one came for k, else the last one is held (before the first: the
+  start-up assumption). With a DBC without EST_LOAD, EST_STATE(_FD) is the answer. Bounded:
+  `lockstep_timeout_s` once answers flow (a timeout is counted, the last estimate held),
+  `startup_wait_s` per sample before the first answer. Lockstep needs batch = 1.
 
 Stop: at the end of the scenario (or `duration`), or when `stop` is set (SIGINT/SIGTERM in the
 CLI). The bus belongs to the caller.
@@ -65,6 +70,7 @@ FEEDBACKS = ("sensored", "sensorless")
 MODE_IDS = {"sensored": 2, "sensorless": 3, "lockstep": 4}  # DRIVE_STATUS.MODE value table
 MACHINE_IDS = {"induction": 0, "pmsm": 1}
 FAULT_NONE, FAULT_ESTIMATE_LOST = 0, 7
+_LOAD_USABLE = (1, 2)  # EST_LOAD.STATE converging, valid
 _SQRT3 = math.sqrt(3.0)
 _M = {name: i for i, name in enumerate(MEAS_FIELDS)}
 
@@ -125,6 +131,7 @@ class EcuSummary:
     est_rejected: int = 0
     est_stale: int = 0
     est_used: int = 0
+    load_received: int = 0
     rejected_by_kind: dict[str, int] = field(default_factory=dict)
     lockstep_timeouts: int = 0
     startup_waits: int = 0
@@ -145,7 +152,7 @@ class EcuSummary:
     def line(self, clock: str = "") -> str:
         """The one-line summary the CLI prints."""
         parts = [f"samples {self.samples}", f"frames {self.frames}",
-                 f"EST_STATE received {self.est_received}, rejected {self.est_rejected}"]
+                 f"EST_STATE received {self.est_received}, EST_LOAD {self.load_received}, rejected {self.est_rejected}"]
         if self.est_stale:
             parts.append(f"stale {self.est_stale}")
         if clock == "realtime":
@@ -264,6 +271,10 @@ class SimEcu:
         self.has_est_load = "EST_LOAD" in c.names
         self.id_load = c.frame_id("EST_LOAD") if self.has_est_load else -1
         self._load_seen = False  # EST_PARAMS' TAU_L is used until the first EST_LOAD arrives
+        if self.has_est_load:
+            ln = c.signal_names("EST_LOAD")
+            self._load_state_i, self._load_tau_i = ln.index("STATE"), ln.index("TAU_L")
+        self._ack_seq = -1  # newest sample answered (lockstep): EST_LOAD, or EST_STATE(_FD) without it
         cyc = c.cycle_time_s("DRIVE_STATUS") or 0.1
         self._status_every = max(1, int(round(cyc / self.sim.T_s)))
         self._fault = FAULT_NONE
@@ -300,7 +311,7 @@ class SimEcu:
 
     # ------------------------------------------------------------------ receiving
     def _on_frame(self, msg: can.Message, now: float) -> bool:
-        """Handle one received frame; True when it was an accepted estimate."""
+        """Handle one received frame; True when it was an accepted estimate or EST_LOAD."""
         fid = msg.arbitration_id
         if fid == self.id_state or fid == self.id_state_fd:
             r = self.rx.decode(fid, msg.data, msg.is_fd)
@@ -327,6 +338,8 @@ class SimEcu:
             self._psi = psi if self._is_im else None
             self._est_seq = seq
             self._est_wall = now
+            if not self.has_est_load and seq > self._ack_seq:
+                self._ack_seq = seq
             rec = self.record
             if 0 <= seq < self.n:
                 t_sent = rec.t_send[seq] if rec is not None else self._t_sent[seq]
@@ -341,12 +354,21 @@ class SimEcu:
                                 rec.est[s0 + j] = row
                     rec.t_rx[seq] = now
             return True
-        if fid == self.id_load and self.s.compensation:
+        if fid == self.id_load:
             r = self.rx.decode(fid, msg.data, msg.is_fd)
-            if r.ok:
-                self._tau_ff = r[1][0]
-                self._load_seen = True
-            return False
+            if not r.ok:
+                sm = self.summary
+                sm.est_rejected += 1
+                k = r.kind.name
+                sm.rejected_by_kind[k] = sm.rejected_by_kind.get(k, 0) + 1
+                return False
+            self.summary.load_received += 1
+            if self._k_sent > self._ack_seq:
+                self._ack_seq = self._k_sent  # no SEQ: the first one after sending k answers k
+            self._load_seen = True
+            if r[1][self._load_state_i] in _LOAD_USABLE:  # TAU_L means something only then
+                self._tau_ff = r[1][self._load_tau_i]
+            return True
         if fid == self.id_params and self.s.compensation and not self._load_seen:
             r = self.rx.decode(fid, msg.data, msg.is_fd)
             if r.ok and r[1][3] is not None:
@@ -381,13 +403,13 @@ class SimEcu:
                 self._on_frame(msg, pc())
 
     def _wait_estimate(self, k: int) -> None:
-        """Lockstep: receive until the estimate of sample k is in, bounded."""
-        started = self._est_seq >= 0
+        """Lockstep: receive until the service's answer to sample k is in, bounded."""
+        started = self._ack_seq >= 0
         limit = self.s.lockstep_timeout_s if started else self.s.startup_wait_s
         recv = self.bus.recv
         pc = time.perf_counter
         t_end = pc() + limit
-        while self._est_seq < k:
+        while self._ack_seq < k:
             rem = t_end - pc()
             if rem <= 0:
                 if started:

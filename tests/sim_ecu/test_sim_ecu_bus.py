@@ -107,13 +107,16 @@ def test_frame_order_encoder_truth_then_sample(request):
 
 class _Estimator(threading.Thread):
     """A stand-in service: answers each DRIVE_SAMPLE with an EST_STATE whose values are given by
-    `answer(k)`; `corrupt(k)` flips a payload bit (the CRC must catch it)."""
+    `answer(k)` (None: suppressed, not sent) and then, like `serve`, an EST_LOAD (STATE, TAU_L,
+    TAU_M) = `load(k)` (None: no EST_LOAD); `corrupt(k)` flips an EST_STATE payload bit (the CRC
+    must catch it)."""
 
-    def __init__(self, bus, answer, corrupt=lambda k: False):
+    def __init__(self, bus, answer, corrupt=lambda k: False, load=lambda k: (2, 0.0, 0.0)):
         super().__init__(daemon=True)
-        self.bus, self.answer, self.corrupt = bus, answer, corrupt
+        self.bus, self.answer, self.corrupt, self.load = bus, answer, corrupt, load
         c = Codec.load(0)
         self.enc = c.encoder("EST_STATE")
+        self.enc_load = c.encoder("EST_LOAD")
         self.id_sample = c.frame_id("DRIVE_SAMPLE")
         self.stop = threading.Event()
         self.k = 0
@@ -123,16 +126,25 @@ class _Estimator(threading.Thread):
             m = self.bus.recv(0.05)
             if m is None or m.arbitration_id != self.id_sample:
                 continue
-            data = bytearray(self.enc.encode(*self.answer(self.k)))
-            if self.corrupt(self.k):
-                data[5] ^= 0x10
-            self.bus.send(can.Message(arbitration_id=self.enc.frame_id, data=data, is_extended_id=False))
+            a = self.answer(self.k)
+            if a is not None:
+                data = bytearray(self.enc.encode(*a))
+                if self.corrupt(self.k):
+                    data[5] ^= 0x10
+                self.bus.send(can.Message(arbitration_id=self.enc.frame_id, data=data, is_extended_id=False))
+            ld = self.load(self.k)
+            if ld is not None:
+                state, tau_L, tau_M = ld
+                self.bus.send(can.Message(arbitration_id=self.enc_load.frame_id, is_extended_id=False,
+                                          data=self.enc_load.encode_dict({"STATE": state, "TAU_L": tau_L,
+                                                                          "TAU_M": tau_M})))
             self.k += 1
 
 
 def test_lockstep_sensorless_uses_est_state_and_rejects_bad_crc(request):
     """Feed the true speed/angle back as EST_STATE (quantised) with every 10th frame corrupted:
-    the ECU must count 1 in 10 rejected, never use those, and hold the previous estimate."""
+    the ECU must count 1 in 10 rejected, never use those, and hold the previous estimate; the
+    EST_LOAD after it still answers the sample (no lockstep timeout)."""
     sc = load_scenario("pmsm-load-step").shortened(0.03)
     ref = run_sensored(sc)
     ch = f"ecu-{request.node.name}"
@@ -151,7 +163,7 @@ def test_lockstep_sensorless_uses_est_state_and_rejects_bad_crc(request):
     n = sc.n_samples
     assert summ.samples == n
     assert summ.est_rejected == n // 10 and summ.rejected_by_kind == {"BAD_CRC": n // 10}
-    assert summ.lockstep_timeouts == n // 10  # the rejected one never counts as the answer
+    assert summ.lockstep_timeouts == 0 and summ.load_received == n  # EST_LOAD is the answer
     rec = ecu.record
     good = np.array([k % 10 != 9 for k in range(n)])
     assert np.all(np.isnan(rec.est[~good, 0]))
@@ -159,6 +171,40 @@ def test_lockstep_sensorless_uses_est_state_and_rejects_bad_crc(request):
     # feedback after a rejected frame = the previous (k-1) estimate
     k_bad = np.flatnonzero(~good)
     assert np.allclose(rec.fb[k_bad, 0], rec.est[k_bad - 1, 0])
+
+
+def test_lockstep_est_load_answers_suppressed_samples_and_gates_the_feed_forward(request):
+    """A service in INIT / after a reset publishes no EST_STATE, but answers every sample with an
+    EST_LOAD: the ECU must not wait (no timeouts, quick), hold the last estimate, and take TAU_L as
+    feed-forward only from EST_LOAD frames whose STATE is converging or valid."""
+    sc = load_scenario("pmsm-load-step").shortened(0.02)
+    ref = run_sensored(sc)
+    n = sc.n_samples
+    suppressed = lambda k: k < 20 or 80 <= k < 120  # noqa: E731  (INIT, then a reset)
+    ch = f"ecu-{request.node.name}"
+    ecu_bus, svc_bus = _bus(ch), _bus(ch)
+    est = _Estimator(svc_bus, lambda k: None if suppressed(k) else (ref.w_M[k], ref.theta_e[k], 0.1),
+                     load=lambda k: (0 if k < 20 else 3, 99.0, 1.0) if suppressed(k) else (2, 0.001 * k, 1.0))
+    est.start()
+    try:
+        ecu = SimEcu(sc, ecu_bus, EcuSettings(clock="lockstep", feedback="sensorless", compensation=True,
+                                               record=True, lockstep_timeout_s=5.0, startup_wait_s=5.0))
+        summ = ecu.run()
+    finally:
+        est.stop.set()
+        est.join(2)
+        ecu_bus.shutdown()
+        svc_bus.shutdown()
+    assert summ.samples == n and summ.lockstep_timeouts == 0 and summ.startup_waits == 0
+    assert summ.load_received == n and summ.wall_s < 5.0  # one 5 s wait would exceed it
+    rec = ecu.record
+    sup = np.array([suppressed(k) for k in range(n)])
+    assert np.all(np.isnan(rec.est[sup, 0])) and np.all(np.isfinite(rec.est[~sup, 0]))
+    # feedback during the reset = the last estimate before it (sample 79), feed-forward held too
+    assert np.all(rec.fb[80:120, 0] == rec.est[79, 0])
+    assert np.allclose(rec.fb[80:120, 2], 0.079, atol=1e-4)
+    assert np.all(rec.fb[:20, 2] == 0.0)  # the INIT frames' 99 N m never used
+    assert np.allclose(rec.fb[20:80, 2], 0.001 * np.arange(20, 80), atol=1e-4)
 
 
 def test_sensorless_start_up_feedback_before_any_estimate(request):
