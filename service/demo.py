@@ -174,6 +174,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="noise seed (default: the scenario's)")
     parser.add_argument("--no-compare", action="store_true", help="lockstep: skip the offline comparison runs")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--deadline", type=float, default=None, metavar="S",
+                        help="wall-time bound of the run: both sides are stopped after S s, what was "
+                             "recorded is reported, exit 1 (default 60 s + 5 ms per sample)")
     parser.add_argument("--in-netns", action="store_true", help=argparse.SUPPRESS)  # set by the re-run in the namespace
 
 
@@ -188,6 +191,7 @@ class DemoPlan:
     seed: int | None
     out: Path
     machine_path: Path
+    deadline_s: float = math.inf
 
 
 def _plan(args: argparse.Namespace) -> DemoPlan:
@@ -224,8 +228,40 @@ def _plan(args: argparse.Namespace) -> DemoPlan:
         raise ConfigError("lockstep needs --batch 1")
     if not 1 <= batch <= 7:
         raise ConfigError(f"--batch must be 1..7, got {batch}")
+    deadline = args.deadline
+    if deadline is not None and not (math.isfinite(deadline) and deadline > 0):
+        raise ConfigError(f"--deadline must be a positive number of seconds, got {deadline}")
+    if deadline is None:
+        deadline = deadline_for(sc.n_samples)
     return DemoPlan(sc, algo, args.clock, bool(args.fd), batch, bool(args.compensation), args.seed,
-                    Path(args.out), mp.resolve())
+                    Path(args.out), mp.resolve(), float(deadline))
+
+
+def deadline_for(n_samples: int) -> float:
+    """The default wall-time bound of a demo run (s): generous, 60 s + 5 ms per sample (a
+    healthy lockstep run on a loaded 2-core machine needs ~0.5 ms per sample)."""
+    return 60.0 + 5e-3 * n_samples
+
+
+class _Deadline:
+    """Calls `on_expiry` once, `seconds` from now (a daemon timer); `expired` says whether it did."""
+
+    def __init__(self, seconds: float, on_expiry) -> None:
+        self.expired = False
+        self.seconds = seconds
+        self._fn = on_expiry
+        self._t = threading.Timer(seconds, self._fire) if math.isfinite(seconds) else None
+        if self._t is not None:
+            self._t.daemon = True
+            self._t.start()
+
+    def _fire(self) -> None:
+        self.expired = True
+        self._fn()
+
+    def cancel(self) -> None:
+        if self._t is not None:
+            self._t.cancel()
 
 
 def _netns_reason() -> str | None:
@@ -373,15 +409,33 @@ def _run_processes(plan: DemoPlan, bus: dict[str, Any], how: str, args: argparse
         p.unlink(missing_ok=True)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     svc = ecu = None
+    procs: list[subprocess.Popen] = []
+
+    def expire() -> None:  # the deadline: stop both (SIGTERM: the ECU still writes its record)
+        for p in list(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+
+    deadline = _Deadline(plan.deadline_s, expire)
+    t_end = time.monotonic() + plan.deadline_s
     bar = _bar(plan, args)
     with open(out / "serve.log", "w", encoding="utf-8") as log:
         try:
             svc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--config", str(cfg_path),
                                     "--ready-file", str(ready), "--summary", str(serve_summary), "--no-zenoh"],
                                    stdout=log, stderr=subprocess.STDOUT, env=env)
-            _wait_file(ready, svc, 120.0)
+            procs.append(svc)
+            try:
+                _wait_file(ready, svc, min(120.0, max(0.0, t_end - time.monotonic())))
+            except ConfigError:
+                if deadline.expired or time.monotonic() >= t_end:
+                    print(f"fluxtrack demo: error: the service was not ready within the {plan.deadline_s:g} s deadline",
+                          file=sys.stderr)
+                    return 1
+                raise
             ecu = subprocess.Popen(_ecu_argv(plan, bus, record, ecu_summary, 200), stdout=subprocess.PIPE,
                                    stderr=subprocess.PIPE, text=True, env=env)
+            procs.append(ecu)
             lines: list[str] = []
             assert ecu.stderr is not None
             for line in ecu.stderr:  # progress lines until the ECU ends (its stderr closes)
@@ -393,23 +447,38 @@ def _run_processes(plan: DemoPlan, bus: dict[str, Any], how: str, args: argparse
                     lines.append(line.rstrip())
             rc = ecu.wait(30)
             ecu_out = ecu.stdout.read() if ecu.stdout else ""
-            if rc != 0:
+            if deadline.expired:
+                _stop(svc)  # its summary is written on SIGTERM
+            elif rc != 0:
                 raise ConfigError(f"the sim ECU failed (status {rc}): {' | '.join(lines[-3:]) or ecu_out.strip()}")
-            if svc.poll() is not None:
+            if svc.poll() is not None and not deadline.expired:
                 print(f"fluxtrack demo: error: the service exited with status {svc.returncode} during the run "
                       f"(see {out / 'serve.log'})", file=sys.stderr)
                 return 1
         finally:
+            deadline.cancel()
             if bar is not None:
                 bar.close()
             _stop(ecu)
             _stop(svc)
     from sim_ecu.ecu import EcuRecord
 
+    if not record.exists() or not ecu_summary.exists():
+        print(f"fluxtrack demo: error: the run did not finish within the {plan.deadline_s:g} s deadline "
+              f"and the sim ECU wrote no record", file=sys.stderr)
+        return 1
     rec = EcuRecord.load(record)
     ecu_sum = json.loads(ecu_summary.read_text(encoding="utf-8"))
     svc_sum = json.loads(serve_summary.read_text(encoding="utf-8")) if serve_summary.exists() else {}
-    return _report(plan, rec, ecu_sum, svc_sum, how, args)
+    rc = _report(plan, rec, ecu_sum, svc_sum, how, args, compare=not deadline.expired)
+    return _deadline_error(plan, ecu_sum) if deadline.expired else rc
+
+
+def _deadline_error(plan: DemoPlan, ecu_sum: dict) -> int:
+    print(f"fluxtrack demo: error: the run did not finish within the {plan.deadline_s:g} s deadline: stopped after "
+          f"{ecu_sum.get('samples')} of {plan.scenario.n_samples} samples (lockstep timeouts "
+          f"{ecu_sum.get('lockstep_timeouts')})", file=sys.stderr)
+    return 1
 
 
 def _run_in_process(plan: DemoPlan, args: argparse.Namespace) -> int:
@@ -435,13 +504,16 @@ def _run_in_process(plan: DemoPlan, args: argparse.Namespace) -> int:
     th.start()
     bar = _bar(plan, args)
     bus = can.Bus(**bus_kw, fd=plan.fd)
+    ecu_stop = threading.Event()
+    deadline = _Deadline(plan.deadline_s, ecu_stop.set)
     try:
         settings = EcuSettings(clock=plan.clock, feedback="sensorless", compensation=plan.compensation,
                                fd=plan.fd, batch=plan.batch, record=True, progress_every=200 if bar else 0)
         ecu = SimEcu(plan.scenario, bus, settings, seed=plan.seed,
                      progress=(lambda k, n, sm: bar.update(k - bar.n)) if bar else None)
-        summary = ecu.run()
+        summary = ecu.run(ecu_stop)
     finally:
+        deadline.cancel()
         if bar is not None:
             bar.close()
         stop.set()
@@ -449,7 +521,9 @@ def _run_in_process(plan: DemoPlan, args: argparse.Namespace) -> int:
         svc.close()
         svc.bus.shutdown()
         bus.shutdown()
-    return _report(plan, ecu.record.trimmed(), summary.as_dict(), svc.summary(), how, args)
+    rc = _report(plan, ecu.record.trimmed(), summary.as_dict(), svc.summary(), how, args,
+                 compare=not deadline.expired)
+    return _deadline_error(plan, summary.as_dict()) if deadline.expired else rc
 
 
 # ------------------------------------------------------------------------------ results
@@ -482,7 +556,14 @@ def compare_runs(rec, ref) -> dict[str, float]:
             "i_s_max": float(np.max(di)), "u_s_max": float(np.max(du)), "n": n}
 
 
-def _report(plan: DemoPlan, rec, ecu_sum: dict, svc_sum: dict, how: str, args: argparse.Namespace) -> int:
+def _deterministic_in_serve(algorithm: str) -> bool:
+    """False for stf-pso: in `serve` its PSO rounds run in a worker thread (create(realtime=True)),
+    applied when they finish, so the HIL run depends on timing and cannot equal an offline run."""
+    return algorithm != "stf-pso"
+
+
+def _report(plan: DemoPlan, rec, ecu_sum: dict, svc_sum: dict, how: str, args: argparse.Namespace,
+            compare: bool = True) -> int:
     from service import metrics as M
     from service.scenario import run_closed_loop, segments_of
 
@@ -500,6 +581,10 @@ def _report(plan: DemoPlan, rec, ecu_sum: dict, svc_sum: dict, how: str, args: a
     print()
     print(f"## {sc.name}: {sc.params.type}, {plan.algorithm}, sensorless over CAN{' FD' if plan.fd else ''}, "
           f"{plan.clock}, {sc.duration:g} s at T_s = {sc.T_s * 1e6:g} us")
+    if not getattr(args, "algorithm", None):
+        print(f"algorithm {plan.algorithm}: the {sc.params.type} machine's default"
+              + (" (STF + online PSO of R_s, L_s, J, the encoder speed of DRIVE_ENCODER as its reference; "
+                 "stable in the sensorless closed loop)" if plan.algorithm == "stf-pso" else ""))
     print()
     print(M.segment_table(rows) if rows else "(no estimates received)")
     print()
@@ -516,16 +601,23 @@ def _report(plan: DemoPlan, rec, ecu_sum: dict, svc_sum: dict, how: str, args: a
               f"round trip sample->estimate p50 {us(ecu_sum.get('latency_p50_s'))} p99 {us(ecu_sum.get('latency_p99_s'))}; "
               f"service latency p50 {lat.get('p50', float('nan')):.0f} us p99 {lat.get('p99', float('nan')):.0f} us")
     else:
-        print(f"lockstep: timeouts {ecu_sum.get('lockstep_timeouts')}, start-up samples without an estimate "
-              f"{ecu_sum.get('startup_waits')} (estimator INIT)")
-        if not args.no_compare:
-            ref_can = can_path_run(sc, plan.algorithm, plan.fd, plan.seed)
-            ref_off = run_closed_loop(sc, plan.algorithm, "sensorless-comp" if plan.compensation else "sensorless",
-                                      seed=plan.seed)
-            d_can, d_off = compare_runs(rec, ref_can), compare_runs(rec, ref_off)
-            out["vs_can_path"], out["vs_offline"] = d_can, d_off
-            print(f"vs offline runner with the CAN path modelled: max |dw_M| {d_can['w_M_max']:.3g} rad/s, "
-                  f"max |du_s| {d_can['u_s_max']:.3g} V")
+        no_est = int(rec.n - int(mask.sum()))
+        out["samples_without_estimate"] = no_est
+        print(f"lockstep: timeouts {ecu_sum.get('lockstep_timeouts')}, samples answered by EST_LOAD "
+              f"{ecu_sum.get('load_received')}, samples without an EST_STATE {no_est} (estimator INIT / suppressed)")
+        if not args.no_compare and compare and rec.n == sc.n_samples:
+            variant = "sensorless-comp" if plan.compensation else "sensorless"
+            if _deterministic_in_serve(plan.algorithm):
+                d_can = compare_runs(rec, can_path_run(sc, plan.algorithm, plan.fd, plan.seed))
+                out["vs_can_path"] = d_can
+                print(f"vs offline runner with the CAN path modelled: max |dw_M| {d_can['w_M_max']:.3g} rad/s, "
+                      f"max |du_s| {d_can['u_s_max']:.3g} V")
+            else:
+                print(f"vs offline runner with the CAN path modelled: skipped ({plan.algorithm} runs its PSO in a "
+                      f"worker thread in serve, so the HIL run depends on timing; --algorithm stf for an exact comparison)")
+            ref_off = run_closed_loop(sc, plan.algorithm, variant, seed=plan.seed)
+            d_off = compare_runs(rec, ref_off)
+            out["vs_offline"] = d_off
             print(f"vs plain offline runner (CAN quantisation + start-up): max |dw_M| {d_off['w_M_max']:.3g} rad/s, "
                   f"RMS {d_off['w_M_rms']:.3g} rad/s, max |du_s| {d_off['u_s_max']:.3g} V")
     files = _plots(plan, t, est, truth, mask, rec, plan.out)

@@ -30,13 +30,14 @@ def _demo(*args, timeout=240):
 def _check(out: Path, stdout: str, n: int, pmsm: bool) -> dict:
     s = json.loads((out / "summary.json").read_text())
     ecu = s["ecu"]
-    assert ecu["samples"] == n and ecu["lockstep_timeouts"] == 0
-    # every sample after the estimator's INIT got its estimate, none rejected
-    assert ecu["est_received"] == n - ecu["startup_waits"] and ecu["est_rejected"] == 0
+    assert ecu["samples"] == n and ecu["lockstep_timeouts"] == 0 and ecu["startup_waits"] == 0
+    # every sample answered (EST_LOAD), every one after the estimator's INIT got its estimate
+    assert ecu["load_received"] == n and ecu["est_rejected"] == 0
+    assert ecu["est_received"] == n - s["samples_without_estimate"]
     if pmsm:
-        assert ecu["startup_waits"] == 0
+        assert s["samples_without_estimate"] == 0
     else:
-        assert 0 < ecu["startup_waits"] < n // 10
+        assert 0 < s["samples_without_estimate"] < n // 10
     c = s["service"]["drives"]["0"]["counters"]
     assert c["e2e_errors"] == 0 and c["samples_lost"] == 0
     assert s["vs_can_path"]["w_M_max"] <= SAME_TOL and s["vs_can_path"]["u_s_max"] <= SAME_TOL
@@ -66,7 +67,7 @@ def test_demo_lockstep_two_processes_in_netns(tmp_path):
 
 def test_demo_lockstep_in_process_virtual_fd(tmp_path):
     out = tmp_path / "demo"
-    r = _demo("--transport", "virtual", "--fd", "--duration", "0.15", "--out", str(out))
+    r = _demo("--transport", "virtual", "--fd", "--duration", "0.15", "--algorithm", "stf", "--out", str(out))
     assert r.returncode == 0, r.stderr[-2000:]
     assert "virtual bus in one process" in r.stdout
     s = _check(out, r.stdout, 1500, pmsm=False)
@@ -86,3 +87,18 @@ def test_demo_bad_input(tmp_path, args, needle):
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("fluxtrack demo: error:") and needle in lines[0], r.stderr
     assert not out.exists()  # nothing started, nothing written
+
+
+def test_demo_deadline_stops_the_run_reports_it_and_exits_1(tmp_path):
+    """The demo is bounded in wall time: past --deadline both sides are stopped, what was
+    recorded is reported (table, plots) and one error line says so, exit 1."""
+    out = tmp_path / "demo"
+    r = _demo("--transport", "virtual", "--duration", "2.0", "--algorithm", "stf", "--deadline", "1.5",
+              "--out", str(out), timeout=120)
+    assert r.returncode == 1, r.stderr[-2000:]
+    err = [ln for ln in r.stderr.splitlines() if ln.startswith("fluxtrack demo: error:")]
+    assert len(err) == 1 and "1.5 s deadline" in err[0] and "of 20000 samples" in err[0]
+    s = json.loads((out / "summary.json").read_text())
+    assert 0 < s["ecu"]["samples"] < 20000 and s["ecu"]["interrupted"] is True
+    assert "vs_offline" not in s  # no comparison of a partial run
+    assert "| all |" in r.stdout and (out / "demo-speed.png").exists()
