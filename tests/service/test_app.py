@@ -338,3 +338,69 @@ def test_zenoh_params_commands_are_validated_and_applied_on_the_loop(kit, serve_
     assert kit.wait_for(lambda: d.algorithm == "ekf")
     assert d.est.params.R_s == new_R_s
     assert d.sup.commands_rejected == 0
+
+
+def test_lockstep_with_the_ecu_survives_a_reset_and_a_pause_every_sample_answered(serve_virtual):
+    """The demo's livelock: a lockstep ECU waits for the answer to sample k; the service used to
+    send nothing while its estimator was in INIT (after a reset) and to fault on wall-time silence,
+    so the ECU waited again. Now every sample is answered by EST_LOAD (whatever the state), and in
+    lockstep (DRIVE_STATUS.MODE) a pause of the ECU is no gap. A mid-run EST_COMMAND reset and a
+    0.3 s pause (3x the 0.1 s fault bound) must leave the run complete, quick and unreset by
+    supervision; EST_LOAD says converging/valid exactly for the samples with an EST_STATE."""
+    import time
+
+    import can
+
+    from dbc.codec import Codec
+    from sim_ecu.ecu import EcuSettings, SimEcu
+    from sim_ecu.scenario import load_scenario
+
+    s = serve_virtual(algorithm="stf")
+    d = s.drive(0)
+    sc = load_scenario("im-load-step").shortened(0.08)
+    n = sc.n_samples
+    codec = Codec.load(0)
+    ch = s.svc.cfg.bus["channel"]
+    ecu_bus, tool = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    cmd = codec.encoder("EST_COMMAND")
+    resets_seen = []
+
+    def progress(k, n_, sm):
+        if k == 300:
+            time.sleep(0.3)  # the ECU pauses: in lockstep no gap
+            resets_seen.append(d.sup.resets)
+        if k == 500:
+            tool.send(can.Message(arbitration_id=cmd.frame_id, is_extended_id=False,
+                                  data=cmd.encode_dict({"RESET": 1})))
+    try:
+        ecu = SimEcu(sc, ecu_bus, EcuSettings(clock="lockstep", feedback="sensorless", record=True,
+                                               lockstep_timeout_s=30.0, startup_wait_s=30.0, progress_every=100),
+                     progress=progress)
+        summ = ecu.run()
+    finally:
+        ecu_bus.shutdown()
+        tool.shutdown()
+    s.drain()
+    assert summ.samples == n and summ.lockstep_timeouts == 0 and summ.startup_waits == 0
+    assert summ.load_received == n and summ.wall_s < 25.0  # one unanswered sample would take 30 s
+    assert d.sup.lockstep and d.sup.resets == 0 and resets_seen == [0] and d.sup.commands == 1
+    # the reset put the estimator back into INIT: samples after 500 without EST_STATE, then again with
+    no_est = np.isnan(ecu.record.est[:, 0])
+    assert no_est[:50].all() and not no_est[200:500].any()
+    assert no_est[501:560].all() and not no_est[-50:].any()
+    # EST_LOAD's STATE is converging/valid exactly when that sample's EST_STATE was sent
+    rx = codec.receiver()
+    id_state, id_load = codec.frame_id("EST_STATE"), codec.frame_id("EST_LOAD")
+    state_i = codec.signal_names("EST_LOAD").index("STATE")
+    had_state, pairs = False, []
+    for m in s.received:
+        if m.arbitration_id == id_state:
+            had_state = True
+        elif m.arbitration_id == id_load:
+            r = rx.decode(m.arbitration_id, m.data, False)
+            assert r.ok
+            pairs.append((had_state, r.values[state_i]))
+            had_state = False
+    assert len(pairs) == n
+    assert all((st in (1, 2)) == sent for sent, st in pairs)
+    assert any(not sent for sent, _ in pairs[501:]) and sum(sent for sent, _ in pairs) == n - int(no_est.sum())
