@@ -91,6 +91,8 @@ PARTS: list[Part] = [
     Part("pmsm", _pmsm, "PMSM EKF"),
     Part("service", _service, "service between processes, and a bare echo"),
     Part("zenoh", lambda quick: {}, "zenoh publishing cost (needs the service figure)"),
+    Part("hardening", lambda quick: __import__("service.faults.hardening_bench", fromlist=["bench_guard"]).bench_guard(
+        n=5000 if quick else 20000, repeats=5 if quick else 9), "per-sample cost of BusGuard (+ health monitor) vs bare"),
 ]
 
 

@@ -140,3 +140,26 @@ register(Section("masquerade", e2e_masquerade, 0.5))
 register(Section("sequence", e2e_sequence, 0.5))
 register(Section("health", health_section, 6.0))
 register(Section("cost", health_cost, 1.0))
+
+
+def _timeouts(quick: bool) -> SectionResult:
+    from service.faults import timeouts
+
+    return timeouts.section(quick)
+
+
+def _bus(quick: bool) -> SectionResult:
+    from service.faults import bus_faults
+
+    return bus_faults.section(quick)
+
+
+def _soak(quick: bool) -> SectionResult:
+    from service.faults import soak
+
+    return soak.section(quick)
+
+
+register(Section("timeouts", _timeouts, 2.0))
+register(Section("bus", _bus, 1.0))
+register(Section("soak", _soak, 1.0))
