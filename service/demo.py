@@ -139,8 +139,9 @@ class CanPathEstimator:
         self.inner.close()
 
 
-def can_path_run(scenario, algorithm: str | None, fd: bool = False, seed: int | None = None, quantise: bool = True):
-    """The offline closed loop (sensorless) with the CAN path modelled (CanPathEstimator)."""
+def can_path_run(scenario, algorithm: str | None, fd: bool = False, seed: int | None = None, quantise: bool = True,
+                 variant: str = "sensorless"):
+    """The offline closed loop (sensorless, or sensorless-comp) with the CAN path modelled (CanPathEstimator)."""
     from service.estimators.base import create, default_name
     from service.scenario import run_closed_loop
     from sim_ecu.drive import DriveSimulation
@@ -150,7 +151,7 @@ def can_path_run(scenario, algorithm: str | None, fd: bool = False, seed: int | 
     inner = create(algorithm, scenario.params, scenario.T_s, realtime=False)
     est = CanPathEstimator(inner, fd, startup_feedback(DriveSimulation(scenario, seed=seed)), quantise=quantise)
     try:
-        return run_closed_loop(scenario, algorithm, "sensorless", seed=seed, estimator=est)
+        return run_closed_loop(scenario, algorithm, variant, seed=seed, estimator=est)
     finally:
         est.close()
 
@@ -608,7 +609,7 @@ def _report(plan: DemoPlan, rec, ecu_sum: dict, svc_sum: dict, how: str, args: a
         if not args.no_compare and compare and rec.n == sc.n_samples:
             variant = "sensorless-comp" if plan.compensation else "sensorless"
             if _deterministic_in_serve(plan.algorithm):
-                d_can = compare_runs(rec, can_path_run(sc, plan.algorithm, plan.fd, plan.seed))
+                d_can = compare_runs(rec, can_path_run(sc, plan.algorithm, plan.fd, plan.seed, variant=variant))
                 out["vs_can_path"] = d_can
                 print(f"vs offline runner with the CAN path modelled: max |dw_M| {d_can['w_M_max']:.3g} rad/s, "
                       f"max |du_s| {d_can['u_s_max']:.3g} V")
@@ -618,12 +619,38 @@ def _report(plan: DemoPlan, rec, ecu_sum: dict, svc_sum: dict, how: str, args: a
             ref_off = run_closed_loop(sc, plan.algorithm, variant, seed=plan.seed)
             d_off = compare_runs(rec, ref_off)
             out["vs_offline"] = d_off
+            if plan.compensation:
+                _print_compensation(out, rec, run_closed_loop(sc, plan.algorithm, "sensorless", seed=plan.seed),
+                                    segs)
             print(f"vs plain offline runner (CAN quantisation + start-up): max |dw_M| {d_off['w_M_max']:.3g} rad/s, "
                   f"RMS {d_off['w_M_rms']:.3g} rad/s, max |du_s| {d_off['u_s_max']:.3g} V")
     files = _plots(plan, t, est, truth, mask, rec, plan.out)
     (plan.out / "summary.json").write_text(json.dumps(out, indent=1, default=_json_default), encoding="utf-8")
     print(f"plots: {', '.join(str(f) for f in files)}; summary: {plan.out / 'summary.json'}")
     return 0
+
+
+def _print_compensation(out: dict, rec, ref_plain, segs: dict) -> None:
+    """The load feed-forward's effect: speed tracking error |w_M_ref - w_M| of the HIL run (with
+    compensation) against the offline sensorless run without it, per segment after the start."""
+    from sim_ecu.drive import MEAS_FIELDS
+
+    t = rec.meas[:, MEAS_FIELDS.index("t")]
+    e_hil = np.abs(rec.meas[:, MEAS_FIELDS.index("w_M_ref")] - rec.meas[:, MEAS_FIELDS.index("w_M")])
+    n = min(len(t), len(ref_plain.t))
+    e_off = np.abs(ref_plain.truth["w_M_ref"][:n] - ref_plain.truth["w_M"][:n])
+    res = {}
+    print("compensation (load feed-forward from EST_LOAD) vs none (offline sensorless): speed tracking error")
+    print("| segment | max |w_M_ref - w_M| with (rad/s) | without (rad/s) |")
+    print("|---|---|---|")
+    for name, (a, b) in segs.items():
+        m = (t[:n] >= a) & (t[:n] < b)
+        if not m.any() or a == 0:
+            continue
+        w, wo = float(e_hil[:n][m].max()), float(e_off[m].max())
+        res[name] = {"with": w, "without": wo}
+        print(f"| {name} | {w:.3f} | {wo:.3f} |")
+    out["compensation"] = res
 
 
 def _json_default(x: Any) -> Any:
