@@ -37,6 +37,10 @@ from service.estimators.base import EstimatorState
 from service.faults.harness import Harness, sample_payloads, trajectory
 
 VALIDISH = (int(EstimatorState.CONVERGING), int(EstimatorState.VALID))
+# how far from VALID a state is (for "state reached"): a reset estimator's INIT is further than CONVERGING
+_SEVERITY = {EstimatorState.VALID: 0, EstimatorState.CONVERGING: 1, EstimatorState.INIT: 2,
+             EstimatorState.DEGRADED: 3, EstimatorState.FAULT: 4}
+_BY_SEVERITY = {v: k for k, v in _SEVERITY.items()}
 
 
 @dataclass(frozen=True)
@@ -112,7 +116,8 @@ def run_stall(n_stall: int, kind: str = "lost", k0: int = 3000, after: int = 250
     rx = codec.receiver()
     stale = 0
     flag = None
-    worst = 0
+    flag_state = 0
+    worst = 0  # severity
     checked = 0
     for m in outs:
         name = names.get(m.arbitration_id)
@@ -132,23 +137,26 @@ def run_stall(n_stall: int, kind: str = "lost", k0: int = 3000, after: int = 250
         if t > t_last and n_stall:
             if st >= int(EstimatorState.DEGRADED) and flag is None and t <= t_ret:
                 flag = (t - t_last) * 1e3
+                flag_state = st
+            if flag is not None and t <= t_ret:
+                flag_state = max(flag_state, st)
             if t_last + coast_s + 0.001 < t < t_ret and st in VALIDISH:
                 stale += 1
     # published estimates after the return
     post = [(k, e) for k, e in pairs if k >= k1]
     rec = None
     for k, e in post:
-        worst = max(worst, int(e.state))
+        worst = max(worst, _SEVERITY[e.state])
         if e.state is EstimatorState.VALID:
             rec = (k - k1) * T_s * 1e3
             break
     if n_stall == 0:
-        worst = max(int(e.state) for k, e in pairs[-after:])
+        worst = max(_SEVERITY[e.state] for k, e in pairs if k > k0)
     if flag is not None:
-        worst = max(worst, int(EstimatorState.DEGRADED))
+        worst = max(worst, _SEVERITY[EstimatorState(flag_state)])
     tail = [(k, e) for k, e in pairs if k >= end - int(round(0.1 / T_s))]
     err = float(np.mean([abs(e.w_M - tr.w_M[k]) for k, e in tail])) if tail else math.nan
-    return StallResult(n_stall, kind, action, EstimatorState(worst).name.lower(), None if flag is None else round(flag, 1),
+    return StallResult(n_stall, kind, action, _BY_SEVERITY[worst].name.lower(), None if flag is None else round(flag, 1),
                        stale, None if rec is None else round(rec, 2), round(err, 3), checked, round(lag * 1e3, 2))
 
 
