@@ -197,11 +197,13 @@ def section(quick: bool):
              "RSS start -> end (MB)": f"{r.rss_mb[0][1]} -> {r.rss_mb[-1][1]}", "RSS growth after warm-up (MB)": r.growth_mb,
              "counters consistent": "yes" if all(r.consistent.values()) else "NO"}]
     notes = ["Path: frames straight into the service loop's frame handler (DrivePipe.on_sample), bypassing the socket; "
-             "outputs through Service.send -> BusGuard -> python-can virtual bus (counted by id). " + __doc__.split("Frames:")[1].split("Checked")[0].strip(),
+             "outputs through Service.send -> BusGuard -> python-can virtual bus (counted by id). Frames: "
+             + " ".join(__doc__.split("Frames:")[1].split("Checked")[0].split()),
              "RSS (samples: MB): " + ", ".join(f"{k:,}: {v}" for k, v in r.rss_mb),
              "Counters: " + ", ".join(f"{k} {'ok' if v else 'MISMATCH'}" for k, v in r.consistent.items()) +
              f"; frames_in {r.counters['frames_in']:,}, published {r.counters['published']:,}, suppressed {r.counters['suppressed']:,}, "
-             f"resets {r.counters['resets']}."]
+             f"resets {r.counters['resets']} (t_rx is the wall clock: a pause of the whole process >= fault_cycles "
+             "(100 ms, e.g. a loaded machine) is silence to the service, which resets, as it should)."]
     if r.top_growth:
         notes.append("tracemalloc top growth: " + "; ".join(r.top_growth))
     return SectionResult("Soak: samples through the service", rows, notes)

@@ -183,7 +183,7 @@ def run_all(quick: bool) -> list[StallResult]:
             if quick and kind == "frozen" and n not in (10, 1000):
                 continue
             k0 = 3000 if n <= 1000 else 2000
-            out.append(run_stall_steady(n, kind, k0=k0, after=8000))
+            out.append(run_stall_steady(n, kind, k0=k0, after=2600 if quick else 8000))
     return out
 
 

@@ -68,8 +68,10 @@ def test_backoff_doubles_to_the_ceiling_and_resets_on_success():
         gaps = [round(b - a, 6) for a, b in zip(tries, tries[1:])]
         assert gaps[:5] == [0.2, 0.4, 0.8, 1.6, 3.2] and set(gaps[5:]) == {5.0}
         fb.down = False
-        g.recv(10.0)
-        g.recv(10.0)
+        for _ in range(3):  # (fake) wait for the next attempt, then the attempt
+            if g.state == "up":
+                break
+            g.recv(10.0)
         assert g.state == "up" and g.counters["reconnects"] == 1 and g.counters["bus_down"] == 0
         fb.down = True
         t0 = clock.t
