@@ -117,8 +117,10 @@ def guest_script(*, repo: str, python: str, rundir: str, numba_cache: str,
 
 
 def qemu_command(*, qemu: str, kernel: str, initrd: str, rw_dir: str, run_id: str,
-                 memory_mb: int = 2048, smp: int = 2, accel: str = "tcg") -> list[str]:
+                 memory_mb: int = 2048, smp: int = 2, accel: str = "tcg", repo: str | None = None) -> list[str]:
     append = f"console=ttyS0 quiet panic=-1 fxt_rw={_check_path(rw_dir, 'rw dir')} fxt_run={run_id}"
+    if repo:  # the init binds a repo under /tmp back over the guest's private /tmp
+        append += f" fxt_repo={_check_path(repo, 'repo')}"
     return [
         qemu, "-accel", accel, "-cpu", "max", "-m", str(memory_mb), "-smp", str(smp),
         "-nographic", "-no-reboot",
@@ -331,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
 
     cmd = qemu_command(qemu=found["qemu"], kernel=str(found["kdir"] / "vmlinuz"),
                        initrd=str(found["kdir"] / "initrd.gz"), rw_dir=str(rw), run_id=run_id,
-                       memory_mb=a.memory, smp=a.smp, accel=a.accel)
+                       memory_mb=a.memory, smp=a.smp, accel=a.accel, repo=repo)
     (rundir / "qemu.cmd").write_text(shlex.join(cmd) + "\n")
     if not a.summary:
         print(f"vcan-vm: booting kernel {found['kver']} (timeout {a.timeout:.0f}s, run dir {rundir})",
