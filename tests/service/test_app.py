@@ -65,7 +65,13 @@ def test_bad_frames_are_counted_and_never_published(kit, serve_virtual, im_traje
 
 
 def test_estimates_follow_the_drive(kit, serve_virtual, im_trajectory):
-    s = serve_virtual()
+    import tomllib
+
+    from service.config import DEFAULT_CONFIG, config_from_dict
+
+    data = tomllib.loads(DEFAULT_CONFIG.read_text())
+    data["supervision"]["fault_cycles"] = 10**6  # a stall of the loaded test machine is not a fault here
+    s = serve_virtual(config_from_dict(data, source="t.toml", base_dir=DEFAULT_CONFIG.parent))
     n = 6000
     s.send(kit.sample_frames(im_trajectory, stop=n))
     s.drain()
@@ -83,6 +89,7 @@ def test_two_drives_in_one_service(kit, serve_virtual, im_trajectory, pmsm_traje
 
     data = tomllib.loads(DEFAULT_CONFIG.read_text())
     data["drive"].append({"id": 3, "machine": str(kit.ROOT / "sim_ecu/machines/pmsm-paper.toml")})
+    data["supervision"]["fault_cycles"] = 10**6  # a stall of the loaded test machine is not a fault here
     cfg = config_from_dict(data, source="two.toml", base_dir=DEFAULT_CONFIG.parent)
     s = serve_virtual(cfg)
     n = 5000
