@@ -316,6 +316,7 @@ class DrivePipe:
         theta = None if est.params.type == "induction" else b.theta_e.tolist()
         out: list[Estimate] = []
         atan2 = math.atan2
+        reset_after = False
         for k in range(n):
             seq = seq0 + k
             self.seq = seq
@@ -341,9 +342,15 @@ class DrivePipe:
             state_k = sup.publish_state(e.state)
             if state_k is not e.state:
                 e = replace(e, state=state_k)
+            if sup.reset_requested:  # stuck converging: reset at the end of this batch
+                sup.reset_requested = False
+                sup.resets += 1
+                reset_after = True
             sup.state = state_k
             self.last = e
             out.append(e)
+        if reset_after:
+            est.reset()
         return out
 
     def on_foreign(self, fid: int, data: bytes, is_fd: bool, t_rx: float) -> None:
@@ -415,6 +422,10 @@ class DrivePipe:
         state = sup.publish_state(e.state)
         if state is not e.state:
             e = replace(e, state=state)
+        if sup.reset_requested:  # stuck converging: start the filter afresh from the next sample
+            sup.reset_requested = False
+            sup.resets += 1
+            self.est.reset()
         sup.state = state
         self.last = e
         return e

@@ -82,13 +82,16 @@ class SupervisionSettings:
     fault_cycles: no good sample for this long -> fault (between the two: degraded, estimates not
     valid); recover_samples: good samples after a degraded gap before the estimate is valid again;
     late_cycles: a frame processed later than this after its reception is counted late;
-    latency_window: size of the latency ring (samples)."""
+    latency_window: size of the latency ring (samples); converge_cycles: an estimator still
+    CONVERGING after this many samples is published DEGRADED (its estimates withheld), and after
+    twice as many it is reset (a filter that settled on a wrong solution gets a fresh start)."""
 
     coast_cycles: int = 10
     fault_cycles: int = 1000
     recover_samples: int = 20
     late_cycles: int = 10
     latency_window: int = 4096
+    converge_cycles: int = 5000
 
 
 @dataclass(frozen=True)
@@ -228,14 +231,16 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
                           report_interval_s=_pos("log.report_interval_s", lg.get("report_interval_s", 5.0), True))
 
         sv = _table("supervision", data.get("supervision", {}))
-        _unknown("supervision", sv, {"coast_cycles", "fault_cycles", "recover_samples", "late_cycles", "latency_window"})
+        _unknown("supervision", sv, {"coast_cycles", "fault_cycles", "recover_samples", "late_cycles", "latency_window",
+                                     "converge_cycles"})
         d0 = SupervisionSettings()
         sup = SupervisionSettings(
             coast_cycles=_int("supervision.coast_cycles", sv.get("coast_cycles", d0.coast_cycles), 0),
             fault_cycles=_int("supervision.fault_cycles", sv.get("fault_cycles", d0.fault_cycles), 1),
             recover_samples=_int("supervision.recover_samples", sv.get("recover_samples", d0.recover_samples), 0),
             late_cycles=_int("supervision.late_cycles", sv.get("late_cycles", d0.late_cycles), 1),
-            latency_window=_int("supervision.latency_window", sv.get("latency_window", d0.latency_window), 16, 1 << 20))
+            latency_window=_int("supervision.latency_window", sv.get("latency_window", d0.latency_window), 16, 1 << 20),
+            converge_cycles=_int("supervision.converge_cycles", sv.get("converge_cycles", d0.converge_cycles), 1))
         if sup.fault_cycles <= sup.coast_cycles:
             raise ConfigError(f"supervision.fault_cycles ({sup.fault_cycles}) must be larger than coast_cycles ({sup.coast_cycles})")
         zenoh = zenoh_settings_from_dict(data.get("zenoh"))

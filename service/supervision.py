@@ -71,7 +71,7 @@ class DriveSupervisor:
 
     COUNTERS = ("frames_in", "decoded", "samples", "samples_lost", "coasted", "published",
                 "suppressed", "nonfinite", "late", "resets", "commands", "commands_rejected",
-                "unknown_id", "foreign_drive", "discontinuities")
+                "unknown_id", "foreign_drive", "discontinuities", "stuck_converging")
 
     def __init__(self, drive_id: int, T_s: float, settings: SupervisionSettings) -> None:
         self.drive_id = drive_id
@@ -82,6 +82,9 @@ class DriveSupervisor:
         self.fault_s = settings.fault_cycles * T_s
         self.late_s = settings.late_cycles * T_s
         self.latency = LatencyRing(settings.latency_window)
+        self.converge_cycles = settings.converge_cycles
+        self.converging_run = self.stuck_converging = 0
+        self.reset_requested = False
         # hot counters as plain attributes (an attribute add is the cheapest thing Python does)
         self.frames_in = self.decoded = self.samples = self.samples_lost = 0
         self.coasted = self.published = self.suppressed = self.nonfinite = self.late = 0
@@ -148,7 +151,21 @@ class DriveSupervisor:
         return COAST
 
     def publish_state(self, est_state: EstimatorState) -> EstimatorState:
-        """The state an estimate may carry (DEGRADED while recovering from a long gap)."""
+        """The state an estimate may carry: DEGRADED while recovering from a long gap, and while
+        the estimator has been CONVERGING for longer than converge_cycles (a filter that settled
+        on a wrong solution says CONVERGING, never VALID; its estimates must not go out);
+        `reset_requested` is set after twice as long."""
+        if est_state == EstimatorState.CONVERGING:
+            self.converging_run += 1
+            if self.converging_run > self.converge_cycles:
+                if self.converging_run == self.converge_cycles + 1:
+                    self.stuck_converging += 1
+                if self.converging_run > 2 * self.converge_cycles:
+                    self.reset_requested = True
+                    self.converging_run = 0
+                return EstimatorState.DEGRADED
+        else:
+            self.converging_run = 0
         if self.hold:
             self.hold -= 1
             if est_state < EstimatorState.DEGRADED:

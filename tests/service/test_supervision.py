@@ -90,3 +90,30 @@ def test_lockstep_silence_is_not_a_gap_but_the_counter_still_is():
     sup.tick(100.0 + 9000 * T_s)
     assert sup.current_state is S.FAULT
     assert sup.on_sample(0, False, 100.0 + 9001 * T_s) == RESET
+
+
+def test_stuck_converging_is_withheld_then_reset():
+    """An estimator that never leaves CONVERGING (a filter settled on a wrong solution after a
+    reset at speed) is published DEGRADED after converge_cycles samples, and a reset is asked
+    for after twice as many; a VALID sample in between clears the run."""
+    from service.config import SupervisionSettings
+    from service.estimators.base import EstimatorState as S
+    from service.supervision import DriveSupervisor
+
+    sup = DriveSupervisor(0, 1e-4, SupervisionSettings(converge_cycles=50))
+    states = [sup.publish_state(S.CONVERGING) for _ in range(50)]
+    assert set(states) == {S.CONVERGING}
+    assert sup.publish_state(S.CONVERGING) == S.DEGRADED and sup.stuck_converging == 1
+    assert not sup.reset_requested
+    for _ in range(49):
+        assert sup.publish_state(S.CONVERGING) == S.DEGRADED
+    assert not sup.reset_requested
+    sup.publish_state(S.CONVERGING)
+    assert sup.reset_requested
+    sup.reset_requested = False
+    # a normal convergence: VALID before the limit, never withheld
+    for _ in range(30):
+        assert sup.publish_state(S.CONVERGING) == S.CONVERGING
+    assert sup.publish_state(S.VALID) == S.VALID
+    for _ in range(40):
+        assert sup.publish_state(S.CONVERGING) == S.CONVERGING
