@@ -104,8 +104,18 @@ def batch_paths(name: str, algorithm: str) -> None:
         est.close()
 
 
+def import_modules() -> None:
+    """The command and test modules (no kernels): their .pyc files get written here, on the
+    host, since the guest sees the repo read-only and would compile them in every process."""
+    import importlib
+
+    for name in ("service.cli", "service.app", "service.demo", "service.replay", "service.samples_io",
+                 "service.metrics", "sim_ecu.cli", "sim_ecu.ecu", "dbc.codec"):
+        importlib.import_module(name)
+
+
 def main() -> int:
-    parts = []
+    parts = [("imports", import_modules)]
     for name, algo in WORKLOADS:
         for fd in (False, True):
             parts.append((f"{name} {algo} fd={fd} sensorless lockstep",

@@ -390,8 +390,12 @@ def hil_plan(scenario: str, algorithm: str, out: Path, *, fd: bool = False, batc
 
     from service import demo
 
-    return demo._plan(argparse.Namespace(scenario=scenario, duration=duration, T_s=T_s, algorithm=algorithm,
-                                         clock=clock, fd=fd, batch=batch, compensation=False, seed=None, out=out))
+    parser = argparse.ArgumentParser()
+    demo.add_arguments(parser)  # `fluxtrack demo`'s own options: every one has its default
+    argv = ["--scenario", scenario, "--duration", repr(duration), "--T-s", repr(T_s), "--algorithm", algorithm,
+            "--clock", clock, "--out", str(out)]
+    argv += (["--fd"] if fd else []) + (["--batch", str(batch)] if batch is not None else [])
+    return demo._plan(parser.parse_args(argv))
 
 
 @dataclass

@@ -28,16 +28,18 @@ def test_frames_flow_both_ways(two_drive_run, d):
     assert c["frames_in"] == e["frames"] - n, (c, e)
     assert c["decoded"] == c["frames_in"] and c["samples"] == n
     assert c["samples_lost"] == 0 and c["e2e_errors"] == 0 and c["rejected"] == 0
-    # service -> ECU: one E2E-valid EST_STATE per published estimate, each in time
-    assert e["est_rejected"] == 0 and e["lockstep_timeouts"] == 0
-    assert e["est_received"] == c["published"] == n - e["startup_waits"] == n - c["suppressed"]
+    # service -> ECU: one E2E-valid EST_STATE per published estimate, an EST_LOAD per sample
+    # (the lockstep answer), each in time
+    assert e["est_rejected"] == 0 and e["lockstep_timeouts"] == 0 and e["startup_waits"] == 0
+    assert e["est_received"] == c["published"] == n - c["suppressed"]
+    assert e["load_received"] == n
     assert np.isfinite(r.record.est[:, 0]).sum() == c["published"]
     # EST_STATUS reaches the ECU too (cyclic, 100 ms): the service's state and its E2E count
     assert e["service_state"] is not None and e["service_e2e_errors"] == 0
     if r.machine_type == "pmsm":
-        assert e["startup_waits"] == 0  # the PMSM EKF publishes from sample 0
+        assert c["suppressed"] == 0  # the PMSM EKF publishes from sample 0
     else:
-        assert 0 < e["startup_waits"] < n // 10  # the STF's INIT samples are never published
+        assert 0 < c["suppressed"] < n // 10  # the STF's INIT samples are never published
 
 
 @DRIVES
