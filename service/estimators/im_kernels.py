@@ -12,7 +12,8 @@ The step implements, for sample k (voltage u_k over [t_{k-1}, t_k), current i_k 
      V = (rho V + gamma gamma^T)/(1+rho); M = H F P F^T H^T; N = V - H Q H^T - beta R;
      lambda0 = tr N / tr M; single factor lambda = max(1, lambda0); multiple factors
      lambda_i = max(1, alpha_i c), c = tr N / sum_i alpha_i M_ii (M_ii the diagonal of
-     F P F^T H^T H, non-zero on the two current rows only); all capped at lam_max;
+     F P F^T H^T H, non-zero on the two current rows only); all capped at lam_max, and held
+     at 1 until the filter has converged (health VALID or DEGRADED, never in INIT/CONVERGING);
   4. P(k|k-1) = Lambda F P F^T + Q (``CF_FADE`` = 1: Lambda (F P F^T + Q), with M and N of
      step 3 then M = H (F P F^T + Q) H^T, N = V - beta R); single factor exactly lambda F P F^T; multiple factors
      either Lambda^{1/2} F P F^T Lambda^{1/2} (default, symmetric PSD by construction) or the
@@ -289,6 +290,12 @@ def _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc):
         else:
             trN = v00 + v11 - cfg[CF_Q] - cfg[CF_Q + 1] - cfg[CF_BETA] * (cfg[CF_R0] + cfg[CF_R1])
         cap = cfg[CF_LAM_MAX]
+        if st[ST_HEALTH] < VALID:
+            # no fading before the filter has converged (INIT/CONVERGING): the start-up residual
+            # is the initial-state error that P0 already carries, and fading it (from a V of one
+            # or two samples) throws the speed onto the mirror low-speed solution (w_m -> -w_m,
+            # generating) that the sensorless loop then holds; V is kept up to date meanwhile
+            cap = 1.0
         if cfg[CF_MULTI] == 0.0:
             trM = Pp[0, 0] + Pp[1, 1]
             lam0 = trN / trM if trM > 0.0 else 1.0

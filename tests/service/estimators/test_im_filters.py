@@ -39,9 +39,24 @@ def test_stf_with_lambda_one_is_the_ekf(traj):
     stf1 = ImStf(pr, T_s, with_changes(tun, lam_max=1.0)).run_batch(b)
     np.testing.assert_array_equal(ekf.w_m, stf1.w_m)
     np.testing.assert_array_equal(ekf.psi_r_ab, stf1.psi_r_ab)
-    # and the free STF really fades (its lambda exceeds 1 in the start-up transient)
-    stf = ImStf(pr, T_s, tun).run_batch(b)
-    assert stf.lam.max() > 1.5 and np.all(ekf.lam == 1.0)
+    assert np.all(ekf.lam == 1.0)
+
+
+def test_stf_fades_on_a_jump_only_once_converged(traj):
+    """No fading in the start-up transient (the residual there is the initial-state error P0
+    carries: fading it sent the sensorless loop to the mirror low-speed solution); once VALID,
+    an abrupt jump the covariance does not explain (the rotor-flux estimate reversed) makes the
+    STF fade."""
+    pr, T_s = traj.scenario.params, traj.T_s
+    n0 = 5000
+    stf = ImStf(pr, T_s)
+    first = stf.run_batch(_batch(traj, n0))
+    conv = np.nonzero(first.state == int(EstimatorState.VALID))[0]
+    assert conv.size and np.all(first.lam[: conv[0] + 1] == 1.0)
+    stf.st[K.ST_X + 2:K.ST_X + 4] *= -1.0
+    rest = stf.run_batch(SampleBatch(t=traj.t[n0:n0 + 1000], i_s_ab=traj.i_s_ab[n0:n0 + 1000],
+                                     u_s_ab=traj.u_s_ab[n0:n0 + 1000]))
+    assert rest.lam.max() > 1.5
 
 
 @pytest.mark.parametrize("disc", ["euler", "heun"])
