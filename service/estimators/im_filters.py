@@ -383,9 +383,10 @@ class ImStfPso(ImStf):
             self.tracker.close()
 
 
-# Measured (sensored runs, service.metrics, see the stf-pso tuning notes): on im-stf-paper
-# stf-pso with the encoder as the tracker's speed reference beats the EKF/STF in every segment
-# but the 2 rad/s one (0.206 vs 0.192 rad/s RMS: the windows that straddle the R_s/J jump), by
-# 2.3/0.14 rad/s across the 2 -> 80 step; on im-load-step (3 V dead time) it halves the EKF's
-# error in every segment. Without an encoder it holds its parameters and equals the STF.
-set_default("induction", "stf-pso")
+# Default rule: the algorithm best overall with no catastrophic segment (never more than ~2x the
+# EKF's speed RMS in any segment) on im-stf-paper, im-load-step, im-low-speed-reversal, sensored
+# and sensorless. stf-pso halves the EKF's error on im-load-step, but sensorless on im-stf-paper a
+# tracker round that straddles the 1.5 s R_s/J jump returns L_s +7 % (sigma L_s +50 %) and the
+# sensorless loop diverges at 2 rad/s (hundreds of rad/s). The STF (fading only once converged)
+# equals the EKF in every segment of those runs and adds the fading on unexplained jumps.
+set_default("induction", "stf")
