@@ -435,7 +435,7 @@ def _ecu_argv(plan, channel: str, d: int, work: Path, ts: float) -> list[str]:
     argv = demo._ecu_argv(plan, {"interface": "socketcan", "channel": channel}, work / f"ecu{d}.npz",
                           work / f"ecu{d}.json", 20)
     # the emulated guest is slow: the first estimate / each lockstep answer may take a while
-    return argv + ["--drive", str(d), "--startup-wait", repr(0.05 * ts), "--lockstep-timeout", repr(2.0 * ts)]
+    return argv + ["--drive", str(d), "--startup-wait", repr(2.0 * ts), "--lockstep-timeout", repr(2.0 * ts)]
 
 
 def _wait_ready(path: Path, p: FluxtrackProcess, timeout: float) -> None:
