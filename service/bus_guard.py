@@ -50,7 +50,7 @@ CAN_ERR_CRTL_RX_OVERFLOW = 0x01
 DOWN_ERRNOS = frozenset({errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EBADF, errno.ENETUNREACH,
                          errno.EPIPE, errno.EIO})
 UP, BUS_OFF, DOWN = "up", "bus_off", "bus_down"
-COUNTERS = ("error_frames", "bus_off", "bus_restarts", "rx_overflows", "send_errors_enobufs", "send_timeouts",
+COUNTERS = ("error_frames", "remote_frames", "bus_off", "bus_restarts", "rx_overflows", "send_errors_enobufs", "send_timeouts",
             "send_dropped_down", "reconnects", "reconnect_failures", "bus_down", "bus_down_ms")
 
 
@@ -127,8 +127,11 @@ class BusGuard:
             return None
         if r is not None:
             m = r[4]
-            if m is not None and m.is_error_frame:
-                self._error_frame(m)
+            if m is not None and (m.is_error_frame or m.is_remote_frame):
+                if m.is_error_frame:
+                    self._error_frame(m)
+                else:  # an RTR frame carries no data: never a sample, whatever its id
+                    self.counters["remote_frames"] += 1
                 return None
             if self.state is BUS_OFF:
                 self._restarted("frame received")

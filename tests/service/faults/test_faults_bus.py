@@ -118,3 +118,27 @@ def test_other_send_errors_reach_the_service():
         assert g.state == "up"
     finally:
         fb.shutdown()
+
+
+def test_remote_frames_under_a_sample_id_are_counted_never_decoded():
+    """On buses without kernel filters (virtual, udp_multicast) an RTR frame with DRIVE_SAMPLE's
+    id reaches the service: it carries no data, so it is counted and dropped, never a sample and
+    never an E2E error."""
+    from service.faults.harness import wait_for
+
+    h, bus = B._harness()
+    try:
+        frames = B._frames(60)
+        fid = frames[0][1]
+        n_rtr = 0
+        for i, (k, f, data) in enumerate(frames):
+            h.send(f, data)
+            if i % 3 == 0:
+                h.ecu.send(can.Message(arbitration_id=fid, is_remote_frame=True, dlc=8, is_extended_id=False))
+                n_rtr += 1
+        assert wait_for(lambda: h.svc.service_counters["remote_frames"] >= n_rtr, 5.0)
+        sc, sup = h.svc.service_counters, h.drive.sup
+        assert sc["remote_frames"] == n_rtr
+        assert sup.decoded == len(frames) and sum(sup.rejected.values()) == 0 and sup.e2e_errors == 0
+    finally:
+        h.close()
