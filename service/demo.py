@@ -39,7 +39,6 @@ import argparse
 import json
 import math
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -266,16 +265,9 @@ class _Deadline:
 
 
 def _netns_reason() -> str | None:
-    if os.geteuid() != 0:
-        return "not root"
-    for tool in ("unshare", "ip"):
-        if shutil.which(tool) is None:
-            return f"no {tool}"
-    try:
-        import msgpack  # noqa: F401  (python-can udp_multicast)
-    except ImportError:
-        return "no msgpack"
-    return None
+    from service.netns import netns_unavailable
+
+    return netns_unavailable()
 
 
 def _private_netns() -> bool:

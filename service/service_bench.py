@@ -33,26 +33,24 @@ scheduler contributes to the latency tail on a loaded machine.
 
 from __future__ import annotations
 
-import ctypes
 import json
 import math
 import os
-import shutil
 import signal
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import can
 
+from service.netns import PrivateNetns, netns_unavailable
+
 ROOT = Path(__file__).resolve().parent.parent
 UDP_CHANNEL = "239.74.163.2"
-_CLONE_NEWNET = 0x40000000
 _ECHO = r"""
 import sys, can
 bus = can.Bus(interface="udp_multicast", channel=sys.argv[1], fd=True)
@@ -72,49 +70,8 @@ print(n, flush=True)
 """
 
 
-class PrivateNetns:
-    """A network namespace with multicast on lo, kept alive by a holder process; `entered()` moves
-    the calling thread in (sockets and children made meanwhile live there)."""
-
-    def __init__(self) -> None:
-        self.holder = subprocess.Popen(
-            ["unshare", "-n", "sh", "-c", "ip link set lo up && ip link set lo multicast on && "
-             "ip route add 224.0.0.0/4 dev lo && echo ready && exec cat"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        if self.holder.stdout.readline().strip() != "ready":
-            self.close()
-            raise RuntimeError("cannot create a private network namespace")
-        self.fd = os.open(f"/proc/{self.holder.pid}/ns/net", os.O_RDONLY)
-        self._libc = ctypes.CDLL(None, use_errno=True)
-
-    @contextmanager
-    def entered(self):
-        own = os.open("/proc/thread-self/ns/net", os.O_RDONLY)
-        try:
-            if self._libc.setns(self.fd, _CLONE_NEWNET) != 0:
-                raise OSError(ctypes.get_errno(), "setns failed")
-            yield
-        finally:
-            self._libc.setns(own, _CLONE_NEWNET)
-            os.close(own)
-
-    def close(self) -> None:
-        if getattr(self, "fd", None) is not None:
-            os.close(self.fd)
-            self.fd = None
-        if self.holder.poll() is None:
-            self.holder.stdin.close()
-            self.holder.wait(5)
-
-
 def netns_usable() -> bool:
-    if os.geteuid() != 0 or not shutil.which("unshare") or not shutil.which("ip"):
-        return False
-    try:
-        import msgpack  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    return netns_unavailable() is None
 
 
 def _frames(n: int, fd: bool) -> list[tuple[int, bytes, bool]]:

@@ -4,19 +4,16 @@ real processes)."""
 
 from __future__ import annotations
 
-import ctypes
 import math
-import os
-import shutil
-import subprocess
 import threading
 import time
-from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
 import can
 import pytest
+
+from service.netns import PrivateNetns, netns_unavailable
 
 ROOT = Path(__file__).resolve().parents[2]
 SQRT3 = math.sqrt(3.0)
@@ -132,69 +129,17 @@ def serve_virtual(request):
 
 # ------------------------------------------------------------------------------ netns
 
-_CLONE_NEWNET = 0x40000000
-
-
-class NetNs:
-    """A private network namespace with multicast on lo. `entered()` switches the calling thread
-    into it (sockets and child processes created meanwhile live there); `popen` starts a process
-    inside it."""
-
-    def __init__(self) -> None:
-        self.holder = subprocess.Popen(
-            ["unshare", "-n", "sh", "-c", "ip link set lo up && ip link set lo multicast on && "
-             "ip route add 224.0.0.0/4 dev lo && echo ready && exec cat"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        line = self.holder.stdout.readline().strip()
-        if line != "ready":
-            self.close()
-            raise RuntimeError("could not set up the network namespace")
-        self.fd = os.open(f"/proc/{self.holder.pid}/ns/net", os.O_RDONLY)
-        self._libc = ctypes.CDLL(None, use_errno=True)
-
-    @contextmanager
-    def entered(self):
-        own = os.open("/proc/thread-self/ns/net", os.O_RDONLY)
-        try:
-            if self._libc.setns(self.fd, _CLONE_NEWNET) != 0:
-                raise OSError(ctypes.get_errno(), "setns failed")
-            yield self
-        finally:
-            self._libc.setns(own, _CLONE_NEWNET)
-            os.close(own)
+class NetNs(PrivateNetns):
+    """service.netns.PrivateNetns plus a udp_multicast bus opened inside it."""
 
     def bus(self, **kwargs) -> can.BusABC:
         with self.entered():
             return can.Bus(interface="udp_multicast", channel=UDP_CHANNEL, **kwargs)
 
-    def popen(self, argv, **kwargs) -> subprocess.Popen:
-        with self.entered():
-            return subprocess.Popen(argv, **kwargs)
-
-    def close(self) -> None:
-        if getattr(self, "fd", None) is not None:
-            os.close(self.fd)
-            self.fd = None
-        if self.holder.poll() is None:
-            self.holder.stdin.close()
-            try:
-                self.holder.wait(2.0)
-            except subprocess.TimeoutExpired:
-                self.holder.kill()
-
 
 def netns_available() -> str | None:
     """None when usable, else the reason to skip."""
-    if os.geteuid() != 0:
-        return "needs root to create a private network namespace (unshare -n)"
-    for tool in ("unshare", "ip"):
-        if shutil.which(tool) is None:
-            return f"needs {tool} (util-linux / iproute2)"
-    try:
-        import msgpack  # noqa: F401  (python-can's udp_multicast needs it)
-    except ImportError:
-        return "python-can udp_multicast needs msgpack (pip install msgpack)"
-    return None
+    return netns_unavailable()
 
 
 @pytest.fixture
