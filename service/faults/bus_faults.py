@@ -89,14 +89,14 @@ class BusCase:
     extra: str = ""
 
 
-def _harness() -> tuple[Harness, FaultyBus]:
+def _harness(lockstep: bool = False) -> tuple[Harness, FaultyBus]:
     holder: dict[str, FaultyBus] = {}
 
     def make(channel: str) -> FaultyBus:
         holder["bus"] = FaultyBus(channel)
         return holder["bus"]
 
-    h = Harness(bus_factory=make)
+    h = Harness(bus_factory=make, lockstep=lockstep)
     return h, holder["bus"]
 
 
@@ -233,8 +233,10 @@ def case_down_up(n: int = 600, down_s: float = 0.5) -> BusCase:
 
 
 def case_rx_overflow(bursts: tuple[int, ...] = (1, 2, 5, 50), spacing: int = 200) -> BusCase:
-    """Bursts of frames dropped before the service sees them (a full receive buffer)."""
-    h, bus = _harness()
+    """Bursts of frames dropped before the service sees them (a full receive buffer). The ECU is
+    in lockstep (as the counts below assume): only the counter may tell the service of a loss,
+    not a wall-clock pause of the feeder on a loaded machine."""
+    h, bus = _harness(lockstep=True)
     try:
         n = spacing * (len(bursts) + 1) + sum(bursts)
         fr = _frames(n)

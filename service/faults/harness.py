@@ -80,7 +80,8 @@ class Harness:
     """Service(cfg, bus) running in a thread; `ecu` a second virtual bus on the same channel."""
 
     def __init__(self, bus_factory: Callable[[str], can.BusABC] | None = None, cfg: Any = None,
-                 publisher: RecordingPublisher | None = None, algorithm: str | None = None) -> None:
+                 publisher: RecordingPublisher | None = None, algorithm: str | None = None,
+                 lockstep: bool = False) -> None:
         from service.app import Service
         from service.config import apply_overrides, load_config
 
@@ -99,6 +100,21 @@ class Harness:
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self.svc.run, args=(self.stop,), daemon=True)
         self.thread.start()
+        if lockstep:
+            self.announce_lockstep()
+
+    def announce_lockstep(self, timeout: float = 5.0) -> None:
+        """DRIVE_STATUS with MODE = lockstep, as the sim ECU sends it before sample 0: the feeder
+        waits for each reply, so wall-clock silence (a loaded machine, a burst the test holds
+        back) is no gap for the service's supervision; only the counter tells losses."""
+        from dbc.codec import Codec
+        from sim_ecu.ecu import MODE_IDS
+
+        enc = Codec.load(self.drive.id).encoder("DRIVE_STATUS")
+        data = enc.encode(560.0, self.drive.T_s, 0, MODE_IDS["lockstep"], 0)
+        self.ecu.send(can.Message(arbitration_id=enc.frame_id, data=data, is_extended_id=False, timestamp=time.time()))
+        if not wait_for(lambda: self.drive.sup.lockstep, timeout):
+            raise RuntimeError("the service did not take DRIVE_STATUS MODE = lockstep")
 
     @property
     def drive(self) -> Any:
