@@ -31,6 +31,7 @@ import numpy as np
 from numba import njit
 
 from service.machines import InductionMachineParams
+from sim_ecu.plants.rk4 import make_rk4_step
 
 P_N_P, P_R_S, P_L_S, P_R_R, P_L_R, P_L_M, P_J, P_B = range(8)
 N_PARAMS = 8
@@ -110,32 +111,16 @@ def wrap_angle(a):
     return a - 2.0 * math.pi * math.ceil((a - math.pi) / (2.0 * math.pi))
 
 
+_rk4 = make_rk4_step(derivative)
+
+
 @njit(cache=True)
 def step(x, u, p, T_s, n_sub, imposed, work):
-    """Advance x in place over T_s with input u held, RK4 with n_sub sub-steps.
+    """Advance x in place over T_s with input u held, RK4 with n_sub sub-steps (plants.rk4).
 
     work: preallocated (5, N_STATES) scratch array (no allocation here).
     """
-    h = T_s / n_sub
-    k1 = work[0]
-    k2 = work[1]
-    k3 = work[2]
-    k4 = work[3]
-    xt = work[4]
-    n = x.shape[0]
-    for _ in range(n_sub):
-        derivative(x, u, p, imposed, k1)
-        for i in range(n):
-            xt[i] = x[i] + 0.5 * h * k1[i]
-        derivative(xt, u, p, imposed, k2)
-        for i in range(n):
-            xt[i] = x[i] + 0.5 * h * k2[i]
-        derivative(xt, u, p, imposed, k3)
-        for i in range(n):
-            xt[i] = x[i] + h * k3[i]
-        derivative(xt, u, p, imposed, k4)
-        for i in range(n):
-            x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+    _rk4(x, u, p, T_s, n_sub, imposed, work)
     x[X_THETA_M] = wrap_angle(x[X_THETA_M])
 
 

@@ -24,6 +24,7 @@ from numba import njit
 
 from service.machines import PmsmParams
 from sim_ecu.plants.induction import wrap_angle
+from sim_ecu.plants.rk4 import make_rk4_step
 
 P_N_P, P_R_S, P_L_S, P_PSI_F, P_J, P_B = range(6)
 N_PARAMS = 6
@@ -68,29 +69,13 @@ def torque(x, p):
     return 1.5 * p[P_N_P] * p[P_PSI_F] * (-x[X_I_A] * math.sin(th) + x[X_I_B] * math.cos(th))
 
 
+_rk4 = make_rk4_step(derivative)
+
+
 @njit(cache=True)
 def step(x, u, p, T_s, n_sub, imposed, work):
-    """Advance x in place over T_s with u held: RK4, n_sub sub-steps; work is (5, N_STATES)."""
-    h = T_s / n_sub
-    k1 = work[0]
-    k2 = work[1]
-    k3 = work[2]
-    k4 = work[3]
-    xt = work[4]
-    n = x.shape[0]
-    for _ in range(n_sub):
-        derivative(x, u, p, imposed, k1)
-        for i in range(n):
-            xt[i] = x[i] + 0.5 * h * k1[i]
-        derivative(xt, u, p, imposed, k2)
-        for i in range(n):
-            xt[i] = x[i] + 0.5 * h * k2[i]
-        derivative(xt, u, p, imposed, k3)
-        for i in range(n):
-            xt[i] = x[i] + h * k3[i]
-        derivative(xt, u, p, imposed, k4)
-        for i in range(n):
-            x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+    """Advance x in place over T_s with u held: RK4 (plants.rk4), n_sub sub-steps; work is (5, N_STATES)."""
+    _rk4(x, u, p, T_s, n_sub, imposed, work)
     x[X_THETA_M] = wrap_angle(x[X_THETA_M])
 
 
