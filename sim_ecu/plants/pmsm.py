@@ -18,6 +18,7 @@ Parameter vector: [n_p, R_s, L_s, psi_f, J, B]; input vector: [u_alpha, u_beta, 
 from __future__ import annotations
 
 import math
+import sys
 
 import numpy as np
 from numba import njit
@@ -25,6 +26,7 @@ from numba import njit
 from service.machines import PmsmParams
 from sim_ecu.plants.induction import wrap_angle
 from sim_ecu.plants.rk4 import make_rk4_step
+from sim_ecu.plants.wrapper import PlantWrapper
 
 P_N_P, P_R_S, P_L_S, P_PSI_F, P_J, P_B = range(6)
 N_PARAMS = 6
@@ -107,26 +109,8 @@ def copper_losses(x, p):
     return 1.5 * p[P_R_S] * (x[X_I_A] * x[X_I_A] + x[X_I_B] * x[X_I_B])
 
 
-class PmsmPlant:
+class PmsmPlant(PlantWrapper):
     """Convenience wrapper (tests, notebooks): holds state, parameters and scratch arrays."""
 
     machine_type = "pmsm"
-
-    def __init__(self, params: PmsmParams, T_s: float, n_sub: int = 4, imposed: bool = False):
-        self.params = params
-        self.p = param_vector(params)
-        self.T_s = float(T_s)
-        self.n_sub = int(n_sub)
-        self.imposed = bool(imposed)
-        self.x = np.zeros(N_STATES)
-        self.u = np.zeros(N_INPUTS)
-        self._work = np.zeros((5, N_STATES))
-        self._out = np.zeros(N_OUTPUTS)
-
-    def step(self, u_s_ab: tuple[float, float], tau_L: float = 0.0, k_w: float = 0.0) -> None:
-        self.u[0], self.u[1], self.u[2], self.u[3] = u_s_ab[0], u_s_ab[1], tau_L, k_w
-        step(self.x, self.u, self.p, self.T_s, self.n_sub, self.imposed, self._work)
-
-    def outputs(self) -> np.ndarray:
-        observe(self.x, self.p, self._out)
-        return self._out.copy()
+    kernels = sys.modules[__name__]  # this module: param_vector, step, observe, N_*
