@@ -211,6 +211,40 @@ def _current_loops(s, g, i_d, i_q, i_d_ref, i_q_ref, ff_d, ff_q, u_max):
 
 
 @njit(cache=True)
+def _speed_loop(s, g, w_M, w_ref, tau_ff, K_t, i_q_max, torque_mode, tau_ref):
+    """Speed PI -> i_q reference (A), limited to +-i_q_max, with the torque feed-forward tau_ff
+    (N m) through K_t (N m/A). torque_mode: no speed loop, i_q_ref = tau_ref / K_t."""
+    if torque_mode:
+        s[S_SAT_I] = 0.0
+        return min(max(tau_ref / K_t, -i_q_max), i_q_max)
+    e_w = w_ref - w_M
+    # the feed-forward enters inside the clamp: it is part of the saturating output
+    integ = s[S_I_W] + tau_ff / K_t
+    i_q_ref, integ, sat_i = _pi_clamped(integ, g[G_KP_W], g[G_KI_W], e_w, -i_q_max, i_q_max, g[G_T_S],
+                                        g[G_AW] > 0.0)
+    s[S_I_W] = integ - tau_ff / K_t
+    s[S_SAT_I] = 1.0 if sat_i else 0.0
+    return i_q_ref
+
+
+@njit(cache=True)
+def _park(i_a, i_b, theta):
+    """(i_d, i_q): stationary-frame current turned into the frame at angle theta (rad)."""
+    c = math.cos(theta)
+    sn = math.sin(theta)
+    return c * i_a + sn * i_b, -sn * i_a + c * i_b
+
+
+@njit(cache=True)
+def _inverse_park_into(u_d, u_q, theta, out):
+    """(u_alpha, u_beta) of the dq voltage at angle theta (rad) into out[0:2]."""
+    c = math.cos(theta)
+    sn = math.sin(theta)
+    out[0] = c * u_d - sn * u_q
+    out[1] = sn * u_d + c * u_q
+
+
+@njit(cache=True)
 def im_foc_step(s, g, i_a, i_b, w_M, theta, psi_fb, w_ref, tau_ff, u_max, torque_mode, tau_ref, out):
     """One IM control step. psi_fb < 0: no flux feedback (the internal current-model flux is
     used). torque_mode: skip the speed loop, i_q_ref = tau_ref / K_t (speed-imposed runs).
@@ -224,10 +258,7 @@ def im_foc_step(s, g, i_a, i_b, w_M, theta, psi_fb, w_ref, tau_ff, u_max, torque
     psi_ref = g[G_PSI_REF]
     i_max = g[G_I_MAX]
     aw = g[G_AW] > 0.0
-    c = math.cos(theta)
-    sn = math.sin(theta)
-    i_d = c * i_a + sn * i_b
-    i_q = -sn * i_a + c * i_b
+    i_d, i_q = _park(i_a, i_b, theta)
     # current-model flux magnitude in the flux frame (used without flux feedback)
     s[S_PSI_HAT] += T_s / T_r * (L_m * i_d - s[S_PSI_HAT])
     psi = psi_fb if psi_fb >= 0.0 else s[S_PSI_HAT]
@@ -243,26 +274,13 @@ def im_foc_step(s, g, i_a, i_b, w_M, theta, psi_fb, w_ref, tau_ff, u_max, torque
     i_d_ref = min(max(i_d_ref, 0.0), 0.95 * i_max)
     i_q_max = math.sqrt(max(i_max * i_max - i_d_ref * i_d_ref, 0.0))
     K_t = 1.5 * n_p * L_m / L_r * psi_div
-    if torque_mode:
-        i_q_ref = min(max(tau_ref / K_t, -i_q_max), i_q_max)
-        s[S_SAT_I] = 0.0
-    else:
-        e_w = w_ref - w_M
-        # the feed-forward enters inside the clamp: it is part of the saturating output
-        integ = s[S_I_W] + tau_ff / K_t
-        i_q_ref, integ, sat_i = _pi_clamped(integ, g[G_KP_W], g[G_KI_W], e_w, -i_q_max, i_q_max, T_s, aw)
-        s[S_I_W] = integ - tau_ff / K_t
-        s[S_SAT_I] = 1.0 if sat_i else 0.0
+    i_q_ref = _speed_loop(s, g, w_M, w_ref, tau_ff, K_t, i_q_max, torque_mode, tau_ref)
     w_m = n_p * w_M
     w_s = w_m + L_m * i_q / (T_r * psi_div)
     ff_d = -w_s * L_i * i_q - L_m / (L_r * T_r) * psi
     ff_q = w_s * L_i * i_d + w_m * L_m / L_r * psi
     u_d, u_q = _current_loops(s, g, i_d, i_q, i_d_ref, i_q_ref, ff_d, ff_q, u_max)
-    th = theta + 0.5 * w_s * T_s
-    c = math.cos(th)
-    sn = math.sin(th)
-    out[0] = c * u_d - sn * u_q
-    out[1] = sn * u_d + c * u_q
+    _inverse_park_into(u_d, u_q, theta + 0.5 * w_s * T_s, out)
 
 
 @njit(cache=True)
@@ -273,30 +291,14 @@ def pmsm_foc_step(s, g, i_a, i_b, w_M, theta, w_ref, tau_ff, u_max, torque_mode,
     L_s = g[G_L_I]
     psi_f = g[G_PSI_F]
     i_max = g[G_I_MAX]
-    aw = g[G_AW] > 0.0
-    c = math.cos(theta)
-    sn = math.sin(theta)
-    i_d = c * i_a + sn * i_b
-    i_q = -sn * i_a + c * i_b
+    i_d, i_q = _park(i_a, i_b, theta)
     K_t = 1.5 * n_p * psi_f
-    if torque_mode:
-        i_q_ref = min(max(tau_ref / K_t, -i_max), i_max)
-        s[S_SAT_I] = 0.0
-    else:
-        e_w = w_ref - w_M
-        integ = s[S_I_W] + tau_ff / K_t
-        i_q_ref, integ, sat_i = _pi_clamped(integ, g[G_KP_W], g[G_KI_W], e_w, -i_max, i_max, T_s, aw)
-        s[S_I_W] = integ - tau_ff / K_t
-        s[S_SAT_I] = 1.0 if sat_i else 0.0
+    i_q_ref = _speed_loop(s, g, w_M, w_ref, tau_ff, K_t, i_max, torque_mode, tau_ref)
     w_e = n_p * w_M
     ff_d = -w_e * L_s * i_q
     ff_q = w_e * (L_s * i_d + psi_f)
     u_d, u_q = _current_loops(s, g, i_d, i_q, 0.0, i_q_ref, ff_d, ff_q, u_max)
-    th = theta + 0.5 * w_e * T_s
-    c = math.cos(th)
-    sn = math.sin(th)
-    out[0] = c * u_d - sn * u_q
-    out[1] = sn * u_d + c * u_q
+    _inverse_park_into(u_d, u_q, theta + 0.5 * w_e * T_s, out)
 
 
 class FocController:
