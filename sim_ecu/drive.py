@@ -27,7 +27,7 @@ from numba import njit
 from service.machines import InductionMachineParams, MachineParams
 from sim_ecu import foc as _foc
 from sim_ecu.foc import Feedback, derive_gains, gain_vector
-from sim_ecu.inverter import SQRT3, Inverter, dead_time_error, limit_circular
+from sim_ecu.inverter import SQRT3, Inverter, apply_into
 from sim_ecu.plants import induction as _im
 from sim_ecu.plants import pmsm as _pm
 from sim_ecu.scenario import Scenario, load_scenario
@@ -71,12 +71,7 @@ class Measurement:
 def _actuate_im(x, p, work, u_in, s, g, i_a, i_b, w_fb, th_fb, psi_fb, w_ref, tau_ff, u_max,
                 torque_mode, tau_ref, u_dt, i_band, i_true_a, i_true_b, T_s, n_sub, imposed, out):
     _foc.im_foc_step(s, g, i_a, i_b, w_fb, th_fb, psi_fb, w_ref, tau_ff, u_max, torque_mode, tau_ref, out)
-    u_a, u_b, _ = limit_circular(out[0], out[1], u_max)
-    e_a, e_b = dead_time_error(i_true_a, i_true_b, u_dt, i_band)
-    out[0] = u_a
-    out[1] = u_b
-    u_in[0] = u_a + e_a
-    u_in[1] = u_b + e_b
+    apply_into(out, u_in, u_max, i_true_a, i_true_b, u_dt, i_band)
     _im.step(x, u_in, p, T_s, n_sub, imposed, work)
 
 
@@ -84,12 +79,7 @@ def _actuate_im(x, p, work, u_in, s, g, i_a, i_b, w_fb, th_fb, psi_fb, w_ref, ta
 def _actuate_pmsm(x, p, work, u_in, s, g, i_a, i_b, w_fb, th_fb, w_ref, tau_ff, u_max,
                   torque_mode, tau_ref, u_dt, i_band, i_true_a, i_true_b, T_s, n_sub, imposed, out):
     _foc.pmsm_foc_step(s, g, i_a, i_b, w_fb, th_fb, w_ref, tau_ff, u_max, torque_mode, tau_ref, out)
-    u_a, u_b, _ = limit_circular(out[0], out[1], u_max)
-    e_a, e_b = dead_time_error(i_true_a, i_true_b, u_dt, i_band)
-    out[0] = u_a
-    out[1] = u_b
-    u_in[0] = u_a + e_a
-    u_in[1] = u_b + e_b
+    apply_into(out, u_in, u_max, i_true_a, i_true_b, u_dt, i_band)
     _pm.step(x, u_in, p, T_s, n_sub, imposed, work)
 
 

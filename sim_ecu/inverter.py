@@ -60,6 +60,18 @@ def dead_time_error(i_a, i_b, u_dt, i_band):
     return (2.0 / 3.0) * (e_a - 0.5 * e_b - 0.5 * e_c), (e_b - e_c) / SQRT3
 
 
+@njit(cache=True)
+def apply_into(out, u_in, u_max, i_a, i_b, u_dt, i_band):
+    """Kernel form of `Inverter.apply`: the reference in out[0:2] is limited there (reported),
+    and that plus the dead-time error for the current (i_a, i_b) (A) goes into u_in[0:2] (V)."""
+    u_a, u_b, _ = limit_circular(out[0], out[1], u_max)
+    e_a, e_b = dead_time_error(i_a, i_b, u_dt, i_band)
+    out[0] = u_a
+    out[1] = u_b
+    u_in[0] = u_a + e_a
+    u_in[1] = u_b + e_b
+
+
 @dataclass(frozen=True)
 class Inverter:
     """U_DC (V) DC link; u_dt (V) dead-time voltage per phase (= t_dead / T_pwm * U_DC);
