@@ -35,6 +35,7 @@ from service.config import DriveSettings, ServiceConfig, apply_overrides, load_c
 from service.estimators.base import (ALGORITHM_IDS, Estimate, EstimatorState, Sample, SampleBatch,
                                      SpeedReference)
 from service.frame_io import frame_io
+from service.health import FALLBACK as _H_FALLBACK, HealthMonitor, covariance_of
 from service.logs import event, flush as flush_logs, setup_logging
 from service.machines import ConfigError
 from service.publish.base import Publisher, StatusSnapshot
@@ -163,6 +164,10 @@ class DrivePipe:
         self.est = make_estimator(self.algorithm, d)
         _warm_up(self.est, self.T_s)
         self.tracking = bool(getattr(self.est, "_tracking", False))
+        self.health_settings = svc.cfg.supervision.health  # None: [supervision.health] enabled = false
+        self.health: HealthMonitor | None = None
+        self._health_logged = "ok"
+        self._new_health_monitor()
         self.decimation = d.decimation
         self._dec = 0
         self.seq = -1
@@ -317,6 +322,8 @@ class DrivePipe:
         out: list[Estimate] = []
         atan2 = math.atan2
         reset_after = False
+        mon = self.health
+        h_act = 0  # a health action is carried out after the batch (its rows came from one filter run)
         for k in range(n):
             seq = seq0 + k
             self.seq = seq
@@ -332,6 +339,8 @@ class DrivePipe:
                 sup.on_nonfinite()
                 est.reset()
                 self.last = None
+                if h_act:
+                    self._health_action(mon)
                 for j in range(k + 1, n):  # from the reset state, as `step` would have gone on
                     self.seq = seq0 + j
                     i_s_ab, u_s_ab = pairs[j]
@@ -339,7 +348,11 @@ class DrivePipe:
                     if e is not None:
                         out.append(e)
                 return out
+            if mon is not None and not h_act:
+                h_act = mon.observe(e, w)
             state_k = sup.publish_state(e.state)
+            if mon is not None and mon.state:
+                state_k = mon.publish_state(state_k)
             if state_k is not e.state:
                 e = replace(e, state=state_k)
             if sup.reset_requested:  # stuck converging: reset at the end of this batch
@@ -349,7 +362,9 @@ class DrivePipe:
             sup.state = state_k
             self.last = e
             out.append(e)
-        if reset_after:
+        if h_act:
+            self._health_action(mon)  # resets or replaces the estimator
+        elif reset_after:
             est.reset()
         return out
 
@@ -419,7 +434,12 @@ class DrivePipe:
             self.est.reset()
             self.last = None
             return None
+        mon = self.health
+        if mon is not None and mon.observe(e, s.w_M_meas):  # checks decimated inside
+            self._health_action(mon)
         state = sup.publish_state(e.state)
+        if mon is not None and mon.state:  # not OK: never VALID from the first alarm on
+            state = mon.publish_state(state)
         if state is not e.state:
             e = replace(e, state=state)
         if sup.reset_requested:  # stuck converging: start the filter afresh from the next sample
@@ -507,7 +527,8 @@ class DrivePipe:
     def command(self, algorithm: str | None = None, bad_algorithm: bool = False, reset: bool = False,
                 tracking: bool | None = None, source: str = "can") -> None:
         sup = self.sup
-        sup.commands += 1
+        if source != "health":
+            sup.commands += 1
         log = self.svc.log
         if bad_algorithm:
             sup.commands_rejected += 1
@@ -518,17 +539,25 @@ class DrivePipe:
                 new = make_estimator(algorithm, replace(self.settings, tuning={}))
                 _warm_up(new, self.T_s)
             except ConfigError as exc:
-                sup.commands_rejected += 1
+                if source == "health":  # the fallback cannot be built: go on with a reset filter
+                    self.est.reset()
+                else:
+                    sup.commands_rejected += 1
                 event(log, "command_rejected", 30, drive=self.id, source=source, reason=str(exc))
                 return
             self.est.close()
             self.est, self.algorithm = new, algorithm
             self.tracking = bool(getattr(new, "_tracking", False))
             event(log, "algorithm", drive=self.id, source=source, algorithm=algorithm)
+            if source == "health":
+                self.health.switched(algorithm, covariance_of(new))
+            elif not reset:
+                self._new_health_monitor()
         if reset:
             self.est.reset()
             self._e2e_base, self._lost_base = sup.e2e_errors, sup.samples_lost
             self._rej_base = self.est.rejected
+            self._new_health_monitor()  # an operator's reset: health judged afresh
             event(log, "reset", drive=self.id, source=source)
         if tracking is not None and tracking != self.tracking:
             fn = getattr(self.est, "set_tracking", None)
@@ -542,6 +571,28 @@ class DrivePipe:
             else:
                 self.tracking = tracking
                 event(log, "tracking", drive=self.id, source=source, on=tracking)
+
+    def _new_health_monitor(self) -> None:
+        """A fresh monitor for the current estimator (start, and an operator's reset or switch)."""
+        hs = self.health_settings
+        if hs is not None:
+            self.health = HealthMonitor(hs, self.T_s, self.algorithm, self.settings.spec.params.nominal().w_M_n,
+                                        covariance=covariance_of(self.est))
+            self._health_logged = "ok"
+
+    def _health_action(self, mon: HealthMonitor) -> None:
+        """RESET: reset the filter; FALLBACK: switch to the policy's algorithm (command path)."""
+        state = mon.state.name.lower()
+        self._health_logged = state
+        if mon.last_action == _H_FALLBACK:
+            new = mon.fallback_algorithm
+            event(self.svc.log, "health", 30, drive=self.id, health=state, action="fallback",
+                  algorithm=self.algorithm, to=new, reason=mon.reason, alarms=mon.alarms)
+            self.command(algorithm=new, source="health")
+        else:
+            event(self.svc.log, "health", 30, drive=self.id, health=state, action="reset",
+                  algorithm=self.algorithm, reason=mon.reason, alarms=mon.alarms, resets=mon.resets)
+            self.est.reset()
 
     def set_params(self, values: dict[str, float], source: str = "zenoh") -> bool:
         """Machine parameter overrides (SI, names of the machine's fields) for this drive's
@@ -582,11 +633,19 @@ class DrivePipe:
         c["est_rejected"] = int(self.est.rejected)
         c["saturated"] = self.enc_state.saturated
         e = self.last
+        extra = {"tracking": self.tracking, **sup.snapshot_extra()}
+        mon = self.health
+        if mon is not None:
+            extra["health"] = h = mon.status()
+            if h["health"] != self._health_logged:  # transitions without an action (recovered)
+                self._health_logged = h["health"]
+                event(self.svc.log, "health", drive=self.id, health=h["health"], algorithm=self.algorithm,
+                      recoveries=h["recoveries"])
         return StatusSnapshot(
             drive_id=self.id, t=time.time(), state=sup.current_state.name.lower(), algorithm=self.algorithm,
             speed_ref=(e.speed_ref if e is not None else SpeedReference.NONE).name.lower(),
             counters=c, rates=sup.rates(now_mono), latency_us=sup.latency.percentiles_us(),
-            extra={"tracking": self.tracking, **sup.snapshot_extra()})
+            extra=extra)
 
     def send_status(self, snap: StatusSnapshot) -> None:
         if self.svc.can_out:
@@ -863,7 +922,8 @@ class Service:
         event(self.log, "status", drive=s.drive_id, state=s.state, algorithm=s.algorithm,
               samples=c["samples"], lost=c["samples_lost"], e2e_errors=c["e2e_errors"],
               published=c["published"], rate=s.rates.get("samples_per_s", 0.0),
-              p50_us=s.latency_us.get("p50", 0.0), p99_us=s.latency_us.get("p99", 0.0))
+              p50_us=s.latency_us.get("p50", 0.0), p99_us=s.latency_us.get("p99", 0.0),
+              health=s.extra["health"]["health"] if "health" in s.extra else "off")
 
     def summary(self) -> dict[str, Any]:
         now = time.monotonic()
@@ -871,7 +931,7 @@ class Service:
         for d in self.drives:
             s = d.status(now)
             drives[str(d.id)] = {"state": s.state, "algorithm": s.algorithm, "counters": s.counters,
-                                 "latency_us": s.latency_us, "rates": s.rates}
+                                 "latency_us": s.latency_us, "rates": s.rates, "health": s.extra.get("health")}
         return {"drives": drives, "service": dict(self.service_counters),
                 "recorded": self.recorder.written if self.recorder is not None else None,
                 "duration_s": round((self.stopped or time.time()) - self.started, 3)}

@@ -4,7 +4,8 @@ Tables (every key documented in service/CONFIG.md and in the shipped service/flu
 `[bus]` python-can keyword arguments; `[[drive]]` one per served drive; `[input]` the signal
 mapping (service/inputs.py); `[publish]` CAN outputs and commands; `[zenoh]` passed to
 service/zenoh_config.py; `[log]` structured logs and CAN recording; `[supervision]` gap and
-timeout limits in sample periods.
+timeout limits in sample periods; `[supervision.health]` the estimator health monitor
+(service/health.py: NIS band, covariance, encoder cross-check, reset / fallback policy).
 
 Strict by design: an unknown key, a missing DBC or machine file, or a mapping naming a message or
 signal the DBC does not have raises one `ConfigError` before anything is opened. Command-line
@@ -21,6 +22,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Mapping
 
+from service.health import HealthSettings
 from service.inputs import InputMapping, check_against_dbc, load_dbc, mapping_from_dict
 from service.machines import ConfigError, MachineSpec, load_machine, spec_from_dict
 
@@ -84,7 +86,9 @@ class SupervisionSettings:
     late_cycles: a frame processed later than this after its reception is counted late;
     latency_window: size of the latency ring (samples); converge_cycles: an estimator still
     CONVERGING after this many samples is published DEGRADED (its estimates withheld), and after
-    twice as many it is reset (a filter that settled on a wrong solution gets a fresh start)."""
+    twice as many it is reset (a filter that settled on a wrong solution gets a fresh start);
+    health: the estimator health monitor's settings (`[supervision.health]`, times in s), None
+    when `enabled = false`."""
 
     coast_cycles: int = 10
     fault_cycles: int = 1000
@@ -92,6 +96,7 @@ class SupervisionSettings:
     late_cycles: int = 10
     latency_window: int = 4096
     converge_cycles: int = 5000
+    health: HealthSettings | None = field(default_factory=HealthSettings)
 
 
 @dataclass(frozen=True)
@@ -149,6 +154,47 @@ def _machine(where: str, v: Any, base_dir: Path) -> MachineSpec:
     if isinstance(v, dict):
         return spec_from_dict(v, source=where)
     raise ConfigError(f"{where} must be a machine TOML path or an inline machine document, got {v!r}")
+
+
+_HEALTH_INTS = {"check_every": 1, "window": 1, "cov_every": 1}
+_HEALTH_FLOATS = ("nis_alpha", "sym_tol", "cond_max", "speed_tol_frac", "speed_tol_abs", "t_detect", "t_clear",
+                  "t_retry", "t_fault_retry")
+
+
+def _health(v: Any, drives: list[DriveSettings]) -> HealthSettings | None:
+    """`[supervision.health]` -> HealthSettings (None: enabled = false). The fallback table maps an
+    algorithm to the one to switch to; every drive's chain must stay within its machine type."""
+    from service.estimators.base import ALGORITHM_IDS, names
+
+    where = "supervision.health"
+    h = _table(where, v)
+    _unknown(where, h, {"enabled", "fallback", *_HEALTH_INTS, *_HEALTH_FLOATS})
+    enabled = h.get("enabled", True)
+    if not isinstance(enabled, bool):
+        raise ConfigError(f"{where}.enabled must be true or false, got {enabled!r}")
+    d0 = HealthSettings()
+    kw: dict[str, Any] = {k: _int(f"{where}.{k}", h.get(k, getattr(d0, k)), lo) for k, lo in _HEALTH_INTS.items()}
+    kw.update({k: _pos(f"{where}.{k}", h.get(k, getattr(d0, k))) for k in _HEALTH_FLOATS})
+    fb = h.get("fallback", dict(d0.fallback))
+    if not isinstance(fb, dict):
+        raise ConfigError(f"{where}.fallback must be a table of algorithm = algorithm, got {fb!r}")
+    for a, b in fb.items():
+        for x in (a, b):
+            if not isinstance(x, str) or x not in ALGORITHM_IDS:
+                raise ConfigError(f"{where}.fallback: {x!r} is not an algorithm (expected one of {', '.join(ALGORITHM_IDS)})")
+        if a == b:
+            raise ConfigError(f"{where}.fallback: {a!r} falls back to itself")
+    out = HealthSettings(**kw, fallback=MappingProxyType(dict(fb)))
+    out.validate(where)  # ranges and relations (window a multiple of check_every, nis_alpha < 1)
+    if not enabled:
+        return None
+    for typ in sorted({d.spec.params.type for d in drives}):
+        own = names(typ)  # what a drive of this type can run (configured or switched to)
+        for a in own:
+            if a in fb and fb[a] not in own:
+                raise ConfigError(f"{where}.fallback: {a!r} -> {fb[a]!r} crosses machine types "
+                                  f"({fb[a]!r} is not for {typ} machines)")
+    return out
 
 
 def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: Path | None = None,
@@ -232,7 +278,7 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
 
         sv = _table("supervision", data.get("supervision", {}))
         _unknown("supervision", sv, {"coast_cycles", "fault_cycles", "recover_samples", "late_cycles", "latency_window",
-                                     "converge_cycles"})
+                                     "converge_cycles", "health"})
         d0 = SupervisionSettings()
         sup = SupervisionSettings(
             coast_cycles=_int("supervision.coast_cycles", sv.get("coast_cycles", d0.coast_cycles), 0),
@@ -240,7 +286,8 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
             recover_samples=_int("supervision.recover_samples", sv.get("recover_samples", d0.recover_samples), 0),
             late_cycles=_int("supervision.late_cycles", sv.get("late_cycles", d0.late_cycles), 1),
             latency_window=_int("supervision.latency_window", sv.get("latency_window", d0.latency_window), 16, 1 << 20),
-            converge_cycles=_int("supervision.converge_cycles", sv.get("converge_cycles", d0.converge_cycles), 1))
+            converge_cycles=_int("supervision.converge_cycles", sv.get("converge_cycles", d0.converge_cycles), 1),
+            health=_health(sv.get("health", {}), drives))
         if sup.fault_cycles <= sup.coast_cycles:
             raise ConfigError(f"supervision.fault_cycles ({sup.fault_cycles}) must be larger than coast_cycles ({sup.coast_cycles})")
         zenoh = zenoh_settings_from_dict(data.get("zenoh"))

@@ -89,21 +89,22 @@ class HealthSettings:
     t_fault_retry: float = 5.0
     fallback: Mapping[str, str] = field(default_factory=lambda: dict(DEFAULT_FALLBACK))
 
-    def validate(self) -> None:
+    def validate(self, where: str = "health") -> None:
+        """One-line ConfigError naming `where`.key for a value out of range."""
         from service.machines import ConfigError
 
         if not (isinstance(self.check_every, int) and self.check_every >= 1):
-            raise ConfigError(f"health.check_every must be an integer >= 1, got {self.check_every!r}")
+            raise ConfigError(f"{where}.check_every must be an integer >= 1, got {self.check_every!r}")
         if not (isinstance(self.window, int) and self.window >= self.check_every and self.window % self.check_every == 0):
-            raise ConfigError(f"health.window must be a multiple of check_every ({self.check_every}), got {self.window!r}")
+            raise ConfigError(f"{where}.window must be a multiple of check_every ({self.check_every}), got {self.window!r}")
         if not (isinstance(self.cov_every, int) and self.cov_every >= 1):
-            raise ConfigError(f"health.cov_every must be an integer >= 1, got {self.cov_every!r}")
-        if not 0.0 < self.nis_alpha < 1.0:
-            raise ConfigError(f"health.nis_alpha must lie in (0, 1), got {self.nis_alpha!r}")
+            raise ConfigError(f"{where}.cov_every must be an integer >= 1, got {self.cov_every!r}")
+        if not (isinstance(self.nis_alpha, (int, float)) and 0.0 < self.nis_alpha < 1.0):
+            raise ConfigError(f"{where}.nis_alpha must lie in (0, 1), got {self.nis_alpha!r}")
         for name in ("sym_tol", "cond_max", "speed_tol_frac", "speed_tol_abs", "t_detect", "t_clear", "t_retry", "t_fault_retry"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"health.{name} must be a positive number, got {v!r}")
+                raise ConfigError(f"{where}.{name} must be a positive number, got {v!r}")
 
 
 def nis_band(window: int, alpha: float = 1e-3, dof: int = 2) -> tuple[float, float]:
@@ -183,6 +184,7 @@ class HealthMonitor:
         self._fail_run = 0
         self._ok_since = 0  # sample index since which no check failed and the filter was VALID
         self._action_at = -1  # sample index of the last action
+        self.last_action = NONE  # what the last action asked for (RESET / FALLBACK)
         self._valid_since_action = False
         self.nis_mean = math.nan
         self.speed_err = math.nan
@@ -289,6 +291,7 @@ class HealthMonitor:
         self._valid_since_action = False
         self._ring_n = 0
         self._ok_since = self.k
+        self.last_action = action
         if action == RESET:
             self.resets += 1
         elif action == FALLBACK:
