@@ -201,8 +201,17 @@ def test_healthy_drive_raises_no_alarm(kit, serve_virtual, im_trajectory):
     assert first_valid < N // 2
     assert all(st == EstimatorState.VALID for st in states[first_valid:])  # never withheld
     assert all(w is not None for _, w in per_sample[first_valid:])
-    h = d.status(0.0).extra["health"]
+    st = d.status(0.0)
+    h = st.extra["health"]
     assert h["health"] == "ok" and h["alarms"] == 0 and h["speed_err"] < mon.speed_tol
+    # the zenoh status record carries it as documented (service/publish/json_schema.md)
+    import json
+
+    from service.publish.zenoh_payloads import status_record
+
+    z = json.loads(json.dumps(status_record(st)))["extra"]["health"]
+    assert set(z) >= {"health", "reason", "algorithm", "nis_mean", "nis_band", "speed_err", *mon.COUNTERS}
+    assert z["health"] == "ok" and z["checks"] == mon.checks and z["algorithm"] == "stf"
 
 
 def test_health_disabled_is_the_old_behaviour(kit, serve_virtual, im_trajectory):
