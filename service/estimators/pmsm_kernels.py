@@ -120,16 +120,10 @@ def _observers(mem: np.ndarray) -> None:
               mem[C_MECH_L1], mem[C_MECH_L2])
 
 
-@njit(cache=True, nogil=True)
-def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -> int:
-    """One EKF + observer step in place. Returns 0 (accepted) or 1 (rejected, state kept)."""
-    if not (math.isfinite(i_a) and math.isfinite(i_b) and math.isfinite(u_a) and math.isfinite(u_b)):
-        mem[S_REJ] += 1.0
-        return 1
-    for i in range(NX):
-        mem[W_BX + i] = mem[X0 + i]
-    for i in range(NXX):
-        mem[W_BP + i] = mem[P0 + i]
+# --- shared pieces of step and coast (inlined: the step is ~1 us) -------------------------------
+@njit(cache=True, nogil=True, inline="always")
+def _views(mem: np.ndarray):
+    """(x, P, xp, F, FP, M, Q, K): the state, covariance, Q and workspace as arrays on `mem`."""
     x = mem[X0:X0 + NX]
     P = mem[P0:P0 + NXX].reshape((NX, NX))
     xp = mem[W_XP:W_XP + NX]
@@ -138,18 +132,66 @@ def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -
     M = mem[W_M:W_M + NXX].reshape((NX, NX))
     Q = mem[Q0:Q0 + NXX].reshape((NX, NX))
     K = mem[W_K:W_K + 2 * NX].reshape((NX, 2))
-    # dR_s frozen (no process noise, no variance): its row and column of P stay 0, so the
-    # products run over the first 4 states only (the paper's 4-state EKF, at its cost)
-    nx = NX if (Q[4, 4] > 0.0 or P[4, 4] > 0.0) else NX - 1
-    # predict
+    return x, P, xp, F, FP, M, Q, K
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _n_active(P: np.ndarray, Q: np.ndarray) -> int:
+    """States the products run over: dR_s frozen (no process noise, no variance) keeps its row
+    and column of P at 0, so then only the first 4 (the paper's 4-state EKF, at its cost)."""
+    return NX if (Q[4, 4] > 0.0 or P[4, 4] > 0.0) else NX - 1
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _save(mem: np.ndarray) -> None:
+    """Keep x and P (W_BX, W_BP) so that a rejected step or coast can put them back."""
+    for i in range(NX):
+        mem[W_BX + i] = mem[X0 + i]
+    for i in range(NXX):
+        mem[W_BP + i] = mem[P0 + i]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _reject(mem: np.ndarray, n_x: int) -> None:
+    """Put back the first n_x states and P as `_save` kept them; count the rejection."""
+    for i in range(n_x):
+        mem[X0 + i] = mem[W_BX + i]
+    for i in range(NXX):
+        mem[P0 + i] = mem[W_BP + i]
+    mem[S_REJ] += 1.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _predict_state(mem: np.ndarray, x: np.ndarray, u_a: float, u_b: float, xp: np.ndarray,
+                   F: np.ndarray) -> None:
+    """xp = phi(x, u) and its Jacobian F (`pmsm_model.transition`) with the configured model."""
     transition(x, u_a, u_b, mem[C_R_S], mem[C_L_S], mem[C_PSI_F], mem[C_T_S], int(mem[C_METHOD]),
                mem[C_R_MIN], mem[C_R_MAX], xp, F)
-    for i in range(nx):
-        for j in range(nx):
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _matmul_into(A: np.ndarray, B: np.ndarray, C: np.ndarray, n: int) -> None:
+    """C = A B over the leading n x n blocks."""
+    for i in range(n):
+        for j in range(n):
             acc = 0.0
-            for k in range(nx):
-                acc += F[i, k] * P[k, j]
-            FP[i, j] = acc
+            for k in range(n):
+                acc += A[i, k] * B[k, j]
+            C[i, j] = acc
+
+
+@njit(cache=True, nogil=True)
+def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -> int:
+    """One EKF + observer step in place. Returns 0 (accepted) or 1 (rejected, state kept)."""
+    if not (math.isfinite(i_a) and math.isfinite(i_b) and math.isfinite(u_a) and math.isfinite(u_b)):
+        mem[S_REJ] += 1.0
+        return 1
+    _save(mem)
+    x, P, xp, F, FP, M, Q, K = _views(mem)
+    nx = _n_active(P, Q)
+    # predict
+    _predict_state(mem, x, u_a, u_b, xp, F)
+    _matmul_into(F, P, FP, nx)
     for i in range(nx):
         for j in range(nx):
             acc = Q[i, j]
@@ -165,11 +207,7 @@ def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -
     s11 = P[1, 1] + r
     det = s00 * s11 - s01 * s01
     if not (det > 0.0):
-        for i in range(nx):
-            x[i] = mem[W_BX + i]
-        for i in range(NXX):
-            mem[P0 + i] = mem[W_BP + i]
-        mem[S_REJ] += 1.0
+        _reject(mem, nx)
         return 1
     inv00 = s11 / det
     inv01 = -s01 / det
@@ -191,12 +229,7 @@ def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -
             M[i, j] = 1.0 if i == j else 0.0
         M[i, 0] -= K[i, 0]
         M[i, 1] -= K[i, 1]
-    for i in range(nx):
-        for j in range(nx):
-            acc = 0.0
-            for k in range(nx):
-                acc += M[i, k] * P[k, j]
-            FP[i, j] = acc
+    _matmul_into(M, P, FP, nx)
     for i in range(nx):
         for j in range(i + 1):
             acc = r * (K[i, 0] * K[j, 0] + K[i, 1] * K[j, 1])
@@ -215,11 +248,7 @@ def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -
         if not math.isfinite(x[i]):
             ok = False
     if not (ok and math.isfinite(nis) and math.isfinite(P[0, 0] + P[1, 1] + P[2, 2] + P[3, 3] + P[4, 4])):
-        for i in range(nx):
-            x[i] = mem[W_BX + i]
-        for i in range(NXX):
-            mem[P0 + i] = mem[W_BP + i]
-        mem[S_REJ] += 1.0
+        _reject(mem, nx)
         return 1
     # voltage statistics for coasting (held-voltage error)
     if mem[S_N_OK] > 0.0:
@@ -264,17 +293,9 @@ def pmsm_coast(mem: np.ndarray, n: int, u_a: float, u_b: float) -> int:
     if not (math.isfinite(u_a) and math.isfinite(u_b)):
         mem[S_REJ] += 1.0
         return -1
-    for i in range(NX):
-        mem[W_BX + i] = mem[X0 + i]
-    for i in range(NXX):
-        mem[W_BP + i] = mem[P0 + i]
-    x = mem[X0:X0 + NX]
-    P = mem[P0:P0 + NXX].reshape((NX, NX))
-    xp = mem[W_XP:W_XP + NX]
-    F = mem[W_F:W_F + NXX].reshape((NX, NX))
-    FP = mem[W_FP:W_FP + NXX].reshape((NX, NX))
-    Q = mem[Q0:Q0 + NXX].reshape((NX, NX))
-    nx = NX if (Q[4, 4] > 0.0 or P[4, 4] > 0.0) else NX - 1
+    _save(mem)
+    x, P, xp, F, FP, _, Q, _ = _views(mem)
+    nx = _n_active(P, Q)
     n_obs = W_XP - D_W_PREV  # both observers' states (contiguous); W_K is free while coasting
     for i in range(n_obs):
         mem[W_K + i] = mem[D_W_PREV + i]
@@ -288,14 +309,8 @@ def pmsm_coast(mem: np.ndarray, n: int, u_a: float, u_b: float) -> int:
         c, sn = math.cos(phi), math.sin(phi)
         ua = c * u_a - sn * u_b
         ub = sn * u_a + c * u_b
-        transition(x, ua, ub, mem[C_R_S], mem[C_L_S], mem[C_PSI_F], mem[C_T_S], int(mem[C_METHOD]),
-                   mem[C_R_MIN], mem[C_R_MAX], xp, F)
-        for i in range(nx):
-            for j in range(nx):
-                acc = 0.0
-                for k in range(nx):
-                    acc += F[i, k] * P[k, j]
-                FP[i, j] = acc
+        _predict_state(mem, x, ua, ub, xp, F)
+        _matmul_into(F, P, FP, nx)
         for i in range(nx):
             for j in range(i + 1):
                 acc = Q[i, j]
@@ -316,13 +331,9 @@ def pmsm_coast(mem: np.ndarray, n: int, u_a: float, u_b: float) -> int:
         if not math.isfinite(mem[P0 + i]):
             ok = False
     if not ok:
-        for i in range(NX):
-            mem[X0 + i] = mem[W_BX + i]
-        for i in range(NXX):
-            mem[P0 + i] = mem[W_BP + i]
+        _reject(mem, NX)
         for i in range(n_obs):
             mem[D_W_PREV + i] = mem[W_K + i]
-        mem[S_REJ] += 1.0
         return -1
     mem[S_COAST_N] += n
     mem[S_COAST_PHI] = phi
