@@ -263,20 +263,26 @@ def spec_from_dict(data: dict[str, Any], source: str = "<dict>") -> MachineSpec:
     return MachineSpec(params=params, T_s=float(T_s))
 
 
+def read_toml(path: Path, kind: str) -> dict[str, Any]:
+    """The parsed TOML document at `path`; ConfigError (one line, naming the file) when it is
+    missing, unreadable or malformed. `kind` names the file in the messages ("machine",
+    "scenario", "config")."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: {kind} file not found") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read {kind} file: {exc.strerror}") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: malformed TOML: {exc}") from None
+
+
 def load_machine(path: str | Path) -> MachineSpec:
     """Load a machine TOML file; raises ConfigError with a one-line message."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: machine file not found") from None
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read machine file: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: malformed TOML: {exc}") from None
-    return spec_from_dict(data, source=str(p))
+    return spec_from_dict(read_toml(p, "machine"), source=str(p))
 
 
 def machine_to_dict(params: MachineParams) -> dict[str, Any]:

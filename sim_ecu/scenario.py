@@ -49,7 +49,6 @@ Format (all speeds mechanical rad/s, torques N m, times s; every key is checked)
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -62,6 +61,7 @@ from service.machines import (
     MachineParams,
     load_machine,
     machine_from_dict,
+    read_toml,
 )
 from sim_ecu.foc import OVERRIDABLE, derive_gains
 
@@ -207,16 +207,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         path = SCENARIO_DIR / f"{s}.toml"
         if not path.exists():
             raise ConfigError(f"unknown scenario {s!r}; known: {', '.join(scenario_names())}")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: scenario file not found") from None
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read scenario file: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: malformed TOML: {exc}") from None
+    data = read_toml(path, "scenario")
     try:
         return scenario_from_dict(data, name=path.stem, base_dir=path.parent, source=str(path))
     except ConfigError as exc:
