@@ -488,19 +488,17 @@ class Encoder:
         return bytes(buf)
 
     def _encode_cantools(self, vals: dict[str, Any]) -> bytes:
-        d = self._saturate(vals)
-        if self._info.e2e:
-            d["CRC"], d["COUNTER"] = 0, self._c
-        try:
-            data = self._info.message.encode(d, scaling=True, padding=False, strict=True)
-        except (cantools.database.EncodeError, KeyError, ValueError) as exc:
-            raise ValueError(f"{self.name}: {str(exc).splitlines()[0]}") from None
-        return self._finish(data)
+        return self._encode_saturated(self._saturate(vals))
 
     def _encode_page(self, vals: dict[str, Any], page: tuple[int, str, tuple[str, ...]]) -> bytes:
         value, mux, sigs = page
         d = self._saturate({s: vals[s] for s in sigs})
         d[mux] = value
+        return self._encode_saturated(d)
+
+    def _encode_saturated(self, d: dict[str, Any]) -> bytes:
+        """cantools encodes the (saturated) values, with CRC 0 and the counter under E2E; then
+        `_finish` protects the frame."""
         if self._info.e2e:
             d["CRC"], d["COUNTER"] = 0, self._c
         try:
