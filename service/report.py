@@ -132,6 +132,16 @@ def _save(fig, path: Path, files: list[Path]) -> None:
     files.append(path)
 
 
+def _save_pair(fig, ax, ylabels: tuple[str, str], title: str, path: Path, files: list[Path]) -> None:
+    """Label a two-panel time plot (legend and title on the top panel) and save it."""
+    ax[0].set_ylabel(ylabels[0])
+    ax[1].set_ylabel(ylabels[1])
+    ax[1].set_xlabel("t (s)")
+    ax[0].legend(fontsize=8)
+    ax[0].set_title(title)
+    _save(fig, path, files)
+
+
 def _plots(results: Sequence, out: Path) -> list[Path]:
     files: list[Path] = []
     variants = list(dict.fromkeys(r.variant for r in results))
@@ -146,12 +156,8 @@ def _plots(results: Sequence, out: Path) -> list[Path]:
         for r in rs:
             ax[0].plot(r.t, r.est.w_M, lw=1, label=r.algorithm)
             ax[1].plot(r.t, r.est.w_M - r.truth["w_M"], lw=1, label=r.algorithm)
-        ax[0].set_ylabel("w_M (rad/s)")
-        ax[1].set_ylabel("w_M error (rad/s)")
-        ax[1].set_xlabel("t (s)")
-        ax[0].legend(fontsize=8)
-        ax[0].set_title(f"{r0.scenario}: speed, {v}")
-        _save(fig, out / f"speed_{v}.png", files)
+        _save_pair(fig, ax, ("w_M (rad/s)", "w_M error (rad/s)"), f"{r0.scenario}: speed, {v}",
+                   out / f"speed_{v}.png", files)
         # zooms
         for name, (a, b) in r0.segments.items():
             m = (t >= a) & (t < b)
@@ -179,12 +185,8 @@ def _plots(results: Sequence, out: Path) -> list[Path]:
             for r in rs:
                 ax[0].plot(r.t, np.hypot(*r.est.psi_r_ab.T), lw=1, label=r.algorithm)
                 ax[1].plot(r.t, M.flux_error_pct(r.est.psi_r_ab, r.truth["psi_r_ab"]), lw=1, label=r.algorithm)
-            ax[0].set_ylabel("|psi_r| (Wb)")
-            ax[1].set_ylabel("|psi_r| error (%)")
-            ax[1].set_xlabel("t (s)")
-            ax[0].legend(fontsize=8)
-            ax[0].set_title(f"{r0.scenario}: rotor flux, {v}")
-            _save(fig, out / f"flux_{v}.png", files)
+            _save_pair(fig, ax, ("|psi_r| (Wb)", "|psi_r| error (%)"), f"{r0.scenario}: rotor flux, {v}",
+                       out / f"flux_{v}.png", files)
         tracked = [p for p in M.PARAM_NAMES if any(tracks(r, p) for r in rs)]
         if tracked:
             fig, ax = plt.subplots(len(tracked), 1, figsize=(9, 2.6 * len(tracked)), sharex=True, squeeze=False)
@@ -203,12 +205,8 @@ def _plots(results: Sequence, out: Path) -> list[Path]:
             for r in rs:
                 ax[0].plot(r.t, RPM * (r.est.w_M - r.truth["w_M"]), lw=1, label=r.algorithm)
                 ax[1].plot(r.t, M.angle_error(r.est.theta_e, r.truth["theta_e"]), lw=1, label=r.algorithm)
-            ax[0].set_ylabel("speed error (r/min)")
-            ax[1].set_ylabel("position error (rad)")
-            ax[1].set_xlabel("t (s)")
-            ax[0].legend(fontsize=8)
-            ax[0].set_title(f"{r0.scenario}: estimation errors, {v}")
-            _save(fig, out / f"errors_{v}.png", files)
+            _save_pair(fig, ax, ("speed error (r/min)", "position error (rad)"),
+                       f"{r0.scenario}: estimation errors, {v}", out / f"errors_{v}.png", files)
     return files
 
 
