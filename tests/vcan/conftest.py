@@ -99,7 +99,30 @@ def time_scale() -> float:
     return TIME_SCALE
 
 
-class CanProcess:
+class _SessionProcess:
+    """What the tier's process handles share: `proc` runs in its own session (start_new_session),
+    lines go to its stdin, and kill ends the whole session."""
+
+    proc: subprocess.Popen
+
+    def send(self, line: str) -> None:
+        self.proc.stdin.write(line + "\n")
+        self.proc.stdin.flush()
+
+    def _kill_session(self) -> None:
+        """SIGKILL the session if it still runs, then reap (bounded)."""
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, 9)
+            except ProcessLookupError:
+                pass
+        try:
+            self.proc.wait(10)  # returns at once when poll() has already reaped it
+        except subprocess.TimeoutExpired:
+            pass
+
+
+class CanProcess(_SessionProcess):
     """A helper Python process; stdout lines are collected by a reader thread."""
 
     def __init__(self, code: str, args: list[str], env: dict | None = None) -> None:
@@ -143,14 +166,6 @@ class CanProcess:
             f"helper did not print {prefix!r} within {timeout:.0f}s (rc={self.proc.poll()}); "
             f"stdout={self.lines[-10:]!r}; stderr:\n{self.stderr[-3000:]}")
 
-    def send(self, line: str) -> None:
-        self.proc.stdin.write(line + "\n")
-        self.proc.stdin.flush()
-
-    def send(self, line: str) -> None:
-        self.proc.stdin.write(line + "\n")
-        self.proc.stdin.flush()
-
     def wait(self, timeout: float) -> int:
         try:
             return self.proc.wait(timeout)
@@ -158,15 +173,7 @@ class CanProcess:
             raise AssertionError(f"helper did not exit within {timeout:.0f}s; stderr:\n{self.stderr[-3000:]}")
 
     def kill(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, 9)
-            except ProcessLookupError:
-                pass
-        try:
-            self.proc.wait(10)
-        except subprocess.TimeoutExpired:
-            pass
+        self._kill_session()
         for s in (self.proc.stdin, self.proc.stdout, self.proc.stderr):
             try:
                 s.close()
@@ -262,7 +269,7 @@ def preloaded_argv(fluxtrack_args: list[str]) -> list[str]:
     return [sys.executable, "-c", PRELOADED, *fluxtrack_args[3:]]
 
 
-class FluxtrackProcess:
+class FluxtrackProcess(_SessionProcess):
     """A `fluxtrack ...` process: stdout+stderr merged, collected by a thread and kept in `log`."""
 
     def __init__(self, name: str, argv: list[str], log: Path, stdin: bool = False) -> None:
@@ -304,10 +311,6 @@ class FluxtrackProcess:
                 self._cv.wait(min(left, 0.2))
         raise AssertionError(f"{self.name}: no line {prefix!r} within {timeout:.0f} s\n{self.tail()}")
 
-    def send(self, line: str) -> None:
-        self.proc.stdin.write(line + "\n")
-        self.proc.stdin.flush()
-
     def wait(self, timeout: float) -> int:
         try:
             rc = self.proc.wait(timeout)
@@ -328,15 +331,7 @@ class FluxtrackProcess:
         return self.proc.returncode
 
     def kill(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, 9)
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                pass
+        self._kill_session()
 
 
 def shlex_join(argv: list[str]) -> str:
