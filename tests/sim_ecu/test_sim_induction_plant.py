@@ -57,37 +57,21 @@ def test_torque_slip_curve_matches_equivalent_circuit(slip):
         assert tau < 0  # generating
 
 
-def test_power_balance_over_a_transient():
+def test_power_balance_over_a_transient(power_balance):
     """1.5 u.i = copper losses + dW_mag/dt + mechanical power, integrated over a start-up."""
     p = InductionMachineParams(n_p=2, R_s=1.54, L_s=0.1004, R_r=1.294, L_r=0.0969, L_m=0.0915, J=0.05, B=0.01)
     h_sub, n_per = 5e-6, 20  # voltage held for 100 us periods, energy integrated on 5 us
     plant = im.InductionPlant(p, h_sub, n_sub=1)
-    tau_L, k_w = 2.0, 0.02
     rng = np.random.default_rng(0)
-    E_in = E_cu = E_load = 0.0
 
-    def powers(u):
-        o = plant.outputs()
-        w = plant.x[im.X_W_M]
-        return (1.5 * (u[0] * o[0] + u[1] * o[1]), im.copper_losses(plant.x, plant.p),
-                tau_L * w + (p.B + k_w) * w * w)
-
-    W0 = im.magnetic_energy(plant.x, plant.p) + 0.5 * p.J * plant.x[im.X_W_M] ** 2
-    for k in range(2000):  # 0.2 s: magnetising, accelerating, load
+    def voltage(k):  # 0.2 s: magnetising, accelerating, load
         t = k * 1e-4
         amp = min(1.0, t / 0.1) * 150.0
-        u = (amp * math.cos(2 * math.pi * 20 * t) + rng.normal(0, 5),
-             amp * math.sin(2 * math.pi * 20 * t) + rng.normal(0, 5))
-        for _ in range(n_per):
-            a = powers(u)
-            plant.step(u, tau_L, k_w)
-            b = powers(u)
-            E_in += 0.5 * h_sub * (a[0] + b[0])
-            E_cu += 0.5 * h_sub * (a[1] + b[1])
-            E_load += 0.5 * h_sub * (a[2] + b[2])
-    W1 = im.magnetic_energy(plant.x, plant.p) + 0.5 * p.J * plant.x[im.X_W_M] ** 2
+        return (amp * math.cos(2 * math.pi * 20 * t) + rng.normal(0, 5),
+                amp * math.sin(2 * math.pi * 20 * t) + rng.normal(0, 5))
+
+    E_in, residual = power_balance(plant, voltage, 2000, n_per, tau_L=2.0, k_w=0.02)
     assert plant.x[im.X_W_M] > 5.0  # it did accelerate: a real transient
-    residual = E_in - (E_cu + E_load + (W1 - W0))
     assert abs(residual) < 1e-4 * E_in
 
 

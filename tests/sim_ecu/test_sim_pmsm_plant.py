@@ -68,35 +68,21 @@ def test_torque_constant_accelerates_the_inertia():
             assert dx[pm.X_W_M] == pytest.approx(1.5 * PARAMS.n_p * PARAMS.psi_f * i_q / PARAMS.J, abs=1e-9)
 
 
-def test_power_balance_over_a_transient():
+def test_power_balance_over_a_transient(power_balance):
+    """1.5 u.i = copper losses + dW_mag/dt + mechanical power, integrated over an acceleration."""
     p_ = PmsmParams(n_p=2, R_s=2.875, L_s=0.0085, psi_f=0.175, J=0.003, B=1e-3)
     h_sub, n_per = 5e-6, 20
     plant = pm.PmsmPlant(p_, h_sub, n_sub=1)
-    tau_L, k_w = 0.3, 2e-3
     rng = np.random.default_rng(1)
-    E_in = E_cu = E_load = 0.0
 
-    def powers(u):
-        w = plant.x[pm.X_W_M]
-        return (1.5 * (u[0] * plant.x[0] + u[1] * plant.x[1]), pm.copper_losses(plant.x, plant.p),
-                tau_L * w + (p_.B + k_w) * w * w)
-
-    W0 = pm.magnetic_energy(plant.x, plant.p) + 0.5 * p_.J * plant.x[pm.X_W_M] ** 2
-    for k in range(2000):
+    def voltage(k):
         t = k * 1e-4
         th = p_.n_p * plant.x[pm.X_THETA_M] + math.pi / 2 + 0.3 * math.sin(60 * t)  # roughly on q
         amp = 20.0 + 10.0 * math.sin(30 * t)
-        u = (amp * math.cos(th) + rng.normal(0, 3), amp * math.sin(th) + rng.normal(0, 3))
-        for _ in range(n_per):
-            a = powers(u)
-            plant.step(u, tau_L, k_w)
-            b = powers(u)
-            E_in += 0.5 * h_sub * (a[0] + b[0])
-            E_cu += 0.5 * h_sub * (a[1] + b[1])
-            E_load += 0.5 * h_sub * (a[2] + b[2])
-    W1 = pm.magnetic_energy(plant.x, plant.p) + 0.5 * p_.J * plant.x[pm.X_W_M] ** 2
+        return (amp * math.cos(th) + rng.normal(0, 3), amp * math.sin(th) + rng.normal(0, 3))
+
+    E_in, residual = power_balance(plant, voltage, 2000, n_per, tau_L=0.3, k_w=2e-3)
     assert abs(plant.x[pm.X_W_M]) > 10.0
-    residual = E_in - (E_cu + E_load + (W1 - W0))
     assert abs(residual) < 1e-4 * E_in
 
 
