@@ -210,7 +210,7 @@ def _current_loops(s, g, i_d, i_q, i_d_ref, i_q_ref, ff_d, ff_q, u_max):
     return u_d, u_q
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _speed_loop(s, g, w_M, w_ref, tau_ff, K_t, i_q_max, torque_mode, tau_ref):
     """Speed PI -> i_q reference (A), limited to +-i_q_max, with the torque feed-forward tau_ff
     (N m) through K_t (N m/A). torque_mode: no speed loop, i_q_ref = tau_ref / K_t."""
@@ -227,7 +227,7 @@ def _speed_loop(s, g, w_M, w_ref, tau_ff, K_t, i_q_max, torque_mode, tau_ref):
     return i_q_ref
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _park(i_a, i_b, theta):
     """(i_d, i_q): stationary-frame current turned into the frame at angle theta (rad)."""
     c = math.cos(theta)
@@ -235,7 +235,7 @@ def _park(i_a, i_b, theta):
     return c * i_a + sn * i_b, -sn * i_a + c * i_b
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _inverse_park_into(u_d, u_q, theta, out):
     """(u_alpha, u_beta) of the dq voltage at angle theta (rad) into out[0:2]."""
     c = math.cos(theta)

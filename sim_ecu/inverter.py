@@ -60,7 +60,7 @@ def dead_time_error(i_a, i_b, u_dt, i_band):
     return (2.0 / 3.0) * (e_a - 0.5 * e_b - 0.5 * e_c), (e_b - e_c) / SQRT3
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def apply_into(out, u_in, u_max, i_a, i_b, u_dt, i_band):
     """Kernel form of `Inverter.apply`: the reference in out[0:2] is limited there (reported),
     and that plus the dead-time error for the current (i_a, i_b) (A) goes into u_in[0:2] (V)."""

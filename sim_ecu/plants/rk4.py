@@ -1,10 +1,12 @@
 """The plants' integrator: classic RK4 with sub-steps, written once for any plant derivative.
 
 `make_rk4_step(derivative)` compiles the sub-step loop around one plant's
-`derivative(x, u, p, imposed, dx)` (an njit function, called directly, so it can be inlined).
-The plant's own `step` (njit, cache=True) calls the result and wraps its angle state: the
-cache is the plant step's, which holds this loop compiled in. The loop itself is not cached
-on its own (numba keys a closure's cache on its captured dispatcher, new in every process).
+`derivative(x, u, p, imposed, dx)` (an njit function, called directly). The plant's own `step`
+(njit, cache=True) calls the result and wraps its angle state. The loop is inlined into that
+step (the compiled code is the hand-written loop's, at its cost) and cached with it: a closure
+is not cached on its own (numba keys its cache on the captured dispatcher, new in every
+process), and numba does not see edits here, so touch the plant modules (or clear their
+__pycache__) after changing this file.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ def make_rk4_step(derivative):
     work: preallocated (5, len(x)) scratch array (no allocation).
     """
 
-    @njit
+    @njit(inline="always")
     def rk4_step(x, u, p, T_s, n_sub, imposed, work):
         h = T_s / n_sub
         k1 = work[0]
