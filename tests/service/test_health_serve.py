@@ -18,19 +18,30 @@ from service.machines import ConfigError
 N = 8000  # 0.8 s: the conftest trajectory (im-load-step: 0 -> 50 rad/s mechanical in 0.5 s)
 
 
-def _config(n_p: int | None = None, **health):
+def _config(n_p: int | None = None, machine_file: str | None = None, change: dict | None = None,
+            algorithm: str | None = None, **health):
+    """The shipped config; the estimator's machine (default im-paper) with `change` factors or a
+    wrong pole-pair count `n_p`."""
     data = tomllib.loads(DEFAULT_CONFIG.read_text())
     data["supervision"]["fault_cycles"] = 10**6  # a stall of the loaded test machine is not a fault here
     if health:
         data["supervision"]["health"] = health
-    if n_p is not None:  # the estimator's machine: im-paper with a wrong pole-pair count
-        machine = tomllib.loads((DEFAULT_CONFIG.parent / data["drive"][0]["machine"]).read_text())
-        machine["machine"]["n_p"] = n_p
-        data["drive"][0]["machine"] = machine
+    drive = data["drive"][0]
+    if machine_file is not None:
+        drive["machine"] = machine_file
+    if algorithm is not None:
+        drive["algorithm"] = algorithm
+    if n_p is not None or change:
+        machine = tomllib.loads((DEFAULT_CONFIG.parent / drive["machine"]).read_text())
+        if n_p is not None:
+            machine["machine"]["n_p"] = n_p
+        for k, f in (change or {}).items():
+            machine["machine"][k] *= f
+        drive["machine"] = machine
     return config_from_dict(data, source="health.toml", base_dir=DEFAULT_CONFIG.parent)
 
 
-def _frames(tr, n: int, fd: bool = False):
+def _frames(tr, n: int, fd: bool = False, encoder: bool = True):
     """Per sample: DRIVE_ENCODER (true encoder speed) then DRIVE_SAMPLE, as the sim ECU sends them;
     fd: DRIVE_SAMPLE_FD batches of 7 with one DRIVE_ENCODER per batch (for its newest sample)."""
     from dbc.codec import Codec
@@ -43,7 +54,8 @@ def _frames(tr, n: int, fd: bool = False):
     step = 7 if fd else 1
     for k in range(0, n, step):
         last = min(k + step, n) - 1
-        out.append((enc_e.frame_id, enc_e.encode(tr.w_M_enc[last], tr.theta_M_enc[last]), False))
+        if encoder:
+            out.append((enc_e.frame_id, enc_e.encode(tr.w_M_enc[last], tr.theta_M_enc[last]), False))
         if fd:
             rows = [(i_al[j], i_b[j], u[j, 0], u[j, 1]) for j in range(k, last + 1)]
             out.append((enc_fd.frame_id, enc_fd.encode_batch(k, rows), True))
@@ -186,15 +198,45 @@ def test_wrong_pole_pairs_detected_reset_fallback_never_valid_after(kit, serve_v
     assert d.algorithm == "stf" and d.health.state.name == "OK" and d.health.fallbacks == 0
 
 
-def test_healthy_drive_raises_no_alarm(kit, serve_virtual, im_trajectory):
-    s = serve_virtual(_config())
+def test_pmsm_wrong_flux_seen_in_the_nis_no_fallback_ends_in_fault(kit, serve_virtual, pmsm_trajectory):
+    """psi_f -30 % on pmsm-ekf, no encoder: the innovations show it (mean NIS above the band);
+    pmsm-ekf has no fallback, so the second alarm is a fault; nothing valid from the first on."""
+    cfg = _config(machine_file="../sim_ecu/machines/pmsm-paper.toml", change={"psi_f": 0.7}, algorithm="pmsm-ekf")
+    s = serve_virtual(cfg)
     d = s.drive(0)
-    _send(kit, s, _frames(im_trajectory, N))
+    _send(kit, s, _frames(pmsm_trajectory, N, encoder=False))
+    s.drain()
+    per_sample, _ = _outputs(s.received)
+    assert len(per_sample) == N
+    states = [st for st, _ in per_sample]
+    first_valid = states.index(EstimatorState.VALID)
+    bad = [k for k in range(first_valid, N) if states[k] >= EstimatorState.DEGRADED]
+    assert bad
+    assert all(st != EstimatorState.VALID for st in states[bad[0]:])
+    assert all(w is None for _, w in per_sample[bad[0]:])  # no EST_STATE from the alarm on
+    mon = d.health
+    assert mon.nis_high >= 2 and mon.speed_mismatch == 0 and mon.speed_err != mon.speed_err  # NaN: no encoder
+    assert mon.fallbacks == 0 and mon.faults == 1 and mon.state.name == "FAULT" and d.algorithm == "pmsm-ekf"
+    assert "mean NIS" in mon.reason
+    state, algo = _last_status(kit, s)
+    assert state == EstimatorState.FAULT and algo == ALGORITHM_IDS["pmsm-ekf"]
+
+
+@pytest.mark.parametrize("machine", ["im", "pmsm"])
+def test_healthy_drive_raises_no_alarm(kit, serve_virtual, im_trajectory, pmsm_trajectory, machine):
+    if machine == "im":
+        cfg, tr, algo = _config(), im_trajectory, "stf"
+    else:
+        cfg = _config(machine_file="../sim_ecu/machines/pmsm-paper.toml", algorithm="pmsm-ekf")
+        tr, algo = pmsm_trajectory, "pmsm-ekf"
+    s = serve_virtual(cfg)
+    d = s.drive(0)
+    _send(kit, s, _frames(tr, N))
     s.drain()
     mon = d.health
     assert mon.checks >= N // mon.every - 1 and mon.speed_err == mon.speed_err  # the encoder check ran
     assert mon.state.name == "OK" and mon.alarms == mon.resets == mon.fallbacks == 0
-    assert mon.speed_mismatch == mon.nis_high == mon.cov_bad == 0 and d.algorithm == "stf"
+    assert mon.speed_mismatch == mon.nis_high == mon.cov_bad == 0 and d.algorithm == algo
     per_sample, _ = _outputs(s.received)
     states = [st for st, _ in per_sample]
     first_valid = states.index(EstimatorState.VALID)
@@ -211,7 +253,7 @@ def test_healthy_drive_raises_no_alarm(kit, serve_virtual, im_trajectory):
 
     z = json.loads(json.dumps(status_record(st)))["extra"]["health"]
     assert set(z) >= {"health", "reason", "algorithm", "nis_mean", "nis_band", "speed_err", *mon.COUNTERS}
-    assert z["health"] == "ok" and z["checks"] == mon.checks and z["algorithm"] == "stf"
+    assert z["health"] == "ok" and z["checks"] == mon.checks and z["algorithm"] == algo
 
 
 def test_health_disabled_is_the_old_behaviour(kit, serve_virtual, im_trajectory):
