@@ -28,13 +28,19 @@ Published state: OK passes the estimator's own state; DEGRADED/FALLBACK make it 
 DEGRADED; FAULT makes it FAULT. So no estimate is published as VALID from the first alarm on.
 
     mon = HealthMonitor(HealthSettings(), T_s, "stf-pso", w_M_n, covariance=covariance_of(est))
-    act = mon.observe(e, sample.w_M_meas)   # NONE / RESET / FALLBACK (then mon.switched(...))
-    state = mon.publish_state(e.state)
+    act = mon.observe(e, sample.w_M_meas)   # NONE / RESET / FALLBACK (then mon.switched(...));
+                                            # mon.last_action: what the last action asked for
+    state = mon.publish_state(e.state)      # only needed while mon.state (Health.OK is 0)
     mon.status()                            # {"health", "reason", "algorithm", counters...}
+
+`fluxtrack serve` runs one monitor per drive (service/app.py DrivePipe, `[supervision.health]` in
+the config): observed on every estimate, classic and FD-batched; RESET resets the filter,
+FALLBACK switches the algorithm through the drive's command path (source "health"); an
+operator's reset or switch starts a fresh monitor.
 
 `HealthGuard(est, params, T_s, algorithm, settings)` wraps an estimator with the monitor and
 carries out the actions itself (step -> Estimate with the published state); the fault
-experiments (service/faults/health_faults.py) use it, and so can the service loop.
+experiments (service/faults/health_faults.py) use it.
 """
 
 from __future__ import annotations
