@@ -755,7 +755,7 @@ class Service:
             return b
 
         self.io = service_guard(self, lambda b: frame_io(b, self._ignore, self.service_counters,
-                                                         want_msg=self.recorder is not None),
+                                                         want_msg=self.recorder is not None, kernel_filter=True),
                                 kwargs if self._own_bus else None, reopen if self._own_bus else None)
         if self._make_publishers and cfg.zenoh.enabled:
             from service.publish.zenoh_pub import ZenohPublisher

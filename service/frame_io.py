@@ -22,6 +22,14 @@ on the bus's own socket with python-can's wire format:
   byte for byte what python-can's `pack_message` makes for that frame (tested).
 A datagram that is not a python-can frame is counted in `counters["undecodable"]` (python-can
 would raise from recv and end the loop).
+
+Kernel filter (`kernel_filter=True`, the service without a recorder): a classic BPF socket filter
+on the same socket drops the datagrams whose arbitration id is in `skip_ids` before they are
+queued -- no wake-up, no `recvmsg`, no receive-buffer space for the service's own ~2 outputs per
+sample, as SocketCAN's `can_filters` do; `ignored` then counts only what still reaches user
+space. `attach_id_filter(sock, ids, keep=...)` is the same filter for any python-can
+udp_multicast socket (the service bench's feeder keeps only the replies). Datagrams that are not
+in python-can's layout always pass (keep=False) so that user space still counts them.
 """
 
 from __future__ import annotations
@@ -44,6 +52,80 @@ _ID_AT = _AID_AT + len(_AID)
 _CLASSIC_TAIL = b"\xa5is_fd\xc2\xaebitrate_switch"
 
 Received = tuple  # (arbitration_id, data, is_fd, timestamp, msg | None, is_extended_id)
+
+# classic BPF (linux/filter.h); a UDP socket filter sees the datagram from its UDP header on
+_SO_ATTACH_FILTER = 26
+_UDP_HDR = 8
+_BPF_LD_W_ABS, _BPF_LD_H_ABS, _BPF_LD_B_ABS = 0x20, 0x28, 0x30
+_BPF_JEQ_K, _BPF_JGE_K, _BPF_JA, _BPF_RET_K = 0x15, 0x35, 0x05, 0x06
+_INSN = struct.Struct("HBBI")
+
+
+def _id_filter_program(ids: set[int], keep: bool) -> list[tuple[int, int, int, int]]:
+    """A BPF program over python-can's datagram: an id in `ids` -> accepted (keep) / dropped;
+    any other id -> the opposite; not python-can's layout -> dropped (keep) / accepted.
+    Ids are read as msgpack writes them: fixint, uint8 (0xCC) or uint16 (0xCD)."""
+    fix = [i for i in sorted(ids) if i < 0x80]
+    u8 = [i for i in sorted(ids) if 0x80 <= i < 0x100]
+    u16 = [i for i in sorted(ids) if 0x100 <= i < 0x10000]  # 29-bit ids are never filtered
+    hit, miss, alien = ("acc", "drop", "drop") if keep else ("drop", "acc", "acc")
+    at = _UDP_HDR
+    # (code, jump-if-true label, jump-if-false label, k); a 1-tuple is a label; None = next
+    prog: list[tuple] = [
+        (_BPF_LD_W_ABS, None, None, at), (_BPF_JEQ_K, None, alien, int.from_bytes(_PREFIX[:4], "big")),
+        (_BPF_LD_W_ABS, None, None, at + _AID_AT), (_BPF_JEQ_K, None, alien, int.from_bytes(_AID[:4], "big")),
+        (_BPF_LD_B_ABS, None, None, at + _ID_AT),
+        (_BPF_JEQ_K, "u16", None, 0xCD), (_BPF_JEQ_K, "u8", None, 0xCC), (_BPF_JGE_K, miss, None, 0x80)]
+    prog += [(_BPF_JEQ_K, hit, None, i) for i in fix] + [(_BPF_JA, miss, None, 0)]
+    prog += [("u8",), (_BPF_LD_B_ABS, None, None, at + _ID_AT + 1)]
+    prog += [(_BPF_JEQ_K, hit, None, i) for i in u8] + [(_BPF_JA, miss, None, 0)]
+    prog += [("u16",), (_BPF_LD_H_ABS, None, None, at + _ID_AT + 1)]
+    prog += [(_BPF_JEQ_K, hit, None, i) for i in u16] + [(_BPF_JA, miss, None, 0)]
+    prog += [("drop",), (_BPF_RET_K, None, None, 0), ("acc",), (_BPF_RET_K, None, None, 0xFFFFFFFF)]
+    pos: dict[str, int] = {}
+    n = 0
+    for ins in prog:
+        if len(ins) == 1:
+            pos[ins[0]] = n
+        else:
+            n += 1
+    out: list[tuple[int, int, int, int]] = []
+    for ins in prog:
+        if len(ins) == 1:
+            continue
+        code, jt, jf, k = ins
+        here = len(out) + 1  # jumps are relative to the next instruction
+        if code == _BPF_JA:
+            out.append((code, 0, 0, pos[jt] - here))
+            continue
+        jt = pos[jt] - here if jt is not None else 0
+        jf = pos[jf] - here if jf is not None else 0
+        if not (0 <= jt <= 255 and 0 <= jf <= 255):
+            raise ValueError("too many ids for a BPF conditional jump")
+        out.append((code, jt, jf, k))
+    return out
+
+
+def attach_id_filter(sock: socket.socket, ids: set[int], keep: bool = False) -> bool:
+    """Attach the kernel filter described in the module docstring to a python-can udp_multicast
+    (IPv4) socket: drop frames with these ids (keep=False) or keep only them (keep=True).
+    False where it cannot be attached (not Linux / IPv4, a refused program): nothing changes."""
+    import ctypes
+    import sys
+
+    if not sys.platform.startswith("linux") or sock.family != socket.AF_INET:
+        return False
+    try:
+        prog = _id_filter_program(set(ids), keep)
+    except ValueError:
+        return False
+    buf = ctypes.create_string_buffer(b"".join(_INSN.pack(*i) for i in prog))
+    fprog = struct.pack("@HP", len(prog), ctypes.addressof(buf))
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, fprog)  # the kernel copies the program
+    except OSError:
+        return False
+    return True
 
 
 class GenericIO:
@@ -73,7 +155,7 @@ class UdpMulticastIO:
     fast = True
 
     def __init__(self, bus: can.BusABC, skip_ids: set[int], counters: dict[str, int],
-                 want_msg: bool = False) -> None:
+                 want_msg: bool = False, kernel_filter: bool = False) -> None:
         import msgpack
 
         from can.interfaces.udp_multicast.utils import pack_message
@@ -96,6 +178,9 @@ class UdpMulticastIO:
         self._unpack = msgpack.unpackb
         self._pack_message = pack_message
         self._templates: dict[tuple[int, int, bool], tuple[bytes, bytes]] = {}
+        # a recorder wants every frame: no kernel filter then
+        self.kernel_filter = bool(kernel_filter and not want_msg and self.skip
+                                  and attach_id_filter(self.sock, set(self.skip)))
 
     # ---- receive -----------------------------------------------------------------------------
     def recv(self, timeout: float) -> Received | None:
@@ -181,11 +266,12 @@ class UdpMulticastIO:
             self.sock.sendto(payload, self._dest)
 
 
-def frame_io(bus: can.BusABC, skip_ids: set[int], counters: dict[str, int], want_msg: bool = False):
+def frame_io(bus: can.BusABC, skip_ids: set[int], counters: dict[str, int], want_msg: bool = False,
+             kernel_filter: bool = False):
     """The fastest I/O this bus supports (see the module docstring)."""
     if type(bus).__name__ == "UdpMulticastBus" and getattr(bus, "_multicast", None) is not None:
         try:
-            return UdpMulticastIO(bus, skip_ids, counters, want_msg)
+            return UdpMulticastIO(bus, skip_ids, counters, want_msg, kernel_filter)
         except (AttributeError, ImportError, OSError):  # another python-can layout: stay generic
             pass
     return GenericIO(bus)

@@ -86,3 +86,64 @@ def test_fast_receive_matches_python_can_and_skips_own_ids(netns_bus):
     finally:
         for b in (tx, ref, raw):
             b.shutdown()
+
+
+def _drain(bus) -> list[tuple[int, bool]]:
+    got = []
+    while (m := bus.recv(0.3)) is not None:
+        got.append((m.arbitration_id, m.is_extended_id))
+    return got
+
+
+@pytest.mark.netns
+def test_kernel_filter_drops_skipped_ids_before_user_space(netns_bus):
+    """kernel_filter: the skipped ids (fixint, uint8 and uint16 encodings) never reach the socket,
+    so they are not even counted as ignored; every other frame, a 29-bit id whose low bits equal
+    a skipped id, and a datagram that is not python-can's still arrive."""
+    import socket
+
+    from service.frame_io import UdpMulticastIO, attach_id_filter, frame_io
+
+    tx = netns_bus.bus(fd=True)
+    rx = netns_bus.bus(fd=True)
+    keep = netns_bus.bus(fd=True)
+    counters = {"ignored": 0}
+    skip = {0x7F, 0x90, 0x140, 0x150}
+    io = frame_io(rx, skip, counters, kernel_filter=True)
+    try:
+        assert isinstance(io, UdpMulticastIO) and io.kernel_filter
+        assert attach_id_filter(keep._multicast._socket, {0x140, 0x7F}, keep=True)
+        ids = [0x100, 0x140, 0x7F, 0x7E, 0x90, 0x91, 0x150, 0x141, 0x140 | 0x10000]
+        for i in ids:
+            tx.send(can.Message(arbitration_id=i, data=b"\x01\x02", is_extended_id=i > 0x7FF))
+        tx._multicast._socket.sendto(b"not a python-can frame", tx._multicast._send_destination)
+        got = []
+        while (r := io.recv(0.3)) is not None:
+            got.append((r[0], r[5]))
+        assert got == [(i, i > 0x7FF) for i in ids if i not in skip]
+        assert counters == {"ignored": 0, "undecodable": 1}
+        # keep=True: only the listed ids, nothing foreign
+        assert _drain(keep) == [(0x140, False), (0x7F, False)]
+        assert rx._multicast._socket.family == socket.AF_INET
+    finally:
+        for b in (tx, rx, keep):
+            b.shutdown()
+
+
+@pytest.mark.netns
+def test_kernel_filter_is_off_for_a_recorder(netns_bus):
+    """A recorder wants every received frame: with want_msg the filter is not attached and own ids
+    are handed on as python-can messages."""
+    from service.frame_io import frame_io
+
+    tx = netns_bus.bus(fd=True)
+    rx = netns_bus.bus(fd=True)
+    io = frame_io(rx, {0x140}, {"ignored": 0}, want_msg=True, kernel_filter=True)
+    try:
+        assert not io.kernel_filter
+        tx.send(can.Message(arbitration_id=0x140, data=b"\x05", is_extended_id=False))
+        r = io.recv(1.0)
+        assert r is not None and r[0] == 0x140 and r[4].arbitration_id == 0x140
+    finally:
+        for b in (tx, rx):
+            b.shutdown()
