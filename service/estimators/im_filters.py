@@ -348,19 +348,56 @@ class ImStfPso(ImStf):
             return
         anchor = np.array([self.p[P_RS], self.p[P_LS], self.p[P_J]])
         disc = int(self.cfg[K.CF_DISC])
+        hcnt = int(self.st[K.ST_HCNT])
         if sync:
-            theta, _ = self.tracker.swarm.round(self._window(), self.p, anchor, disc)
-            self.tracker.last_fitness = _
-            self.set_tracked(*theta)
+            res = self.tracker.run_round(self._window(), self.p, anchor, disc, hcnt, self.mem)
+            if res is not None:
+                self.tracker.last_fitness = res.fitness
+                self._adopt(res)
         else:
-            self.tracker.submit(self._window(), self.p, anchor, disc)
+            self.tracker.submit(self._window(), self.p, anchor, disc, hcnt, self.mem)
+
+    def _adopt(self, res) -> None:
+        """Take up a round's parameters, and with them the state the filter would have now had
+        it run with them since the window start (`pso.RoundResult`): a parameter step leaves the
+        state fitted to the old parameters, and its correction is a speed transient (measured:
+        0.6 rad/s at 2 rad/s after an R_s step of 20 %) that a sensorless loop may not survive.
+        Sync mode: the re-filtered state and covariance as they are. Thread mode (the filter has
+        moved on since the snapshot): the correction carried over, the rotor flux by the complex
+        ratio new/old (it turns with the field), the other states by their difference."""
+        self.set_tracked(*res.theta)
+        if res.x_new is None or int(self.st[K.ST_GAP_AT]) > res.hcnt:
+            return
+        x = self.st[K.ST_X:K.ST_X + 6]
+        if int(self.st[K.ST_HCNT]) == res.hcnt:
+            x[:] = res.x_new
+            self.P[:] = res.P_new
+            return
+        xo, xn = res.x_old, res.x_new
+        zo = complex(xo[2], xo[3])
+        if abs(zo) > 0.0:
+            z = complex(xn[2], xn[3]) / zo * complex(x[2], x[3])
+            x[2], x[3] = z.real, z.imag
+        for i in (0, 1, 4, 5):
+            x[i] += xn[i] - xo[i]
+
+    @property
+    def tracker_status(self) -> dict[str, int | str]:
+        """The tracker's counters: rounds run, rejected (R_s, L_s kept: no significant improvement
+        on the newest samples), limited (trust region), deferred (too few samples since a change
+        point), changes (parameter changes detected), dropped (thread mode, worker busy), skipped
+        (filter not converged or no encoder reference), and the speed reference in use."""
+        st = self.tracker.status()
+        st["rounds_skipped"] = self.skipped_rounds
+        st["speed_ref"] = _SPEED_REF[int(self.st[K.ST_SPEED_REF])].value
+        return st
 
     def _after_accepted(self) -> None:
         tr = self.tracker
         if tr.mode == "thread":
             res = tr.poll()
             if res is not None and self._tracking_on:
-                self.set_tracked(*res[0])
+                self._adopt(res)
         if self._round_due():
             self._start_round(sync=tr.mode == "sync")
 

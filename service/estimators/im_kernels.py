@@ -590,6 +590,15 @@ N_O = 11
 
 
 @njit(cache=True, nogil=True)
+def mem_run(mem: np.ndarray, i_s_ab: np.ndarray, u_s_ab: np.ndarray, w_m_enc: np.ndarray,
+            start: int, stop: int, out: np.ndarray) -> None:
+    """filter_run on the parts of one ``mem`` array (the PSO tracker re-filters a window with new
+    parameters on a copy of the filter's memory)."""
+    st, P, scr, cfg, p, hist = _views(mem)
+    filter_run(st, P, scr, cfg, p, hist, i_s_ab, u_s_ab, w_m_enc, start, stop, out)
+
+
+@njit(cache=True, nogil=True)
 def filter_run(st: np.ndarray, P: np.ndarray, scr: np.ndarray, cfg: np.ndarray, p: np.ndarray,
                hist: np.ndarray, i_s_ab: np.ndarray, u_s_ab: np.ndarray, w_m_enc: np.ndarray,
                start: int, stop: int, out: np.ndarray) -> None:

@@ -37,6 +37,14 @@ and 20 % of the swarm restarts at random points each round (random immigrants: a
 has converged onto one point cannot see a jump otherwise).
 Deterministic for a seed: the random numbers come from one seeded numpy Generator.
 
+Adoption is guarded (``ImParamTracker.run_round``): a change test restarts the window at a
+parameter change (no round fits one parameter set to data from both sides of a jump), a trust
+region limits each round's step, a round's answer is taken up only once the next round has
+found it significantly better on samples it had not seen, and the filter takes up with the new
+parameters the state it would have had with them since the window start (re-filtered). Measured
+on im-stf-paper before the guard: a round across the R_s/J jump returned R_s +33 %, L_s +16 %
+(sigma L_s +100 %), a 1.2 rad/s speed spike sensored, divergence sensorless.
+
 Runs beside the filter: ``ImParamTracker`` in ``mode="thread"`` hands window snapshots to a
 worker thread (the numba kernel releases the GIL) and the filter polls for results between
 samples; ``mode="sync"`` runs the round inline every ``period`` samples (deterministic, used by
@@ -53,6 +61,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from service.estimators import im_kernels as K
 from service.estimators.im_model import P_B, P_J, P_LM, P_LR, P_LS, P_NP, P_RR, P_RS, P_TS
 from service.machines import ConfigError, InductionMachineParams
 
@@ -74,6 +83,18 @@ class PsoSettings:
     loop ~0.17 s per round), "thread" (a worker thread: the real-time choice) or "auto" (thread
     for an estimator created for real time, sync otherwise: ``base.create(..., realtime=)``);
     parallel: prange over the particles.
+
+    Adoption guard (``ImParamTracker.run_round``; all three derived, none per scenario):
+    scale: the parameters' own scales (R_s, sigma L_s, J): L_s enters the model only through the
+    leakage sigma L_s = L_s - L_m^2 / L_r, so its steps are measured against that (0: nominal);
+    step_frac: trust region, the largest step of one round per scale (the whole step vector is
+    shortened, keeping its direction); accept_alpha: a round's R_s, L_s are taken up only if they
+    explain the newest ``period`` samples better than the current ones with this significance
+    (likelihood ratio, chi-square with 2 dof, on the residual level of the new fit); change_alpha:
+    false-alarm probability of the change test: the current parameters' per-sample residual on
+    the newest ``period`` samples against the older part of the window (an F test); on a change
+    the window restarts at the change point (located to ``period / 5`` samples) and no round
+    runs before ``period`` samples after it are recorded.
     """
 
     n_particles: int = 50
@@ -99,6 +120,10 @@ class PsoSettings:
     seed: int = 0
     mode: str = "auto"
     parallel: bool = False
+    scale: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    step_frac: float = 0.1
+    accept_alpha: float = 0.01
+    change_alpha: float = 1e-6
 
     @property
     def chi(self) -> float:
@@ -119,14 +144,30 @@ class PsoSettings:
         for a, b in zip(self.lo, self.hi):
             if not 0.0 < a < b:
                 raise ConfigError("pso: bounds must satisfy 0 < lo < hi")
+        if not (math.isfinite(self.step_frac) and self.step_frac > 0.0):
+            raise ConfigError(f"pso.step_frac must be a positive number, got {self.step_frac!r}")
+        for name in ("accept_alpha", "change_alpha"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0.0 < v < 1.0):
+                raise ConfigError(f"pso.{name} must be a probability in (0, 1), got {v!r}")
+        if len(self.scale) != 3 or min(self.scale) < 0.0:
+            raise ConfigError("pso.scale needs three non-negative values (R_s, sigma L_s, J)")
+
+    @property
+    def step_scale(self) -> tuple[float, float, float]:
+        """Scales of the trust region (ohm, H, kg m^2): ``scale``, or the nominal values."""
+        return tuple(c if c > 0.0 else n for c, n in zip(self.scale, self.nominal))
 
 
 def default_pso_settings(params: InductionMachineParams | None, T_s: float, sig_i: float) -> PsoSettings:
     """The paper's swarm, bounds 0.5x..2x the nominal (R_s, L_s, J) (L_s: at least the value where
     sigma is half the nominal), window N = 1000 samples,
     a round every N/4 samples (overlapping windows: a parameter jump is seen 4x sooner than with
-    one round per window; measured on im-stf-paper: R_s settles in 0.10 s instead of 0.17 s), s_i = the current-sensor noise std (A), s_w = 1 % of the rated
-    electrical speed (rad/s)."""
+    one round per window; measured on im-stf-paper: R_s settles in 0.10 s instead of 0.17 s),
+    s_i = the current-sensor noise std (A), s_w = 1 % of the rated electrical speed (rad/s);
+    trust-region scales R_s, sigma L_s (the leakage: the only way L_s enters the model with L_m,
+    L_r fixed), J, a step of at most 10 % of them per round (R_s 20 % off, its temperature range
+    in the filter tuning, is followed in two rounds)."""
     if params is None:
         return PsoSettings()
     nom = (params.R_s, params.L_s, params.J)
@@ -144,6 +185,7 @@ def default_pso_settings(params: InductionMachineParams | None, T_s: float, sig_
     return PsoSettings(
         lo=tuple(lo), hi=tuple(2.0 * v for v in nom), nominal=nom,
         i_scale=float(sig_i), w_scale=0.01 * w_m_n, j_min_dw=float(j_min_dw),
+        scale=(params.R_s, params.sigma * params.L_s, params.J),
     )
 
 
@@ -394,13 +436,75 @@ class Swarm:
         return theta, float(gf)
 
 
-class ImParamTracker:
-    """Runs swarm rounds on window snapshots, inline (``sync``) or in a worker thread.
+RATIO_HISTORY = 8  # rounds whose residual ratios calibrate the change test (~ window / period x 2)
+CHANGE_SIGMAS = 3.0  # a change is a ratio this many robust sigmas beyond the recent ones
 
-    ``submit(win, pfix, anchor, disc)`` starts a round (thread mode: if the worker is idle,
-    else the snapshot is dropped and counted in ``dropped``; sync mode: runs now). ``poll()`` returns the newest finished
-    (theta, fitness) once, or None. Results are handed over through a one-slot mailbox; the
-    filter applies them between samples.
+
+def _mem_views(m: np.ndarray):
+    """numpy views (st, P, scr, cfg, p, hist) of a filter memory array (im_kernels.M_* layout)."""
+    n_hist = (m.shape[0] - K.M_HIST) // K.N_H
+    return (m[K.M_ST:K.M_P], m[K.M_P:K.M_SCR].reshape(6, 6), m[K.M_SCR:K.M_CF].reshape(K.N_SCR, 6, 6),
+            m[K.M_CF:K.M_PAR], m[K.M_PAR:K.M_HIST], m[K.M_HIST:K.M_HIST + n_hist * K.N_H].reshape(n_hist, K.N_H))
+
+
+@dataclass(frozen=True)
+class RoundResult:
+    """What one guarded round hands to the filter.
+
+    theta: the parameters to take up (R_s ohm, L_s H, J kg m^2; the current ones where the round
+    was rejected); theta_pso: the swarm's best before the guard; accepted: R_s, L_s passed the
+    acceptance test; limited: the trust region shortened the step; rows: samples in the window
+    the swarm saw (after a change point: only those after it); change_at: absolute sample count
+    of a change point found by this round (None: none). Where theta differs from the current
+    parameters and the filter's memory came with the snapshot: x_new, P_new are the state and
+    covariance at the window's last row (absolute count hcnt - 1) of the filter re-run with
+    theta from the last change point (else the window start), x_old the recorded state there."""
+
+    theta: np.ndarray
+    theta_pso: np.ndarray
+    fitness: float
+    accepted: bool
+    limited: bool
+    rows: int
+    change_at: int | None = None
+    hcnt: int = 0
+    x_old: np.ndarray | None = None
+    x_new: np.ndarray | None = None
+    P_new: np.ndarray | None = None
+
+
+class ImParamTracker:
+    """Runs guarded swarm rounds on window snapshots, inline (``sync``) or in a worker thread.
+
+    ``submit(win, pfix, anchor, disc, hcnt)`` starts a round (thread mode: if the worker is
+    idle, else the snapshot is dropped and counted in ``dropped``; sync mode: runs now); hcnt is
+    the absolute count of samples recorded up to the window's last row. ``poll()`` returns the
+    newest finished `RoundResult` once, or None. Results are handed over through a one-slot
+    mailbox; the filter applies them between samples. ``run_round`` is the guarded round:
+
+    1. change test: the remembered best (the previous round's answer) is simulated open loop
+       over the window since the last change point, as the fitness does; over a parameter
+       change the simulation drifts off the measurement from the change point on. The residual
+       per sample of the newest ``period`` samples against that of the older rows must exceed
+       the F quantile at ``change_alpha`` and be an outlier among the last ``RATIO_HISTORY``
+       rounds' ratios (``CHANGE_SIGMAS`` robust sigmas: the residual is not white, model errors
+       such as dead time move the ratio); prefix residuals locate the change to ``period / 5``
+       samples. The window then restarts there, so no round fits one parameter set to data from
+       both sides of a jump; fewer than ``period`` samples since the change point defer the
+       round (``rounds_deferred``), and the previous round's candidate is dropped.
+    2. acceptance: the previous round's candidate is judged on the newest ``period`` samples,
+       which it has not seen: taken up only if they are explained significantly better than by
+       the current R_s, L_s (likelihood ratio on their share of the window's current residual,
+       chi-square 2 dof at ``accept_alpha``, on the candidate's residual level); otherwise the
+       current ones are kept (``rounds_rejected``). J is judged the same way on the speed term
+       of the whole window (the newest block alone rarely accelerates the rotor; the swarm moves
+       J only on windows that show it: ``j_min_dw``).
+    3. the swarm round on the window since the last change point, from the parameters taken up.
+    4. trust region: the swarm's step is shortened (direction kept) until no parameter moves
+       more than ``step_frac`` of its scale (R_s, sigma L_s, J) (``rounds_limited``): that is
+       the next candidate.
+    5. with ``mem`` (the filter's memory), when the parameters change: the filter re-run over
+       the window with them (``RoundResult.x_new``): the state to take up with them.
     """
 
     def __init__(self, s: PsoSettings, mode: str | None = None) -> None:
@@ -408,7 +512,7 @@ class ImParamTracker:
         self.swarm = Swarm(s)
         mode = s.mode if mode is None else mode
         self.mode = "sync" if mode == "auto" else mode  # a tracker on its own: deterministic
-        self._result: tuple[np.ndarray, float] | None = None
+        self._result: RoundResult | None = None
         self._lock = threading.Lock()
         self._busy = threading.Event()
         self._job: tuple | None = None
@@ -417,7 +521,216 @@ class ImParamTracker:
         self._thread: threading.Thread | None = None
         self.dropped = 0
         self.last_fitness = math.nan
+        self.rounds_rejected = 0
+        self.rounds_limited = 0
+        self.rounds_deferred = 0
+        self.changes = 0
+        self.change_at: int | None = None  # absolute sample count of the last change point
+        # residual-only fitness (no prior, no speed term) for the change and acceptance tests
+        self._cfg_i = self.swarm.cfg.copy()
+        self._cfg_i[C_GAMMA] = 0.0
+        self._cfg_i[C_PRIOR] = 0.0
+        self._step = s.step_frac * np.array(s.step_scale, float)
+        self._sub = max(10, s.period // 5)
+        self._thr_cache: dict[tuple[int, int], float] = {}
+        self._ratio_hist: list[float] = []  # log residual ratios of the last rounds
+        self._last_ratio = math.nan
+        self._chi2_accept = -2.0 * math.log(s.accept_alpha)  # chi-square, 2 dof
+        from scipy.stats import chi2
 
+        self._chi2_accept_j = float(chi2.ppf(1.0 - s.accept_alpha, 1))
+        # speed term only (the current term scaled away), no prior: J's acceptance
+        self._cfg_w = self.swarm.cfg.copy()
+        self._cfg_w[C_IS2] = math.inf
+        self._cfg_w[C_PRIOR] = 0.0
+        self._pending: np.ndarray | None = None  # the last round's candidate, judged next round
+        self.log: list[dict] | None = None  # set to [] to record every round's decision
+
+    # --- the guarded round ---------------------------------------------------------------
+    def _cost(self, th: np.ndarray, pfix: np.ndarray, w: np.ndarray, disc: int) -> float:
+        """Current residual sum / s_i^2 of th on the rows w (from the posterior at w[0])."""
+        self._cfg_i[C_DISC] = float(disc)
+        return fitness(th[0], th[1], th[2], pfix, w, w.shape[0], self._cfg_i, th, self.swarm.nom)
+
+    def _per_sample(self, th, pfix, w, disc) -> float:
+        return self._cost(th, pfix, w, disc) / max(1, w.shape[0] - 1)
+
+    def _find_change(self, win, n0, pfix, anchor, disc) -> int | None:
+        """Row of a change point within the newest ``period`` rows of win[n0:], or None.
+
+        The current parameters are simulated open loop over the window from its first row (as
+        the fitness does): over a parameter change the simulation drifts off the measurement
+        from the change point on, so the residual per sample of the newest block, against that
+        of the older rows, tells a change (an F test), and the prefix residuals locate it."""
+        B = self.s.period
+        w = win[n0:]
+        N = w.shape[0]
+        if N < 2 * B:
+            return None  # no older block since the last change point to compare with
+        c_old = self._cost(anchor, pfix, w[:N - B], disc)
+        c_all = self._cost(anchor, pfix, w, disc)
+        ref = c_old / (N - B - 1)
+        new = (c_all - c_old) / B
+        if not (ref > 0.0 and new > 0.0):
+            return None
+        ratio = new / ref
+        self._last_ratio = ratio
+        # the residual is not white (model errors: dead time, an operating point moving through
+        # the window), so the ratio wanders from round to round even without a change: beyond the
+        # F quantile it must also be an outlier, CHANGE_SIGMAS robust sigmas (1.4826 MAD) above
+        # the median of the last rounds' log ratios
+        h = self._ratio_hist
+        calibrated = len(h) >= RATIO_HISTORY // 2
+        usual = 1.0
+        if calibrated:
+            lr = np.array(h)
+            med = float(np.median(lr))
+            mad = 1.4826 * float(np.median(np.abs(lr - med)))
+            usual = math.exp(max(0.0, med) + CHANGE_SIGMAS * mad)
+        thr = usual * self._thr(B, N - B)
+        h.append(math.log(ratio))
+        if len(h) > RATIO_HISTORY:
+            h.pop(0)
+        if not calibrated or ratio <= thr:
+            return None
+        L = self._sub
+        prev = c_old
+        for r in range(N - B, N - L + 1, L):
+            c = self._cost(anchor, pfix, w[:r + L], disc)
+            if (c - prev) / L > usual * self._thr(L, N - B) * ref:
+                return n0 + r
+            prev = c
+        return n0 + N - B
+
+    def _thr(self, n_new: int, n_old: int) -> float:
+        """F quantile at change_alpha for the residual-per-sample ratio of n_new against n_old
+        samples (two axes each)."""
+        key = (n_new, n_old)
+        v = self._thr_cache.get(key)
+        if v is None:
+            from scipy.stats import f as f_dist
+
+            v = float(f_dist.ppf(1.0 - self.s.change_alpha, 2 * n_new, 2 * max(1, n_old - 2)))
+            self._thr_cache[key] = v
+        return v
+
+    def run_round(self, win: np.ndarray, pfix: np.ndarray, anchor: np.ndarray, disc: int,
+                  hcnt: int | None = None, mem: np.ndarray | None = None) -> RoundResult | None:
+        """One guarded round on the window ``win`` (N x N_H, oldest row first) whose last row is
+        absolute sample ``hcnt - 1``; anchor: the filter's current (R_s, L_s, J); mem: the
+        filter's memory (``im_kernels`` layout, not modified) to re-filter the window with the
+        new parameters. None: deferred (too few samples since a change point)."""
+        s = self.s
+        anchor = np.array(anchor, dtype=float)
+        N = win.shape[0]
+        hcnt = N if hcnt is None else int(hcnt)
+        first = hcnt - N  # absolute count of row 0
+        n0 = 0
+        if self.change_at is not None:
+            n0 = min(N, max(0, self.change_at - first))
+        # the remembered best (the previous round's answer, re-evaluated on the moved window)
+        # tells a change; the current parameters may still be on their way to it
+        ref = self.swarm.gbest.copy() if self.swarm.rounds > 0 else anchor
+        r = self._find_change(win, n0, pfix, ref, disc)
+        if r is not None:
+            self.change_at = first + r
+            self.changes += 1
+            n0 = r
+        entry = {"hcnt": hcnt, "n0": n0, "change": r, "ratio": self._last_ratio}
+        self._last_ratio = math.nan
+        if N - n0 < s.period:
+            self.rounds_deferred += 1
+            if self.log is not None:
+                self.log.append({**entry, "deferred": True})
+            return None
+        w = win[n0:]
+        # 1. the candidate of the previous round, judged on the samples it has not seen (the
+        # newest period): taken up only if it explains them significantly better
+        out = anchor.copy()
+        accepted = False
+        stat = math.nan
+        cand = self._pending
+        self._pending = None
+        if cand is not None and r is None:
+            if cand[0] != anchor[0] or cand[1] != anchor[1]:
+                stat = self._lr_stat(anchor, cand, pfix, w, disc, self._cfg_i)
+                if stat > self._chi2_accept:
+                    out[0], out[1] = cand[0], cand[1]
+                    accepted = True
+                else:
+                    self.rounds_rejected += 1
+            if cand[2] != anchor[2]:
+                # J: on the speed term of the whole window (the newest block alone rarely
+                # accelerates the rotor)
+                jc = out.copy()
+                jc[2] = cand[2]
+                self._cfg_w[C_DISC] = float(disc)
+                c_a = fitness(out[0], out[1], out[2], pfix, w, w.shape[0], self._cfg_w, out, self.swarm.nom)
+                c_j = fitness(jc[0], jc[1], jc[2], pfix, w, w.shape[0], self._cfg_w, jc, self.swarm.nom)
+                if c_j > 0.0 and (c_a - c_j) * w.shape[0] / c_j > self._chi2_accept_j:
+                    out[2] = cand[2]
+        # 2. the swarm on the window since the last change point, from the parameters now taken up
+        theta, gf = self.swarm.round(w, pfix, out, disc)
+        # 3. trust region: shorten the whole step (its direction is the swarm's answer)
+        d = theta - out
+        ad = np.abs(d)
+        k = float(np.min(np.where(ad > 0.0, self._step / np.where(ad > 0.0, ad, 1.0), np.inf)))
+        limited = k < 1.0
+        if limited:
+            self.rounds_limited += 1
+        if np.any(d != 0.0):
+            self._pending = out + min(1.0, k) * d
+        if self.log is not None:
+            self.log.append({**entry, "deferred": False, "theta_pso": theta.copy(), "theta": out.copy(),
+                             "limited": limited, "accepted": accepted, "stat": stat, "rows": w.shape[0]})
+        x_new = P_new = x_old = None
+        if mem is not None and np.any(out != anchor):
+            x_new, P_new = self._refilter(mem, win, n0, out)
+            x_old = win[N - 1, K.H_X:K.H_X + 6].copy()
+        return RoundResult(theta=out, theta_pso=theta, fitness=float(gf), accepted=accepted, limited=limited,
+                           rows=int(w.shape[0]), change_at=None if r is None else first + r, hcnt=hcnt,
+                           x_old=x_old, x_new=x_new, P_new=P_new)
+
+    def _refilter(self, mem: np.ndarray, win: np.ndarray, j0: int, theta: np.ndarray):
+        """The filter (its settings and covariance from ``mem``) re-run over win[j0+1:] with theta,
+        from the recorded state at row j0: its state and covariance at the last row."""
+        m = mem.copy()
+        st, P, _, _, p, _ = _mem_views(m)
+        p[P_RS], p[P_LS], p[P_J] = theta
+        st[K.ST_X:K.ST_X + 6] = win[j0, K.H_X:K.H_X + 6]
+        n = win.shape[0]
+        i_s = np.ascontiguousarray(win[:, K.H_I:K.H_I + 2])
+        u_s = np.ascontiguousarray(win[:, K.H_U:K.H_U + 2])
+        w_ref = np.ascontiguousarray(win[:, K.H_WREF])
+        out = np.empty((n, K.N_O))
+        K.mem_run(m, i_s, u_s, w_ref, j0 + 1, n, out)
+        return st[K.ST_X:K.ST_X + 6].copy(), P.copy()
+
+    def _lr_stat(self, th_a, th_b, pfix, w, disc, cfg) -> float:
+        """Likelihood-ratio statistic of th_b against th_a on the newest ``period`` rows of w,
+        in the window's own open-loop simulation (their share of the residual, where a parameter
+        error has drifted furthest), on the residual level of th_b: ~chi-square (2 dof) if th_b
+        is no better."""
+        B = self.s.period
+        n_old = w.shape[0] - B
+        c_a = self._cost(th_a, pfix, w, disc)
+        c_b = self._cost(th_b, pfix, w, disc)
+        M = w.shape[0] - 1
+        if n_old >= B:
+            c_a -= self._cost(th_a, pfix, w[:n_old], disc)
+            c_b -= self._cost(th_b, pfix, w[:n_old], disc)
+            M = B
+        if not (c_b > 0.0 and math.isfinite(c_a)):
+            return -math.inf
+        return (c_a - c_b) * 2.0 * M / c_b
+
+    def status(self) -> dict[str, int]:
+        """Counters of the rounds (for the tracker status)."""
+        return {"rounds": self.swarm.rounds, "rounds_rejected": self.rounds_rejected,
+                "rounds_limited": self.rounds_limited, "rounds_deferred": self.rounds_deferred,
+                "changes": self.changes, "rounds_dropped": self.dropped}
+
+    # --- running beside the filter ---------------------------------------------------------
     def _ensure_thread(self) -> None:
         if self._thread is None:
             self._thread = threading.Thread(target=self._worker, name="im-pso", daemon=True)
@@ -439,35 +752,38 @@ class ImParamTracker:
             job = self._job
             self._job = None
             if job is not None:
-                res = self.swarm.round(*job)
-                with self._lock:
-                    self._result = res
+                res = self.run_round(*job)
+                if res is not None:
+                    with self._lock:
+                        self._result = res
             self._busy.clear()
 
     @property
     def busy(self) -> bool:
         return self._busy.is_set()
 
-    def submit(self, win: np.ndarray, pfix: np.ndarray, anchor: np.ndarray, disc: int) -> bool:
+    def submit(self, win: np.ndarray, pfix: np.ndarray, anchor: np.ndarray, disc: int,
+               hcnt: int | None = None, mem: np.ndarray | None = None) -> bool:
         if self.mode == "sync":
-            self._result = self.swarm.round(win, pfix, anchor, disc)
+            self._result = self.run_round(win, pfix, anchor, disc, hcnt, mem)
             return True
         if self._busy.is_set():
             self.dropped += 1
             return False
         self._ensure_thread()
         self._busy.set()
-        self._job = (win.copy(), pfix.copy(), np.array(anchor, float), disc)
+        self._job = (win.copy(), pfix.copy(), np.array(anchor, float), disc, hcnt,
+                     None if mem is None else mem.copy())
         self._wake.set()
         return True
 
-    def poll(self) -> tuple[np.ndarray, float] | None:
+    def poll(self) -> RoundResult | None:
         if self._result is None:
             return None
         with self._lock:
             res, self._result = self._result, None
         if res is not None:
-            self.last_fitness = res[1]
+            self.last_fitness = res.fitness
         return res
 
     def wait_idle(self, timeout: float = 10.0) -> bool:

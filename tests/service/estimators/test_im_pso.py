@@ -168,16 +168,27 @@ def test_thread_mode_runs_beside_the_filter(traj):
     pr, T_s = traj.scenario.params, traj.T_s
     tun = default_im_tuning(pr, T_s)
     tun = with_changes(tun, pso=dataclasses.replace(tun.pso, n_particles=10, iter_max=10, mode="thread"))
-    f = ImStfPso(pr, T_s, tun)
-    k0 = int(0.5 / T_s)
+    # the filter starts with R_s 20 % off (right parameters are kept: nothing significant to gain)
+    f = ImStfPso(dataclasses.replace(pr, R_s=1.2 * pr.R_s), T_s, tun)
+    n = 6000  # warm-up (window + 5 T_r) and a few rounds
+
+    def S(k):
+        return Sample(traj.t[k], k, tuple(traj.i_s_ab[k]), tuple(traj.u_s_ab[k]), float(traj.w_M_enc[k]))
+
     try:
-        for k in range(k0, k0 + 6000):
-            e = f.step(Sample(traj.t[k], k, tuple(traj.i_s_ab[k]), tuple(traj.u_s_ab[k]), float(traj.w_M_enc[k])))
-        assert f.tracker.wait_idle(10.0)
-        k = k0 + 6000
-        e = f.step(Sample(traj.t[k], 0, tuple(traj.i_s_ab[k]), tuple(traj.u_s_ab[k]), float(traj.w_M_enc[k])))
-        assert f.tracker.swarm.rounds >= 1
+        for k in range(n):
+            e = f.step(S(k))
+        # a candidate is taken up once the next round has judged it on samples it has not seen:
+        # let the worker finish, feed a round's worth, repeat (bounded)
+        for _ in range(6):
+            assert f.tracker.wait_idle(10.0)
+            for k in range(k + 1, k + 1 + tun.pso.period):
+                e = f.step(S(k))
+            if e.R_s != 1.2 * pr.R_s:
+                break
+        assert f.tracker.swarm.rounds >= 2
         assert e.speed_ref == SpeedReference.ENCODER
-        assert e.R_s != pr.R_s or e.L_s != pr.L_s  # a result was taken up
+        assert e.R_s != 1.2 * pr.R_s  # a result was taken up between samples
+        assert abs(e.R_s / pr.R_s - 1.0) < 0.2  # towards the plant's R_s
     finally:
         f.close()

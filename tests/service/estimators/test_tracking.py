@@ -99,7 +99,8 @@ def test_thread_mode_drops_and_counts_rounds_it_cannot_keep_up_with(traj):
     """The paper's swarm (50 x 200, ~0.2 s a round) fed at full speed: one round in flight, the
     rounds due meanwhile dropped and counted; the result is taken up once it is there."""
     pr, T_s = traj.scenario.params, traj.T_s
-    f = create("stf-pso", pr, T_s)  # real time: thread mode, the default swarm
+    # R_s 25 % off: the rounds have something to correct (a right R_s is kept: no significant gain)
+    f = create("stf-pso", dataclasses.replace(pr, R_s=1.25 * pr.R_s), T_s)  # real time: thread mode
     try:
         k0 = int(0.9 / T_s)
         f.set_tracking(False)
@@ -114,17 +115,28 @@ def test_thread_mode_drops_and_counts_rounds_it_cannot_keep_up_with(traj):
         assert f.dropped_rounds == f.tracker.dropped >= 1
         assert f.tracker.swarm.rounds + f.dropped_rounds + int(busy) == due
         assert f.tracker.wait_idle(60.0)
+        # a round's candidate is taken up after the next round has judged it on new samples
         before = (f.p[0], f.p[1], f.p[2])
-        f.step(_S(traj, k0 + n))
-        assert (f.p[0], f.p[1], f.p[2]) != before  # the finished round taken up
+        k = k0 + n
+        for _ in range(4):
+            for k in range(k, k + period):
+                f.step(_S(traj, k))
+            assert f.tracker.wait_idle(60.0)
+            k += 1
+            f.step(_S(traj, k))
+            if (f.p[0], f.p[1], f.p[2]) != before:
+                break
+        assert (f.p[0], f.p[1], f.p[2]) != before  # a finished round taken up between samples
+        assert abs(f.p[0] / pr.R_s - 1.0) < 0.25  # towards the plant's R_s
         # a round in flight when tracking is switched off is not taken up
-        for k in range(k0 + n + 1, k0 + n + 1 + period):
+        k += 1
+        for k in range(k, k + period):
             f.step(_S(traj, k))
         assert f.tracker.busy or f.tracker.swarm.rounds > 1
         f.set_tracking(False)
         assert f.tracker.wait_idle(60.0)
         before = (f.p[0], f.p[1], f.p[2])
-        f.step(_S(traj, k0 + n + 1 + period))
+        f.step(_S(traj, k + 1))
         assert (f.p[0], f.p[1], f.p[2]) == before
     finally:
         f.close()
