@@ -8,7 +8,9 @@ bus would take hours in Python. Every EST_STATE/EST_PARAMS/EST_STATUS still goes
 `Service.send` -> BusGuard -> python-can `send`, counted by id on the bus (`CountingBus`).
 Frames: a sim-ECU trajectory (im-load-step, 0.8 s) encoded with the real codec on the fly (the
 E2E counter runs on), looped (each wrap is a jump in the currents: a disturbance the filter
-has to absorb, 12 500 times in 10^7 samples). Status (EST_STATUS, EST_PARAMS) is sent every
+has to absorb, 12 500 times in 10^7 samples; the drive's health monitor, on as shipped, sees
+each as one alarm -- mean NIS above its band --, resets the filter and withholds its estimates
+until it has been valid for t_clear, then recovers). Status (EST_STATUS, EST_PARAMS) is sent every
 1000 samples (0.1 s of sample time), as the loop does at its cycle times.
 
 Checked every `check_every` samples: the estimate finite, the covariance symmetric positive
@@ -69,6 +71,7 @@ class SoakResult:
     est_state_frames: int
     top_growth: list[str] = field(default_factory=list)
     algorithm: str = ""
+    health: dict | None = None        # the drive's health monitor status at the end (None: disabled)
 
     @property
     def ok(self) -> bool:
@@ -167,7 +170,8 @@ def soak(n: int = 10_000_000, check_every: int = 10_000, rss_points: int = 10, w
         }
         growth = (rss[-1][1] - rss_warm) if rss_warm is not None else 0.0
         return SoakResult(n, round(wall, 2), round(n / wall, 0), nonfinite + c["nonfinite"], min_eig, not_pd, rss,
-                          round(growth, 2), c, consistent, n_state, top, d.algorithm)
+                          round(growth, 2), c, consistent, n_state, top, d.algorithm,
+                          d.health.status() if d.health is not None else None)
     finally:
         svc.close()
         bus.shutdown()
@@ -204,6 +208,10 @@ def section(quick: bool):
              f"; frames_in {r.counters['frames_in']:,}, published {r.counters['published']:,}, suppressed {r.counters['suppressed']:,}, "
              f"resets {r.counters['resets']} (t_rx is the wall clock: a pause of the whole process >= fault_cycles "
              "(100 ms, e.g. a loaded machine) is silence to the service, which resets, as it should)."]
+    if r.health is not None:
+        h = r.health
+        notes.append(f"Health: {h['health']}, alarms {h['alarms']}, resets {h['resets']}, recoveries {h['recoveries']}, "
+                     f"fallbacks {h['fallbacks']}, faults {h['faults']} (one alarm per trajectory wrap expected)")
     if r.top_growth:
         notes.append("tracemalloc top growth: " + "; ".join(r.top_growth))
     return SectionResult("Soak: samples through the service", rows, notes)
