@@ -8,21 +8,44 @@ that the bench creates itself (`unshare -n`, multicast routed on lo only; needs 
 root it falls back to the `virtual` bus with the service in a thread of this process (`transport`
 says which; the figures are then not comparable with a real bus).
 
-Measurements (the feeder plays the drive ECU, the service runs as `fluxtrack serve`):
-  service_samples_per_s   classic DRIVE_SAMPLE, STF, windowed (at most `window` samples in
-                          flight, paced by the EST_STATE replies): the sustained rate with no loss
-  service_fd_samples_per_s  the same with DRIVE_SAMPLE_FD batches of 7 samples (EST_STATE_FD out);
-                          window `fd_window` samples (default 32 frames in flight, as classic)
+The feeder (this process) plays the drive ECU flooding the bus, and is kept cheap so that it is
+never what limits the figure: its frames are encoded before the clock starts and sent as
+python-can datagrams (`UdpMulticastIO.packed`, byte for byte what python-can sends) on the raw
+socket of a python-can bus, and a kernel filter (`frame_io.attach_id_filter`) lets only the
+replies reach it (not its own frames looped back, not the other outputs), read non-blocking in
+bursts. Its CPU time per sample is reported (`feeder_cpu_us_per_sample`). The serve and echo
+processes are python-can as they are (`fluxtrack serve`; the echo is bus.recv + bus.send).
+
+Measurements (the service runs as `fluxtrack serve`, STF, no zenoh):
+  service_samples_per_s   classic DRIVE_SAMPLE, one frame per sample, closed loop at saturation:
+                          the feeder keeps `window` samples in flight, counted back by the
+                          service's EST_LOAD (its per-sample acknowledgement, sent for every
+                          processed sample), so the service is never idle and never overrun; the
+                          figure is samples / (first send -> last acknowledgement). It is a rate
+                          the service sustains with no sample lost: every run must end with every
+                          sample acknowledged and the service's own counters at samples_lost = 0
+                          and rejected = 0 (summed in `samples_lost`); EST_STATE frames are
+                          counted too (`service_est_state_per_sample`, estimates really out)
+  service_fd_samples_per_s  the same with DRIVE_SAMPLE_FD batches of 7 samples (EST_STATE_FD and
+                          one EST_LOAD per batch out); window `fd_window` samples
+  open_loop_*             a check of the closed-loop figure without flow control: the feeder
+                          floods at a fixed offered rate (`open_loop_fraction` x the classic
+                          figure, paced by the clock in bursts of 1 ms) for `open_loop_s`
+                          seconds; kept = every sample acknowledged, none lost, and the last
+                          acknowledgement within 20 ms of the last send (no backlog built up)
   service_latency_p50_us / _p99_us  at 1 kHz, the service's own figure: frame reception
                           timestamp -> EST_STATE sent (its latency ring)
-  roundtrip_p50_us / _p99_us  the same run seen by the feeder (send -> reply received)
-  echo_samples_per_s      a bare python-can process that answers each DRIVE_SAMPLE with one frame
-  throughput_vs_echo      service / echo
+  roundtrip_p50_us / _p99_us  the same run seen by the feeder (send -> EST_STATE received)
+  echo_samples_per_s      a bare python-can process (bus.recv + bus.send) that answers each
+                          DRIVE_SAMPLE with one frame, fed by the same feeder with the same window
+  throughput_vs_echo      service / echo, median of the per-repeat ratios (same repeat = same
+                          machine load)
   samples_lost            lost + rejected samples reported by the service over all runs (must be 0)
-  service_cpu_us_per_sample / service_fd_cpu_us_per_sample / echo_cpu_us_per_sample
-                          CPU time (user + system, /proc) of the serve / echo process per sample
-                          during the measured part: what the service costs, independent of how
-                          busy the machine is (throughput on a shared machine is not)
+  service_cpu_us_per_sample / service_fd_cpu_us_per_sample / echo_cpu_us_per_sample /
+  feeder_cpu_us_per_sample
+                          CPU time (user + system, /proc) per sample during the measured part:
+                          what each costs, independent of how busy the machine is (throughput on
+                          a shared machine is not)
   loadavg                 the 1-minute load average at the start and end of the bench
 
 Warm-up: each serve process is started, fed 301 samples (through the estimator's INIT) and only
@@ -36,6 +59,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import select
 import signal
 import statistics
 import subprocess
@@ -51,6 +75,7 @@ from service.netns import PrivateNetns, netns_unavailable
 
 ROOT = Path(__file__).resolve().parent.parent
 UDP_CHANNEL = "239.74.163.2"
+ID_STATE, ID_STATE_FD = 0x140, 0x150  # drive 0 (the echo answers with 0x140 too)
 _ECHO = r"""
 import sys, can
 bus = can.Bus(interface="udp_multicast", channel=sys.argv[1], fd=True)
@@ -74,6 +99,12 @@ def netns_usable() -> bool:
     return netns_unavailable() is None
 
 
+def _load_id() -> int:
+    from dbc.codec import Codec
+
+    return Codec.load(0).frame_id("EST_LOAD")
+
+
 def _frames(n: int, fd: bool) -> list[tuple[int, bytes, bool]]:
     """n samples of a running IM (sim ECU trajectory, repeated) as DRIVE_SAMPLE(_FD) frames."""
     from dbc.codec import Codec
@@ -92,44 +123,130 @@ def _frames(n: int, fd: bool) -> list[tuple[int, bytes, bool]]:
     return [(enc.frame_id, enc.encode_batch(k, rows[k:k + 7]), True) for k in range(0, n, 7)]
 
 
-def _feed_windowed(bus: can.BusABC, frames, per_frame: int, window: int, reply_ids: set[int]) -> tuple[float, int]:
-    """Send with at most `window` samples in flight (a reply = `per_frame` samples back)."""
-    sent = got = 0
-    t0 = time.perf_counter()
-    for fid, data, is_fd in frames:
-        while (sent - got) * per_frame >= window:
-            m = bus.recv(0.05)
-            if m is None:
-                got = sent  # a stall (e.g. estimates suppressed): do not wait forever
-            elif m.arbitration_id in reply_ids:
+class Feeder:
+    """The drive ECU's side of the bench (see the module docstring): pre-packed python-can
+    datagrams sent on the raw socket of a python-can udp_multicast bus; only the frames with
+    `watch` ids reach it (kernel filter), counted per id from the datagram's fixed prefix."""
+
+    def __init__(self, bus: can.BusABC, watch: set[int]) -> None:
+        from service.frame_io import UdpMulticastIO, attach_id_filter
+
+        self.io = UdpMulticastIO(bus, set(), {"ignored": 0})  # non-blocking socket, templates
+        self.sock = self.io.sock
+        self.dest = self.io._dest
+        self.filtered = attach_id_filter(self.sock, watch, keep=True)
+        self.watch = frozenset(watch)
+        self.poll = select.poll()
+        self.poll.register(self.sock.fileno(), select.POLLIN)
+        self.count = {i: 0 for i in watch}
+
+    def pack(self, frames: list[tuple[int, bytes, bool]]) -> list[bytes]:
+        return [self.io.packed(fid, data, is_fd) for fid, data, is_fd in frames]
+
+    def drain(self) -> int:
+        """Read what is queued (non-blocking); returns how many watched frames came."""
+        from service.frame_io import _ID_AT
+
+        recv, count, got = self.sock.recv, self.count, 0
+        while True:
+            try:
+                raw = recv(4096)
+            except BlockingIOError:
+                return got
+            b = raw[_ID_AT] if len(raw) > _ID_AT + 2 else -1
+            fid = (raw[_ID_AT + 1] << 8) | raw[_ID_AT + 2] if b == 0xCD else b if b < 0x80 else -1
+            if fid in count:
+                count[fid] += 1
                 got += 1
-        bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False, is_fd=is_fd,
-                             bitrate_switch=is_fd))
-        sent += 1
-    deadline = time.perf_counter() + 2.0
-    while got < sent and time.perf_counter() < deadline:
-        m = bus.recv(0.05)
-        if m is not None and m.arbitration_id in reply_ids:
-            got += 1
-    return time.perf_counter() - t0, got
 
+    def wait(self, timeout_s: float) -> bool:
+        return bool(self.poll.poll(timeout_s * 1000.0))
 
-def _feed_paced(bus: can.BusABC, frames, rate_hz: float) -> list[float]:
-    rtt = []
-    period = 1.0 / rate_hz
-    t_next = time.perf_counter()
-    for fid, data, is_fd in frames:
-        while time.perf_counter() < t_next:
-            pass
-        t_next += period
-        t_send = time.perf_counter()
-        bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
-        while time.perf_counter() - t_send < period * 0.9:
-            m = bus.recv(period * 0.9)
-            if m is not None and m.arbitration_id == 0x140:
-                rtt.append((time.perf_counter() - t_send) * 1e6)
-                break
-    return rtt
+    def send(self, dgram: bytes) -> None:
+        try:
+            self.sock.sendto(dgram, self.dest)
+        except BlockingIOError:  # the socket's send buffer is full: wait for room
+            select.select([], [self.sock], [], 0.1)
+            self.sock.sendto(dgram, self.dest)
+
+    def windowed(self, dgrams: list[bytes], ack_id: int, per_frame: int, window: int) -> tuple[float, int]:
+        """Send with at most `window` samples in flight; a frame counts as done when its
+        acknowledgement (`ack_id`) came back. Returns (s from the first send to the last
+        acknowledgement, acknowledgements) -- a stall of 0.5 s ends the run (counted short)."""
+        count, send, drain, wait = self.count, self.send, self.drain, self.wait
+        drain()
+        a0 = count[ack_id]
+        sent, limit = 0, max(1, window // per_frame)
+        t0 = time.perf_counter()
+        t_last = t0
+        for g in dgrams:
+            while sent - (count[ack_id] - a0) >= limit:
+                if not drain():
+                    if not wait(0.5):
+                        return t_last - t0, count[ack_id] - a0
+                t_last = time.perf_counter()
+            send(g)
+            sent += 1
+        while count[ack_id] - a0 < sent:
+            if not drain():
+                if not wait(0.5):
+                    break
+            t_last = time.perf_counter()
+        return t_last - t0, count[ack_id] - a0
+
+    def open_loop(self, dgrams: list[bytes], ack_id: int, per_frame: int, rate_hz: float) -> dict[str, float]:
+        """Flood at `rate_hz` samples/s (bursts every 1 ms, the clock decides, replies do not);
+        returns the offered and achieved rates and the lag of the last acknowledgement."""
+        count, send, drain = self.count, self.send, self.drain
+        drain()
+        a0 = count[ack_id]
+        frame_T = per_frame / rate_hz
+        t0 = time.perf_counter()
+        k = 0
+        n = len(dgrams)
+        while k < n:
+            due = min(n, int((time.perf_counter() - t0) / frame_T) + 1)
+            while k < due:
+                send(dgrams[k])
+                k += 1
+            drain()
+            time.sleep(0.001)
+        t_sent = time.perf_counter()
+        t_last = t_sent
+        while count[ack_id] - a0 < n:
+            if not drain():
+                if not self.wait(0.5):
+                    break
+            t_last = time.perf_counter()
+        acks = count[ack_id] - a0
+        return {"offered": n * per_frame / (t_sent - t0), "achieved": acks * per_frame / (t_last - t0),
+                "acked": acks, "frames": n, "lag_ms": (t_last - t_sent) * 1e3}
+
+    def paced(self, dgrams: list[bytes], rate_hz: float, reply_id: int) -> list[float]:
+        """One frame per period (sleeping, not spinning: the machine has 2 cores), each waiting
+        up to 0.9 periods for its `reply_id`; returns the round trips (us)."""
+        rtt = []
+        period = 1.0 / rate_hz
+        count, drain = self.count, self.drain
+        drain()
+        t_next = time.perf_counter()
+        for g in dgrams:
+            dt = t_next - time.perf_counter()
+            if dt > 0:
+                time.sleep(dt)
+            t_next += period
+            c0 = count[reply_id]
+            t_send = time.perf_counter()
+            self.send(g)
+            while True:
+                left = period * 0.9 - (time.perf_counter() - t_send)
+                if left <= 0 or not self.wait(left):
+                    break
+                drain()
+                if count[reply_id] > c0:
+                    rtt.append((time.perf_counter() - t_send) * 1e6)
+                    break
+        return rtt
 
 
 def _cpu_s(pid: int) -> float:
@@ -172,24 +289,25 @@ def _stop_serve(proc: subprocess.Popen, summary: Path) -> dict[str, Any]:
     return json.loads(summary.read_text())["drives"]["0"]
 
 
-def bench_service(n: int = 20000, repeats: int = 3, window: int = 32, latency_samples: int = 5000,
-                  fd_window: int | None = None, rt_priority: int | None = None) -> dict[str, Any]:
+def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_samples: int = 5000,
+                  fd_window: int | None = None, rt_priority: int | None = None,
+                  open_loop_s: float = 1.0, open_loop_fraction: float = 0.9) -> dict[str, Any]:
     """Run the measurements described in the module docstring; medians over `repeats`."""
     if not netns_usable():
         return _bench_virtual(n, window)
     fd_window = fd_window or 7 * window
     prefix = ["chrt", "-f", str(rt_priority)] if rt_priority else None
     load0 = os.getloadavg()[0]
-    out: dict[str, list[float]] = {k: [] for k in ("svc", "fd", "echo", "p50", "p99", "rtt50", "rtt99",
-                                                   "cpu_svc", "cpu_fd", "cpu_echo")}
+    keys = ("svc", "fd", "echo", "ratio", "p50", "p99", "rtt50", "rtt99", "cpu_svc", "cpu_fd", "cpu_echo",
+            "cpu_feed", "state_per_sample", "ol_offered", "ol_achieved", "ol_lag")
+    out: dict[str, list[float]] = {k: [] for k in keys}
     lost = 0
+    ol_kept = True
+    id_load = _load_id()
     # one continuous stream per run: the warm-up (through the estimator's INIT) and then the
     # measured part, so that counters and SEQ continue as from a real drive
     W = 301
-    classic_all, fd_all = _frames(W + n, False), _frames(W + n, True)
-    warm, classic = classic_all[:W], classic_all[W:]
-    warm_fd, fd_frames = fd_all[:W // 7], fd_all[W // 7:]
-    n_fd = sum(len(range(k, min(k + 7, W + n))) for k in range(0, W + n, 7)[W // 7:])
+    n_ol = 0
     ns = PrivateNetns()
     try:
         with tempfile.TemporaryDirectory(prefix="fluxtrack-bench-") as td:
@@ -197,25 +315,45 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 32, latency_sa
             with ns.entered():
                 bus = can.Bus(interface="udp_multicast", channel=UDP_CHANNEL, fd=True)
             try:
+                feeder = Feeder(bus, {ID_STATE, ID_STATE_FD, id_load})
+                classic_all, fd_all = feeder.pack(_frames(W + n, False)), feeder.pack(_frames(W + n, True))
+                warm, classic = classic_all[:W], classic_all[W:]
+                warm_fd, fd_frames = fd_all[:W // 7], fd_all[W // 7:]
+                n_fd = sum(len(range(k, min(k + 7, W + n))) for k in range(0, W + n, 7)[W // 7:])
                 for r in range(repeats):
+                    rate = {}
                     for fd in (False, True):
                         proc, summary = _start_serve(ns, tmp, fd, f"s{r}{int(fd)}", prefix)
-                        win = fd_window if fd else window
-                        # through INIT, estimates flowing
-                        _feed_windowed(bus, warm_fd if fd else warm, 7 if fd else 1, win,
-                                       {0x150} if fd else {0x140})
-                        c0 = _cpu_s(proc.pid)
-                        dt, _ = _feed_windowed(bus, fd_frames if fd else classic, 7 if fd else 1, win,
-                                               {0x150} if fd else {0x140})
-                        c1 = _cpu_s(proc.pid)
+                        win, per = (fd_window, 7) if fd else (window, 1)
+                        frames, n_s = (fd_frames, n_fd) if fd else (classic, n)
+                        state_id = ID_STATE_FD if fd else ID_STATE
+                        feeder.windowed(warm_fd if fd else warm, id_load, per, win)  # through INIT
+                        s0 = feeder.count[state_id]
+                        c0, f0 = _cpu_s(proc.pid), time.process_time()
+                        dt, acks = feeder.windowed(frames, id_load, per, win)
+                        c1, f1 = _cpu_s(proc.pid), time.process_time()
+                        states = feeder.count[state_id] - s0
+                        if not fd and open_loop_s > 0:
+                            # without flow control, at a fraction of the rate just measured
+                            rate_ol = open_loop_fraction * n_s / dt
+                            n_ol = max(100, int(rate_ol * open_loop_s))
+                            ol = feeder.open_loop(feeder.pack(_frames(W + n + n_ol, False)[W + n:]), id_load, 1, rate_ol)
+                            out["ol_offered"].append(ol["offered"])
+                            out["ol_achieved"].append(ol["achieved"])
+                            out["ol_lag"].append(ol["lag_ms"])
+                            ol_kept = ol_kept and ol["acked"] == ol["frames"] and ol["lag_ms"] < 20.0
                         d = _stop_serve(proc, summary)
-                        lost += d["counters"]["samples_lost"] + d["counters"]["rejected"]
-                        out["fd" if fd else "svc"].append((n_fd if fd else n) / dt)
-                        out["cpu_fd" if fd else "cpu_svc"].append((c1 - c0) / (n_fd if fd else n) * 1e6)
+                        lost += d["counters"]["samples_lost"] + d["counters"]["rejected"] + (len(frames) - acks)
+                        rate[fd] = n_s / dt
+                        out["fd" if fd else "svc"].append(n_s / dt)
+                        out["cpu_fd" if fd else "cpu_svc"].append((c1 - c0) / n_s * 1e6)
+                        if not fd:
+                            out["cpu_feed"].append((f1 - f0) / n_s * 1e6)
+                            out["state_per_sample"].append(states / n_s)
                     # latency at 1 kHz
                     proc, summary = _start_serve(ns, tmp, False, f"l{r}", prefix)
-                    _feed_paced(bus, warm, 2000.0)
-                    rtt = _feed_paced(bus, classic[:latency_samples], 1000.0)  # > the latency ring
+                    feeder.paced(warm, 2000.0, ID_STATE)
+                    rtt = feeder.paced(classic[:latency_samples], 1000.0, ID_STATE)  # > the latency ring
                     d = _stop_serve(proc, summary)
                     out["p50"].append(d["latency_us"].get("p50", float("nan")))
                     out["p99"].append(d["latency_us"].get("p99", float("nan")))
@@ -223,23 +361,25 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 32, latency_sa
                         rtt.sort()
                         out["rtt50"].append(rtt[len(rtt) // 2])
                         out["rtt99"].append(rtt[int(0.99 * (len(rtt) - 1))])
-                    # bare echo on the same bus
+                    # bare echo on the same bus, the same feeder
                     with ns.entered():
                         echo = subprocess.Popen(list(prefix or []) + [sys.executable, "-c", _ECHO, UDP_CHANNEL],
                                                 stdout=subprocess.PIPE, text=True)
                     echo.stdout.readline()
+                    feeder.windowed(warm, ID_STATE, 1, window)
                     c0 = _cpu_s(echo.pid)
-                    dt, _ = _feed_windowed(bus, classic, 1, window, {0x140})
+                    dt, _ = feeder.windowed(classic, ID_STATE, 1, window)
                     out["cpu_echo"].append((_cpu_s(echo.pid) - c0) / n * 1e6)
                     bus.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))
                     echo.communicate(timeout=10)
                     out["echo"].append(n / dt)
+                    out["ratio"].append(rate[False] / (n / dt))
             finally:
                 bus.shutdown()
     finally:
         ns.close()
     med = {k: statistics.median(v) if v else float("nan") for k, v in out.items()}
-    return {
+    res = {
         "transport": "udp_multicast between processes in a private netns",
         "service_samples_per_s": round(med["svc"]),
         "service_fd_samples_per_s": round(med["fd"]),
@@ -248,14 +388,22 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 32, latency_sa
         "roundtrip_p50_us": round(med["rtt50"], 1),
         "roundtrip_p99_us": round(med["rtt99"], 1),
         "echo_samples_per_s": round(med["echo"]),
-        "throughput_vs_echo": round(med["svc"] / med["echo"], 2),
+        "throughput_vs_echo": round(med["ratio"], 2),
         "samples_lost": lost,
+        "service_est_state_per_sample": round(med["state_per_sample"], 3),
         "service_cpu_us_per_sample": round(med["cpu_svc"], 1),
         "service_fd_cpu_us_per_sample": round(med["cpu_fd"], 1),
         "echo_cpu_us_per_sample": round(med["cpu_echo"], 1),
+        "feeder_cpu_us_per_sample": round(med["cpu_feed"], 1),
         "loadavg": [round(load0, 2), round(os.getloadavg()[0], 2)],
         "n": n, "repeats": repeats, "window": window, "fd_window": fd_window, "rt_priority": rt_priority,
     }
+    if open_loop_s > 0:
+        res.update({"open_loop_offered_per_s": round(med["ol_offered"]),
+                    "open_loop_samples_per_s": round(med["ol_achieved"]),
+                    "open_loop_lag_ms": round(med["ol_lag"], 1), "open_loop_kept": ol_kept,
+                    "open_loop_samples": n_ol})
+    return res
 
 
 def _bench_virtual(n: int, window: int) -> dict[str, Any]:
@@ -274,9 +422,27 @@ def _bench_virtual(n: int, window: int) -> dict[str, Any]:
     stop = threading.Event()
     th = threading.Thread(target=svc.run, args=(stop,), daemon=True)
     th.start()
+    id_load = _load_id()
+
+    def windowed(frames) -> float:  # python-can on both sides (no raw socket on a virtual bus)
+        sent = got = 0
+        t0 = time.perf_counter()
+        for fid, data, _fd in frames:
+            while sent - got >= window:
+                m = feeder.recv(0.5)
+                if m is None:
+                    got = sent  # a stall: do not wait forever (the counters tell)
+                elif m.arbitration_id == id_load:
+                    got += 1
+            feeder.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+            sent += 1
+        while got < sent and (m := feeder.recv(0.5)) is not None:
+            got += m.arbitration_id == id_load
+        return time.perf_counter() - t0
+
     try:
-        _feed_paced(feeder, _frames(300, False), 2000.0)
-        dt, _ = _feed_windowed(feeder, _frames(n, False), 1, window, {0x140})
+        windowed(_frames(301, False))
+        dt = windowed(_frames(n, False))
     finally:
         stop.set()
         th.join(5)
