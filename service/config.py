@@ -16,7 +16,6 @@ or motor.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import MappingProxyType
@@ -24,7 +23,7 @@ from typing import Any, Mapping
 
 from service.health import HealthSettings
 from service.inputs import InputMapping, check_against_dbc, load_dbc, mapping_from_dict
-from service.machines import ConfigError, MachineSpec, load_machine, spec_from_dict
+from service.machines import ConfigError, MachineSpec, load_machine, read_toml, spec_from_dict
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "fluxtrack.toml"
 MAX_DRIVES = 16
@@ -301,16 +300,7 @@ def load_config(path: str | Path | None = None, params: str | Path | None = None
     """Load and validate a config file (None: the shipped default). `params`: a machine TOML
     that replaces every drive's machine (`--params`)."""
     p = Path(path) if path is not None else DEFAULT_CONFIG
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: config file not found") from None
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read config file: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: malformed TOML: {exc}") from None
+    data = read_toml(p, "config")
     override = load_machine(params) if params is not None else None
     try:
         return config_from_dict(data, source=str(p), base_dir=p.resolve().parent, params_override=override)
