@@ -422,8 +422,9 @@ class ImStfPso(ImStf):
 
 # Default rule: the algorithm best overall with no catastrophic segment (never more than ~2x the
 # EKF's speed RMS in any segment) on im-stf-paper, im-load-step, im-low-speed-reversal, sensored
-# and sensorless. stf-pso halves the EKF's error on im-load-step, but sensorless on im-stf-paper a
-# tracker round that straddles the 1.5 s R_s/J jump returns L_s +7 % (sigma L_s +50 %) and the
-# sensorless loop diverges at 2 rad/s (hundreds of rad/s). The STF (fading only once converged)
-# equals the EKF in every segment of those runs and adds the fading on unexplained jumps.
-set_default("induction", "stf")
+# and sensorless. With the guarded tracker (change-point window restart, trust region, candidates
+# judged on unseen samples, re-filtered state) stf-pso is at most 1.04x the EKF in every segment
+# (the +10 rad/s segment of the reversal, sensorless) and 0.04x..0.76x elsewhere; before the guard
+# a round across the R_s/J jump diverged the sensorless loop (377 rad/s RMS at 2 rad/s). Without an
+# encoder speed its rounds are held (estimate_ref "hold"): it is then the STF with nominal parameters.
+set_default("induction", "stf-pso")

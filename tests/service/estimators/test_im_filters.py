@@ -31,6 +31,24 @@ def test_registered_names():
     assert _REGISTRY["ekf"] is ImEkf and _REGISTRY["stf"] is ImStf and _REGISTRY["stf-pso"] is ImStfPso
 
 
+def test_default_for_induction_machines_is_stf_pso_and_holds_without_an_encoder(traj):
+    """The default (best in every segment of the IM scenarios once its rounds are guarded): without
+    an encoder speed as PSO reference its rounds are held, and it estimates as the STF does."""
+    from service.estimators.base import create, default_name
+
+    assert default_name("induction") == "stf-pso"
+    pr, T_s = traj.scenario.params, traj.T_s
+    est = create(None, pr, T_s, realtime=False)
+    b = _batch(traj, 8000)
+    try:
+        assert isinstance(est, ImStfPso)
+        e = est.run_batch(b)
+        assert est.tracker.swarm.rounds == 0 and est.skipped_rounds > 0
+        np.testing.assert_array_equal(e.w_m, ImStf(pr, T_s).run_batch(b).w_m)
+    finally:
+        est.close()
+
+
 def test_stf_with_lambda_one_is_the_ekf(traj):
     pr, T_s = traj.scenario.params, traj.T_s
     tun = default_im_tuning(pr, T_s)
