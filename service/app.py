@@ -24,7 +24,8 @@ import signal
 import socket
 import threading
 import time
-from dataclasses import replace
+from dataclasses import fields, replace
+from operator import attrgetter
 from typing import Any, Callable, Sequence
 
 import can
@@ -50,6 +51,17 @@ _MODE_LOCKSTEP = 4  # DRIVE_STATUS.MODE value table: "lockstep"
 _hypot = math.hypot
 _SPEED_REFS = tuple(SpeedReference)
 Handler = Callable[[int, bytes, bool, float], None]  # (arbitration_id, data, is_fd, t_rx)
+_EST_FIELDS = tuple(f.name for f in fields(Estimate))
+_est_values = attrgetter(*_EST_FIELDS)
+_I_STATE = _EST_FIELDS.index("state")
+
+
+def _with_state(e: Estimate, state: EstimatorState) -> Estimate:
+    """`replace(e, state=state)` without dataclasses.replace's per-call field walk (~2.5x faster;
+    it runs on every sample whose published state differs from the estimator's)."""
+    v = list(_est_values(e))
+    v[_I_STATE] = state
+    return Estimate(*v)
 
 
 # ------------------------------------------------------------------------------ CLI
@@ -354,7 +366,7 @@ class DrivePipe:
             if mon is not None and mon.state:
                 state_k = mon.publish_state(state_k)
             if state_k is not e.state:
-                e = replace(e, state=state_k)
+                e = _with_state(e, state_k)
             if sup.reset_requested:  # stuck converging: reset at the end of this batch
                 sup.reset_requested = False
                 sup.resets += 1
@@ -441,7 +453,7 @@ class DrivePipe:
         if mon is not None and mon.state:  # not OK: never VALID from the first alarm on
             state = mon.publish_state(state)
         if state is not e.state:
-            e = replace(e, state=state)
+            e = _with_state(e, state)
         if sup.reset_requested:  # stuck converging: start the filter afresh from the next sample
             sup.reset_requested = False
             sup.resets += 1

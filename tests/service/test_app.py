@@ -411,3 +411,16 @@ def test_lockstep_with_the_ecu_survives_a_reset_and_a_pause_every_sample_answere
     assert len(pairs) == n
     assert all((st in (1, 2)) == sent for sent, st in pairs)
     assert any(not sent for sent, _ in pairs[501:]) and sum(sent for sent, _ in pairs) == n - int(no_est.sum())
+
+
+def test_with_state_equals_dataclasses_replace():
+    """The hot path's fast `replace(e, state=...)` keeps every other field (fails if Estimate
+    gains a field the positional rebuild would misplace)."""
+    from service.app import _with_state
+    from service.estimators.base import Estimate, EstimatorState, SpeedReference
+
+    e = Estimate(0.5, 7, 1.5, 3.0, -0.25, (0.75, -0.125), 2.5, 1.25, 0.0625, 0.03125, 0.96875, 4.5,
+                 EstimatorState.VALID, SpeedReference.ENCODER)
+    for s in EstimatorState:
+        got = _with_state(e, s)
+        assert got == replace(e, state=s) and got.state is s and got.speed_ref is SpeedReference.ENCODER
