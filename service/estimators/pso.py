@@ -618,8 +618,8 @@ class ImParamTracker:
                   hcnt: int | None = None, mem: np.ndarray | None = None) -> RoundResult | None:
         """One guarded round on the window ``win`` (N x N_H, oldest row first) whose last row is
         absolute sample ``hcnt - 1``; anchor: the filter's current (R_s, L_s, J); mem: the
-        filter's memory (``im_kernels`` layout, not modified) to re-filter the window with the
-        new parameters. None: deferred (too few samples since a change point)."""
+        filter's memory (``im_kernels`` layout, at least its head up to ``M_HIST``; not modified)
+        to re-filter the window with the new parameters. None: deferred (too few samples since a change point)."""
         s = self.s
         anchor = np.array(anchor, dtype=float)
         N = win.shape[0]
@@ -694,10 +694,12 @@ class ImParamTracker:
     def _refilter(self, mem: np.ndarray, win: np.ndarray, j0: int, theta: np.ndarray):
         """The filter (its settings and covariance from ``mem``) re-run over win[j0+1:] with theta,
         from the recorded state at row j0: its state and covariance at the last row."""
-        m = mem.copy()
+        m = np.zeros(K.mem_size(1))  # a one-row history: the window comes from win
+        m[:K.M_HIST] = mem[:K.M_HIST]
         st, P, _, _, p, _ = _mem_views(m)
         p[P_RS], p[P_LS], p[P_J] = theta
         st[K.ST_X:K.ST_X + 6] = win[j0, K.H_X:K.H_X + 6]
+        st[K.ST_HIDX] = 0.0  # the ring write index of the one-row history
         n = win.shape[0]
         i_s = np.ascontiguousarray(win[:, K.H_I:K.H_I + 2])
         u_s = np.ascontiguousarray(win[:, K.H_U:K.H_U + 2])
@@ -772,8 +774,9 @@ class ImParamTracker:
             return False
         self._ensure_thread()
         self._busy.set()
+        # of the filter's memory the refilter needs the head only (state, covariance, settings)
         self._job = (win.copy(), pfix.copy(), np.array(anchor, float), disc, hcnt,
-                     None if mem is None else mem.copy())
+                     None if mem is None else mem[:K.M_HIST].copy())
         self._wake.set()
         return True
 
