@@ -465,7 +465,7 @@ class DrivePipe:
     def send_load(self) -> None:
         """EST_LOAD of the newest processed sample: STATE = its published state (FAULT when it
         gave no estimate), TAU_L / TAU_M only while that state is converging or valid (else 0)."""
-        if self.enc_load is None or not self.svc.can_out:
+        if self.enc_load is None or not self.svc.load_out:
             return
         e = self.last
         if e is None or e.seq != self.seq:
@@ -727,6 +727,7 @@ class Service:
         self.publishers: list[Publisher] = list(publishers) if publishers is not None else []
         self._make_publishers = publishers is None
         self.can_out = cfg.publish.can
+        self.load_out = cfg.publish.can and cfg.publish.load  # EST_LOAD per sample ([publish] load)
         self.recorder = None
         self.commands: "queue.SimpleQueue[tuple[int, dict[str, Any]]]" = queue.SimpleQueue()
         self.service_counters = {"unknown_id": 0, "foreign_drive": 0, "ignored": 0, "send_errors": 0}

@@ -54,12 +54,14 @@ class DriveSettings:
 @dataclass(frozen=True)
 class PublishSettings:
     """can: publish EST_* on the bus; fd: 'auto' (EST_STATE_FD when the input is FD-batched),
-    'on', 'off'; commands: accept EST_COMMAND from the bus; status_period_s / params_period_s:
-    None = the DBC cycle time."""
+    'on', 'off'; commands: accept EST_COMMAND from the bus; load: EST_LOAD for every processed
+    sample (the lockstep ECU's acknowledgement, the load feed-forward); status_period_s /
+    params_period_s: None = the DBC cycle time."""
 
     can: bool = True
     fd: str = "auto"
     commands: bool = True
+    load: bool = True
     status_period_s: float | None = None
     params_period_s: float | None = None
 
@@ -248,13 +250,13 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
             used.add(key)
 
         pub = _table("publish", data.get("publish", {}))
-        _unknown("publish", pub, {"can", "fd", "commands", "status_period_s", "params_period_s"})
-        for k in ("can", "commands"):
+        _unknown("publish", pub, {"can", "fd", "commands", "load", "status_period_s", "params_period_s"})
+        for k in ("can", "commands", "load"):
             if k in pub and not isinstance(pub[k], bool):
                 raise ConfigError(f"publish.{k} must be true or false, got {pub[k]!r}")
         publish = PublishSettings(
             can=pub.get("can", True), fd=_choice("publish.fd", pub.get("fd", "auto"), FD_MODES),
-            commands=pub.get("commands", True),
+            commands=pub.get("commands", True), load=pub.get("load", True),
             status_period_s=_pos("publish.status_period_s", pub["status_period_s"]) if "status_period_s" in pub else None,
             params_period_s=_pos("publish.params_period_s", pub["params_period_s"]) if "params_period_s" in pub else None)
 

@@ -424,3 +424,30 @@ def test_with_state_equals_dataclasses_replace():
     for s in EstimatorState:
         got = _with_state(e, s)
         assert got == replace(e, state=s) and got.state is s and got.speed_ref is SpeedReference.ENCODER
+
+
+@pytest.mark.parametrize("load", [True, False])
+def test_est_load_per_sample_unless_switched_off(kit, serve_virtual, im_trajectory, load):
+    """[publish] load: one EST_LOAD per processed sample by default (the lockstep ECU's
+    acknowledgement); with load = false none, and EST_STATE exactly as before."""
+    import tomllib
+
+    from dbc.codec import Codec
+    from service.config import DEFAULT_CONFIG, ConfigError, config_from_dict
+
+    data = tomllib.loads(DEFAULT_CONFIG.read_text())
+    data["supervision"]["fault_cycles"] = 10**6  # a stall of the loaded test machine is not a fault here
+    data["publish"]["load"] = load
+    s = serve_virtual(config_from_dict(data, source="t.toml", base_dir=DEFAULT_CONFIG.parent))
+    n = 400
+    s.send(kit.sample_frames(im_trajectory, stop=n))
+    s.drain()
+    id_load = Codec.load(0).frame_id("EST_LOAD")
+    loads = sum(m.arbitration_id == id_load for m in s.received)
+    states = len(_est_states(s.received, EST_STATE_0))
+    d = s.drive(0)
+    assert loads == (n if load else 0)
+    assert states == d.sup.published > 0 and d.sup.samples == n
+    data["publish"]["load"] = "no"
+    with pytest.raises(ConfigError, match="publish.load must be true or false"):
+        config_from_dict(data, source="t.toml", base_dir=DEFAULT_CONFIG.parent)
