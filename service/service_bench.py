@@ -35,7 +35,9 @@ Measurements (the service runs as `fluxtrack serve`, STF, no zenoh):
                           acknowledgement within 20 ms of the last send (no backlog built up)
   service_latency_p50_us / _p99_us  at 1 kHz, the service's own figure: frame reception
                           timestamp -> EST_STATE sent (its latency ring)
-  roundtrip_p50_us / _p99_us  the same run seen by the feeder (send -> EST_STATE received)
+  roundtrip_p50_us / _p99_us  the same run seen by the feeder: send -> that sample's EST_LOAD
+                          received (it follows the sample's EST_STATE; every sample has one, so
+                          late answers count too)
   echo_samples_per_s      a bare python-can process (bus.recv + bus.send) that answers each
                           DRIVE_SAMPLE with one frame, fed by the same feeder with the same window
   throughput_vs_echo      service / echo, median of the per-repeat ratios (same repeat = same
@@ -223,30 +225,36 @@ class Feeder:
                 "acked": acks, "frames": n, "lag_ms": (t_last - t_sent) * 1e3}
 
     def paced(self, dgrams: list[bytes], rate_hz: float, reply_id: int) -> list[float]:
-        """One frame per period (sleeping, not spinning: the machine has 2 cores), each waiting
-        up to 0.9 periods for its `reply_id`; returns the round trips (us)."""
-        rtt = []
-        period = 1.0 / rate_hz
-        count, drain = self.count, self.drain
+        """One frame per period, sleeping on the socket meanwhile (not spinning: the machine has
+        2 cores); the k-th `reply_id` frame answers the k-th frame (EST_LOAD: one per sample, in
+        order), so late replies are matched too, not censored at the period. Returns the round
+        trips (us) of the answered frames."""
+        count, drain, sock = self.count, self.drain, self.sock
         drain()
+        c0 = count[reply_id]
+        sends: list[float] = []
+        arrivals: list[float] = []
+
+        def collect(until: float) -> None:
+            while True:
+                left = until - time.perf_counter()
+                if left <= 0 or not select.select([sock], [], [], left)[0]:
+                    return
+                drain()
+                now = time.perf_counter()
+                arrivals.extend([now] * (count[reply_id] - c0 - len(arrivals)))
+
+        period = 1.0 / rate_hz
         t_next = time.perf_counter()
         for g in dgrams:
-            dt = t_next - time.perf_counter()
-            if dt > 0:
-                time.sleep(dt)
+            collect(t_next)
             t_next += period
-            c0 = count[reply_id]
-            t_send = time.perf_counter()
+            sends.append(time.perf_counter())
             self.send(g)
-            while True:
-                left = period * 0.9 - (time.perf_counter() - t_send)
-                if left <= 0 or not self.wait(left):
-                    break
-                drain()
-                if count[reply_id] > c0:
-                    rtt.append((time.perf_counter() - t_send) * 1e6)
-                    break
-        return rtt
+        deadline = time.perf_counter() + 0.5
+        while len(arrivals) < len(sends) and time.perf_counter() < deadline:
+            collect(min(deadline, time.perf_counter() + 0.05))
+        return [(a - t) * 1e6 for t, a in zip(sends, arrivals)]
 
 
 def _cpu_s(pid: int) -> float:
@@ -352,8 +360,8 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
                             out["state_per_sample"].append(states / n_s)
                     # latency at 1 kHz
                     proc, summary = _start_serve(ns, tmp, False, f"l{r}", prefix)
-                    feeder.paced(warm, 2000.0, ID_STATE)
-                    rtt = feeder.paced(classic[:latency_samples], 1000.0, ID_STATE)  # > the latency ring
+                    feeder.paced(warm, 2000.0, id_load)
+                    rtt = feeder.paced(classic[:latency_samples], 1000.0, id_load)  # > the latency ring
                     d = _stop_serve(proc, summary)
                     out["p50"].append(d["latency_us"].get("p50", float("nan")))
                     out["p99"].append(d["latency_us"].get("p99", float("nan")))
