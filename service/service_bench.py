@@ -171,30 +171,43 @@ class Feeder:
             select.select([], [self.sock], [], 0.1)
             self.sock.sendto(dgram, self.dest)
 
-    def windowed(self, dgrams: list[bytes], ack_id: int, per_frame: int, window: int) -> tuple[float, int]:
+    def windowed(self, dgrams: list[bytes], ack_id: int, per_frame: int, window: int,
+                 sleep_s: float = 0.0002) -> tuple[float, int]:
         """Send with at most `window` samples in flight; a frame counts as done when its
-        acknowledgement (`ack_id`) came back. Returns (s from the first send to the last
-        acknowledgement, acknowledgements) -- a stall of 0.5 s ends the run (counted short)."""
-        count, send, drain, wait = self.count, self.send, self.drain, self.wait
+        acknowledgement (`ack_id`) came back. Refills in bursts once half the window is free and
+        otherwise sleeps `sleep_s` (timed, not on the socket: an ECU does not wait for the
+        replies, and a waiting reader would make every reply the service sends a cross-CPU
+        wake-up that it pays for); sleep_s = 0 waits on the socket instead. Returns (s from the
+        first send to the last acknowledgement, acknowledgements) -- a stall of 0.5 s with no
+        acknowledgement ends the run (counted short)."""
+        count, send, drain = self.count, self.send, self.drain
         drain()
         a0 = count[ack_id]
+        n = len(dgrams)
         sent, limit = 0, max(1, window // per_frame)
+        refill = max(1, limit // 2)
         t0 = time.perf_counter()
-        t_last = t0
-        for g in dgrams:
-            while sent - (count[ack_id] - a0) >= limit:
-                if not drain():
-                    if not wait(0.5):
-                        return t_last - t0, count[ack_id] - a0
-                t_last = time.perf_counter()
-            send(g)
-            sent += 1
-        while count[ack_id] - a0 < sent:
-            if not drain():
-                if not wait(0.5):
-                    break
-            t_last = time.perf_counter()
-        return t_last - t0, count[ack_id] - a0
+        t_last = t_ack = t0
+        acked = 0
+        while acked < n:
+            free = limit - (sent - acked)
+            if sent < n and free >= min(refill, n - sent):
+                for g in dgrams[sent:sent + free]:
+                    send(g)
+                sent = min(n, sent + free)
+            if sleep_s > 0:
+                time.sleep(sleep_s)
+            elif not drain():
+                self.wait(0.05)
+            drain()
+            now = time.perf_counter()
+            new = count[ack_id] - a0
+            if new > acked:
+                acked, t_ack = new, now
+                t_last = now
+            elif now - t_ack > 0.5:
+                break
+        return t_last - t0, acked
 
     def open_loop(self, dgrams: list[bytes], ack_id: int, per_frame: int, rate_hz: float) -> dict[str, float]:
         """Flood at `rate_hz` samples/s (bursts every 1 ms, the clock decides, replies do not);
@@ -299,7 +312,8 @@ def _stop_serve(proc: subprocess.Popen, summary: Path) -> dict[str, Any]:
 
 def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_samples: int = 5000,
                   fd_window: int | None = None, rt_priority: int | None = None,
-                  open_loop_s: float = 1.0, open_loop_fraction: float = 0.9) -> dict[str, Any]:
+                  open_loop_s: float = 1.0, open_loop_fraction: float = 0.9,
+                  feeder_sleep_s: float = 0.0002) -> dict[str, Any]:
     """Run the measurements described in the module docstring; medians over `repeats`."""
     if not netns_usable():
         return _bench_virtual(n, window)
@@ -338,7 +352,7 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
                         feeder.windowed(warm_fd if fd else warm, id_load, per, win)  # through INIT
                         s0 = feeder.count[state_id]
                         c0, f0 = _cpu_s(proc.pid), time.process_time()
-                        dt, acks = feeder.windowed(frames, id_load, per, win)
+                        dt, acks = feeder.windowed(frames, id_load, per, win, feeder_sleep_s)
                         c1, f1 = _cpu_s(proc.pid), time.process_time()
                         states = feeder.count[state_id] - s0
                         if not fd and open_loop_s > 0:
@@ -376,7 +390,7 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
                     echo.stdout.readline()
                     feeder.windowed(warm, ID_STATE, 1, window)
                     c0 = _cpu_s(echo.pid)
-                    dt, _ = feeder.windowed(classic, ID_STATE, 1, window)
+                    dt, _ = feeder.windowed(classic, ID_STATE, 1, window, feeder_sleep_s)
                     out["cpu_echo"].append((_cpu_s(echo.pid) - c0) / n * 1e6)
                     bus.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))
                     echo.communicate(timeout=10)
