@@ -16,7 +16,8 @@ on the bus's own socket with python-can's wire format:
   it; the arbitration id is read from the datagram's fixed msgpack prefix, and frames whose id
   is in `skip_ids` (the service's own outputs and other ignored ids) are counted in
   `counters["ignored"]` without unpacking; the rest are unpacked with msgpack into
-  (id, data, is_fd, timestamp); a can.Message is built only when asked (`want_msg`, the recorder).
+  (id, data, is_fd, timestamp); a can.Message is built only when asked (`want_msg`, the recorder)
+  and for remote and error frames (the bus guard counts and drops them).
   As python-can does, FD frames are dropped on a bus opened without fd.
 - send: the datagram is a precomputed msgpack prefix + data + suffix per (id, length, fd),
   byte for byte what python-can's `pack_message` makes for that frame (tested).
@@ -225,7 +226,9 @@ class UdpMulticastIO:
             if is_fd and not self._fd_ok:
                 continue  # as python-can: FD frames are dropped on a classic bus
             msg = None
-            if self.want_msg:
+            # remote and error frames go up as python-can messages, so that the bus guard counts
+            # and drops them as on any other bus (they carry no sample, whatever their id)
+            if self.want_msg or d.get("is_remote_frame") or d.get("is_error_frame"):
                 d["timestamp"] = ts
                 try:
                     msg = can.Message(check=True, **d)

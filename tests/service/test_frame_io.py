@@ -147,3 +147,35 @@ def test_kernel_filter_is_off_for_a_recorder(netns_bus):
     finally:
         for b in (tx, rx):
             b.shutdown()
+
+
+@pytest.mark.netns
+def test_fast_path_remote_and_error_frames_are_counted_and_dropped_by_the_guard(netns_bus):
+    """An RTR frame with a sample's id and an error frame on udp_multicast: the fast path hands
+    them up as messages, the bus guard counts them (remote_frames, error_frames) and nothing
+    reaches the loop; the data frame after them does."""
+    import time
+
+    from service.bus_guard import BusGuard
+    from service.frame_io import frame_io
+
+    tx = netns_bus.bus(fd=True)
+    rx = netns_bus.bus(fd=True)
+    counters = {"ignored": 0}
+    guard = BusGuard(rx, lambda b: frame_io(b, {0x140}, counters, kernel_filter=True), counters=counters)
+    try:
+        assert guard.fast
+        tx.send(can.Message(arbitration_id=0x100, is_remote_frame=True, dlc=8, is_extended_id=False))
+        tx.send(can.Message(arbitration_id=0x020, data=bytes(8), is_error_frame=True, is_extended_id=False))
+        tx.send(can.Message(arbitration_id=0x100, data=bytes(range(8)), is_extended_id=False))
+        got = []
+        deadline = time.monotonic() + 2.0
+        while not got and time.monotonic() < deadline:
+            r = guard.recv(0.2)
+            if r is not None:
+                got.append(r)
+        assert [(r[0], bytes(r[1])) for r in got] == [(0x100, bytes(range(8)))]
+        assert counters["remote_frames"] == 1 and counters["error_frames"] == 1
+    finally:
+        for b in (tx, rx):
+            b.shutdown()
