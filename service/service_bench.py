@@ -108,12 +108,15 @@ def _load_id() -> int:
 
 
 def _frames(n: int, fd: bool) -> list[tuple[int, bytes, bool]]:
-    """n samples of a running IM (sim ECU trajectory, repeated) as DRIVE_SAMPLE(_FD) frames."""
+    """n samples of a running IM as DRIVE_SAMPLE(_FD) frames: one continuous sim ECU trajectory
+    (im-load-step, up to its 4 s = 40000 samples; repeated beyond, which the estimator sees as a
+    jump)."""
     from dbc.codec import Codec
     from sim_ecu.drive import run
     from sim_ecu.scenario import load_scenario
 
-    tr = run(load_scenario("im-load-step").shortened(1.0))
+    sc = load_scenario("im-load-step")
+    tr = run(sc.shortened(min(sc.duration, max(1.0, (n + 10) * sc.T_s))))
     i_al, i_be, u = tr.i_s_ab[:, 0], tr.i_s_ab[:, 1], tr.u_s_ab
     i_b = 0.5 * (-i_al + math.sqrt(3) * i_be)
     codec = Codec.load(0)
@@ -338,8 +341,9 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
                 bus = can.Bus(interface="udp_multicast", channel=UDP_CHANNEL, fd=True)
             try:
                 feeder = Feeder(bus, {ID_STATE, ID_STATE_FD, id_load})
-                classic_all, fd_all = feeder.pack(_frames(W + n, False)), feeder.pack(_frames(W + n, True))
-                warm, classic = classic_all[:W], classic_all[W:]
+                n_ol_max = int(40000 * open_loop_s)  # enough for an open-loop run at 40 kS/s
+                classic_all, fd_all = feeder.pack(_frames(W + n + n_ol_max, False)), feeder.pack(_frames(W + n, True))
+                warm, classic, ol_frames = classic_all[:W], classic_all[W:W + n], classic_all[W + n:]
                 warm_fd, fd_frames = fd_all[:W // 7], fd_all[W // 7:]
                 n_fd = sum(len(range(k, min(k + 7, W + n))) for k in range(0, W + n, 7)[W // 7:])
                 for r in range(repeats):
@@ -358,8 +362,8 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
                         if not fd and open_loop_s > 0:
                             # without flow control, at a fraction of the rate just measured
                             rate_ol = open_loop_fraction * n_s / dt
-                            n_ol = max(100, int(rate_ol * open_loop_s))
-                            ol = feeder.open_loop(feeder.pack(_frames(W + n + n_ol, False)[W + n:]), id_load, 1, rate_ol)
+                            n_ol = min(len(ol_frames), max(100, int(rate_ol * open_loop_s)))
+                            ol = feeder.open_loop(ol_frames[:n_ol], id_load, 1, rate_ol)
                             out["ol_offered"].append(ol["offered"])
                             out["ol_achieved"].append(ol["achieved"])
                             out["ol_lag"].append(ol["lag_ms"])
