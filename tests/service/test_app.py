@@ -206,6 +206,17 @@ def _fd_frames(tr, n, drive_id=0, skip=()):
     return out
 
 
+def _announce_lockstep(kit, s, drive_id=0):
+    """DRIVE_STATUS MODE = lockstep, as the sim ECU sends it: the feeder below waits for each
+    frame to be handled, so a pause of this (possibly loaded) process is no wall-clock gap."""
+    from sim_ecu.ecu import MODE_IDS
+
+    d = s.drive(drive_id)
+    enc = d.codec.encoder("DRIVE_STATUS")
+    s.ecu.send(kit.msg(enc.frame_id, enc.encode(560.0, d.T_s, 0, MODE_IDS["lockstep"], 0)))
+    assert kit.wait_for(lambda: d.sup.lockstep, 5.0, step=0.0002)
+
+
 def _send_fd(kit, s, frames):
     for fid, data in frames:
         n = s.handled()
@@ -227,6 +238,7 @@ def test_fd_batches_through_run_batch_equal_one_step_per_row(kit, serve_virtual,
         rec = _Recorder()
         s.svc.publishers.append(rec)
         s.drive(0).use_run_batch = batched
+        _announce_lockstep(kit, s)  # the compared runs must not differ by a wall-clock timeout
         _send_fd(kit, s, frames)
         assert kit.wait_for(lambda: len(rec.estimates) >= 2093)
         c = s.drive(0).sup.counters()
