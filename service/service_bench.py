@@ -31,8 +31,9 @@ Measurements (the service runs as `fluxtrack serve`, STF, no zenoh):
   open_loop_*             a check of the closed-loop figure without flow control: the feeder
                           floods at a fixed offered rate (`open_loop_fraction` x the classic
                           figure, paced by the clock in bursts of 1 ms) for `open_loop_s`
-                          seconds; kept = every sample acknowledged, none lost, and the last
-                          acknowledgement within 20 ms of the last send (no backlog built up)
+                          seconds; open_loop_kept = in how many repeats every sample was
+                          acknowledged and the last acknowledgement came within 20 ms of the
+                          last send (no backlog built up)
   service_latency_p50_us / _p99_us  at 1 kHz, the service's own figure: frame reception
                           timestamp -> EST_STATE sent (its latency ring)
   roundtrip_p50_us / _p99_us  the same run seen by the feeder: send -> that sample's EST_LOAD
@@ -63,6 +64,7 @@ import math
 import os
 import select
 import signal
+import socket
 import statistics
 import subprocess
 import sys
@@ -140,6 +142,12 @@ class Feeder:
         self.sock = self.io.sock
         self.dest = self.io._dest
         self.filtered = attach_id_filter(self.sock, watch, keep=True)
+        for opt in (33, socket.SO_RCVBUF):  # SO_RCVBUFFORCE (root), else up to rmem_max:
+            try:                            # a descheduled feeder must not drop replies
+                self.sock.setsockopt(socket.SOL_SOCKET, opt, 16 << 20)
+                break
+            except OSError:
+                continue
         self.watch = frozenset(watch)
         self.poll = select.poll()
         self.poll.register(self.sock.fileno(), select.POLLIN)
@@ -327,7 +335,7 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
             "cpu_feed", "state_per_sample", "ol_offered", "ol_achieved", "ol_lag")
     out: dict[str, list[float]] = {k: [] for k in keys}
     lost = 0
-    ol_kept = True
+    ol_kept = 0
     id_load = _load_id()
     # one continuous stream per run: the warm-up (through the estimator's INIT) and then the
     # measured part, so that counters and SEQ continue as from a real drive
@@ -359,19 +367,23 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
                         dt, acks = feeder.windowed(frames, id_load, per, win, feeder_sleep_s)
                         c1, f1 = _cpu_s(proc.pid), time.process_time()
                         states = feeder.count[state_id] - s0
-                        if not fd and open_loop_s > 0:
+                        # a stall (no acknowledgement for 0.5 s) ends a run short: what was
+                        # answered counts for the rate, the rest as lost
+                        done = n_s if acks >= len(frames) else acks * per
+                        rate_r = done / dt if dt > 0 else 0.0
+                        if not fd and open_loop_s > 0 and rate_r > 0:
                             # without flow control, at a fraction of the rate just measured
-                            rate_ol = open_loop_fraction * n_s / dt
+                            rate_ol = open_loop_fraction * rate_r
                             n_ol = min(len(ol_frames), max(100, int(rate_ol * open_loop_s)))
                             ol = feeder.open_loop(ol_frames[:n_ol], id_load, 1, rate_ol)
                             out["ol_offered"].append(ol["offered"])
                             out["ol_achieved"].append(ol["achieved"])
                             out["ol_lag"].append(ol["lag_ms"])
-                            ol_kept = ol_kept and ol["acked"] == ol["frames"] and ol["lag_ms"] < 20.0
+                            ol_kept += ol["acked"] == ol["frames"] and ol["lag_ms"] < 20.0
                         d = _stop_serve(proc, summary)
-                        lost += d["counters"]["samples_lost"] + d["counters"]["rejected"] + (len(frames) - acks)
-                        rate[fd] = n_s / dt
-                        out["fd" if fd else "svc"].append(n_s / dt)
+                        lost += d["counters"]["samples_lost"] + d["counters"]["rejected"] + (n_s - done)
+                        rate[fd] = rate_r
+                        out["fd" if fd else "svc"].append(rate_r)
                         out["cpu_fd" if fd else "cpu_svc"].append((c1 - c0) / n_s * 1e6)
                         if not fd:
                             out["cpu_feed"].append((f1 - f0) / n_s * 1e6)
@@ -394,12 +406,13 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
                     echo.stdout.readline()
                     feeder.windowed(warm, ID_STATE, 1, window)
                     c0 = _cpu_s(echo.pid)
-                    dt, _ = feeder.windowed(classic, ID_STATE, 1, window, feeder_sleep_s)
+                    dt, acks_e = feeder.windowed(classic, ID_STATE, 1, window, feeder_sleep_s)
                     out["cpu_echo"].append((_cpu_s(echo.pid) - c0) / n * 1e6)
                     bus.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))
                     echo.communicate(timeout=10)
-                    out["echo"].append(n / dt)
-                    out["ratio"].append(rate[False] / (n / dt))
+                    echo_rate = (n if acks_e >= n else acks_e) / dt if dt > 0 else float("nan")
+                    out["echo"].append(echo_rate)
+                    out["ratio"].append(rate[False] / echo_rate)
             finally:
                 bus.shutdown()
     finally:
@@ -427,7 +440,7 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
     if open_loop_s > 0:
         res.update({"open_loop_offered_per_s": round(med["ol_offered"]),
                     "open_loop_samples_per_s": round(med["ol_achieved"]),
-                    "open_loop_lag_ms": round(med["ol_lag"], 1), "open_loop_kept": ol_kept,
+                    "open_loop_lag_ms": round(med["ol_lag"], 1), "open_loop_kept": f"{ol_kept}/{repeats}",
                     "open_loop_samples": n_ol})
     return res
 
