@@ -22,6 +22,7 @@ import math
 import queue
 import signal
 import socket
+import sys
 import threading
 import time
 from dataclasses import fields, replace
@@ -994,7 +995,9 @@ def _enlarge_udp_buffer(bus: can.BusABC) -> None:
     sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
     if sock is None:
         return
-    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+    # Python's socket module has no SO_RCVBUFFORCE (Linux: 33; root may exceed rmem_max with it)
+    force = getattr(socket, "SO_RCVBUFFORCE", 33 if sys.platform.startswith("linux") else None)
+    for opt in (force, socket.SO_RCVBUF):
         if opt is None:
             continue
         try:

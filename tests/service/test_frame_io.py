@@ -179,3 +179,22 @@ def test_fast_path_remote_and_error_frames_are_counted_and_dropped_by_the_guard(
     finally:
         for b in (tx, rx):
             b.shutdown()
+
+
+@pytest.mark.netns
+def test_service_receive_buffer_is_enlarged_past_rmem_max(netns_bus):
+    """serve's udp_multicast socket gets an 8 MB receive buffer (SO_RCVBUFFORCE as root; Python's
+    socket module lacks the constant), not the 208 kB default or the rmem_max cap."""
+    import socket
+    from pathlib import Path
+
+    from service.app import _enlarge_udp_buffer
+
+    rx = netns_bus.bus(fd=True)
+    try:
+        sock = rx._multicast._socket
+        _enlarge_udp_buffer(rx)
+        got = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)  # the kernel doubles the request
+        assert got >= 2 * (8 << 20), (got, Path("/proc/sys/net/core/rmem_max").read_text().strip())
+    finally:
+        rx.shutdown()
