@@ -6,9 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from service.estimators import im_kernels as K
 from service.estimators.base import Sample, SampleBatch, SpeedReference
-from service.estimators.im_filters import ImStf, ImStfPso
+from service.estimators.im_filters import ImStfPso
 from service.estimators.im_tuning import default_im_tuning, with_changes
 from service.estimators.pso import Swarm
 from sim_ecu.drive import run
@@ -22,48 +21,35 @@ def traj():
     return run(load_scenario("im-stf-paper").shortened(3.0), seed=2)
 
 
-def _window(tr, k0, N, ref_params=None):
-    """A 1000-sample window recorded by an STF run with the true parameters."""
-    pr = tr.scenario.params if ref_params is None else ref_params
-    f = ImStf(pr, tr.T_s)
-    sl = slice(0, k0 + N)
-    eb = f.run_batch(SampleBatch(t=tr.t[sl], i_s_ab=tr.i_s_ab[sl], u_s_ab=tr.u_s_ab[sl]))
-    w = np.zeros((N, K.N_H))
-    s = slice(k0, k0 + N)
-    w[:, 0:2], w[:, 2:4], w[:, 4] = tr.u_s_ab[s], tr.i_s_ab[s], tr.w_M_enc[s] * pr.n_p
-    w[:, 5:7], w[:, 7:9], w[:, 9] = eb.extra["i_s_ab_hat"][s], eb.psi_r_ab[s], eb.w_m[s]
-    return w, f.p
-
-
 def _settings(tr, **kw):
     pr = tr.scenario.params
     s = default_im_tuning(pr, tr.T_s).pso
     return dataclasses.replace(s, **kw)
 
 
-def test_recovers_stator_parameters_from_a_wrong_start(traj):
+def test_recovers_stator_parameters_from_a_wrong_start(traj, pso_window):
     pr = traj.scenario.params
     k0 = int(2.7 / traj.T_s)
-    win, p = _window(traj, k0, 1000)
+    win, p = pso_window(traj, k0, 1000)
     sw = Swarm(_settings(traj, n_particles=30, iter_max=60, prior_std=0.0))
     theta, _ = sw.round(win, p, np.array([1.6 * pr.R_s, 0.7 * pr.L_s, traj.J[k0]]), 1)
     assert theta[0] == pytest.approx(traj.R_s[k0], rel=0.05)  # 1.2x the nominal since 1.5 s
     assert theta[1] == pytest.approx(pr.L_s, rel=0.02)
 
 
-def test_recovers_inertia_across_a_speed_step(traj):
+def test_recovers_inertia_across_a_speed_step(traj, pso_window):
     """J shows only where the torque changes: a window across the 2 s step to 80 rad/s."""
     pr = traj.scenario.params
     k0 = int(2.05 / traj.T_s)
-    win, p = _window(traj, k0, 3000)
+    win, p = pso_window(traj, k0, 3000)
     sw = Swarm(_settings(traj, n_particles=30, iter_max=60, prior_std=0.0))
     theta, _ = sw.round(win, p, np.array([traj.R_s[k0], pr.L_s, 1.8 * pr.J]), 1)
     assert theta[2] == pytest.approx(traj.J[k0], rel=0.05)  # 1.2x the nominal since 1.5 s
 
 
-def test_deterministic_given_seed(traj):
+def test_deterministic_given_seed(traj, pso_window):
     pr = traj.scenario.params
-    win, p = _window(traj, int(2.7 / traj.T_s), 1000)
+    win, p = pso_window(traj, int(2.7 / traj.T_s), 1000)
     a0 = np.array([1.3 * pr.R_s, pr.L_s, pr.J])
     r = [Swarm(_settings(traj, n_particles=10, iter_max=10, seed=s)).round(win, p, a0, 1) for s in (5, 5, 6)]
     np.testing.assert_array_equal(r[0][0], r[1][0])
@@ -101,13 +87,13 @@ def test_stf_pso_follows_the_R_s_and_J_jumps_and_batch_equals_step(traj):
     g.close()
 
 
-def test_initial_flux_fit_makes_the_fitness_blind_to_a_wrong_start_flux(traj):
+def test_initial_flux_fit_makes_the_fitness_blind_to_a_wrong_start_flux(traj, pso_window):
     """The window's currents are linear in its initial flux: with fit_psi0 the fitness hardly
     changes when the recorded start flux is off by 0.05 Wb; without it, it grows many times."""
     from service.estimators.pso import C_DISC, fitness
 
     pr = traj.scenario.params
-    win, p = _window(traj, int(2.7 / traj.T_s), 1000)
+    win, p = pso_window(traj, int(2.7 / traj.T_s), 1000)
     th = np.array([traj.R_s[-1], pr.L_s, traj.J[-1]])
     f = {}
     for fit in (True, False):
@@ -123,12 +109,12 @@ def test_initial_flux_fit_makes_the_fitness_blind_to_a_wrong_start_flux(traj):
     assert f[True, 0.0] <= f[False, 0.0]
 
 
-def test_stator_parameters_from_a_window_recorded_with_the_wrong_R_s(traj):
+def test_stator_parameters_from_a_window_recorded_with_the_wrong_R_s(traj, pso_window):
     """The filter that recorded the window ran with the nominal R_s (true: 1.2x): its start flux
     is off, and without the initial-flux fit the estimate lands far from the truth."""
     pr = traj.scenario.params
     k0 = int(2.7 / traj.T_s)
-    win, p = _window(traj, k0, 1000)
+    win, p = pso_window(traj, k0, 1000)
     anchor = np.array([pr.R_s, pr.L_s, traj.J[k0]])
     est = {fit: Swarm(_settings(traj, n_particles=30, iter_max=60, prior_std=0.0, fit_psi0=fit)).round(
         win, p, anchor, 1)[0] for fit in (True, False)}
@@ -136,9 +122,9 @@ def test_stator_parameters_from_a_window_recorded_with_the_wrong_R_s(traj):
     assert abs(est[False][0] / traj.R_s[k0] - 1.0) > 0.05
 
 
-def test_inertia_held_where_the_speed_does_not_change(traj):
+def test_inertia_held_where_the_speed_does_not_change(traj, pso_window):
     pr = traj.scenario.params
-    win, p = _window(traj, int(1.0 / traj.T_s), 1000)  # steady 2 rad/s
+    win, p = pso_window(traj, int(1.0 / traj.T_s), 1000)  # steady 2 rad/s
     s = _settings(traj, n_particles=10, iter_max=10)
     assert s.j_min_dw > np.ptp(win[:, 4])
     theta, _ = Swarm(s).round(win, p, np.array([pr.R_s, pr.L_s, 1.7 * pr.J]), 1)

@@ -8,7 +8,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from service.estimators import im_kernels as K
 from service.estimators.base import SampleBatch
 from service.estimators.im_filters import ImStf, ImStfPso
 from service.estimators.im_tuning import default_im_tuning, with_changes
@@ -30,19 +29,6 @@ def _small(pr, T_s, **kw):
     return with_changes(tun, pso=dataclasses.replace(tun.pso, n_particles=16, iter_max=25, **kw))
 
 
-def _window(tr, k0, N):
-    """N samples from k0 as the filter records them (an STF with the nominal parameters)."""
-    pr = tr.scenario.params
-    f = ImStf(pr, tr.T_s)
-    sl = slice(0, k0 + N)
-    eb = f.run_batch(SampleBatch(t=tr.t[sl], i_s_ab=tr.i_s_ab[sl], u_s_ab=tr.u_s_ab[sl]))
-    w = np.zeros((N, K.N_H))
-    s = slice(k0, k0 + N)
-    w[:, 0:2], w[:, 2:4], w[:, 4] = tr.u_s_ab[s], tr.i_s_ab[s], tr.w_M_enc[s] * pr.n_p
-    w[:, 5:7], w[:, 7:9], w[:, 9] = eb.extra["i_s_ab_hat"][s], eb.psi_r_ab[s], eb.w_m[s]
-    return w, f.p
-
-
 @pytest.fixture(scope="module")
 def tracked(traj):
     """stf-pso (sync, small swarm) and the plain STF on the same recorded run."""
@@ -56,12 +42,12 @@ def tracked(traj):
     f.close()
 
 
-def test_trust_region_bounds_the_step_of_a_round(traj):
+def test_trust_region_bounds_the_step_of_a_round(traj, pso_window):
     """A window that wants R_s +20 % (the plant's 1.2x) from the nominal: the swarm finds it, the
     step taken up is shortened to step_frac of each parameter's scale (R_s, sigma L_s, J)."""
     pr = traj.scenario.params
     s = _small(pr, traj.T_s, prior_std=0.0).pso
-    win, p = _window(traj, int(1.7 / traj.T_s), 1000)
+    win, p = pso_window(traj, int(1.7 / traj.T_s), 1000)
     tr = ImParamTracker(s, "sync")
     anchor = np.array([pr.R_s, pr.L_s, pr.J])
     r1 = tr.run_round(win, p, anchor, 1, hcnt=20000)
