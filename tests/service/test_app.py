@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from service.config import load_config
-from service.machines import load_machine
 
 
 EST_STATE_0 = 0x140
@@ -158,17 +157,22 @@ def test_commands_can_be_switched_off(kit, serve_virtual):
     assert s.drive(0).algorithm == "stf" and s.drive(0).sup.commands == 0
 
 
-def test_cli_reports_config_errors_with_exit_2(kit, tmp_path, capsys):
+@pytest.mark.parametrize("line, bad_line, message", [
+    ("coast_cycles    = 10", "coast = 3", "unknown key 'coast'"),
+    ("t_detect       = 0.02", "t_detekt = 0.02", "supervision.health: unknown key 't_detekt'"),
+], ids=["supervision", "health"])
+def test_cli_reports_config_errors_with_exit_2(kit, tmp_path, capsys, line, bad_line, message):
     from service.cli import main
-
-    bad = tmp_path / "bad.toml"
     from service.config import DEFAULT_CONFIG
 
-    bad.write_text(DEFAULT_CONFIG.read_text().replace("coast_cycles    = 10", "coast = 3"))
+    bad = tmp_path / "bad.toml"
+    text = DEFAULT_CONFIG.read_text()
+    assert line in text  # the shipped line this case breaks
+    bad.write_text(text.replace(line, bad_line))
     machine = str(kit.ROOT / "sim_ecu/machines/im-paper.toml")
     assert main(["serve", "--config", str(bad), "--params", machine, "-i", "virtual"]) == 2
     err = capsys.readouterr().err
-    assert "fluxtrack serve: error:" in err and "unknown key 'coast'" in err
+    assert "fluxtrack serve: error:" in err and message in err
 
 
 class _Recorder:

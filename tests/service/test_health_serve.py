@@ -304,14 +304,3 @@ def test_shipped_config_documents_every_health_key():
     assert cfg.supervision.health == HealthSettings(**{k: v for k, v in shipped.items() if k != "enabled"})
     doc = (DEFAULT_CONFIG.parent / "CONFIG.md").read_text()
     assert all(f"| `{k}` |" in doc for k in keys)
-
-
-def test_cli_reports_a_bad_health_key_with_exit_2(kit, tmp_path, capsys):
-    from service.cli import main
-
-    bad = tmp_path / "bad.toml"
-    bad.write_text(DEFAULT_CONFIG.read_text().replace("t_detect       = 0.02", "t_detekt = 0.02"))
-    machine = str(kit.ROOT / "sim_ecu/machines/im-paper.toml")
-    assert main(["serve", "--config", str(bad), "--params", machine, "-i", "virtual"]) == 2
-    err = capsys.readouterr().err
-    assert "fluxtrack serve: error:" in err and "supervision.health: unknown key 't_detekt'" in err
