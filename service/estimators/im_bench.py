@@ -253,7 +253,8 @@ def bench_stf_pso_realtime(n: int = 20000, quick: bool = False) -> dict[str, flo
     sync mode, fed at full speed with samples of the sim plant (im-stf-paper with the encoder
     speed, so that rounds are due every ``period`` samples once warmed up). Returns median,
     p99, mean and max (us) per variant, the rounds finished / dropped in thread mode, and
-    ``thread_vs_stf_median`` / ``thread_vs_stf_p99``."""
+    ``thread_vs_stf_median`` / ``thread_vs_stf_p99``. The thread-mode variant is paced at T_s in
+    real time (n = 20000: 2 s), so that its rounds do run while it is measured."""
     from service.estimators.base import Sample, create
     from sim_ecu.drive import run
     from sim_ecu.scenario import load_scenario
@@ -276,11 +277,21 @@ def bench_stf_pso_realtime(n: int = 20000, quick: bool = False) -> dict[str, flo
             step = est.step
             for k in range(warm):
                 step(samples[k])
+            # thread mode is paced at T_s in real time, as serve is fed (its loop blocks in recv
+            # between samples): fed at full speed the whole run is shorter than one round
+            pace = realtime and name == "stf-pso"
+            T_ns = sc.T_s * 1e9
+            start = clock()
             for j in range(n):
                 s = samples[warm + j]
                 t0 = clock()
                 step(s)
-                dt[j] = clock() - t0
+                t1 = clock()
+                dt[j] = t1 - t0
+                if pace:
+                    ahead = start + (j + 1) * T_ns - t1
+                    if ahead > 1e6:  # sleep (GIL released) once a millisecond ahead
+                        time.sleep(ahead * 1e-9)
             if name == "stf-pso":
                 res[f"{key}_rounds"] = float(est.tracker.swarm.rounds)
                 res[f"{key}_dropped"] = float(est.dropped_rounds)
