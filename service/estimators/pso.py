@@ -742,8 +742,16 @@ class ImParamTracker:
         # the sample loop must win any competition for a core: the worker runs at the lowest
         # priority (Linux: setpriority on the thread id affects this thread only; no privilege
         # needed to lower it). A round then takes longer when the machine is busy, never a sample.
+        tid = threading.get_native_id()
         try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+            # a real-time service (systemd CPUSchedulingPolicy=fifo, chrt) hands its policy to
+            # new threads, and nice means nothing under SCHED_FIFO: back to the normal policy
+            if os.sched_getscheduler(tid) != os.SCHED_OTHER:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except (AttributeError, OSError):  # pragma: no cover - not Linux, or not allowed
+            pass
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, 19)
         except (AttributeError, OSError):  # pragma: no cover - not Linux
             pass
         while True:

@@ -1,6 +1,11 @@
 """Parameter-tracking switch (set_tracking / tracking) and stf-pso's real-time mode."""
 
 import dataclasses
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -140,3 +145,38 @@ def test_thread_mode_drops_and_counts_rounds_it_cannot_keep_up_with(traj):
         assert (f.p[0], f.p[1], f.p[2]) == before
     finally:
         f.close()
+
+
+_WORKER_POLICY = r"""
+import os, sys, threading, time
+import numpy as np
+from service.estimators.pso import ImParamTracker
+from service.estimators.im_tuning import default_im_tuning
+from service.machines import load_machine
+pr = load_machine(sys.argv[1]).params
+s = default_im_tuning(pr, 1e-4).pso
+t = ImParamTracker(s, "thread")
+t._ensure_thread()
+deadline = time.monotonic() + 10.0
+while time.monotonic() < deadline:  # the worker sets its own policy first thing
+    tid = t._thread.native_id
+    if tid is not None and os.getpriority(os.PRIO_PROCESS, tid) == 19:
+        break
+    time.sleep(0.01)
+print(os.sched_getscheduler(threading.get_native_id()), os.sched_getscheduler(tid), os.getpriority(os.PRIO_PROCESS, tid))
+t.close()
+"""
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("chrt") is None, reason="SCHED_FIFO needs root and chrt")
+def test_worker_leaves_a_real_time_policy_to_the_sample_loop(tmp_path):
+    """Under SCHED_FIFO (systemd CPUSchedulingPolicy=fifo, chrt) a new thread inherits the
+    policy and nice is ignored: the PSO worker must fall back to SCHED_OTHER at nice 19, or a
+    0.2 s round would compete with the sample loop at real-time priority."""
+    machine = Path(__file__).resolve().parents[3] / "sim_ecu" / "machines" / "im-paper.toml"
+    out = subprocess.run(["chrt", "-f", "5", sys.executable, "-c", _WORKER_POLICY, str(machine)],
+                         capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parents[3])
+    assert out.returncode == 0, out.stderr
+    main_policy, worker_policy, worker_nice = map(int, out.stdout.split())
+    assert main_policy == os.SCHED_FIFO  # the sample loop keeps its real-time policy
+    assert worker_policy == os.SCHED_OTHER and worker_nice == 19
