@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import matplotlib
 
@@ -142,6 +142,23 @@ def _save_pair(fig, ax, ylabels: tuple[str, str], title: str, path: Path, files:
     _save(fig, path, files)
 
 
+def _truth(ax: Any, rs: Sequence, value: Callable[[Any], np.ndarray], m: Any = slice(None)) -> list[str | None]:
+    """Draw the truth: one black line when every run drove the same plant trajectory (sensored:
+    the estimators only observe), else each run's own truth, dashed in its estimate's colour
+    (sensorless: the estimate closes the loop, so every algorithm has its own plant). Returns the
+    colours for the runs' estimate lines (None: matplotlib's next one)."""
+    v0 = value(rs[0])
+    if all(np.array_equal(value(r), v0) for r in rs[1:]):
+        ax.plot(rs[0].t[m], v0[m], "k", lw=1.5, label="true")
+        return [None] * len(rs)
+    colours = []
+    for i, r in enumerate(rs):
+        c = f"C{i}"
+        ax.plot(r.t[m], value(r)[m], "--", color=c, lw=1.2, label=f"true ({r.algorithm} loop)")
+        colours.append(c)
+    return colours
+
+
 def _plots(results: Sequence, out: Path) -> list[Path]:
     files: list[Path] = []
     variants = list(dict.fromkeys(r.variant for r in results))
@@ -152,10 +169,10 @@ def _plots(results: Sequence, out: Path) -> list[Path]:
         # speed
         fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
         ax[0].plot(t, r0.truth["w_M_ref"], "k:", lw=1, label="reference")
-        ax[0].plot(t, r0.truth["w_M"], "k", lw=1.5, label="true")
-        for r in rs:
-            ax[0].plot(r.t, r.est.w_M, lw=1, label=r.algorithm)
-            ax[1].plot(r.t, r.est.w_M - r.truth["w_M"], lw=1, label=r.algorithm)
+        cs = _truth(ax[0], rs, lambda r: r.truth["w_M"])
+        for r, c in zip(rs, cs):
+            ax[0].plot(r.t, r.est.w_M, lw=1, color=c, label=r.algorithm)
+            ax[1].plot(r.t, r.est.w_M - r.truth["w_M"], lw=1, color=c, label=r.algorithm)
         _save_pair(fig, ax, ("w_M (rad/s)", "w_M error (rad/s)"), f"{r0.scenario}: speed, {v}",
                    out / f"speed_{v}.png", files)
         # zooms
@@ -166,25 +183,25 @@ def _plots(results: Sequence, out: Path) -> list[Path]:
             n_ax = 2 if r0.machine_type == "induction" else 1
             fig, ax = plt.subplots(n_ax, 1, figsize=(8, 3 * n_ax), sharex=True, squeeze=False)
             ax = ax[:, 0]
-            ax[0].plot(t[m], r0.truth["w_M"][m], "k", lw=1.5, label="true")
-            for r in rs:
-                ax[0].plot(r.t[m], r.est.w_M[m], lw=1, label=r.algorithm)
+            cs = _truth(ax[0], rs, lambda r: r.truth["w_M"], m)
+            for r, c in zip(rs, cs):
+                ax[0].plot(r.t[m], r.est.w_M[m], lw=1, color=c, label=r.algorithm)
             ax[0].set_ylabel("w_M (rad/s)")
             ax[0].set_title(f"{name} ({a:g}-{b:g} s), {v}")
             ax[0].legend(fontsize=8)
             if n_ax == 2:
-                ax[1].plot(t[m], np.hypot(*r0.truth["psi_r_ab"][m].T), "k", lw=1.5, label="true")
-                for r in rs:
-                    ax[1].plot(r.t[m], np.hypot(*r.est.psi_r_ab[m].T), lw=1, label=r.algorithm)
+                cs = _truth(ax[1], rs, lambda r: np.hypot(*r.truth["psi_r_ab"].T), m)
+                for r, c in zip(rs, cs):
+                    ax[1].plot(r.t[m], np.hypot(*r.est.psi_r_ab[m].T), lw=1, color=c, label=r.algorithm)
                 ax[1].set_ylabel("|psi_r| (Wb)")
             ax[-1].set_xlabel("t (s)")
             _save(fig, out / f"zoom_{_slug(name)}_{v}.png", files)
         if r0.machine_type == "induction":
             fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-            ax[0].plot(t, np.hypot(*r0.truth["psi_r_ab"].T), "k", lw=1.5, label="true")
-            for r in rs:
-                ax[0].plot(r.t, np.hypot(*r.est.psi_r_ab.T), lw=1, label=r.algorithm)
-                ax[1].plot(r.t, M.flux_error_pct(r.est.psi_r_ab, r.truth["psi_r_ab"]), lw=1, label=r.algorithm)
+            cs = _truth(ax[0], rs, lambda r: np.hypot(*r.truth["psi_r_ab"].T))
+            for r, c in zip(rs, cs):
+                ax[0].plot(r.t, np.hypot(*r.est.psi_r_ab.T), lw=1, color=c, label=r.algorithm)
+                ax[1].plot(r.t, M.flux_error_pct(r.est.psi_r_ab, r.truth["psi_r_ab"]), lw=1, color=c, label=r.algorithm)
             _save_pair(fig, ax, ("|psi_r| (Wb)", "|psi_r| error (%)"), f"{r0.scenario}: rotor flux, {v}",
                        out / f"flux_{v}.png", files)
         tracked = [p for p in M.PARAM_NAMES if any(tracks(r, p) for r in rs)]

@@ -98,3 +98,29 @@ def test_pmsm_paper_report_has_the_six_figures(tmp_path):
     row = next(line for line in md.splitlines() if line.startswith("| max_theta_err_rad |"))
     ours_plain = float(row.split("|")[4])
     assert ours_plain == pytest.approx(doc["runs"][0]["segments"][0]["theta_e_max"], rel=1e-3)
+
+
+def test_sensorless_plots_draw_each_algorithms_own_truth():
+    """Sensorless, every algorithm closes the loop on its own estimate and drives its own plant
+    trajectory: the plots must show each run's truth (one shared black line would show an
+    estimate against another algorithm's plant); sensored runs share one truth line."""
+    import matplotlib.pyplot as plt
+
+    from service.report import _truth
+
+    sc = load_scenario("pmsm-inertia-paper")
+    # with compensation the two load observers feed the speed loop differently: two plants
+    sensorless = [run_closed_loop(sc, a, "sensorless-comp", duration=0.05) for a in ("pmsm-ekf", "pmsm-ekf-mech")]
+    sensored = [run_closed_loop(sc, a, "sensored", duration=0.05) for a in ("pmsm-ekf", "pmsm-ekf-mech")]
+    assert not np.array_equal(sensorless[0].truth["w_M"], sensorless[1].truth["w_M"])
+    fig, ax = plt.subplots(2, 1)
+    try:
+        colours = _truth(ax[0], sensorless, lambda r: r.truth["w_M"])
+        assert [ln.get_label() for ln in ax[0].lines] == ["true (pmsm-ekf loop)", "true (pmsm-ekf-mech loop)"]
+        for ln, r in zip(ax[0].lines, sensorless):
+            assert np.array_equal(ln.get_ydata(), r.truth["w_M"])
+        assert colours == ["C0", "C1"]
+        assert _truth(ax[1], sensored, lambda r: r.truth["w_M"]) == [None, None]
+        assert [ln.get_label() for ln in ax[1].lines] == ["true"]
+    finally:
+        plt.close(fig)
