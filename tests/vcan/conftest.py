@@ -532,8 +532,21 @@ class TwoDriveRun:
     drives: dict[int, DriveRun]
     flood_sent: dict[str, int]  # frames the flooder sent, per kind (see flood_spec)
     flood_spec: dict
-    flood_start: float         # perf_counter when the flooder began (both loops at sample 20)
+    flood_start: float         # perf_counter when the flooder began (the first loop at sample 20)
     work: Path
+
+
+def _first_line(procs: list, prefix: str, timeout: float):
+    """The first of `procs` to print a line starting with `prefix` (bounded)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        for p in procs:
+            try:
+                p.wait_line(prefix, 0.02)
+                return p
+            except AssertionError:
+                if time.monotonic() > deadline:
+                    raise
 
 
 @pytest.fixture(scope="session")
@@ -569,9 +582,10 @@ def two_drive_run(vcan_channel, time_scale, hil_dir) -> TwoDriveRun:
             tl.mark("ECUs loaded")
             for d, _, _ in drives:
                 procs[("ecu", d)].send("GO")
-            for d, _, _ in drives:  # flood while both loops run: from their 20th sample on
-                procs[("ecu", d)].wait_line("progress 20 ", 60 * ts)
-            tl.mark("ECUs at sample 20")
+            # flood while both loops run: from the first ECU's 20th sample on (waiting for both
+            # to reach it let a fast loop finish before a slow one had started, on a loaded host)
+            _first_line([procs[("ecu", d)] for d, _, _ in drives], "progress 20 ", 60 * ts)
+            tl.mark("an ECU at sample 20")
             flooder.send("GO")
             for d, _, _ in drives:
                 rc = procs[("ecu", d)].wait(120 * ts)
