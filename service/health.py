@@ -116,10 +116,12 @@ class HealthSettings:
 
 def nis_band(window: int, alpha: float = 1e-3, dof: int = 2) -> tuple[float, float]:
     """Two-sided band of the mean of `window` independent chi-square(dof) values."""
-    from scipy.stats import chi2
+    # scipy.special, not scipy.stats: the same quantiles (chdtri(k, q) = chi2.ppf(1 - q, k)) at a
+    # third of the import time, which every serve process pays at start-up
+    from scipy.special import chdtri
 
     k = dof * window
-    return float(chi2.ppf(alpha / 2, k) / window), float(chi2.ppf(1 - alpha / 2, k) / window)
+    return float(chdtri(k, 1 - alpha / 2) / window), float(chdtri(k, alpha / 2) / window)
 
 
 def covariance_of(est: Any) -> Callable[[], np.ndarray] | None:

@@ -536,9 +536,9 @@ class ImParamTracker:
         self._ratio_hist: list[float] = []  # log residual ratios of the last rounds
         self._last_ratio = math.nan
         self._chi2_accept = -2.0 * math.log(s.accept_alpha)  # chi-square, 2 dof
-        from scipy.stats import chi2
+        from scipy.special import chdtri  # = chi2.ppf(1 - q, k); lighter import than scipy.stats
 
-        self._chi2_accept_j = float(chi2.ppf(1.0 - s.accept_alpha, 1))
+        self._chi2_accept_j = float(chdtri(1, s.accept_alpha))
         # speed term only (the current term scaled away), no prior: J's acceptance
         self._cfg_w = self.swarm.cfg.copy()
         self._cfg_w[C_IS2] = math.inf
@@ -608,9 +608,9 @@ class ImParamTracker:
         key = (n_new, n_old)
         v = self._thr_cache.get(key)
         if v is None:
-            from scipy.stats import f as f_dist
+            from scipy.special import fdtri  # = scipy.stats.f.ppf
 
-            v = float(f_dist.ppf(1.0 - self.s.change_alpha, 2 * n_new, 2 * max(1, n_old - 2)))
+            v = float(fdtri(2 * n_new, 2 * max(1, n_old - 2), 1.0 - self.s.change_alpha))
             self._thr_cache[key] = v
         return v
 
