@@ -225,6 +225,24 @@ def filter_step(st: np.ndarray, P: np.ndarray, scr: np.ndarray, cfg: np.ndarray,
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _propagate(F, P, FP, out, nx):
+    """FP = F P, out = F P F^T (symmetric: the upper triangle computed, mirrored); out may be P."""
+    for i in range(nx):
+        for j in range(nx):
+            s = 0.0
+            for m in range(nx):
+                s += F[i, m] * P[m, j]
+            FP[i, j] = s
+    for i in range(nx):
+        for j in range(i, nx):
+            s = 0.0
+            for m in range(nx):
+                s += FP[i, m] * F[j, m]
+            out[i, j] = s
+            out[j, i] = s
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc):
     nx = int(cfg[CF_NX])
     if not (math.isfinite(i_a) and math.isfinite(i_b) and math.isfinite(u_a) and math.isfinite(u_b)):
@@ -250,20 +268,7 @@ def _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc):
 
     # 1. predict
     _predict(x, u_a, u_b, p, nx, int(cfg[CF_DISC]), xp, F, scr[S_A1], scr[S_A2], scr[S_G], x1, True)
-    # FP = F P, Pp = F P F^T
-    for i in range(nx):
-        for j in range(nx):
-            s = 0.0
-            for m in range(nx):
-                s += F[i, m] * P[m, j]
-            FP[i, j] = s
-    for i in range(nx):
-        for j in range(i, nx):
-            s = 0.0
-            for m in range(nx):
-                s += FP[i, m] * F[j, m]
-            Pp[i, j] = s
-            Pp[j, i] = s
+    _propagate(F, P, FP, Pp, nx)
     g0 = i_a - xp[0]
     g1 = i_b - xp[1]
 
@@ -529,21 +534,9 @@ def _coast(st, P, scr, cfg, p, n, u_a, u_b):
         ub = sn * u_a + c * u_b
         # prediction only: x = f(x, u), P = F P F^T + Q (no fading: there is no residual)
         _predict(x, ua, ub, p, nx, disc, xp, F, scr[S_A1], scr[S_A2], scr[S_G], x1, True)
+        _propagate(F, P, FP, P, nx)  # in place: FP holds F P before P is overwritten
         for i in range(nx):
-            for j in range(nx):
-                s = 0.0
-                for m in range(nx):
-                    s += F[i, m] * P[m, j]
-                FP[i, j] = s
-        for i in range(nx):
-            for j in range(i, nx):
-                s = 0.0
-                for m in range(nx):
-                    s += FP[i, m] * F[j, m]
-                if i == j:
-                    s += cfg[CF_Q + i] + (q_hold if i < 2 else 0.0)
-                P[i, j] = s
-                P[j, i] = s
+            P[i, i] += cfg[CF_Q + i] + (q_hold if i < 2 else 0.0)
         for i in range(nx):
             x[i] = xp[i]
     if not _all_finite(x, P, nx):
