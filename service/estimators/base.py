@@ -11,6 +11,7 @@ sending sample k, so it can use the estimate of k in sensorless control.)
 from __future__ import annotations
 
 import enum
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, Callable, ClassVar, TypeVar
@@ -165,6 +166,18 @@ class Estimator(ABC):
         else DEGRADED (INIT/CONVERGING stay as they were). The caller's supervision decides
         what is published. coast(0) changes nothing; a non-finite voltage is rejected and
         counted (state kept, reported at most DEGRADED). n < 0: ValueError."""
+
+    @staticmethod
+    def coast_args(n: int, u_s_ab: tuple[float, float]) -> tuple[int, float, float]:
+        """`coast`'s arguments checked: (n, u_alpha, u_beta); ValueError for n < 0, a voltage
+        that is not two numbers becomes NaN (the kernels reject and count it)."""
+        n = int(n)
+        if n < 0:
+            raise ValueError(f"coast: n must be >= 0 samples, got {n}")
+        try:
+            return n, float(u_s_ab[0]), float(u_s_ab[1])
+        except (TypeError, ValueError, IndexError):
+            return n, math.nan, math.nan
 
     @abstractmethod
     def run_batch(self, batch: SampleBatch) -> EstimateBatch:

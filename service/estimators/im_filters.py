@@ -12,7 +12,6 @@ stayed in band for t_valid, VALID, DEGRADED once it has stayed out of band for t
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 
@@ -163,13 +162,7 @@ class ImFilter(Estimator):
         VALID bound: sigma(w_m) <= tuning.coast_w_frac * w_m_n, sigma(theta_e) <=
         tuning.coast_theta_sigma. The PSO window restarts after the gap (no round on a window
         that spans it)."""
-        n = int(n)
-        if n < 0:
-            raise ValueError(f"coast: n must be >= 0 samples, got {n}")
-        try:
-            u_a, u_b = float(u_s_ab[0]), float(u_s_ab[1])
-        except (TypeError, ValueError, IndexError):
-            u_a = u_b = math.nan
+        n, u_a, u_b = self.coast_args(n, u_s_ab)
         K.mem_coast(self.mem, n, u_a, u_b)
         self._t_last += n * self.T_s
         self._seq_last += n

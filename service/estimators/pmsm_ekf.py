@@ -131,13 +131,7 @@ class _PmsmEkfBase(Estimator):
         """Prediction only over n missing samples with u_s_ab held (see `Estimator.coast`).
         VALID bound: sigma(theta_e) <= tuning.theta_sigma_max and sigma(w_e) <=
         tuning.coast_w_frac * w_e_n."""
-        n = int(n)
-        if n < 0:
-            raise ValueError(f"coast: n must be >= 0 samples, got {n}")
-        try:
-            u_a, u_b = float(u_s_ab[0]), float(u_s_ab[1])
-        except (TypeError, ValueError, IndexError):
-            u_a = u_b = math.nan
+        n, u_a, u_b = self.coast_args(n, u_s_ab)
         rc = kn.pmsm_coast(self.mem, n, u_a, u_b)
         if rc < 0:
             health = int(self.mem[kn.S_HEALTH])
