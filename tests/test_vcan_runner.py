@@ -212,7 +212,7 @@ def test_guest_script_missing_repo_is_infra_error(tmp_path):
 # --------------------------------------------------------------------------- run.py end to end
 FAKE_QEMU = r"""#!{python}
 # fake qemu: behaviour chosen by $FAKE_QEMU_MODE; records its pid
-import os, sys, time
+import os, signal, sys, time
 from pathlib import Path
 mode = os.environ["FAKE_QEMU_MODE"]
 Path(os.environ["FAKE_QEMU_PIDFILE"]).write_text(str(os.getpid()))
@@ -223,7 +223,7 @@ assert (rundir / "guest.sh").is_file()
 print("SeaBIOS", flush=True)
 print("FLUXTRACK-VM: vcan0/vcan1 up (mtu 72), uptime 1.0s", flush=True)
 if mode == "hang":
-    time.sleep(1000)
+    signal.pause()  # hang until the runner kills us
 elif mode in ("pass", "fail"):
     rc = 0 if mode == "pass" else 1
     print("1 passed" if rc == 0 else "1 failed", flush=True)
