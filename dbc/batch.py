@@ -7,7 +7,7 @@ tables it reads. Semantics are the per-frame path's, frame by frame in array ord
 - the CRC is CRC-8 SAE J1850 (0x1D) over data id (BOTH) and bytes 1..n-1 from a 256-entry table,
   effective init 0x00 and no final xor, which is E2E P01's chained Crc_CalculateCRC8 (tested bit
   for bit against autosar-e2e's `e2e_p01_protect` / `e2e_p01_check`, which remain the reference);
-- the counter supervision is `dbc.e2e.CounterSupervisor.check` transcribed; the receiver copies
+- the counter supervision is `fluxtrack.dbc.e2e.CounterSupervisor.check` transcribed; the receiver copies
   its supervisors' state in and back out, so per-frame and batch decoding interleave freely;
 - values are cantools' `raw * scale + offset` in float64, in `codec.signal_names(name)` order
   (batch messages: the scalars, then the rows row-major; rows at or beyond N_SAMPLES are NaN).
@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from dbc.e2e import E2EStatus, RejectKind
+from fluxtrack.dbc.e2e import E2EStatus, RejectKind
 
 CODE_OK, CODE_OK_SOME_LOST, CODE_INITIAL, NOT_BATCHED = 0, 1, 2, 3
 _REJECT = {k: -1 - i for i, k in enumerate(RejectKind)}

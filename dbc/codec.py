@@ -75,11 +75,14 @@ import numpy as np
 from e2e.crc import calculate_crc8
 from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
-from dbc import DBC_DIR
-from dbc.e2e import (AUTOSAR_COUNTER_MODULO, COUNTER_MODULO, DEFAULT_MAX_DELTA, DEFAULT_RESYNC_FRAMES,
-                     E2E_KINDS, CounterSupervisor, E2EStatus, RejectKind, _data_id_state, protect_next)
-from dbc.e2e import check as check_crc
-from dbc.layout import COUNT_SIGNAL, E2E_SIGNALS, LayoutError, MessageLayout, decode_source, encode_source, layout_of
+from fluxtrack.core.errors import CodecError
+from fluxtrack.dbc import DBC_DIR
+from fluxtrack.dbc.e2e import (AUTOSAR_COUNTER_MODULO, COUNTER_MODULO, DEFAULT_MAX_DELTA,
+                               DEFAULT_RESYNC_FRAMES, E2E_KINDS, CounterSupervisor, E2EStatus, RejectKind,
+                               _data_id_state, protect_next)
+from fluxtrack.dbc.e2e import check as check_crc
+from fluxtrack.dbc.layout import (COUNT_SIGNAL, E2E_SIGNALS, LayoutError, MessageLayout, decode_source,
+                                  encode_source, layout_of)
 
 __all__ = ["Codec", "Encoder", "Receiver", "Decoded", "BatchDecoded", "Rejection", "RejectKind", "E2EStatus",
            "ReceiverStats", "CodecError", "DEFAULT_PATHS", "N_DRIVES", "DRIVE_ID_MASK"]
@@ -88,10 +91,6 @@ DEFAULT_PATHS: tuple[Path, ...] = (DBC_DIR / "fluxtrack.dbc", DBC_DIR / "fluxtra
 N_DRIVES = 16
 DRIVE_ID_MASK = 0xF
 MAX_STANDARD_ID = 0x7FF
-
-
-class CodecError(ValueError):
-    """Bad use of the codec or a DBC it cannot serve (one-line message)."""
 
 
 class Decoded(tuple):
@@ -341,7 +340,7 @@ class Codec:
 
 
 def _has_e2e(msg: can_db.Message) -> bool:
-    from dbc.layout import e2e_header
+    from fluxtrack.dbc.layout import e2e_header
     try:
         return e2e_header(msg)
     except LayoutError as exc:
@@ -395,7 +394,7 @@ class Encoder:
             "self": self, "_round": round, "_bytearray": bytearray, "_protect": e2e_p01_protect,
             "_pack_into": struct.Struct(fmt).pack_into if fmt else None,
         }
-        exec(compile(src, f"<dbc.codec encode {lay.name}>", "exec"), scope)  # noqa: S102 - our own generated source
+        exec(compile(src, f"<fluxtrack.dbc.codec encode {lay.name}>", "exec"), scope)  # noqa: S102 - our own generated source
         return scope[f"encode_{lay.name}"]
 
     def encode(self, *values: float) -> bytes:
@@ -647,7 +646,7 @@ class Receiver:
         names = list(scope)
         factory = f"def make({', '.join(names)}):\n{_indent(src, 4)}    return {func}\n"
         ns: dict[str, Any] = {}
-        exec(compile(factory, f"<dbc.codec receive {label}>", "exec"), ns)  # noqa: S102 - our own generated source
+        exec(compile(factory, f"<fluxtrack.dbc.codec receive {label}>", "exec"), ns)  # noqa: S102 - our own generated source
         return ns["make"](*(scope[n] for n in names))
 
     def _fast_body(self, info: _MsgInfo, sup: CounterSupervisor, sfx: str, scope: dict[str, Any]) -> str:
@@ -719,7 +718,7 @@ class Receiver:
 
     def _batch_tables(self) -> dict[str, Any]:
         """Per-message layout arrays for the batch kernel (built on the first decode_batch)."""
-        from dbc import batch as B
+        from fluxtrack.dbc import batch as B
         infos = list(self.codec._info.values())
         m_n = len(infos)
         f_max = max((len(i.layout.fields) for i in infos if i.layout is not None), default=1)
@@ -761,10 +760,10 @@ class Receiver:
         (default W), is_fd[N] (default lengths > 8). Returns BatchDecoded(values[N, K] float64
         in signal_names order, NaN where unused, K = the most signals of a message present; kind[N] int8: 0 OK, 1 OK_SOME_LOST, 2 INITIAL,
         3 NOT_BATCHED (multiplexed EST_PARAMS: decode it with `decode`), < 0 a rejection
-        (`dbc.batch.KIND_OF_CODE`); counter[N] int8 (-1 when not read); lost[N] int32).
+        (`fluxtrack.dbc.batch.KIND_OF_CODE`); counter[N] int8 (-1 when not read); lost[N] int32).
         Counter state and rejection counts are shared with `decode`. ValueError for bad shapes.
         """
-        from dbc import batch as B
+        from fluxtrack.dbc import batch as B
         if self._batch is None:
             self._batch = self._batch_tables()
         t = self._batch

@@ -12,18 +12,18 @@ import importlib
 import sys
 from typing import Sequence
 
-from service.machines import ConfigError
+from fluxtrack.core.errors import ConfigError
 
 # command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "sim-ecu": ("sim_ecu.cli", "run the simulated drive ECU on a CAN bus"),
-    "serve": ("service.app", "run the estimator service against a CAN bus"),
-    "demo": ("service.demo", "closed hardware-in-the-loop demo: sim ECU + service, summary and plots"),
-    "scenario": ("service.scenario", "offline scenario runner (estimators in the loop, as fast as possible)"),
-    "replay": ("service.replay", "run an estimator over a CSV or CAN log and write estimates"),
-    "monitor": ("service.monitor", "live terminal view of estimates published on zenoh"),
-    "bench": ("service.bench", "benchmarks: codec, plant, filters, PSO, service"),
-    "faults": ("service.faults", "fault-injection and robustness report"),
+    "sim-ecu": ("fluxtrack.sim_ecu.cli", "run the simulated drive ECU on a CAN bus"),
+    "serve": ("fluxtrack.runtime.serve", "run the estimator service against a CAN bus"),
+    "demo": ("fluxtrack.tools.demo", "closed hardware-in-the-loop demo: sim ECU + service, summary and plots"),
+    "scenario": ("fluxtrack.tools.scenario_runner", "offline scenario runner (estimators in the loop, as fast as possible)"),
+    "replay": ("fluxtrack.tools.replay", "run an estimator over a CSV or CAN log and write estimates"),
+    "monitor": ("fluxtrack.tools.monitor", "live terminal view of estimates published on zenoh"),
+    "bench": ("fluxtrack.tools.bench.suite", "benchmarks: codec, plant, filters, PSO, service"),
+    "faults": ("fluxtrack.tools.faults", "fault-injection and robustness report"),
 }
 
 
@@ -55,7 +55,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         module.add_arguments(subparsers[chosen])
     args = parser.parse_args(argv)
     if args.version:
-        from service import __version__
+        from fluxtrack import __version__
 
         print(f"fluxtrack {__version__}")
         return 0

@@ -28,14 +28,14 @@ import threading
 from dataclasses import replace
 from typing import Any
 
-from service.machines import ConfigError
+from fluxtrack.core.errors import ConfigError
 
 DEFAULT_SCENARIO = "im-load-step"
 PRINT_EVERY = 1000  # --print: one line per this many frames of a per-sample message
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from service.bus import add_bus_arguments
+    from fluxtrack.core.bus import add_bus_arguments
 
     parser.add_argument("--scenario", default=DEFAULT_SCENARIO, metavar="NAME",
                         help=f"scenario name or TOML path (default {DEFAULT_SCENARIO}; see `fluxtrack scenario list`)")
@@ -73,7 +73,7 @@ def _bus_config(args: argparse.Namespace) -> tuple[dict[str, Any], bool]:
     """(can.Bus kwargs, True when nothing was configured anywhere and the in-process default is used)."""
     import can.util
 
-    from service.bus import bus_kwargs_from_args
+    from fluxtrack.core.bus import bus_kwargs_from_args
 
     kw = bus_kwargs_from_args(args)
     if "interface" in kw:
@@ -94,8 +94,8 @@ def _positive(name: str, v: float | None) -> None:
 
 def build(args: argparse.Namespace):
     """Validate everything and build (scenario, settings, bus kwargs, in_process); opens nothing."""
-    from sim_ecu.ecu import EcuSettings
-    from sim_ecu.scenario import load_scenario
+    from fluxtrack.sim_ecu.ecu import EcuSettings
+    from fluxtrack.sim_ecu.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
     _positive("--T-s", args.T_s)
@@ -132,8 +132,8 @@ class _Printer:
     """Decodes and prints the frames seen on a second handle of the bus (--print)."""
 
     def __init__(self, bus_kwargs: dict[str, Any], drive_id: int) -> None:
-        from dbc.codec import Codec
-        from service.bus import open_bus
+        from fluxtrack.dbc.codec import Codec
+        from fluxtrack.core.bus import open_bus
 
         self.codec = Codec.load(drive_id)
         self.rx = self.codec.receiver()
@@ -180,8 +180,8 @@ class _Printer:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.bus import open_bus
-    from sim_ecu.ecu import SimEcu
+    from fluxtrack.core.bus import open_bus
+    from fluxtrack.sim_ecu.ecu import SimEcu
 
     scenario, settings, kw, in_process = build(args)
     want_print = args.print_frames or in_process
@@ -197,7 +197,7 @@ def run(args: argparse.Namespace) -> int:
         if printer is not None:
             printer.close()
         raise
-    from service.app import _enlarge_udp_buffer
+    from fluxtrack.core.bus import enlarge_udp_buffer as _enlarge_udp_buffer
 
     _enlarge_udp_buffer(bus)  # udp_multicast: our own echoes + the estimates must not overflow 208 kB
     stop = threading.Event()

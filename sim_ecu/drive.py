@@ -24,13 +24,13 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from service.machines import InductionMachineParams, MachineParams
-from sim_ecu import foc as _foc
-from sim_ecu.foc import Feedback, derive_gains, gain_vector
-from sim_ecu.inverter import SQRT3, Inverter, apply_into
-from sim_ecu.plants import induction as _im
-from sim_ecu.plants import pmsm as _pm
-from sim_ecu.scenario import Scenario, load_scenario
+from fluxtrack.core.machines import InductionMachineParams, MachineParams
+from fluxtrack.sim_ecu import foc as _foc
+from fluxtrack.sim_ecu.foc import Feedback, derive_gains, gain_vector
+from fluxtrack.sim_ecu.inverter import SQRT3, Inverter, apply_into
+from fluxtrack.sim_ecu.plants import im as _im
+from fluxtrack.sim_ecu.plants import pmsm as _pm
+from fluxtrack.sim_ecu.scenario import Scenario, load_scenario
 
 # flat measurement layout (measure_into, Trajectory columns)
 MEAS_FIELDS = (
@@ -163,7 +163,7 @@ class DriveSimulation:
 
     @property
     def controller_state(self) -> np.ndarray:
-        """Copy of the FOC state vector (layout: sim_ecu.foc S_* indices)."""
+        """Copy of the FOC state vector (layout: fluxtrack.sim_ecu.foc S_* indices)."""
         return self._s.copy()
 
     # ------------------------------------------------------------------ sampling
@@ -320,7 +320,7 @@ class Trajectory:
 
     def to_sample_batch(self):
         """The measured part as a service SampleBatch (encoder speed as w_M_meas)."""
-        from service.estimators.base import SampleBatch
+        from fluxtrack.core.signals import SampleBatch
 
         return SampleBatch(t=self.t.copy(), i_s_ab=self.i_s_ab.copy(), u_s_ab=self.u_s_ab.copy(),
                            w_M_meas=self.w_M_enc.copy())

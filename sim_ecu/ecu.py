@@ -60,10 +60,10 @@ from typing import Any, Callable
 import can
 import numpy as np
 
-from service.machines import ConfigError
-from sim_ecu.drive import MEAS_FIELDS, N_MEAS, DriveSimulation
-from sim_ecu.foc import Feedback
-from sim_ecu.scenario import Scenario
+from fluxtrack.core.errors import ConfigError
+from fluxtrack.sim_ecu.drive import MEAS_FIELDS, N_MEAS, DriveSimulation
+from fluxtrack.sim_ecu.foc import Feedback
+from fluxtrack.sim_ecu.scenario import Scenario
 
 CLOCKS = ("fast", "realtime", "lockstep")
 FEEDBACKS = ("sensored", "sensorless")
@@ -177,7 +177,7 @@ class EcuSummary:
 class EcuRecord:
     """Per-sample arrays of a recorded run (N samples).
 
-    meas: [N, N_MEAS] in sim_ecu.drive.MEAS_FIELDS order (measurement and truth of sample k);
+    meas: [N, N_MEAS] in fluxtrack.sim_ecu.drive.MEAS_FIELDS order (measurement and truth of sample k);
     est: [N, 3] the estimate of sample k as received (w_M rad/s, theta_e rad, psi_r Wb; NaN:
     none received for k); fb: [N, 4] the feedback actuate() used after sample k (w_M, theta_e,
     tau_L_ff, psi_r; NaN row: sensored); t_send: wall time (perf_counter) the sample's frame
@@ -202,8 +202,8 @@ class EcuRecord:
         return EcuRecord(self.meas[:n], self.est[:n], self.fb[:n], self.t_send[:n], self.t_rx[:n], self.params[:n], n)
 
     def trajectory(self, scenario: Scenario):
-        """The true trajectory of the recorded samples (sim_ecu.drive.Trajectory)."""
-        from sim_ecu.drive import Trajectory
+        """The true trajectory of the recorded samples (fluxtrack.sim_ecu.drive.Trajectory)."""
+        from fluxtrack.sim_ecu.drive import Trajectory
 
         r = self.trimmed()
         return Trajectory.from_rows(scenario, r.meas, r.params)
@@ -236,7 +236,7 @@ class SimEcu:
     def __init__(self, scenario: Scenario, bus: can.BusABC, settings: EcuSettings = EcuSettings(), *,
                  seed: int | None = None, codec=None,
                  progress: Callable[[int, int, "EcuSummary"], None] | None = None) -> None:
-        from dbc.codec import Codec
+        from fluxtrack.dbc.codec import Codec
 
         settings.validate()
         self.scenario = scenario
@@ -552,7 +552,7 @@ def bench_ecu_loop(n: int = 20000, batch: int = 5, repeats: int = 3) -> dict[str
     (`fd_sample_us`). The 10 kHz real-time budget is 100 us per sample."""
     import statistics
 
-    from sim_ecu.scenario import load_scenario
+    from fluxtrack.sim_ecu.scenario import load_scenario
 
     sc = load_scenario("im-load-step")
     sc = sc.shortened(n * sc.T_s)

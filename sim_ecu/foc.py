@@ -37,8 +37,9 @@ from typing import Any, Mapping
 import numpy as np
 from numba import njit
 
-from service.machines import ConfigError, InductionMachineParams, MachineParams, PmsmParams
-from sim_ecu.inverter import limit_circular
+from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.machines import InductionMachineParams, MachineParams, PmsmParams
+from fluxtrack.sim_ecu.inverter import limit_circular
 
 
 @dataclass(frozen=True, slots=True)

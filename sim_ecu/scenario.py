@@ -40,7 +40,7 @@ Format (all speeds mechanical rad/s, torques N m, times s; every key is checked)
     dead_time_band = 0.0        # A, linear zone of the dead-time sign
     tau_L_sigma = 0.0           # N m, white load-torque noise per sample (process noise)
 
-    [controller]                # optional FOC overrides, names of sim_ecu.foc.FocGains
+    [controller]                # optional FOC overrides, names of fluxtrack.sim_ecu.foc.FocGains
 
     [segments]                  # named metric windows [t0, t1]
     "2 rad/s" = [0.5, 2.0]
@@ -55,18 +55,13 @@ from typing import Any
 
 import numpy as np
 
-from service.machines import (
-    ConfigError,
-    InductionMachineParams,
-    MachineParams,
-    load_machine,
-    machine_from_dict,
-    read_toml,
-)
-from sim_ecu.foc import OVERRIDABLE, derive_gains
+from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.machines import (InductionMachineParams, MachineParams, builtin_machine_dir, load_machine,
+                                     machine_from_dict, read_toml)
+from fluxtrack.sim_ecu.foc import OVERRIDABLE, derive_gains
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
-MACHINE_DIR = Path(__file__).resolve().parent / "machines"
+MACHINE_DIR = builtin_machine_dir()
 
 STEPPABLE = {
     "induction": ("R_s", "R_r", "L_s", "L_r", "L_m", "J", "B"),
@@ -304,16 +299,7 @@ def scenario_from_dict(data: dict[str, Any], name: str = "scenario", base_dir: P
             raise ConfigError(f"scenario.machine must be a name or path, got {ref!r}")
         if "rating" in data:
             raise ConfigError("[rating] only goes with an inline [machine] table")
-        mpath = Path(ref)
-        if ref.endswith(".toml") or "/" in ref:
-            if not mpath.is_absolute() and base_dir is not None:
-                mpath = base_dir / mpath
-        else:
-            mpath = MACHINE_DIR / f"{ref}.toml"
-            if not mpath.exists():
-                known = sorted(p.stem for p in MACHINE_DIR.glob("*.toml"))
-                raise ConfigError(f"unknown machine {ref!r}; known: {', '.join(known)}")
-        spec = load_machine(mpath)
+        spec = load_machine(ref, base_dir)  # a shipped machine by name, or a path
         params, T_s_machine, machine_name = spec.params, spec.T_s, ref
     else:
         raise ConfigError("no machine: set scenario.machine or give an inline [machine] table")

@@ -10,7 +10,7 @@ the argument types, so the workloads below are the tier's own paths at a few sam
 - sim ECU + service in this process over a python-can `virtual` bus (lockstep, sensorless and
   sensored, classic and FD), for the induction machine (stf) and the PMSM (pmsm-ekf): plant,
   FOC, inverter, codec, input conversion, estimator `step`;
-- the offline closed loop with the CAN path modelled (`service.demo.can_path_run`), which the
+- the offline closed loop with the CAN path modelled (`fluxtrack.tools.demo.can_path_run`), which the
   tests compare the HIL runs with;
 - `run_batch` of both estimators (`fluxtrack replay`).
 
@@ -28,7 +28,7 @@ from dataclasses import replace
 from pathlib import Path
 
 # run.py runs this with cwd = the repo under test (--repo); else the repo holding this file
-REPO = Path.cwd() if (Path.cwd() / "service" / "app.py").is_file() else Path(__file__).resolve().parents[2]
+REPO = Path.cwd() if (Path.cwd() / "service" / "runtime" / "loop.py").is_file() else Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 # (scenario, algorithm): the machines and estimators of tests/vcan
@@ -38,7 +38,7 @@ N_SAMPLES = 12  # enough to leave the IM estimator's INIT (published estimates f
 
 
 def _scenario(name: str):
-    from sim_ecu.scenario import load_scenario
+    from fluxtrack.sim_ecu.scenario import load_scenario
 
     return replace(load_scenario(name), T_s=T_S).shortened(N_SAMPLES * T_S)
 
@@ -49,10 +49,10 @@ def closed_loop_over_virtual_bus(name: str, algorithm: str, fd: bool, feedback: 
 
     import can
 
-    from service.app import Service
-    from service.config import config_from_dict
-    from sim_ecu.ecu import EcuSettings, SimEcu
-    from sim_ecu.scenario import MACHINE_DIR
+    from fluxtrack.runtime.loop import Service
+    from fluxtrack.runtime.config import config_from_dict
+    from fluxtrack.sim_ecu.ecu import EcuSettings, SimEcu
+    from fluxtrack.sim_ecu.scenario import MACHINE_DIR
 
     sc = _scenario(name)
     machine = MACHINE_DIR / f"{sc.machine}.toml"
@@ -84,7 +84,7 @@ def closed_loop_over_virtual_bus(name: str, algorithm: str, fd: bool, feedback: 
 
 
 def offline_can_path(name: str, algorithm: str, fd: bool) -> None:
-    from service.demo import can_path_run
+    from fluxtrack.tools.demo import can_path_run
 
     can_path_run(_scenario(name), algorithm, fd)
 
@@ -93,7 +93,8 @@ def batch_paths(name: str, algorithm: str) -> None:
     """`Estimator.run_batch` (what `fluxtrack replay` runs)."""
     import numpy as np
 
-    from service.estimators.base import SampleBatch, create
+    from fluxtrack.core.signals import SampleBatch
+    from fluxtrack.estimators.base import create
 
     sc = _scenario(name)
     est = create(algorithm, sc.params, T_S)
@@ -109,8 +110,8 @@ def import_modules() -> None:
     host, since the guest sees the repo read-only and would compile them in every process."""
     import importlib
 
-    for name in ("service.cli", "service.app", "service.demo", "service.replay", "service.samples_io",
-                 "service.metrics", "sim_ecu.cli", "sim_ecu.ecu", "dbc.codec"):
+    for name in ("fluxtrack.cli", "fluxtrack.runtime.serve", "fluxtrack.tools.demo", "fluxtrack.tools.replay", "fluxtrack.tools.samples_io",
+                 "fluxtrack.tools.metrics", "fluxtrack.sim_ecu.cli", "fluxtrack.sim_ecu.ecu", "fluxtrack.dbc.codec"):
         importlib.import_module(name)
 
 

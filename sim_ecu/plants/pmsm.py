@@ -23,10 +23,10 @@ import sys
 import numpy as np
 from numba import njit
 
-from service.machines import PmsmParams
-from sim_ecu.plants.induction import wrap_angle
-from sim_ecu.plants.rk4 import make_rk4_step
-from sim_ecu.plants.wrapper import PlantWrapper
+from fluxtrack.core.machines import PmsmParams
+from fluxtrack.sim_ecu.plants.im import wrap_angle
+from fluxtrack.sim_ecu.plants.rk4 import make_rk4_step
+from fluxtrack.sim_ecu.plants.wrapper import PlantWrapper
 
 P_N_P, P_R_S, P_L_S, P_PSI_F, P_J, P_B = range(6)
 N_PARAMS = 6

@@ -11,7 +11,7 @@ from types import ModuleType
 
 import numpy as np
 
-from service.machines import MachineParams
+from fluxtrack.core.machines import MachineParams
 
 
 class PlantWrapper:

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
-from dbc.batch import CRC8_TABLE, KIND_OF_CODE, NOT_BATCHED, crc_p01_rows
-from dbc.codec import Codec, Decoded, RejectKind
+from fluxtrack.dbc.batch import CRC8_TABLE, KIND_OF_CODE, NOT_BATCHED, crc_p01_rows
+from fluxtrack.dbc.codec import Codec, Decoded, RejectKind
 
 CODE_OF = {v: k for k, v in KIND_OF_CODE.items()}
 

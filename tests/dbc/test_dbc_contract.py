@@ -8,9 +8,9 @@ import sys
 import cantools
 import pytest
 
-from dbc import DBC_DIR
-from dbc.codec import N_DRIVES, Codec
-from service.estimators.base import ALGORITHM_IDS, EstimatorState, SpeedReference
+from fluxtrack.dbc import DBC_DIR
+from fluxtrack.dbc.codec import N_DRIVES, Codec
+from fluxtrack.core.signals import ALGORITHM_IDS, EstimatorState, SpeedReference
 
 FIXED = {
     "DRIVE_SAMPLE": {"I_A", "I_B", "U_ALPHA", "U_BETA", "COUNTER", "CRC"},
@@ -151,7 +151,7 @@ def test_ids_of_all_drives_are_distinct_and_per_sample_frames_win_arbitration() 
 
 
 def test_bad_drive_id_and_bad_paths() -> None:
-    from dbc.codec import CodecError
+    from fluxtrack.dbc.codec import CodecError
     with pytest.raises(CodecError, match="drive id"):
         Codec.load(16)
     with pytest.raises(CodecError, match="cannot load DBC"):

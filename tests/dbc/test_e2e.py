@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import pytest
 
-from dbc.codec import Codec, Decoded, E2EStatus, RejectKind, Rejection
+from fluxtrack.dbc.codec import Codec, Decoded, E2EStatus, RejectKind, Rejection
 from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
-from dbc.e2e import AUTOSAR_COUNTER_MODULO, COUNTER_MODULO, CounterSupervisor, check, crc_p01, protect
+from fluxtrack.dbc.e2e import (AUTOSAR_COUNTER_MODULO, COUNTER_MODULO, CounterSupervisor, check, crc_p01,
+                               protect)
 
 CODEC = Codec.load()
 FID = CODEC.frame_id("DRIVE_SAMPLE")

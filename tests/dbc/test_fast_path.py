@@ -10,8 +10,8 @@ from e2e.p01 import e2e_p01_protect
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dbc.codec import Codec, Decoded, E2EStatus, RejectKind
-from dbc.layout import layout_of
+from fluxtrack.dbc.codec import Codec, Decoded, E2EStatus, RejectKind
+from fluxtrack.dbc.layout import layout_of
 
 FAST = ["DRIVE_SAMPLE", "DRIVE_SAMPLE_FD", "DRIVE_ENCODER", "SIM_TRUTH", "EST_STATE", "EST_STATE_FD", "EST_LOAD"]
 COMPILED = FAST + ["DRIVE_STATUS", "EST_STATUS", "EST_COMMAND"]  # compiled too, though not per sample

@@ -5,8 +5,8 @@ from __future__ import annotations
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dbc.codec import Codec, Decoded, Rejection
-from dbc.e2e import check
+from fluxtrack.dbc.codec import Codec, Decoded, Rejection
+from fluxtrack.dbc.e2e import check
 
 CODEC = Codec.load()
 RX = CODEC.receiver()

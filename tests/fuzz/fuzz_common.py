@@ -12,7 +12,7 @@ from typing import Any
 
 from hypothesis import strategies as st
 
-from service.machines import ConfigError
+from fluxtrack.core.errors import ConfigError
 
 EXAMPLES = int(os.environ.get("FLUXTRACK_FUZZ_EXAMPLES", "150"))
 """Examples per fuzz test (raise it for a long run: FLUXTRACK_FUZZ_EXAMPLES=5000)."""

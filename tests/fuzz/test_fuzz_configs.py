@@ -11,7 +11,8 @@ from fuzz_common import EXAMPLES, KEYS, VALUES, assert_one_line, mutated, to_tom
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from service.machines import ConfigError, MachineSpec, load_machine, spec_from_dict
+from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.machines import MachineSpec, load_machine, spec_from_dict
 
 ROOT = Path(__file__).resolve().parents[2]
 IM = tomllib.loads((ROOT / "sim_ecu/machines/im-paper.toml").read_text())
@@ -54,7 +55,7 @@ def test_machine_file(d, garbage):
 @FUZZ
 @given(name=st.sampled_from(sorted(SCEN)), data=st.data())
 def test_scenario_file(name, data):
-    from sim_ecu.scenario import Scenario, load_scenario
+    from fluxtrack.sim_ecu.scenario import Scenario, load_scenario
 
     d = data.draw(mutated(SCEN[name]))
     with tempfile.TemporaryDirectory() as tmp:
@@ -68,7 +69,7 @@ def test_scenario_file(name, data):
 @FUZZ
 @given(d=st.one_of(mutated(SVC), st.dictionaries(KEYS, VALUES, max_size=5)))
 def test_service_config_dict(d):
-    from service.config import ServiceConfig, config_from_dict
+    from fluxtrack.runtime.config import ServiceConfig, config_from_dict
 
     _expect(config_from_dict, d, "<fuzz>", base_dir=ROOT / "service", ok_type=ServiceConfig)
 
@@ -76,7 +77,7 @@ def test_service_config_dict(d):
 @FUZZ
 @given(cut=st.integers(0, len(SVC_TEXT)), junk=st.text(max_size=30))
 def test_service_config_text(cut, junk):
-    from service.config import ServiceConfig, load_config
+    from fluxtrack.runtime.config import ServiceConfig, load_config
 
     with tempfile.TemporaryDirectory() as tmp:
         p = Path(tmp) / "fluxtrack.toml"

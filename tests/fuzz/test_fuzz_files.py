@@ -11,9 +11,9 @@ from fuzz_common import EXAMPLES, assert_one_line
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dbc.codec import Codec
-from service.machines import ConfigError
-from service.samples_io import Recording, read_can_log, read_csv
+from fluxtrack.dbc.codec import Codec
+from fluxtrack.core.errors import ConfigError
+from fluxtrack.tools.samples_io import Recording, read_can_log, read_csv
 
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 T_S = 1e-4

@@ -6,7 +6,7 @@ from __future__ import annotations
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dbc.codec import Codec, Rejection
+from fluxtrack.dbc.codec import Codec, Rejection
 
 CODEC = Codec.load(0)
 RX = CODEC.receiver()  # one receiver (building one compiles its decoder): resync per example

@@ -1,25 +1,12 @@
-"""The `netns_bus` fixture of tests/service/conftest.py (a private network namespace for
-udp_multicast between real processes), shared here rather than duplicated: loaded by path,
-as the importlib import mode does not make conftest modules importable."""
+"""Fixtures of the sim ECU tests (the netns and virtual-bus fixtures are in tests/conftest.py)."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
-
-_path = Path(__file__).resolve().parents[1] / "service" / "conftest.py"
-_spec = importlib.util.spec_from_file_location("_fluxtrack_service_conftest", _path)
-_svc = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(_svc)
-
-netns_bus = _svc.netns_bus
-UDP_CHANNEL = _svc.UDP_CHANNEL
 
 
 def _power_balance(plant, voltage, n_periods: int, n_per: int, tau_L: float, k_w: float) -> tuple[float, float]:
-    """(E_in, residual) in J of a plant wrapper (sim_ecu.plants.wrapper.PlantWrapper) run for
+    """(E_in, residual) in J of a plant wrapper (fluxtrack.sim_ecu.plants.wrapper.PlantWrapper) run for
     n_periods periods of n_per steps (plant.T_s each), voltage(k) -> u_s_ab (V) held over period k.
 
     Per step, trapezoid: input power 1.5 u.i, copper losses, load power (tau_L + (B + k_w) w_M) w_M.

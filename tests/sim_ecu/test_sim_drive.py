@@ -10,8 +10,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sim_ecu.drive import DriveSimulation, run
-from sim_ecu.scenario import NoiseSettings, load_scenario
+from fluxtrack.sim_ecu.drive import DriveSimulation, run
+from fluxtrack.sim_ecu.scenario import NoiseSettings, load_scenario
 
 
 def short(name: str, duration: float, **kw):
@@ -107,7 +107,7 @@ def test_csv_has_the_replay_columns_and_phase_currents(tmp_path):
 
 
 def test_non_finite_feedback_is_rejected_and_the_plant_stays_finite():
-    from sim_ecu.foc import Feedback
+    from fluxtrack.sim_ecu.foc import Feedback
 
     sim = DriveSimulation(short("pmsm-load-step", 0.05))
     for k in range(300):

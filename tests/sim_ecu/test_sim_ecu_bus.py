@@ -14,11 +14,11 @@ import can
 import numpy as np
 import pytest
 
-from dbc.codec import Codec
-from service.machines import ConfigError
-from sim_ecu.drive import run as run_sensored
-from sim_ecu.ecu import EcuSettings, SimEcu
-from sim_ecu.scenario import load_scenario
+from fluxtrack.dbc.codec import Codec
+from fluxtrack.core.errors import ConfigError
+from fluxtrack.sim_ecu.drive import run as run_sensored
+from fluxtrack.sim_ecu.ecu import EcuSettings, SimEcu
+from fluxtrack.sim_ecu.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 SQRT3 = math.sqrt(3.0)
@@ -230,7 +230,7 @@ def test_settings_are_validated():
 
 
 def _cli(*args, env=None, timeout=60):
-    return subprocess.run([sys.executable, "-m", "service.cli", "sim-ecu", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "fluxtrack.cli", "sim-ecu", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=ROOT, env=env)
 
 
@@ -279,7 +279,7 @@ def test_cli_bad_input_sends_nothing(request, bad):
     """In process, on a virtual bus with a listener: the error comes before the first frame."""
     import argparse
 
-    from sim_ecu import cli
+    from fluxtrack.sim_ecu import cli
 
     ch = f"ecu-{request.node.name}"
     listener = _bus(ch, fd=True)

@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dbc.codec import Codec
-from sim_ecu.drive import run as run_sensored
-from sim_ecu.scenario import load_scenario
+from fluxtrack.dbc.codec import Codec
+from fluxtrack.sim_ecu.drive import run as run_sensored
+from fluxtrack.sim_ecu.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
-CHANNEL = "239.74.163.2"  # = tests/service/conftest.py UDP_CHANNEL (routed on lo in the namespace)
+CHANNEL = "239.74.163.2"  # = tests/conftest.py UDP_CHANNEL (routed on lo in the namespace)
 
 
 @pytest.mark.netns
@@ -26,7 +26,7 @@ def test_sim_ecu_process_over_udp_multicast(netns_bus, tmp_path):
     T_s, dur = 1e-3, 0.15  # 1 kHz realtime: paced, so no socket buffer can overflow
     rx_bus = netns_bus.bus()
     summary = tmp_path / "ecu.json"
-    proc = netns_bus.popen([sys.executable, "-m", "service.cli", "sim-ecu", "--scenario", "pmsm-load-step",
+    proc = netns_bus.popen([sys.executable, "-m", "fluxtrack.cli", "sim-ecu", "--scenario", "pmsm-load-step",
                             "-i", "udp_multicast", "-c", CHANNEL, "--clock", "realtime", "--T-s", str(T_s),
                             "--duration", str(dur), "--summary", str(summary)],
                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -9,10 +9,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sim_ecu.drive import DriveSimulation, run
-from sim_ecu.foc import FocController, Feedback, derive_gains
-from sim_ecu.plants import pmsm as pm
-from sim_ecu.scenario import NoiseSettings, Profile, load_scenario, scenario_names
+from fluxtrack.sim_ecu.drive import DriveSimulation, run
+from fluxtrack.sim_ecu.foc import FocController, Feedback, derive_gains
+from fluxtrack.sim_ecu.plants import pmsm as pm
+from fluxtrack.sim_ecu.scenario import NoiseSettings, Profile, load_scenario, scenario_names
 
 TRANSIENT_WORDS = ("transition", "load on", "load off", "load step", "start")
 

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim_ecu.inverter import Inverter, dead_time_error, limit_circular
+from fluxtrack.sim_ecu.inverter import Inverter, dead_time_error, limit_circular
 
 
 def test_limit_is_u_dc_over_sqrt3_and_keeps_the_angle():

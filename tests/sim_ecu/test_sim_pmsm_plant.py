@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from service.machines import PmsmParams
-from sim_ecu.plants import pmsm as pm
+from fluxtrack.core.machines import PmsmParams
+from fluxtrack.sim_ecu.plants import pmsm as pm
 
 PARAMS = PmsmParams(n_p=2, R_s=2.875, L_s=0.0085, psi_f=0.175, J=0.003, B=0.0)
 

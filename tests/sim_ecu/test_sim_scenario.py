@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.machines import ConfigError, InductionMachineParams, PmsmParams
-from sim_ecu.scenario import Profile, load_scenario, scenario_names
+from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.machines import InductionMachineParams, PmsmParams
+from fluxtrack.sim_ecu.scenario import Profile, load_scenario, scenario_names
 
 REQUIRED = {"im-stf-paper", "pmsm-inertia-paper", "im-low-speed-reversal", "pmsm-low-speed-reversal",
             "im-load-step", "pmsm-load-step"}

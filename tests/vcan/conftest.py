@@ -202,7 +202,7 @@ def can_process():
 # The HIL runs of the tier: `fluxtrack serve` and `fluxtrack sim-ecu` as separate processes on
 # vcan0. Each Python start-up costs seconds in the VM, so the runs are session fixtures shared
 # by the test modules (test_vcan_loop/_filters/_multi_drive/_replay use `two_drive_run`,
-# test_vcan_fd and test_vcan_replay use `fd_run`); service/demo.py's helpers build the plans,
+# test_vcan_fd and test_vcan_replay use `fd_run`); service/tools/demo.py's helpers build the plans,
 # the ECU command lines and the offline reference.
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -235,10 +235,10 @@ class Timeline:
 
 
 def fluxtrack_argv(*args: str) -> list[str]:
-    return [sys.executable, "-m", "service.cli", *map(str, args)]
+    return [sys.executable, "-m", "fluxtrack.cli", *map(str, args)]
 
 
-# `fluxtrack <args>` (service.cli.main, the console script's function) in a process that has
+# `fluxtrack <args>` (fluxtrack.cli.main, the console script's function) in a process that has
 # already imported the command's modules and loaded the sim ECU's compiled kernels, and starts
 # the command when "GO" arrives on stdin. So its slow start-up in the emulated guest (~40 s)
 # overlaps the services' instead of following it; what runs after GO is the command itself.
@@ -247,11 +247,11 @@ import sys
 argv = sys.argv[1:]
 scenario, drive = argv[argv.index("--scenario") + 1], int(argv[argv.index("--drive") + 1])
 import can.interfaces.socketcan  # noqa: F401  (python-can imports the interface on first use)
-from dbc.codec import Codec
+from fluxtrack.dbc.codec import Codec
 from service import cli
 from sim_ecu import cli as _ecu_cli, ecu as _ecu  # noqa: F401
-from sim_ecu.drive import DriveSimulation
-from sim_ecu.scenario import load_scenario
+from fluxtrack.sim_ecu.drive import DriveSimulation
+from fluxtrack.sim_ecu.scenario import load_scenario
 sim = DriveSimulation(load_scenario(scenario))
 sim.measure()
 sim.actuate(None)
@@ -265,7 +265,7 @@ sys.exit(3)
 
 def preloaded_argv(fluxtrack_args: list[str]) -> list[str]:
     """`fluxtrack_args` as from fluxtrack_argv(), run through PRELOADED."""
-    assert fluxtrack_args[1:3] == ["-m", "service.cli"]
+    assert fluxtrack_args[1:3] == ["-m", "fluxtrack.cli"]
     return [sys.executable, "-c", PRELOADED, *fluxtrack_args[3:]]
 
 
@@ -368,7 +368,7 @@ def hil_machine_file(dst_dir: Path, machine: str, T_s: float = HIL_T_S) -> Path:
     `replay --params` take (both read T_s from it)."""
     import re
 
-    from sim_ecu.scenario import MACHINE_DIR
+    from fluxtrack.sim_ecu.scenario import MACHINE_DIR
 
     text = (MACHINE_DIR / f"{machine}.toml").read_text(encoding="utf-8")
     new, n = re.subn(r"(?m)^T_s\s*=\s*[^#\n]*", f"T_s = {T_s!r}", text)
@@ -380,10 +380,10 @@ def hil_machine_file(dst_dir: Path, machine: str, T_s: float = HIL_T_S) -> Path:
 
 def hil_plan(scenario: str, algorithm: str, out: Path, *, fd: bool = False, batch: int | None = None,
              clock: str = "lockstep", duration: float = HIL_DURATION, T_s: float = HIL_T_S):
-    """A service.demo.DemoPlan (scenario cut and re-sampled, algorithm checked for the machine)."""
+    """A fluxtrack.tools.demo.DemoPlan (scenario cut and re-sampled, algorithm checked for the machine)."""
     import argparse
 
-    from service import demo
+    from fluxtrack.tools import demo
 
     parser = argparse.ArgumentParser()
     demo.add_arguments(parser)  # `fluxtrack demo`'s own options: every one has its default
@@ -401,7 +401,7 @@ class DriveRun:
     plan: Any
     machine_file: Path
     ecu: dict
-    record: Any            # sim_ecu.ecu.EcuRecord
+    record: Any            # fluxtrack.sim_ecu.ecu.EcuRecord
     service: dict          # the serve --summary JSON
     can_log: Path          # serve --record (candump .log)
     ecu_proc: FluxtrackProcess
@@ -425,7 +425,7 @@ def _serve_argv(channel: str, d: int, machine_file: Path, algorithm: str, work: 
 
 
 def _ecu_argv(plan, channel: str, d: int, work: Path, ts: float) -> list[str]:
-    from service import demo
+    from fluxtrack.tools import demo
 
     argv = demo._ecu_argv(plan, {"interface": "socketcan", "channel": channel}, work / f"ecu{d}.npz",
                           work / f"ecu{d}.json", 20)
@@ -444,7 +444,7 @@ def _wait_ready(path: Path, p: FluxtrackProcess, timeout: float) -> None:
 
 
 def _collect(drives: list[tuple[int, Any, Path]], procs: dict, work: Path, ps: ProcessSet) -> dict[int, DriveRun]:
-    from sim_ecu.ecu import EcuRecord
+    from fluxtrack.sim_ecu.ecu import EcuRecord
 
     out = {}
     for d, plan, mfile in drives:
@@ -491,7 +491,7 @@ def flood_spec(rounds: int, gap: float) -> dict:
     messages of drive 2: they pass the services' kernel filters by design and are counted
     `foreign_drive`), `drive2_output` (drive 2's SIM_TRUTH / EST_STATE: not input messages, the
     kernel drops them)."""
-    from dbc.codec import Codec
+    from fluxtrack.dbc.codec import Codec
 
     fluxtrack_ids = {Codec.load(d).frame_id(n) for d in range(16) for n in Codec.load(0).names}
     foreign = [i for i in (0x000, 0x001, 0x07F, 0x0FF, 0x1B0, 0x1C5, 0x1FF, 0x200, 0x2A0, 0x300,
@@ -623,7 +623,7 @@ def fd_run(vcan_fd_channel, time_scale, hil_dir) -> FdRun:
     EST_STATE_FD frame on its own socket, until the estimate of the last sample is in."""
     import can
 
-    from dbc.codec import Codec
+    from fluxtrack.dbc.codec import Codec
 
     work = hil_dir / "fd"
     work.mkdir()

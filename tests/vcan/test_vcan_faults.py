@@ -34,7 +34,7 @@ def _wait(cond, timeout: float, step: float = 0.05) -> bool:
 
 
 def _samples(n: int):
-    from dbc.codec import Codec
+    from fluxtrack.dbc.codec import Codec
 
     enc = Codec.load(0).encoder("DRIVE_SAMPLE")
     return [(enc.frame_id, enc.encode(1.0, -0.5, 10.0, 0.0)) for _ in range(n)]
@@ -60,7 +60,7 @@ def test_serve_survives_error_frames_and_interface_down_up(vcan_channel, time_sc
     if os.geteuid() != 0:
         pytest.skip("needs root for ip link set down/up")
     ready, summary, log = tmp_path / "ready", tmp_path / "summary.json", tmp_path / "serve.log"
-    argv = [sys.executable, "-m", "service.cli", "serve", "-i", "socketcan", "-c", vcan_channel, "--no-zenoh",
+    argv = [sys.executable, "-m", "fluxtrack.cli", "serve", "-i", "socketcan", "-c", vcan_channel, "--no-zenoh",
             "--algorithm", "stf", "--ready-file", str(ready), "--summary", str(summary)]
     with open(log, "w") as logf:
         p = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=logf, start_new_session=True)

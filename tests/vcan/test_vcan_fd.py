@@ -31,13 +31,13 @@ def test_fd_frames_both_ways(fd_run):
 
 
 def _rows(m):
-    from dbc.codec import Codec
+    from fluxtrack.dbc.codec import Codec
 
     return Codec.load(0).receiver().decode(m.arbitration_id, bytes(m.data), True).rows
 
 
 def test_fd_estimates_converge(fd_run):
-    from service.demo import hil_signals
+    from fluxtrack.tools.demo import hil_signals
 
     r = fd_run.drive
     t, _, truth, _ = hil_signals(r.record, "induction")

@@ -43,9 +43,9 @@ def test_foreign_frames_never_reach_the_service(two_drive_run):
 def test_service_filters_on_a_socket(vcan_channel, time_scale):
     """The filters of `Service.open()` (shipped config, drive 0) on a real socket: per frame
     kind, what the kernel delivers."""
-    from dbc.codec import Codec
-    from service.app import Service
-    from service.config import apply_overrides, load_config
+    from fluxtrack.dbc.codec import Codec
+    from fluxtrack.runtime.loop import Service
+    from fluxtrack.runtime.config import apply_overrides, load_config
 
     cfg = apply_overrides(load_config(None), bus={"interface": "socketcan", "channel": vcan_channel})
     cfg = replace(cfg, zenoh=replace(cfg.zenoh, enabled=False))

@@ -44,8 +44,8 @@ def test_frames_flow_both_ways(two_drive_run, d):
 
 @DRIVES
 def test_sensorless_estimates_converge(two_drive_run, d):
-    from service.demo import hil_signals
-    from sim_ecu.drive import MEAS_FIELDS
+    from fluxtrack.tools.demo import hil_signals
+    from fluxtrack.sim_ecu.drive import MEAS_FIELDS
 
     r = two_drive_run.drives[d]
     t, est, truth, mask = hil_signals(r.record, r.machine_type)

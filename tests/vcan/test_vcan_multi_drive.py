@@ -2,7 +2,7 @@
 drive 1 (PMSM, pmsm-ekf), each a sim ECU + its own `fluxtrack serve --drive N` process, plus a
 flooding third party. Nothing of one loop may leak into the other: the frames of the other
 drive are counted as foreign and never used, and each closed loop is exactly the one the
-offline runner computes for it alone, with the CAN path modelled (service.demo.can_path_run:
+offline runner computes for it alone, with the CAN path modelled (fluxtrack.tools.demo.can_path_run:
 the same codec, input conversion and publish rule, no bus)."""
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ SAME_TOL = 1e-9  # lockstep over vcan == offline with the CAN path: the same num
 
 @pytest.mark.parametrize("d", [0, 1], ids=["induction-stf", "pmsm-ekf"])
 def test_each_loop_equals_its_offline_run(two_drive_run, d):
-    from service.demo import can_path_run, compare_runs
+    from fluxtrack.tools.demo import can_path_run, compare_runs
 
     r = two_drive_run.drives[d]
     ref = can_path_run(r.plan.scenario, r.plan.algorithm, fd=False)

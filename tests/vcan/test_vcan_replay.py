@@ -19,8 +19,8 @@ LSB = {False: (0.002, 1e-4, 5e-5), True: (1e-6, 1e-4, 5e-5)}  # W_M, THETA_E, PS
 
 
 def _replay(log, machine_file, algorithm, out, drive_id):
-    from service.cli import main
-    from service.samples_io import read_estimates_csv
+    from fluxtrack.cli import main
+    from fluxtrack.tools.samples_io import read_estimates_csv
 
     rc = main(["replay", str(log), "--params", str(machine_file), "--algorithm", algorithm, "--out", str(out),
                "--drive-id", str(drive_id)])

@@ -1,0 +1,416 @@
+"""Induction-machine estimators: ``ekf``, ``stf`` (strong tracking filter) and ``stf-pso``
+(STF + online PSO tracking of R_s, L_s, J). The maths is in ``im_kernels`` (compiled);
+this module holds the state arrays and speaks the ``Estimator`` API.
+
+Outputs: theta_e is the rotor-flux angle atan2(psi_beta, psi_alpha); w_M = w_m / n_p;
+tau_L is the load-torque state (6-state tuning) or, in the 5-state form, the quasi-static
+load tau_M_hat - B w_M_hat. Health: INIT for t_init, CONVERGING until the averaged NIS has
+stayed in band for t_valid, VALID, DEGRADED once it has stayed out of band for t_degraded
+(and for any sample that was rejected or undone).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from fluxtrack.estimators.im import kernels as K
+from fluxtrack.core.signals import (Estimate, EstimateBatch, EstimatorState, Sample, SampleBatch,
+                                    SpeedReference)
+from fluxtrack.estimators.base import Estimator, register, set_default
+from fluxtrack.estimators.im.model import DISCRETISATIONS, P_J, P_LS, P_RS, pack_params
+from fluxtrack.estimators.im.tuning import ImFilterTuning, default_im_tuning
+from fluxtrack.estimators.im.pso import ImParamTracker
+from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.machines import InductionMachineParams
+
+_HEALTH = tuple(EstimatorState)
+_SPEED_REF = {0: SpeedReference.NONE, 1: SpeedReference.ENCODER, 2: SpeedReference.ESTIMATE}
+
+
+class ImFilter(Estimator):
+    """EKF/STF on the induction-machine model; subclasses choose the variant."""
+
+    machine_type = "induction"
+    _stf = False
+    _tracking = False
+    _tracking_on = False
+
+    def __init__(self, params: InductionMachineParams, T_s: float, tuning: ImFilterTuning | None = None, *,
+                 realtime: bool = False) -> None:
+        super().__init__(params, T_s, tuning, realtime=realtime)
+        if not (math.isfinite(self.T_s) and 0.0 < self.T_s < 1.0):
+            raise ConfigError(f"T_s must be a sample period in seconds (0 < T_s < 1), got {T_s!r}")
+        if tuning is None:
+            tuning = default_im_tuning(params, self.T_s)
+        elif not isinstance(tuning, ImFilterTuning):
+            raise ConfigError(f"{self.name}: tuning must be an ImFilterTuning, got {type(tuning).__name__}")
+        tuning.validate()
+        self.tuning = tuning
+        self.nx = tuning.nx
+        n_hist = tuning.pso.window if self._tracking else 1
+        # one array for everything the kernels touch (im_kernels.M_*); the attributes are views
+        self.mem = np.zeros(K.mem_size(n_hist))
+        m = self.mem
+        self.st = m[K.M_ST:K.M_P]
+        self.P = m[K.M_P:K.M_SCR].reshape(6, 6)
+        self.scr = m[K.M_SCR:K.M_CF].reshape(K.N_SCR, 6, 6)
+        self.cfg = m[K.M_CF:K.M_PAR]
+        self.p = m[K.M_PAR:K.M_HIST]
+        self.hist = m[K.M_HIST:].reshape(n_hist, K.N_H)
+        self.p[:] = pack_params(params, self.T_s)
+        self.cfg[:] = self._build_cfg(tuning)
+        self.tracker: ImParamTracker | None = None
+        self.reset()
+
+    def _build_cfg(self, t: ImFilterTuning) -> np.ndarray:
+        c = np.zeros(K.N_CF)
+        c[K.CF_NX] = t.nx
+        c[K.CF_DISC] = DISCRETISATIONS[t.discretisation]
+        c[K.CF_STF] = 1.0 if self._stf else 0.0
+        c[K.CF_RHO] = t.rho
+        c[K.CF_BETA] = t.beta
+        c[K.CF_SYM] = 0.0 if t.sym == "sqrt" else 1.0
+        c[K.CF_LAM_MAX] = t.lam_max
+        alphas = t.alphas[: t.nx]
+        c[K.CF_MULTI] = 0.0 if all(a == alphas[0] for a in alphas) and alphas[0] == 1.0 else 1.0
+        for i, a in enumerate(alphas):
+            c[K.CF_ALPHA + i] = a
+        for i, q in enumerate(t.Q):
+            c[K.CF_Q + i] = q
+        c[K.CF_R0], c[K.CF_R1] = t.R
+        c[K.CF_NIS_LO], c[K.CF_NIS_HI] = t.nis_lo, t.nis_hi
+        c[K.CF_NIS_A] = min(1.0, self.T_s / t.nis_tau)
+        c[K.CF_N_INIT] = max(1.0, round(t.t_init / self.T_s))
+        c[K.CF_N_VALID] = max(1.0, round(t.t_valid / self.T_s))
+        c[K.CF_N_DEGR] = max(1.0, round(t.t_degraded / self.T_s))
+        c[K.CF_HIST] = 1.0 if self._tracking else 0.0
+        c[K.CF_FADE] = 1.0 if t.fading == "prediction" else 0.0
+        w_m_n = self.params.nominal().w_M_n * self.params.n_p
+        c[K.CF_COAST_W2] = (t.coast_w_frac * w_m_n) ** 2
+        c[K.CF_COAST_TH2] = t.coast_theta_sigma**2
+        return c
+
+    # --- Estimator API ------------------------------------------------------------------
+    def reset(self, x0: tuple[float, ...] | np.ndarray | None = None) -> None:
+        """Back to the initial state (tuning.x0, or x0 given here) and P0."""
+        self.st[:] = 0.0
+        x = self.tuning.x0 if x0 is None else x0
+        for i in range(self.nx):
+            self.st[K.ST_X + i] = float(x[i])
+        self.st[K.ST_LAM] = 1.0
+        self.st[K.ST_SPEED_REF] = 0.0
+        self.P[:] = 0.0
+        for i, v in enumerate(self.tuning.P0):
+            self.P[i, i] = v
+        self._rounds_at = 0
+        self._t_last, self._seq_last = 0.0, -1
+
+    def set_params(self, params: InductionMachineParams) -> None:
+        if not isinstance(params, InductionMachineParams):
+            raise ConfigError(f"{self.name}: expected induction-machine parameters")
+        self.params = params
+        self.p[:] = pack_params(params, self.T_s)
+
+    def set_tracked(self, R_s: float, L_s: float, J: float) -> None:
+        """Take up tracked parameters (ohm, H, kg m^2) for the next sample."""
+        if not (R_s > 0 and L_s > 0 and J > 0 and math.isfinite(R_s + L_s + J)):
+            return
+        self.p[P_RS], self.p[P_LS], self.p[P_J] = R_s, L_s, J
+
+    @property
+    def rejected(self) -> int:
+        return int(self.st[K.ST_REJ] + self.st[K.ST_RESTORED])
+
+    @property
+    def state_vector(self) -> np.ndarray:
+        """Current posterior state (copy), nx long."""
+        return self.st[: self.nx].copy()
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self.P[: self.nx, : self.nx].copy()
+
+    def _w_enc(self, w_M_meas: float | None) -> float:
+        if w_M_meas is None:
+            return math.nan
+        w = float(w_M_meas)
+        return w * self.params.n_p if math.isfinite(w) else math.nan
+
+    def step(self, sample: Sample) -> Estimate:
+        try:
+            i_a, i_b = float(sample.i_s_ab[0]), float(sample.i_s_ab[1])
+            u_a, u_b = float(sample.u_s_ab[0]), float(sample.u_s_ab[1])
+        except (TypeError, ValueError, IndexError):
+            i_a = i_b = u_a = u_b = math.nan
+        code = K.mem_step(self.mem, i_a, i_b, u_a, u_b, self._w_enc(sample.w_M_meas))
+        if code == 0:
+            self._after_accepted()
+        self._t_last, self._seq_last = sample.t, sample.seq
+        return self._estimate(sample.t, sample.seq)
+
+    def coast(self, n: int, u_s_ab: tuple[float, float]) -> Estimate:
+        """Prediction only over n missing samples with u_s_ab held (see `Estimator.coast`).
+        VALID bound: sigma(w_m) <= tuning.coast_w_frac * w_m_n, sigma(theta_e) <=
+        tuning.coast_theta_sigma. The PSO window restarts after the gap (no round on a window
+        that spans it)."""
+        n, u_a, u_b = self.coast_args(n, u_s_ab)
+        K.mem_coast(self.mem, n, u_a, u_b)
+        self._t_last += n * self.T_s
+        self._seq_last += n
+        return self._estimate(self._t_last, self._seq_last)
+
+    @property
+    def coasted(self) -> int:
+        """Samples bridged by `coast` since the last reset."""
+        return int(self.st[K.ST_COAST_N])
+
+    def _after_accepted(self) -> None:
+        """Hook for the tracker (between samples)."""
+
+    def _estimate(self, t: float, seq: int) -> Estimate:
+        st, n_p = self.st, self.params.n_p
+        i_a, i_b, pa, pb, w_m = st[0], st[1], st[2], st[3], st[4]
+        return Estimate(
+            t=float(t), seq=int(seq), w_M=float(w_m / n_p), w_m=float(w_m),
+            theta_e=math.atan2(pb, pa), psi_r_ab=(float(pa), float(pb)),
+            tau_L=float(self._tau_L(i_a, i_b, pa, pb, w_m, st[5])),
+            R_s=float(self.p[P_RS]), L_s=float(self.p[P_LS]), J=float(self.p[P_J]),
+            lam=float(st[K.ST_LAM]), nis=float(st[K.ST_NIS]), state=_HEALTH[int(st[K.ST_OUT_STATE])],
+            speed_ref=_SPEED_REF[int(st[K.ST_SPEED_REF])] if self._tracking_on else SpeedReference.NONE,
+        )
+
+    def _tau_L(self, i_a, i_b, pa, pb, w_m, x5):
+        if self.nx == 6:
+            return x5
+        pr = self.params
+        tau_M = 1.5 * pr.n_p * pr.L_m / pr.L_r * (pa * i_b - pb * i_a)
+        return tau_M - pr.B * w_m / pr.n_p
+
+    def run_batch(self, batch: SampleBatch) -> EstimateBatch:
+        n = len(batch)
+        i_s = np.ascontiguousarray(batch.i_s_ab, dtype=np.float64).reshape(n, 2)
+        u_s = np.ascontiguousarray(batch.u_s_ab, dtype=np.float64).reshape(n, 2)
+        if batch.w_M_meas is None:
+            w_enc = np.full(n, np.nan)
+        else:
+            w_enc = np.asarray(batch.w_M_meas, dtype=np.float64) * self.params.n_p
+            w_enc = np.where(np.isfinite(w_enc), w_enc, np.nan)
+        out = np.empty((n, K.N_O))
+        R_s = np.empty(n)
+        L_s = np.empty(n)
+        J = np.empty(n)
+        self._run_chunks(i_s, u_s, w_enc, out, R_s, L_s, J)
+        if n:
+            self._t_last, self._seq_last = float(batch.t[-1]), self._seq_last + n
+        return self._batch_result(np.asarray(batch.t, dtype=np.float64), out, R_s, L_s, J)
+
+    def _run_chunks(self, i_s, u_s, w_enc, out, R_s, L_s, J) -> None:
+        n = i_s.shape[0]
+        K.filter_run(self.st, self.P, self.scr, self.cfg, self.p, self.hist, i_s, u_s, w_enc, 0, n, out)
+        R_s[:], L_s[:], J[:] = self.p[P_RS], self.p[P_LS], self.p[P_J]
+
+    def _batch_result(self, t, out, R_s, L_s, J) -> EstimateBatch:
+        pr = self.params
+        x = out[:, :6]
+        w_m = x[:, 4].copy()
+        psi = x[:, 2:4].copy()
+        if self.nx == 6:
+            tau_L = x[:, 5].copy()
+        else:
+            tau_L = 1.5 * pr.n_p * pr.L_m / pr.L_r * (psi[:, 0] * x[:, 1] - psi[:, 1] * x[:, 0]) - pr.B * w_m / pr.n_p
+        ref = out[:, K.O_REF].astype(np.int8) if self._tracking_on else np.zeros(len(t), np.int8)
+        return EstimateBatch(
+            t=t, w_M=w_m / pr.n_p, w_m=w_m, theta_e=np.arctan2(psi[:, 1], psi[:, 0]), psi_r_ab=psi,
+            tau_L=tau_L, R_s=R_s, L_s=L_s, J=J, lam=out[:, K.O_LAM].copy(), nis=out[:, K.O_NIS].copy(),
+            state=out[:, K.O_STATE].astype(np.int8),
+            extra={"i_s_ab_hat": x[:, 0:2].copy(), "code": out[:, K.O_CODE].astype(np.int8), "speed_ref": ref},
+        )
+
+
+@register
+class ImEkf(ImFilter):
+    """Extended Kalman filter (the baseline), Joseph-form update."""
+
+    name = "ekf"
+
+
+@register
+class ImStf(ImFilter):
+    """Strong tracking filter (EKF with suboptimal fading factors, Zhou/Xi/Zhang 1991)."""
+
+    name = "stf"
+    _stf = True
+
+
+@register
+class ImStfPso(ImStf):
+    """STF whose R_s, L_s, J are tracked online by the dynamic PSO (``pso.ImParamTracker``).
+
+    A round runs every ``tuning.pso.period`` accepted samples once ``window`` samples are
+    recorded, on the last ``window`` samples (never on a window spanning a `coast` gap).
+    ``mode="sync"``: inline, deterministic (step and run_batch give the same results);
+    ``mode="thread"``: a worker thread (the numba round runs without the GIL), the result
+    applied at the first sample after it finishes; a round due while the worker is still busy
+    is dropped and counted (``dropped_rounds``). run_batch always runs rounds inline, like sync.
+    ``tuning.pso.mode = "auto"`` (default): thread when created for real time (``create``'s
+    default), sync otherwise. ``set_tracking(False)`` stops the rounds (the parameters stay at
+    their last tracked values); tracking is on after construction and kept over ``reset``.
+    """
+
+    name = "stf-pso"
+    _tracking = True  # has a tracker (the service reads it); `tracking` says whether it is on
+
+    def __init__(self, params: InductionMachineParams, T_s: float, tuning: ImFilterTuning | None = None, *,
+                 realtime: bool = False) -> None:
+        super().__init__(params, T_s, tuning, realtime=realtime)
+        self.tuning.pso.validate()
+        m = self.tuning.pso.mode
+        self._mode = ("thread" if self.realtime else "sync") if m == "auto" else m
+        self._tracking_on = True
+        self.tracker = ImParamTracker(self.tuning.pso, self._mode)
+        self._win = np.zeros_like(self.hist)
+        self.skipped_rounds = 0
+
+    def reset(self, x0=None) -> None:
+        super().reset(x0)
+        if self.tracker is not None:
+            self.tracker.close()
+            self.tracker = ImParamTracker(self.tuning.pso, self._mode)
+
+    @property
+    def tracking(self) -> bool:
+        return self._tracking_on
+
+    def set_tracking(self, on: bool) -> bool:
+        self._tracking_on = bool(on)
+        if not self._tracking_on and self.tracker is not None:
+            self.tracker.poll()  # a round already in flight is not taken up
+        return self._tracking_on
+
+    @property
+    def dropped_rounds(self) -> int:
+        """Thread mode: rounds due while the worker was still busy (snapshot dropped)."""
+        return self.tracker.dropped if self.tracker is not None else 0
+
+    @property
+    def mode(self) -> str:
+        return self.tracker.mode
+
+    @mode.setter
+    def mode(self, value: str) -> None:
+        if value not in ("sync", "thread"):
+            raise ConfigError(f"stf-pso mode must be 'sync' or 'thread', got {value!r}")
+        self._mode = value
+        self.tracker.mode = value
+
+    def _window(self) -> np.ndarray:
+        r = int(self.st[K.ST_HIDX])
+        n = self.hist.shape[0]
+        self._win[: n - r] = self.hist[r:]
+        self._win[n - r:] = self.hist[:r]
+        return self._win
+
+    def _next_round(self) -> int:
+        s = self.tuning.pso
+        # warm-up: the whole window after the flux has converged (5 T_r) and the filter is VALID
+        warm = s.window + int(round(5.0 * self.params.T_r / self.T_s))
+        # after a coast gap the ring holds non-contiguous samples until a whole window has passed
+        return max(warm, self._rounds_at + s.period, int(self.st[K.ST_GAP_AT]) + s.window)
+
+    def _round_due(self) -> bool:
+        return self._tracking_on and int(self.st[K.ST_HCNT]) >= self._next_round()
+
+    def _filter_ok(self) -> bool:
+        # VALID or DEGRADED: a parameter change is what drives the NIS out of band, and
+        # exactly then the tracker must keep running (gating on VALID would lock it out)
+        return self.st[K.ST_HEALTH] in (K.VALID, K.DEGRADED)
+
+    def _start_round(self, sync: bool) -> None:
+        self._rounds_at = int(self.st[K.ST_HCNT])
+        if not self._filter_ok() or (self.st[K.ST_SPEED_REF] == 2.0 and self.tuning.pso.estimate_ref == "hold"):
+            self.skipped_rounds += 1
+            return
+        anchor = np.array([self.p[P_RS], self.p[P_LS], self.p[P_J]])
+        disc = int(self.cfg[K.CF_DISC])
+        hcnt = int(self.st[K.ST_HCNT])
+        if sync:
+            res = self.tracker.run_round(self._window(), self.p, anchor, disc, hcnt, self.mem)
+            if res is not None:
+                self.tracker.last_fitness = res.fitness
+                self._adopt(res)
+        else:
+            self.tracker.submit(self._window(), self.p, anchor, disc, hcnt, self.mem)
+
+    def _adopt(self, res) -> None:
+        """Take up a round's parameters, and with them the state the filter would have now had
+        it run with them since the window start (`pso.RoundResult`): a parameter step leaves the
+        state fitted to the old parameters, and its correction is a speed transient (measured:
+        0.6 rad/s at 2 rad/s after an R_s step of 20 %) that a sensorless loop may not survive.
+        Sync mode: the re-filtered state and covariance as they are. Thread mode (the filter has
+        moved on since the snapshot): the correction carried over, the rotor flux by the complex
+        ratio new/old (it turns with the field), the other states by their difference."""
+        self.set_tracked(*res.theta)
+        if res.x_new is None or int(self.st[K.ST_GAP_AT]) > res.hcnt:
+            return
+        x = self.st[K.ST_X:K.ST_X + 6]
+        if int(self.st[K.ST_HCNT]) == res.hcnt:
+            x[:] = res.x_new
+            self.P[:] = res.P_new
+            return
+        xo, xn = res.x_old, res.x_new
+        zo = complex(xo[2], xo[3])
+        if abs(zo) > 0.0:
+            z = complex(xn[2], xn[3]) / zo * complex(x[2], x[3])
+            x[2], x[3] = z.real, z.imag
+        for i in (0, 1, 4, 5):
+            x[i] += xn[i] - xo[i]
+
+    @property
+    def tracker_status(self) -> dict[str, int | str]:
+        """The tracker's counters: rounds run, rejected (R_s, L_s kept: no significant improvement
+        on the newest samples), limited (trust region), deferred (too few samples since a change
+        point), changes (parameter changes detected), dropped (thread mode, worker busy), skipped
+        (filter not converged or no encoder reference), and the speed reference in use."""
+        st = self.tracker.status()
+        st["rounds_skipped"] = self.skipped_rounds
+        st["speed_ref"] = _SPEED_REF[int(self.st[K.ST_SPEED_REF])].value
+        return st
+
+    def _after_accepted(self) -> None:
+        tr = self.tracker
+        if tr.mode == "thread":
+            res = tr.poll()
+            if res is not None and self._tracking_on:
+                self._adopt(res)
+        if self._round_due():
+            self._start_round(sync=tr.mode == "sync")
+
+    def _run_chunks(self, i_s, u_s, w_enc, out, R_s, L_s, J) -> None:
+        n = i_s.shape[0]
+        k = 0
+        while k < n:
+            need = max(1, self._next_round() - int(self.st[K.ST_HCNT]))
+            stop = min(n, k + need)
+            K.filter_run(self.st, self.P, self.scr, self.cfg, self.p, self.hist, i_s, u_s, w_enc, k, stop, out)
+            R_s[k:stop], L_s[k:stop], J[k:stop] = self.p[P_RS], self.p[P_LS], self.p[P_J]
+            k = stop
+            if self._round_due() and out[stop - 1, K.O_CODE] == 0:
+                self._start_round(sync=True)
+                # step() reports the parameters taken up after this sample's round
+                R_s[stop - 1], L_s[stop - 1], J[stop - 1] = self.p[P_RS], self.p[P_LS], self.p[P_J]
+
+    def close(self) -> None:
+        if self.tracker is not None:
+            self.tracker.close()
+
+
+# Default rule: the algorithm best overall with no catastrophic segment (never more than ~2x the
+# EKF's speed RMS in any segment) on im-stf-paper, im-load-step, im-low-speed-reversal, sensored
+# and sensorless. With the guarded tracker (change-point window restart, trust region, candidates
+# judged on unseen samples, re-filtered state) stf-pso is at most 1.04x the EKF in every segment
+# (the +10 rad/s segment of the reversal, sensorless) and 0.04x..0.76x elsewhere; before the guard
+# a round across the R_s/J jump diverged the sensorless loop (377 rad/s RMS at 2 rad/s). Without an
+# encoder speed its rounds are held (estimate_ref "hold"): it is then the STF with nominal parameters.
+set_default("induction", "stf-pso")

@@ -1,0 +1,817 @@
+"""Dynamic particle-swarm tracking of R_s, L_s, J for the induction-machine STF (``stf-pso``).
+
+The swarm (the paper's: 50 particles, 200 iterations, inertia w 0.9 -> 0.4, c1 = c2 = 2.05,
+constriction chi = 2/|2 - phi - sqrt(phi^2 - 4 phi)| = 0.7298, penalty gamma = 0.2) searches
+theta = (R_s, L_s, J) inside bounds derived from the nominal values (0.5x .. 2x)::
+
+    v = chi (w v + c1 r1 (p_i - x) + c2 r2 (p_g - x)),  v clamped to [-v_max, v_max],
+    x = clamp(x + v, lo, hi)
+
+Fitness over a moving window of N samples (rows 0..N-1 of the filter's history: voltage,
+measured current, speed reference, the filter's posterior state)::
+
+    f(theta) = sum_k |i_s(k) - i_s_hat(k)|^2 / s_i^2
+             + gamma * min_tau sum_k (w_ref(k) - w_hat(k; tau))^2 / s_w^2
+             + sum_j ((theta_j - theta_now_j) / (prior_std theta_nom_j))^2
+
+- i_s_hat: the adjustable electrical model (currents and rotor flux) with the candidate R_s,
+  L_s, simulated open loop on the recorded voltages from the filter's posterior current and
+  flux at the window start, driven by the speed reference (encoder speed where the samples
+  carry one, else the filter's estimate; ``Estimate.speed_ref`` says which). Feeding the
+  reference speed, not a simulated one, keeps the electrical fit free of J.
+- w_hat: the mechanical model with the candidate J on the simulated torque,
+  w_hat(k) = w_ref(0) + T n_p / J sum_{j<k} (tau_M_hat(j) - tau - B w_ref(j)/n_p); the constant
+  load tau over the window is estimated jointly in closed form (linear least squares), so J is
+  judged only on how the speed follows *changes* of the torque (acceleration against a known
+  load is the only place J shows; a constant-torque ramp fits any J with a matching tau).
+- s_i (the current-sensor noise std) and s_w (speed-reference scale) make both terms
+  dimensionless, so gamma keeps the paper's meaning of a relative weight.
+- The prior keeps the estimate where it is when the window does not inform a parameter (J at
+  constant speed): its weight is ~1 for a 10 % move, negligible against an informative window
+  (a 1 % R_s error costs ~10^2 in the current term at rated current).
+
+Dynamic: each round first re-evaluates every personal best and the global best on the new
+window, then iterates; the swarm's positions and velocities carry over between rounds. The
+current parameters are particle 0's memory (a round never returns a worse point than them),
+and 20 % of the swarm restarts at random points each round (random immigrants: a swarm that
+has converged onto one point cannot see a jump otherwise).
+Deterministic for a seed: the random numbers come from one seeded numpy Generator.
+
+Adoption is guarded (``ImParamTracker.run_round``): a change test restarts the window at a
+parameter change (no round fits one parameter set to data from both sides of a jump), a trust
+region limits each round's step, a round's answer is taken up only once the next round has
+found it significantly better on samples it had not seen, and the filter takes up with the new
+parameters the state it would have had with them since the window start (re-filtered). Measured
+on im-stf-paper before the guard: a round across the R_s/J jump returned R_s +33 %, L_s +16 %
+(sigma L_s +100 %), a 1.2 rad/s speed spike sensored, divergence sensorless.
+
+Runs beside the filter: ``ImParamTracker`` in ``mode="thread"`` hands window snapshots to a
+worker thread (the numba kernel releases the GIL) and the filter polls for results between
+samples; ``mode="sync"`` runs the round inline every ``period`` samples (deterministic, used by
+tests, replay and the offline runner).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from fluxtrack.estimators.im import kernels as K
+from fluxtrack.estimators.im.model import P_B, P_J, P_LM, P_LR, P_LS, P_NP, P_RR, P_RS, P_TS
+from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.machines import InductionMachineParams
+
+
+@dataclass(frozen=True)
+class PsoSettings:
+    """Swarm and window settings (the paper's defaults). Parameter order (R_s, L_s, J).
+
+    window, period: samples in the fitness window and between rounds; lo, hi: bounds (ohm,
+    H, kg m^2); v_frac: v_max as a fraction of (hi - lo); i_scale (A), w_scale (electrical
+    rad/s): normalisation of the two fitness terms; prior_std: relative prior width per
+    round; immigrants: fraction of the swarm restarted at random points each round; fit_psi0:
+    fit the window's initial rotor flux (closed form) instead of trusting the filter's; j_min_dw:
+    J is taken up only from windows whose speed reference spans at least this much (electrical
+    rad/s; 0: always); estimate_ref: without an encoder speed the reference is the filter's own
+    estimate, which depends on the tracked parameters (R_s and speed are jointly unobservable
+    near standstill): "hold" skips those rounds (measured: "track" diverges on im-stf-paper),
+    "track" runs them anyway; mode: "sync" (rounds inline: deterministic, blocks the sample
+    loop ~0.17 s per round), "thread" (a worker thread: the real-time choice) or "auto" (thread
+    for an estimator created for real time, sync otherwise: ``base.create(..., realtime=)``);
+    parallel: prange over the particles.
+
+    Adoption guard (``ImParamTracker.run_round``; all three derived, none per scenario):
+    scale: the parameters' own scales (R_s, sigma L_s, J): L_s enters the model only through the
+    leakage sigma L_s = L_s - L_m^2 / L_r, so its steps are measured against that (0: nominal);
+    step_frac: trust region, the largest step of one round per scale (the whole step vector is
+    shortened, keeping its direction); accept_alpha: a round's R_s, L_s are taken up only if they
+    explain the newest ``period`` samples better than the current ones with this significance
+    (likelihood ratio, chi-square with 2 dof, on the residual level of the new fit); change_alpha:
+    false-alarm probability of the change test: the current parameters' per-sample residual on
+    the newest ``period`` samples against the older part of the window (an F test); on a change
+    the window restarts at the change point (located to ``period / 5`` samples) and no round
+    runs before ``period`` samples after it are recorded.
+    """
+
+    n_particles: int = 50
+    iter_max: int = 200
+    w_max: float = 0.9
+    w_min: float = 0.4
+    c1: float = 2.05
+    c2: float = 2.05
+    gamma: float = 0.2
+    window: int = 1000
+    period: int = 250
+    lo: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    hi: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    nominal: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    v_frac: float = 0.2
+    i_scale: float = 1.0
+    w_scale: float = 1.0
+    prior_std: float = 0.1
+    immigrants: float = 0.2
+    fit_psi0: bool = True
+    j_min_dw: float = 0.0
+    estimate_ref: str = "hold"
+    seed: int = 0
+    mode: str = "auto"
+    parallel: bool = False
+    scale: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    step_frac: float = 0.1
+    accept_alpha: float = 0.01
+    change_alpha: float = 1e-6
+
+    @property
+    def chi(self) -> float:
+        phi = self.c1 + self.c2
+        return 2.0 / abs(2.0 - phi - math.sqrt(phi * phi - 4.0 * phi))
+
+    def validate(self) -> None:
+        if self.n_particles < 2 or self.iter_max < 1:
+            raise ConfigError("pso: need at least 2 particles and 1 iteration")
+        if self.c1 + self.c2 <= 4.0:
+            raise ConfigError("pso: c1 + c2 must exceed 4 for the constriction factor")
+        if self.window < 10 or self.period < 1:
+            raise ConfigError("pso: window must be >= 10 samples and period >= 1")
+        if self.estimate_ref not in ("hold", "track"):
+            raise ConfigError(f"pso.estimate_ref must be 'hold' or 'track', got {self.estimate_ref!r}")
+        if self.mode not in ("auto", "sync", "thread"):
+            raise ConfigError(f"pso.mode must be 'auto', 'sync' or 'thread', got {self.mode!r}")
+        for a, b in zip(self.lo, self.hi):
+            if not 0.0 < a < b:
+                raise ConfigError("pso: bounds must satisfy 0 < lo < hi")
+        if not (math.isfinite(self.step_frac) and self.step_frac > 0.0):
+            raise ConfigError(f"pso.step_frac must be a positive number, got {self.step_frac!r}")
+        for name in ("accept_alpha", "change_alpha"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0.0 < v < 1.0):
+                raise ConfigError(f"pso.{name} must be a probability in (0, 1), got {v!r}")
+        if len(self.scale) != 3 or min(self.scale) < 0.0:
+            raise ConfigError("pso.scale needs three non-negative values (R_s, sigma L_s, J)")
+
+    @property
+    def step_scale(self) -> tuple[float, float, float]:
+        """Scales of the trust region (ohm, H, kg m^2): ``scale``, or the nominal values."""
+        return tuple(c if c > 0.0 else n for c, n in zip(self.scale, self.nominal))
+
+
+def default_pso_settings(params: InductionMachineParams | None, T_s: float, sig_i: float) -> PsoSettings:
+    """The paper's swarm, bounds 0.5x..2x the nominal (R_s, L_s, J) (L_s: at least the value where
+    sigma is half the nominal), window N = 1000 samples,
+    a round every N/4 samples (overlapping windows: a parameter jump is seen 4x sooner than with
+    one round per window; measured on im-stf-paper: R_s settles in 0.10 s instead of 0.17 s),
+    s_i = the current-sensor noise std (A), s_w = 1 % of the rated electrical speed (rad/s);
+    trust-region scales R_s, sigma L_s (the leakage: the only way L_s enters the model with L_m,
+    L_r fixed), J, a step of at most 10 % of them per round (R_s 20 % off, its temperature range
+    in the filter tuning, is followed in two rounds)."""
+    if params is None:
+        return PsoSettings()
+    nom = (params.R_s, params.L_s, params.J)
+    r = params.nominal()
+    w_m_n = r.w_M_n * params.n_p
+    s = PsoSettings()
+    # J shows only where the drive accelerates the rotor: a window must see at least the speed
+    # change the rated torque makes over a quarter of it (load steps under speed control move the
+    # speed far less, and a constant-load fit would read them as inertia)
+    j_min_dw = params.n_p * r.tau_n * s.window * T_s / (4.0 * params.J)
+    # with L_m and L_r fixed, L_s < L_m^2 / L_r would make sigma negative (no machine): the lower
+    # L_s bound keeps at least half the nominal leakage, sigma >= sigma_n / 2
+    lo = [0.5 * v for v in nom]
+    lo[1] = max(lo[1], params.L_m**2 / (params.L_r * (1.0 - 0.5 * params.sigma)))
+    return PsoSettings(
+        lo=tuple(lo), hi=tuple(2.0 * v for v in nom), nominal=nom,
+        i_scale=float(sig_i), w_scale=0.01 * w_m_n, j_min_dw=float(j_min_dw),
+        scale=(params.R_s, params.sigma * params.L_s, params.J),
+    )
+
+
+# --- compiled fitness and round ---------------------------------------------------------------
+# cfg vector of the round
+C_GAMMA, C_IS2, C_WS2, C_PRIOR, C_DISC, C_CHI, C_WMAX, C_WMIN, C_C1, C_C2 = range(10)
+C_PSI0 = 10  # 1: fit the window's initial rotor flux (closed form, see fitness)
+C_IT0, C_ITN = 11, 12  # first iteration of this call, iterations of the whole round (inertia schedule)
+N_C = 13
+
+
+@njit(cache=True, nogil=True)
+def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarray, n: int,
+            cfg: np.ndarray, anchor: np.ndarray, nom: np.ndarray) -> float:
+    """Fitness of (R_s, L_s, J) = (th0, th1, th2) on the window rows win[0:n] (im_kernels.H_*
+    columns: u_a u_b i_a i_b w_ref x0..x5). Allocation-free.
+
+    With cfg[C_PSI0] the window's initial rotor flux is fitted too, in closed form: with the
+    speed sequence given the electrical model is linear in (i, psi), so the simulated current is
+    i_hat(k) + G(k) d for a start-flux correction d, G(k) = d i_hat(k) / d psi_r_ab(0) propagated
+    beside the model (forward Euler: a sensitivity needs no second-order accuracy). The best d
+    leaves the residual sum |e|^2 - b^T A^-1 b, A = sum G^T G, b = sum G^T e."""
+    R_s, L_s, J = th0, th1, th2
+    R_r, L_r, L_m, n_p, B, T = pfix[P_RR], pfix[P_LR], pfix[P_LM], pfix[P_NP], pfix[P_B], pfix[P_TS]
+    sig = 1.0 - L_m * L_m / (L_s * L_r)
+    sLs = sig * L_s
+    eta = L_m / (sLs * L_r)
+    xi = (R_s * L_r * L_r + R_r * L_m * L_m) / (sLs * L_r * L_r)
+    itr = R_r / L_r
+    etr = eta * itr
+    lmtr = L_m * itr
+    isl = 1.0 / sLs
+    kt = 1.5 * n_p * L_m / L_r
+    heun = cfg[C_DISC] != 0.0
+    ia, ib, pa, pb = win[0, 5], win[0, 6], win[0, 7], win[0, 8]
+    w0 = win[0, 4]
+    e_i = 0.0
+    S = 0.0  # torque integral
+    srr = 0.0
+    srb = 0.0
+    sbb = 0.0
+    g = T * n_p / J
+    h = 0.5 * T
+    fit_psi0 = cfg[C_PSI0] != 0.0
+    b0 = 0.0  # b = sum_k G_k^T e_k, A = sum_k G_k^T G_k (initial-flux projection)
+    b1 = 0.0
+    a00 = 0.0
+    a01 = 0.0
+    a11 = 0.0
+    # sensitivity states to psi_a(0) (x*) and psi_b(0) (y*)
+    xia, xib, xpa, xpb = 0.0, 0.0, 1.0, 0.0
+    yia, yib, ypa, ypb = 0.0, 0.0, 0.0, 1.0
+    for k in range(1, n):
+        w = win[k - 1, 4]
+        S += kt * (pa * ib - pb * ia) - B * w / n_p
+        ua, ub = win[k, 0], win[k, 1]
+        d0 = -xi * ia + etr * pa + eta * w * pb + isl * ua
+        d1 = -xi * ib + etr * pb - eta * w * pa + isl * ub
+        d2 = lmtr * ia - itr * pa - w * pb
+        d3 = lmtr * ib - itr * pb + w * pa
+        if heun:
+            ja, jb, qa, qb = ia + T * d0, ib + T * d1, pa + T * d2, pb + T * d3
+            e0 = -xi * ja + etr * qa + eta * w * qb + isl * ua
+            e1 = -xi * jb + etr * qb - eta * w * qa + isl * ub
+            e2 = lmtr * ja - itr * qa - w * qb
+            e3 = lmtr * jb - itr * qb + w * qa
+            ia += h * (d0 + e0)
+            ib += h * (d1 + e1)
+            pa += h * (d2 + e2)
+            pb += h * (d3 + e3)
+        else:
+            ia += T * d0
+            ib += T * d1
+            pa += T * d2
+            pb += T * d3
+        ea = win[k, 2] - ia
+        eb = win[k, 3] - ib
+        e_i += ea * ea + eb * eb
+        if fit_psi0:
+            wp = win[k - 1, 4]
+            q0 = -xi * xia + etr * xpa + eta * wp * xpb
+            q1 = -xi * xib + etr * xpb - eta * wp * xpa
+            q2 = lmtr * xia - itr * xpa - wp * xpb
+            q3 = lmtr * xib - itr * xpb + wp * xpa
+            xia += T * q0
+            xib += T * q1
+            xpa += T * q2
+            xpb += T * q3
+            q0 = -xi * yia + etr * ypa + eta * wp * ypb
+            q1 = -xi * yib + etr * ypb - eta * wp * ypa
+            q2 = lmtr * yia - itr * ypa - wp * ypb
+            q3 = lmtr * yib - itr * ypb + wp * ypa
+            yia += T * q0
+            yib += T * q1
+            ypa += T * q2
+            ypb += T * q3
+            b0 += xia * ea + xib * eb
+            b1 += yia * ea + yib * eb
+            a00 += xia * xia + xib * xib
+            a01 += xia * yia + xib * yib
+            a11 += yia * yia + yib * yib
+        r = win[k, 4] - (w0 + g * S)
+        b = g * k
+        srr += r * r
+        srb += r * b
+        sbb += b * b
+    e_w = srr - srb * srb / sbb if sbb > 0.0 else srr
+    if fit_psi0:
+        det = a00 * a11 - a01 * a01
+        if det > 1e-12 * a00 * a11:
+            # least-squares initial-flux correction: the residual left after the best psi_r(0)
+            e_i -= (a11 * b0 * b0 - 2.0 * a01 * b0 * b1 + a00 * b1 * b1) / det
+    if not math.isfinite(e_i) or not math.isfinite(e_w):
+        return 1e300
+    f = e_i / cfg[C_IS2] + cfg[C_GAMMA] * e_w / cfg[C_WS2]
+    ps = cfg[C_PRIOR]
+    if ps > 0.0:
+        d = (th0 - anchor[0]) / (ps * nom[0])
+        f += d * d
+        d = (th1 - anchor[1]) / (ps * nom[1])
+        f += d * d
+        d = (th2 - anchor[2]) / (ps * nom[2])
+        f += d * d
+    return f
+
+
+def _pso_round_impl(pos, vel, pbest, pbest_f, gbest, fbuf, r1, r2, lo, hi, vmax, cfg, pfix, win, n,
+                    anchor, nom):
+    S = pos.shape[0]
+    iters = r1.shape[0]
+    # re-evaluate the remembered bests on the new window (dynamic optimisation)
+    for i in prange(S):
+        pbest_f[i] = fitness(pbest[i, 0], pbest[i, 1], pbest[i, 2], pfix, win, n, cfg, anchor, nom)
+    gi = 0
+    for i in range(S):
+        if pbest_f[i] < pbest_f[gi]:
+            gi = i
+    gf = pbest_f[gi]
+    for d in range(3):
+        gbest[d] = pbest[gi, d]
+    chi, c1, c2 = cfg[C_CHI], cfg[C_C1], cfg[C_C2]
+    wmax, wmin = cfg[C_WMAX], cfg[C_WMIN]
+    it0, itn = cfg[C_IT0], cfg[C_ITN]
+    for it in range(iters):
+        w = wmax - (wmax - wmin) * (it0 + it) / itn
+        for i in prange(S):
+            for d in range(3):
+                v = chi * (w * vel[i, d] + c1 * r1[it, i, d] * (pbest[i, d] - pos[i, d])
+                           + c2 * r2[it, i, d] * (gbest[d] - pos[i, d]))
+                if v > vmax[d]:
+                    v = vmax[d]
+                elif v < -vmax[d]:
+                    v = -vmax[d]
+                vel[i, d] = v
+                x = pos[i, d] + v
+                if x > hi[d]:
+                    x = hi[d]
+                elif x < lo[d]:
+                    x = lo[d]
+                pos[i, d] = x
+            fbuf[i] = fitness(pos[i, 0], pos[i, 1], pos[i, 2], pfix, win, n, cfg, anchor, nom)
+        # synchronous best update after the particle loop: deterministic with prange
+        for i in range(S):
+            if fbuf[i] < pbest_f[i]:
+                pbest_f[i] = fbuf[i]
+                for d in range(3):
+                    pbest[i, d] = pos[i, d]
+                if fbuf[i] < gf:
+                    gf = fbuf[i]
+                    for d in range(3):
+                        gbest[d] = pos[i, d]
+    return gf
+
+
+pso_round = njit(cache=True, nogil=True)(_pso_round_impl)
+pso_round_parallel = njit(cache=True, nogil=True, parallel=True)(_pso_round_impl)
+
+
+class Swarm:
+    """Swarm state and one seeded Generator; ``round(win, pfix, anchor)`` -> (theta, fitness)."""
+
+    def __init__(self, s: PsoSettings, seed: int | None = None) -> None:
+        s.validate()
+        self.s = s
+        self.rng = np.random.default_rng(s.seed if seed is None else seed)
+        S = s.n_particles
+        self.lo = np.array(s.lo, float)
+        self.hi = np.array(s.hi, float)
+        self.nom = np.array(s.nominal, float)
+        self.vmax = s.v_frac * (self.hi - self.lo)
+        self.pos = np.empty((S, 3))
+        self.vel = np.empty((S, 3))
+        self.pbest = np.empty((S, 3))
+        self.pbest_f = np.full(S, np.inf)
+        self.gbest = np.empty(3)
+        self.fbuf = np.empty(S)
+        self.r1 = np.empty((s.iter_max, S, 3))
+        self.r2 = np.empty((s.iter_max, S, 3))
+        self.cfg = np.zeros(N_C)
+        self.cfg[C_GAMMA] = s.gamma
+        self.cfg[C_IS2] = s.i_scale**2
+        self.cfg[C_WS2] = s.w_scale**2
+        self.cfg[C_PRIOR] = s.prior_std
+        self.cfg[C_CHI] = s.chi
+        self.cfg[C_WMAX], self.cfg[C_WMIN] = s.w_max, s.w_min
+        self.cfg[C_C1], self.cfg[C_C2] = s.c1, s.c2
+        self.cfg[C_PSI0] = 1.0 if s.fit_psi0 else 0.0
+        self.started = False
+        self.rounds = 0
+
+    def _start(self, anchor: np.ndarray) -> None:
+        S = self.s.n_particles
+        self.pos[:] = self.lo + (self.hi - self.lo) * self.rng.random((S, 3))
+        self.pos[0] = np.clip(anchor, self.lo, self.hi)  # one particle at the current estimate
+        self.vel[:] = self.vmax * (2.0 * self.rng.random((S, 3)) - 1.0) * 0.1
+        self.pbest[:] = self.pos
+        self.started = True
+
+    def round(self, win: np.ndarray, pfix: np.ndarray, anchor: np.ndarray, disc: int) -> tuple[np.ndarray, float]:
+        """One dynamic round on the window rows ``win`` (N x N_H); anchor: current (R_s, L_s, J)."""
+        anchor = np.ascontiguousarray(anchor, dtype=float)
+        if not self.started:
+            self._start(anchor)
+        # the current parameters compete as particle 0's memory: a round never returns a
+        # point worse than them on this window (the filter keeps its parameters if nothing fits better)
+        self.pbest[0] = np.clip(anchor, self.lo, self.hi)
+        # random immigrants: a converged swarm has collapsed onto one point and would never see
+        # a parameter jump, so a fraction of it restarts at random points every round
+        n_imm = int(round(self.s.immigrants * self.s.n_particles))
+        if self.rounds > 0 and n_imm > 0:
+            S = self.s.n_particles
+            idx = 1 + (np.arange(n_imm) + self.rounds * n_imm) % (S - 1)
+            self.pos[idx] = self.lo + (self.hi - self.lo) * self.rng.random((n_imm, 3))
+            self.vel[idx] = 0.0
+            self.pbest[idx] = self.pos[idx]
+        self.rng.random(out=self.r1)
+        self.rng.random(out=self.r2)
+        self.cfg[C_DISC] = float(disc)
+        n = win.shape[0]
+        fn = pso_round_parallel if self.s.parallel else pso_round
+        self.cfg[C_IT0], self.cfg[C_ITN] = 0.0, float(self.s.iter_max)
+        gf = fn(self.pos, self.vel, self.pbest, self.pbest_f, self.gbest, self.fbuf, self.r1, self.r2,
+                self.lo, self.hi, self.vmax, self.cfg, pfix, win, n, anchor, self.nom)
+        self.rounds += 1
+        theta = self.gbest.copy()
+        if self.s.j_min_dw > 0.0 and np.ptp(win[:, 4]) < self.s.j_min_dw:
+            theta[2] = anchor[2]  # J is not observable in this window: keep it
+        return theta, float(gf)
+
+
+RATIO_HISTORY = 8  # rounds whose residual ratios calibrate the change test (~ window / period x 2)
+CHANGE_SIGMAS = 3.0  # a change is a ratio this many robust sigmas beyond the recent ones
+
+
+def _mem_views(m: np.ndarray):
+    """numpy views (st, P, scr, cfg, p, hist) of a filter memory array (im_kernels.M_* layout)."""
+    n_hist = (m.shape[0] - K.M_HIST) // K.N_H
+    return (m[K.M_ST:K.M_P], m[K.M_P:K.M_SCR].reshape(6, 6), m[K.M_SCR:K.M_CF].reshape(K.N_SCR, 6, 6),
+            m[K.M_CF:K.M_PAR], m[K.M_PAR:K.M_HIST], m[K.M_HIST:K.M_HIST + n_hist * K.N_H].reshape(n_hist, K.N_H))
+
+
+@dataclass(frozen=True)
+class RoundResult:
+    """What one guarded round hands to the filter.
+
+    theta: the parameters to take up (R_s ohm, L_s H, J kg m^2; the current ones where the round
+    was rejected); theta_pso: the swarm's best before the guard; accepted: R_s, L_s passed the
+    acceptance test; limited: the trust region shortened the step; rows: samples in the window
+    the swarm saw (after a change point: only those after it); change_at: absolute sample count
+    of a change point found by this round (None: none). Where theta differs from the current
+    parameters and the filter's memory came with the snapshot: x_new, P_new are the state and
+    covariance at the window's last row (absolute count hcnt - 1) of the filter re-run with
+    theta from the last change point (else the window start), x_old the recorded state there."""
+
+    theta: np.ndarray
+    theta_pso: np.ndarray
+    fitness: float
+    accepted: bool
+    limited: bool
+    rows: int
+    change_at: int | None = None
+    hcnt: int = 0
+    x_old: np.ndarray | None = None
+    x_new: np.ndarray | None = None
+    P_new: np.ndarray | None = None
+
+
+class ImParamTracker:
+    """Runs guarded swarm rounds on window snapshots, inline (``sync``) or in a worker thread.
+
+    ``submit(win, pfix, anchor, disc, hcnt)`` starts a round (thread mode: if the worker is
+    idle, else the snapshot is dropped and counted in ``dropped``; sync mode: runs now); hcnt is
+    the absolute count of samples recorded up to the window's last row. ``poll()`` returns the
+    newest finished `RoundResult` once, or None. Results are handed over through a one-slot
+    mailbox; the filter applies them between samples. ``run_round`` is the guarded round:
+
+    1. change test: the remembered best (the previous round's answer) is simulated open loop
+       over the window since the last change point, as the fitness does; over a parameter
+       change the simulation drifts off the measurement from the change point on. The residual
+       per sample of the newest ``period`` samples against that of the older rows must exceed
+       the F quantile at ``change_alpha`` and be an outlier among the last ``RATIO_HISTORY``
+       rounds' ratios (``CHANGE_SIGMAS`` robust sigmas: the residual is not white, model errors
+       such as dead time move the ratio); prefix residuals locate the change to ``period / 5``
+       samples. The window then restarts there, so no round fits one parameter set to data from
+       both sides of a jump; fewer than ``period`` samples since the change point defer the
+       round (``rounds_deferred``), and the previous round's candidate is dropped.
+    2. acceptance: the previous round's candidate is judged on the newest ``period`` samples,
+       which it has not seen: taken up only if they are explained significantly better than by
+       the current R_s, L_s (likelihood ratio on their share of the window's current residual,
+       chi-square 2 dof at ``accept_alpha``, on the candidate's residual level); otherwise the
+       current ones are kept (``rounds_rejected``). J is judged the same way on the speed term
+       of the whole window (the newest block alone rarely accelerates the rotor; the swarm moves
+       J only on windows that show it: ``j_min_dw``).
+    3. the swarm round on the window since the last change point, from the parameters taken up.
+    4. trust region: the swarm's step is shortened (direction kept) until no parameter moves
+       more than ``step_frac`` of its scale (R_s, sigma L_s, J) (``rounds_limited``): that is
+       the next candidate.
+    5. with ``mem`` (the filter's memory), when the parameters change: the filter re-run over
+       the window with them (``RoundResult.x_new``): the state to take up with them.
+    """
+
+    def __init__(self, s: PsoSettings, mode: str | None = None) -> None:
+        self.s = s
+        self.swarm = Swarm(s)
+        mode = s.mode if mode is None else mode
+        self.mode = "sync" if mode == "auto" else mode  # a tracker on its own: deterministic
+        self._result: RoundResult | None = None
+        self._lock = threading.Lock()
+        self._busy = threading.Event()
+        self._job: tuple | None = None
+        self._wake = threading.Event()
+        self._stop = False
+        self._thread: threading.Thread | None = None
+        self.dropped = 0
+        self.last_fitness = math.nan
+        self.rounds_rejected = 0
+        self.rounds_limited = 0
+        self.rounds_deferred = 0
+        self.changes = 0
+        self.change_at: int | None = None  # absolute sample count of the last change point
+        # residual-only fitness (no prior, no speed term) for the change and acceptance tests
+        self._cfg_i = self.swarm.cfg.copy()
+        self._cfg_i[C_GAMMA] = 0.0
+        self._cfg_i[C_PRIOR] = 0.0
+        self._step = s.step_frac * np.array(s.step_scale, float)
+        self._sub = max(10, s.period // 5)
+        self._thr_cache: dict[tuple[int, int], float] = {}
+        self._ratio_hist: list[float] = []  # log residual ratios of the last rounds
+        self._last_ratio = math.nan
+        self._chi2_accept = -2.0 * math.log(s.accept_alpha)  # chi-square, 2 dof
+        from scipy.special import chdtri  # = chi2.ppf(1 - q, k); lighter import than scipy.stats
+
+        self._chi2_accept_j = float(chdtri(1, s.accept_alpha))
+        # speed term only (the current term scaled away), no prior: J's acceptance
+        self._cfg_w = self.swarm.cfg.copy()
+        self._cfg_w[C_IS2] = math.inf
+        self._cfg_w[C_PRIOR] = 0.0
+        self._pending: np.ndarray | None = None  # the last round's candidate, judged next round
+        self.log: list[dict] | None = None  # set to [] to record every round's decision
+
+    # --- the guarded round ---------------------------------------------------------------
+    def _cost(self, th: np.ndarray, pfix: np.ndarray, w: np.ndarray, disc: int) -> float:
+        """Current residual sum / s_i^2 of th on the rows w (from the posterior at w[0])."""
+        self._cfg_i[C_DISC] = float(disc)
+        return fitness(th[0], th[1], th[2], pfix, w, w.shape[0], self._cfg_i, th, self.swarm.nom)
+
+    def _per_sample(self, th, pfix, w, disc) -> float:
+        return self._cost(th, pfix, w, disc) / max(1, w.shape[0] - 1)
+
+    def _find_change(self, win, n0, pfix, anchor, disc) -> int | None:
+        """Row of a change point within the newest ``period`` rows of win[n0:], or None.
+
+        The current parameters are simulated open loop over the window from its first row (as
+        the fitness does): over a parameter change the simulation drifts off the measurement
+        from the change point on, so the residual per sample of the newest block, against that
+        of the older rows, tells a change (an F test), and the prefix residuals locate it."""
+        B = self.s.period
+        w = win[n0:]
+        N = w.shape[0]
+        if N < 2 * B:
+            return None  # no older block since the last change point to compare with
+        c_old = self._cost(anchor, pfix, w[:N - B], disc)
+        c_all = self._cost(anchor, pfix, w, disc)
+        ref = c_old / (N - B - 1)
+        new = (c_all - c_old) / B
+        if not (ref > 0.0 and new > 0.0):
+            return None
+        ratio = new / ref
+        self._last_ratio = ratio
+        # the residual is not white (model errors: dead time, an operating point moving through
+        # the window), so the ratio wanders from round to round even without a change: beyond the
+        # F quantile it must also be an outlier, CHANGE_SIGMAS robust sigmas (1.4826 MAD) above
+        # the median of the last rounds' log ratios
+        h = self._ratio_hist
+        calibrated = len(h) >= RATIO_HISTORY // 2
+        usual = 1.0
+        if calibrated:
+            lr = np.array(h)
+            med = float(np.median(lr))
+            mad = 1.4826 * float(np.median(np.abs(lr - med)))
+            usual = math.exp(max(0.0, med) + CHANGE_SIGMAS * mad)
+        thr = usual * self._thr(B, N - B)
+        h.append(math.log(ratio))
+        if len(h) > RATIO_HISTORY:
+            h.pop(0)
+        if not calibrated or ratio <= thr:
+            return None
+        L = self._sub
+        prev = c_old
+        for r in range(N - B, N - L + 1, L):
+            c = self._cost(anchor, pfix, w[:r + L], disc)
+            if (c - prev) / L > usual * self._thr(L, N - B) * ref:
+                return n0 + r
+            prev = c
+        return n0 + N - B
+
+    def _thr(self, n_new: int, n_old: int) -> float:
+        """F quantile at change_alpha for the residual-per-sample ratio of n_new against n_old
+        samples (two axes each)."""
+        key = (n_new, n_old)
+        v = self._thr_cache.get(key)
+        if v is None:
+            from scipy.special import fdtri  # = scipy.stats.f.ppf
+
+            v = float(fdtri(2 * n_new, 2 * max(1, n_old - 2), 1.0 - self.s.change_alpha))
+            self._thr_cache[key] = v
+        return v
+
+    def run_round(self, win: np.ndarray, pfix: np.ndarray, anchor: np.ndarray, disc: int,
+                  hcnt: int | None = None, mem: np.ndarray | None = None) -> RoundResult | None:
+        """One guarded round on the window ``win`` (N x N_H, oldest row first) whose last row is
+        absolute sample ``hcnt - 1``; anchor: the filter's current (R_s, L_s, J); mem: the
+        filter's memory (``im_kernels`` layout, at least its head up to ``M_HIST``; not modified)
+        to re-filter the window with the new parameters. None: deferred (too few samples since a change point)."""
+        s = self.s
+        anchor = np.array(anchor, dtype=float)
+        N = win.shape[0]
+        hcnt = N if hcnt is None else int(hcnt)
+        first = hcnt - N  # absolute count of row 0
+        n0 = 0
+        if self.change_at is not None:
+            n0 = min(N, max(0, self.change_at - first))
+        # the remembered best (the previous round's answer, re-evaluated on the moved window)
+        # tells a change; the current parameters may still be on their way to it
+        ref = self.swarm.gbest.copy() if self.swarm.rounds > 0 else anchor
+        r = self._find_change(win, n0, pfix, ref, disc)
+        if r is not None:
+            self.change_at = first + r
+            self.changes += 1
+            n0 = r
+        entry = {"hcnt": hcnt, "n0": n0, "change": r, "ratio": self._last_ratio}
+        self._last_ratio = math.nan
+        if N - n0 < s.period:
+            self.rounds_deferred += 1
+            if self.log is not None:
+                self.log.append({**entry, "deferred": True})
+            return None
+        w = win[n0:]
+        # 1. the candidate of the previous round, judged on the samples it has not seen (the
+        # newest period): taken up only if it explains them significantly better
+        out = anchor.copy()
+        accepted = False
+        stat = math.nan
+        cand = self._pending
+        self._pending = None
+        if cand is not None and r is None:
+            if cand[0] != anchor[0] or cand[1] != anchor[1]:
+                stat = self._lr_stat(anchor, cand, pfix, w, disc, self._cfg_i)
+                if stat > self._chi2_accept:
+                    out[0], out[1] = cand[0], cand[1]
+                    accepted = True
+                else:
+                    self.rounds_rejected += 1
+            if cand[2] != anchor[2]:
+                # J: on the speed term of the whole window (the newest block alone rarely
+                # accelerates the rotor)
+                jc = out.copy()
+                jc[2] = cand[2]
+                self._cfg_w[C_DISC] = float(disc)
+                c_a = fitness(out[0], out[1], out[2], pfix, w, w.shape[0], self._cfg_w, out, self.swarm.nom)
+                c_j = fitness(jc[0], jc[1], jc[2], pfix, w, w.shape[0], self._cfg_w, jc, self.swarm.nom)
+                if c_j > 0.0 and (c_a - c_j) * w.shape[0] / c_j > self._chi2_accept_j:
+                    out[2] = cand[2]
+        # 2. the swarm on the window since the last change point, from the parameters now taken up
+        theta, gf = self.swarm.round(w, pfix, out, disc)
+        # 3. trust region: shorten the whole step (its direction is the swarm's answer)
+        d = theta - out
+        ad = np.abs(d)
+        k = float(np.min(np.where(ad > 0.0, self._step / np.where(ad > 0.0, ad, 1.0), np.inf)))
+        limited = k < 1.0
+        if limited:
+            self.rounds_limited += 1
+        if np.any(d != 0.0):
+            self._pending = out + min(1.0, k) * d
+        if self.log is not None:
+            self.log.append({**entry, "deferred": False, "theta_pso": theta.copy(), "theta": out.copy(),
+                             "limited": limited, "accepted": accepted, "stat": stat, "rows": w.shape[0]})
+        x_new = P_new = x_old = None
+        if mem is not None and np.any(out != anchor):
+            x_new, P_new = self._refilter(mem, win, n0, out)
+            x_old = win[N - 1, K.H_X:K.H_X + 6].copy()
+        return RoundResult(theta=out, theta_pso=theta, fitness=float(gf), accepted=accepted, limited=limited,
+                           rows=int(w.shape[0]), change_at=None if r is None else first + r, hcnt=hcnt,
+                           x_old=x_old, x_new=x_new, P_new=P_new)
+
+    def _refilter(self, mem: np.ndarray, win: np.ndarray, j0: int, theta: np.ndarray):
+        """The filter (its settings and covariance from ``mem``) re-run over win[j0+1:] with theta,
+        from the recorded state at row j0: its state and covariance at the last row."""
+        m = np.zeros(K.mem_size(1))  # a one-row history: the window comes from win
+        m[:K.M_HIST] = mem[:K.M_HIST]
+        st, P, _, _, p, _ = _mem_views(m)
+        p[P_RS], p[P_LS], p[P_J] = theta
+        st[K.ST_X:K.ST_X + 6] = win[j0, K.H_X:K.H_X + 6]
+        st[K.ST_HIDX] = 0.0  # the ring write index of the one-row history
+        n = win.shape[0]
+        i_s = np.ascontiguousarray(win[:, K.H_I:K.H_I + 2])
+        u_s = np.ascontiguousarray(win[:, K.H_U:K.H_U + 2])
+        w_ref = np.ascontiguousarray(win[:, K.H_WREF])
+        out = np.empty((n, K.N_O))
+        K.mem_run(m, i_s, u_s, w_ref, j0 + 1, n, out)
+        return st[K.ST_X:K.ST_X + 6].copy(), P.copy()
+
+    def _lr_stat(self, th_a, th_b, pfix, w, disc, cfg) -> float:
+        """Likelihood-ratio statistic of th_b against th_a on the newest ``period`` rows of w,
+        in the window's own open-loop simulation (their share of the residual, where a parameter
+        error has drifted furthest), on the residual level of th_b: ~chi-square (2 dof) if th_b
+        is no better."""
+        B = self.s.period
+        n_old = w.shape[0] - B
+        c_a = self._cost(th_a, pfix, w, disc)
+        c_b = self._cost(th_b, pfix, w, disc)
+        M = w.shape[0] - 1
+        if n_old >= B:
+            c_a -= self._cost(th_a, pfix, w[:n_old], disc)
+            c_b -= self._cost(th_b, pfix, w[:n_old], disc)
+            M = B
+        if not (c_b > 0.0 and math.isfinite(c_a)):
+            return -math.inf
+        return (c_a - c_b) * 2.0 * M / c_b
+
+    def status(self) -> dict[str, int]:
+        """Counters of the rounds (for the tracker status)."""
+        return {"rounds": self.swarm.rounds, "rounds_rejected": self.rounds_rejected,
+                "rounds_limited": self.rounds_limited, "rounds_deferred": self.rounds_deferred,
+                "changes": self.changes, "rounds_dropped": self.dropped}
+
+    # --- running beside the filter ---------------------------------------------------------
+    def _ensure_thread(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._worker, name="im-pso", daemon=True)
+            self._thread.start()
+
+    def _worker(self) -> None:
+        # the sample loop must win any competition for a core: the worker runs at the lowest
+        # priority (Linux: setpriority on the thread id affects this thread only; no privilege
+        # needed to lower it). A round then takes longer when the machine is busy, never a sample.
+        tid = threading.get_native_id()
+        try:
+            # a real-time service (systemd CPUSchedulingPolicy=fifo, chrt) hands its policy to
+            # new threads, and nice means nothing under SCHED_FIFO: back to the normal policy
+            if os.sched_getscheduler(tid) != os.SCHED_OTHER:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except (AttributeError, OSError):  # pragma: no cover - not Linux, or not allowed
+            pass
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, 19)
+        except (AttributeError, OSError):  # pragma: no cover - not Linux
+            pass
+        while True:
+            self._wake.wait()
+            self._wake.clear()
+            if self._stop:
+                return
+            job = self._job
+            self._job = None
+            if job is not None:
+                res = self.run_round(*job)
+                if res is not None:
+                    with self._lock:
+                        self._result = res
+            self._busy.clear()
+
+    @property
+    def busy(self) -> bool:
+        return self._busy.is_set()
+
+    def submit(self, win: np.ndarray, pfix: np.ndarray, anchor: np.ndarray, disc: int,
+               hcnt: int | None = None, mem: np.ndarray | None = None) -> bool:
+        if self.mode == "sync":
+            self._result = self.run_round(win, pfix, anchor, disc, hcnt, mem)
+            return True
+        if self._busy.is_set():
+            self.dropped += 1
+            return False
+        self._ensure_thread()
+        self._busy.set()
+        # of the filter's memory the refilter needs the head only (state, covariance, settings)
+        self._job = (win.copy(), pfix.copy(), np.array(anchor, float), disc, hcnt,
+                     None if mem is None else mem[:K.M_HIST].copy())
+        self._wake.set()
+        return True
+
+    def poll(self) -> RoundResult | None:
+        if self._result is None:
+            return None
+        with self._lock:
+            res, self._result = self._result, None
+        if res is not None:
+            self.last_fitness = res.fitness
+        return res
+
+    def wait_idle(self, timeout: float = 10.0) -> bool:
+        """Thread mode: wait until the worker has finished its round (bounded)."""
+        import time
+
+        deadline = time.monotonic() + timeout
+        while self._busy.is_set():
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.001)
+        return True
+
+    def close(self) -> None:
+        self._stop = True
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None

@@ -1,0 +1,308 @@
+"""Benchmarks of the induction-machine estimators (called by ``service/tools/bench/suite.py``).
+
+``bench_im()`` returns medians: ``stf_step_us`` (one 5-state STF kernel call from Python on the
+filter's single ``mem`` array, as ``ImFilter.step`` makes it; ``stf_step_6args_us`` the same step
+with the six arrays passed separately),
+``replay_samples_per_s`` (``filter_run`` over a batch), ``pso_round_s`` (one 50 x 200 round on
+a 1000-sample window, serial and ``pso_round_parallel_s`` with prange), and the reference
+points ``numpy_ekf_step_us`` (a plain numpy EKF step on the same model, ``NumpyImEkf``) and
+``filterpy_ekf_step_us`` (filterpy's ExtendedKalmanFilter on the same model), with ratios.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from fluxtrack.estimators.im import kernels as K
+from fluxtrack.core.machines import InductionMachineParams
+
+
+def _paper_machine() -> InductionMachineParams:
+    return InductionMachineParams(n_p=2, R_s=1.54, L_s=0.1004, R_r=1.294, L_r=0.0969, L_m=0.0915, J=0.15)
+
+
+class NumpyImEkf:
+    """A plain numpy EKF on the same 5/6-state model (Euler or Heun, Joseph update).
+
+    An independent, readable implementation: the compiled kernel is tested against it, and
+    it is the "what plain Python costs" point of the benchmark.
+    """
+
+    def __init__(self, params: InductionMachineParams, T_s: float, Q, R, P0, x0=None,
+                 discretisation: str = "heun") -> None:
+        self.pr, self.T = params, T_s
+        self.nx = len(Q)
+        self.Q, self.R = np.diag(Q), np.diag(R)
+        self.P = np.diag(P0).astype(float)
+        self.x = np.zeros(self.nx) if x0 is None else np.array(x0[: self.nx], float)
+        self.heun = discretisation == "heun"
+        self.H = np.zeros((2, self.nx))
+        self.H[0, 0] = self.H[1, 1] = 1.0
+        self.R_s, self.L_s, self.J = params.R_s, params.L_s, params.J
+
+    def _c(self):
+        pr = self.pr
+        sig = 1.0 - pr.L_m**2 / (self.L_s * pr.L_r)
+        eta = pr.L_m / (sig * self.L_s * pr.L_r)
+        xi = (self.R_s * pr.L_r**2 + pr.R_r * pr.L_m**2) / (sig * self.L_s * pr.L_r**2)
+        itr = pr.R_r / pr.L_r
+        zeta = 1.5 * pr.n_p**2 * pr.L_m / (self.J * pr.L_r)
+        return xi, eta, itr, 1.0 / (sig * self.L_s), zeta, pr.B / self.J, pr.n_p / self.J
+
+    def f(self, x, u):
+        xi, eta, itr, isl, zeta, bj, npj = self._c()
+        ia, ib, pa, pb, w = x[:5]
+        tl = x[5] if self.nx == 6 else 0.0
+        d = np.array([
+            -xi * ia + eta * itr * pa + eta * w * pb + isl * u[0],
+            -xi * ib + eta * itr * pb - eta * w * pa + isl * u[1],
+            self.pr.L_m * itr * ia - itr * pa - w * pb,
+            self.pr.L_m * itr * ib - itr * pb + w * pa,
+            zeta * (pa * ib - pb * ia) - bj * w - npj * tl,
+            0.0,
+        ])
+        return d[: self.nx]
+
+    def A(self, x):
+        xi, eta, itr, isl, zeta, bj, npj = self._c()
+        ia, ib, pa, pb, w = x[:5]
+        lmtr = self.pr.L_m * itr
+        A = np.array([
+            [-xi, 0, eta * itr, eta * w, eta * pb, 0],
+            [0, -xi, -eta * w, eta * itr, -eta * pa, 0],
+            [lmtr, 0, -itr, -w, -pb, 0],
+            [0, lmtr, w, -itr, pa, 0],
+            [-zeta * pb, zeta * pa, zeta * ib, -zeta * ia, -bj, -npj],
+            [0, 0, 0, 0, 0, 0],
+        ], dtype=float)
+        return A[: self.nx, : self.nx]
+
+    def fx(self, x, u):
+        k1 = self.f(x, u)
+        x1 = x + self.T * k1
+        if not self.heun:
+            return x1
+        return x + 0.5 * self.T * (k1 + self.f(x1, u))
+
+    def F(self, x, u):
+        I = np.eye(self.nx)
+        A1 = self.A(x)
+        if not self.heun:
+            return I + self.T * A1
+        x1 = x + self.T * self.f(x, u)
+        return I + 0.5 * self.T * (A1 + self.A(x1) @ (I + self.T * A1))
+
+    def step(self, i_s, u_s) -> np.ndarray:
+        u = np.asarray(u_s, float)
+        F = self.F(self.x, u)
+        x = self.fx(self.x, u)
+        P = F @ self.P @ F.T + self.Q
+        S = self.H @ P @ self.H.T + self.R
+        Kg = P @ self.H.T @ np.linalg.inv(S)
+        self.x = x + Kg @ (np.asarray(i_s, float) - self.H @ x)
+        IKH = np.eye(self.nx) - Kg @ self.H
+        P = IKH @ P @ IKH.T + Kg @ self.R @ Kg.T
+        self.P = 0.5 * (P + P.T)
+        return self.x
+
+
+def _median_time(fn, n: int, repeats: int = 5) -> float:
+    """Median over repeats of the mean time per call (s)."""
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn(n)
+        out.append((time.perf_counter() - t0) / n)
+    return float(np.median(out))
+
+
+def _signals(n: int, T_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """A rotating voltage and a plausible current (the numbers only need to stay finite)."""
+    t = np.arange(n) * T_s
+    u = np.column_stack([100.0 * np.cos(100.0 * t), 100.0 * np.sin(100.0 * t)])
+    i = np.column_stack([8.0 * np.cos(100.0 * t - 0.5), 8.0 * np.sin(100.0 * t - 0.5)])
+    return i, u
+
+
+def bench_im(quick: bool = False) -> dict[str, float]:
+    """Medians of the IM estimator timings (see the module docstring). quick: fewer samples."""
+    from fluxtrack.estimators.im.filters import ImStf
+    from fluxtrack.estimators.im.tuning import default_im_tuning
+    from fluxtrack.estimators.im.pso import PsoSettings, Swarm
+
+    pr = _paper_machine()
+    T_s = 1e-4
+    tun5 = default_im_tuning(pr, T_s, tau_L_state=False)
+    f = ImStf(pr, T_s, tun5)
+    n_step = 2000 if quick else 20000
+    i_s, u_s = _signals(max(n_step, 100000), T_s)
+    st, P, scr, cfg, p, hist = f.st, f.P, f.scr, f.cfg, f.p, f.hist
+    step = K.filter_step
+    step(st, P, scr, cfg, p, hist, 0.0, 0.0, 0.0, 0.0, math.nan)  # compile / load cache
+    ia, ib, ua, ub = (i_s[:n_step, 0].tolist(), i_s[:n_step, 1].tolist(), u_s[:n_step, 0].tolist(),
+                      u_s[:n_step, 1].tolist())
+    nan = math.nan
+
+    def run_steps(n):
+        for k in range(n):
+            step(st, P, scr, cfg, p, hist, ia[k], ib[k], ua[k], ub[k], nan)
+
+    mem = f.mem
+    mstep = K.mem_step
+    mstep(mem, 0.0, 0.0, 0.0, 0.0, nan)
+
+    def run_mem_steps(n):
+        for k in range(n):
+            mstep(mem, ia[k], ib[k], ua[k], ub[k], nan)
+
+    res: dict[str, float] = {}
+    f.reset()
+    res["stf_step_us"] = _median_time(run_mem_steps, n_step) * 1e6
+    f.reset()
+    res["stf_step_6args_us"] = _median_time(run_steps, n_step) * 1e6
+
+    n_rep = 20000 if quick else 100000
+    out = np.empty((n_rep, K.N_O))
+    w = np.full(n_rep, np.nan)
+    isb, usb = np.ascontiguousarray(i_s[:n_rep]), np.ascontiguousarray(u_s[:n_rep])
+    K.filter_run(st, P, scr, cfg, p, hist, isb, usb, w, 0, 10, out)
+
+    def run_batch(n):
+        f.reset()
+        K.filter_run(st, P, scr, cfg, p, hist, isb, usb, w, 0, n, out)
+
+    res["replay_samples_per_s"] = 1.0 / _median_time(run_batch, n_rep)
+    tun6 = default_im_tuning(pr, T_s, tau_L_state=True)
+    f6 = ImStf(pr, T_s, tun6)
+
+    def run_batch6(n):
+        f6.reset()
+        K.filter_run(f6.st, f6.P, f6.scr, f6.cfg, f6.p, f6.hist, isb, usb, w, 0, n, out)
+
+    run_batch6(10)
+    res["replay6_samples_per_s"] = 1.0 / _median_time(run_batch6, n_rep)
+
+    # PSO round on a 1000-sample window recorded by the filter
+    N = 1000
+    win = np.zeros((N, K.N_H))
+    win[:, 0:2] = u_s[:N]
+    win[:, 2:4] = i_s[:N]
+    win[:, 4] = 100.0
+    win[:, 5:7] = i_s[:N]
+    win[:, 7] = 0.8
+    s = tun5.pso
+    for key, par in (("pso_round_s", False), ("pso_round_parallel_s", True)):
+        sw = Swarm(PsoSettings(**{**s.__dict__, "parallel": par}))
+        anchor = np.array(s.nominal)
+        sw.round(win, p, anchor, 1)  # compile / warm
+        times = []
+        for _ in range(1 if quick else 3):
+            t0 = time.perf_counter()
+            sw.round(win, p, anchor, 1)
+            times.append(time.perf_counter() - t0)
+        res[key] = float(np.median(times))
+    res["pso_model_step_ns"] = res["pso_round_s"] / (s.n_particles * (s.iter_max + 1) * N) * 1e9
+
+    # plain numpy EKF on the same model
+    ne = NumpyImEkf(pr, T_s, tun5.Q, tun5.R, tun5.P0)
+    n_np = 300 if quick else 3000
+
+    def run_np(n):
+        for k in range(n):
+            ne.step(i_s[k], u_s[k])
+
+    res["numpy_ekf_step_us"] = _median_time(run_np, n_np, 3) * 1e6
+    try:
+        from filterpy.kalman import ExtendedKalmanFilter
+    except ImportError:  # pragma: no cover - filterpy is a test dependency
+        res["filterpy_ekf_step_us"] = math.nan
+    else:
+        ekf = ExtendedKalmanFilter(dim_x=5, dim_z=2, dim_u=2)
+        ekf.x = np.zeros(5)
+        ekf.P = np.diag(tun5.P0)
+        ekf.Q = np.diag(tun5.Q)
+        ekf.R = np.diag(tun5.R)
+        H = ne.H
+
+        def run_fp(n):
+            for k in range(n):
+                u = u_s[k]
+                ekf.F = ne.F(ekf.x, u)
+                ekf.x = ne.fx(ekf.x, u)
+                ekf.P = ekf.F @ ekf.P @ ekf.F.T + ekf.Q
+                ekf.update(i_s[k], HJacobian=lambda x: H, Hx=lambda x: H @ x)
+
+        res["filterpy_ekf_step_us"] = _median_time(run_fp, n_np, 3) * 1e6
+    res["numpy_vs_kernel_step"] = res["numpy_ekf_step_us"] / res["stf_step_us"]
+    res["filterpy_vs_kernel_step"] = res["filterpy_ekf_step_us"] / res["stf_step_us"]
+    res["replay_vs_numpy"] = res["replay_samples_per_s"] * res["numpy_ekf_step_us"] * 1e-6
+    return res
+
+
+if __name__ == "__main__":  # pragma: no cover
+    for k, v in bench_im().items():
+        print(f"{k:26s} {v:.4g}")
+
+
+def bench_stf_pso_realtime(n: int = 20000, quick: bool = False) -> dict[str, float]:
+    """Per-sample cost of ``Estimator.step`` (from Python, as the service calls it) while PSO
+    rounds run: ``stf``, ``stf-pso`` in thread mode (the real-time default of ``create``) and in
+    sync mode, fed at full speed with samples of the sim plant (im-stf-paper with the encoder
+    speed, so that rounds are due every ``period`` samples once warmed up). Returns median,
+    p99, mean and max (us) per variant, the rounds finished / dropped in thread mode, and
+    ``thread_vs_stf_median`` / ``thread_vs_stf_p99``. The thread-mode variant is paced at T_s in
+    real time (n = 20000: 2 s), so that its rounds do run while it is measured."""
+    from fluxtrack.core.signals import Sample
+    from fluxtrack.estimators.base import create
+    from fluxtrack.sim_ecu.drive import run
+    from fluxtrack.sim_ecu.scenario import load_scenario
+
+    if quick:
+        n = min(n, 5000)
+    sc = load_scenario("im-stf-paper")
+    warm = 6000  # past the tracker's warm-up (window + 5 T_r)
+    tr = run(sc.shortened((warm + n + 1) * sc.T_s), seed=1)
+    samples = [Sample(float(tr.t[k]), k, (float(tr.i_s_ab[k, 0]), float(tr.i_s_ab[k, 1])),
+                      (float(tr.u_s_ab[k, 0]), float(tr.u_s_ab[k, 1])), float(tr.w_M_enc[k]))
+               for k in range(warm + n)]
+    res: dict[str, float] = {}
+    clock = time.perf_counter_ns
+    for key, name, realtime in (("stf", "stf", True), ("stf_pso_thread", "stf-pso", True),
+                                ("stf_pso_sync", "stf-pso", False)):
+        est = create(name, sc.params, sc.T_s, realtime=realtime)
+        dt = np.empty(n)
+        try:
+            step = est.step
+            for k in range(warm):
+                step(samples[k])
+            # thread mode is paced at T_s in real time, as serve is fed (its loop blocks in recv
+            # between samples): fed at full speed the whole run is shorter than one round
+            pace = realtime and name == "stf-pso"
+            T_ns = sc.T_s * 1e9
+            start = clock()
+            for j in range(n):
+                s = samples[warm + j]
+                t0 = clock()
+                step(s)
+                t1 = clock()
+                dt[j] = t1 - t0
+                if pace:
+                    ahead = start + (j + 1) * T_ns - t1
+                    if ahead > 1e6:  # sleep (GIL released) once a millisecond ahead
+                        time.sleep(ahead * 1e-9)
+            if name == "stf-pso":
+                res[f"{key}_rounds"] = float(est.tracker.swarm.rounds)
+                res[f"{key}_dropped"] = float(est.dropped_rounds)
+        finally:
+            est.close()
+        dt *= 1e-3
+        res[f"{key}_step_median_us"] = float(np.median(dt))
+        res[f"{key}_step_p99_us"] = float(np.percentile(dt, 99))
+        res[f"{key}_step_mean_us"] = float(dt.mean())
+        res[f"{key}_step_max_us"] = float(dt.max())
+    res["thread_vs_stf_median"] = res["stf_pso_thread_step_median_us"] / res["stf_step_median_us"]
+    res["thread_vs_stf_p99"] = res["stf_pso_thread_step_p99_us"] / res["stf_step_p99_us"]
+    return res

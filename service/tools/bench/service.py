@@ -1,0 +1,499 @@
+"""Benchmark of `fluxtrack serve` between processes: throughput, latency, and a bare python-can
+echo on the same bus in the same run for comparison.
+
+    bench_service(n=20000) -> dict   (keys below; medians over `repeats`)
+
+Transport: python-can `udp_multicast` between two processes inside a private network namespace
+that the bench creates itself (`unshare -n`, multicast routed on lo only; needs root). Without
+root it falls back to the `virtual` bus with the service in a thread of this process (`transport`
+says which; the figures are then not comparable with a real bus).
+
+The feeder (this process) plays the drive ECU flooding the bus, and is kept cheap so that it is
+never what limits the figure: its frames are encoded before the clock starts and sent as
+python-can datagrams (`UdpMulticastIO.packed`, byte for byte what python-can sends) on the raw
+socket of a python-can bus, and a kernel filter (`frame_io.attach_id_filter`) lets only the
+replies reach it (not its own frames looped back, not the other outputs), read non-blocking in
+bursts. Its CPU time per sample is reported (`feeder_cpu_us_per_sample`). The serve and echo
+processes are python-can as they are (`fluxtrack serve`; the echo is bus.recv + bus.send).
+
+Measurements (the service runs as `fluxtrack serve`, STF, no zenoh):
+  service_samples_per_s   classic DRIVE_SAMPLE, one frame per sample, closed loop at saturation:
+                          the feeder keeps `window` samples in flight, counted back by the
+                          service's EST_LOAD (its per-sample acknowledgement, sent for every
+                          processed sample), so the service is never idle and never overrun; the
+                          figure is samples / (first send -> last acknowledgement). It is a rate
+                          the service sustains with no sample lost: every run must end with every
+                          sample acknowledged and the service's own counters at samples_lost = 0
+                          and rejected = 0 (summed in `samples_lost`); EST_STATE frames are
+                          counted too (`service_est_state_per_sample`, estimates really out)
+  service_fd_samples_per_s  the same with DRIVE_SAMPLE_FD batches of 7 samples (EST_STATE_FD and
+                          one EST_LOAD per batch out); window `fd_window` samples
+  open_loop_*             a check of the closed-loop figure without flow control: the feeder
+                          floods at a fixed offered rate (`open_loop_fraction` x the classic
+                          figure, paced by the clock in bursts of 1 ms) for `open_loop_s`
+                          seconds; open_loop_kept = in how many repeats every sample was
+                          acknowledged and the last acknowledgement came within 20 ms of the
+                          last send (no backlog built up)
+  service_latency_p50_us / _p99_us  at 1 kHz, the service's own figure: frame reception
+                          timestamp -> EST_STATE sent (its latency ring)
+  roundtrip_p50_us / _p99_us  the same run seen by the feeder: send -> that sample's EST_LOAD
+                          received (it follows the sample's EST_STATE; every sample has one, so
+                          late answers count too)
+  echo_samples_per_s      a bare python-can process (bus.recv + bus.send) that answers each
+                          DRIVE_SAMPLE with one frame, fed by the same feeder with the same window
+  throughput_vs_echo      service / echo, median of the per-repeat ratios (same repeat = same
+                          machine load)
+  samples_lost            lost + rejected samples reported by the service over all runs (must be 0)
+  service_cpu_us_per_sample / service_fd_cpu_us_per_sample / echo_cpu_us_per_sample /
+  feeder_cpu_us_per_sample
+                          CPU time (user + system, /proc) per sample during the measured part:
+                          what each costs, independent of how busy the machine is (throughput on
+                          a shared machine is not)
+  loadavg                 the 1-minute load average at the start and end of the bench
+
+Warm-up: each serve process is started, fed 301 samples (through the estimator's INIT) and only
+then measured; the echo gets the same feeder code on the same bus in the same repeat.
+`rt_priority`: run serve and echo alike under `chrt -f N` (SCHED_FIFO; root) to see what the
+scheduler contributes to the latency tail on a loaded machine.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import select
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+
+from fluxtrack.tools.netns import PrivateNetns, netns_unavailable
+
+UDP_CHANNEL = "239.74.163.2"
+ID_STATE, ID_STATE_FD = 0x140, 0x150  # drive 0 (the echo answers with 0x140 too)
+_ECHO = r"""
+import sys, can
+bus = can.Bus(interface="udp_multicast", channel=sys.argv[1], fd=True)
+print("ready", flush=True)
+n = 0
+while True:
+    m = bus.recv(1.0)
+    if m is None:
+        continue
+    if m.arbitration_id == 0x7FF:
+        break
+    if m.arbitration_id in (0x100, 0x110):
+        bus.send(can.Message(arbitration_id=0x140, data=m.data[:8], is_extended_id=False))
+        n += 1
+bus.shutdown()
+print(n, flush=True)
+"""
+
+
+def netns_usable() -> bool:
+    return netns_unavailable() is None
+
+
+def _load_id() -> int:
+    from fluxtrack.dbc.codec import Codec
+
+    return Codec.load(0).frame_id("EST_LOAD")
+
+
+def _frames(n: int, fd: bool) -> list[tuple[int, bytes, bool]]:
+    """n samples of a running IM as DRIVE_SAMPLE(_FD) frames: one continuous sim ECU trajectory
+    (im-load-step, up to its 4 s = 40000 samples; repeated beyond, which the estimator sees as a
+    jump)."""
+    from fluxtrack.dbc.codec import Codec
+    from fluxtrack.sim_ecu.drive import run
+    from fluxtrack.sim_ecu.scenario import load_scenario
+
+    sc = load_scenario("im-load-step")
+    tr = run(sc.shortened(min(sc.duration, max(1.0, (n + 10) * sc.T_s))))
+    i_al, i_be, u = tr.i_s_ab[:, 0], tr.i_s_ab[:, 1], tr.u_s_ab
+    i_b = 0.5 * (-i_al + math.sqrt(3) * i_be)
+    codec = Codec.load(0)
+    rows = [(i_al[k % len(tr)], i_b[k % len(tr)], u[k % len(tr), 0], u[k % len(tr), 1]) for k in range(n)]
+    if not fd:
+        enc = codec.encoder("DRIVE_SAMPLE")
+        return [(enc.frame_id, enc.encode(*r), False) for r in rows]
+    enc = codec.encoder("DRIVE_SAMPLE_FD")
+    return [(enc.frame_id, enc.encode_batch(k, rows[k:k + 7]), True) for k in range(0, n, 7)]
+
+
+class Feeder:
+    """The drive ECU's side of the bench (see the module docstring): pre-packed python-can
+    datagrams sent on the raw socket of a python-can udp_multicast bus; only the frames with
+    `watch` ids reach it (kernel filter), counted per id from the datagram's fixed prefix."""
+
+    def __init__(self, bus: can.BusABC, watch: set[int]) -> None:
+        from fluxtrack.runtime.frame_io import UdpMulticastIO, attach_id_filter
+
+        self.io = UdpMulticastIO(bus, set(), {"ignored": 0})  # non-blocking socket, templates
+        self.sock = self.io.sock
+        self.dest = self.io._dest
+        self.filtered = attach_id_filter(self.sock, watch, keep=True)
+        for opt in (33, socket.SO_RCVBUF):  # SO_RCVBUFFORCE (root), else up to rmem_max:
+            try:                            # a descheduled feeder must not drop replies
+                self.sock.setsockopt(socket.SOL_SOCKET, opt, 16 << 20)
+                break
+            except OSError:
+                continue
+        self.watch = frozenset(watch)
+        self.poll = select.poll()
+        self.poll.register(self.sock.fileno(), select.POLLIN)
+        self.count = {i: 0 for i in watch}
+
+    def pack(self, frames: list[tuple[int, bytes, bool]]) -> list[bytes]:
+        return [self.io.packed(fid, data, is_fd) for fid, data, is_fd in frames]
+
+    def drain(self) -> int:
+        """Read what is queued (non-blocking); returns how many watched frames came."""
+        from fluxtrack.runtime.frame_io import _ID_AT
+
+        recv, count, got = self.sock.recv, self.count, 0
+        while True:
+            try:
+                raw = recv(4096)
+            except BlockingIOError:
+                return got
+            b = raw[_ID_AT] if len(raw) > _ID_AT + 2 else -1
+            fid = (raw[_ID_AT + 1] << 8) | raw[_ID_AT + 2] if b == 0xCD else b if b < 0x80 else -1
+            if fid in count:
+                count[fid] += 1
+                got += 1
+
+    def wait(self, timeout_s: float) -> bool:
+        return bool(self.poll.poll(timeout_s * 1000.0))
+
+    def send(self, dgram: bytes) -> None:
+        try:
+            self.sock.sendto(dgram, self.dest)
+        except BlockingIOError:  # the socket's send buffer is full: wait for room
+            select.select([], [self.sock], [], 0.1)
+            self.sock.sendto(dgram, self.dest)
+
+    def windowed(self, dgrams: list[bytes], ack_id: int, per_frame: int, window: int,
+                 sleep_s: float = 0.0002) -> tuple[float, int]:
+        """Send with at most `window` samples in flight; a frame counts as done when its
+        acknowledgement (`ack_id`) came back. Refills in bursts once half the window is free and
+        otherwise sleeps `sleep_s` (timed, not on the socket: an ECU does not wait for the
+        replies, and a waiting reader would make every reply the service sends a cross-CPU
+        wake-up that it pays for); sleep_s = 0 waits on the socket instead. Returns (s from the
+        first send to the last acknowledgement, acknowledgements) -- a stall of 0.5 s with no
+        acknowledgement ends the run (counted short)."""
+        count, send, drain = self.count, self.send, self.drain
+        drain()
+        a0 = count[ack_id]
+        n = len(dgrams)
+        sent, limit = 0, max(1, window // per_frame)
+        refill = max(1, limit // 2)
+        t0 = time.perf_counter()
+        t_last = t_ack = t0
+        acked = 0
+        while acked < n:
+            free = limit - (sent - acked)
+            if sent < n and free >= min(refill, n - sent):
+                for g in dgrams[sent:sent + free]:
+                    send(g)
+                sent = min(n, sent + free)
+            if sleep_s > 0:
+                time.sleep(sleep_s)
+            elif not drain():
+                self.wait(0.05)
+            drain()
+            now = time.perf_counter()
+            new = count[ack_id] - a0
+            if new > acked:
+                acked, t_ack = new, now
+                t_last = now
+            elif now - t_ack > 0.5:
+                break
+        return t_last - t0, acked
+
+    def open_loop(self, dgrams: list[bytes], ack_id: int, per_frame: int, rate_hz: float) -> dict[str, float]:
+        """Flood at `rate_hz` samples/s (bursts every 1 ms, the clock decides, replies do not);
+        returns the offered and achieved rates and the lag of the last acknowledgement."""
+        count, send, drain = self.count, self.send, self.drain
+        drain()
+        a0 = count[ack_id]
+        frame_T = per_frame / rate_hz
+        t0 = time.perf_counter()
+        k = 0
+        n = len(dgrams)
+        while k < n:
+            due = min(n, int((time.perf_counter() - t0) / frame_T) + 1)
+            while k < due:
+                send(dgrams[k])
+                k += 1
+            drain()
+            time.sleep(0.001)
+        t_sent = time.perf_counter()
+        t_last = t_sent
+        while count[ack_id] - a0 < n:
+            if not drain():
+                if not self.wait(0.5):
+                    break
+            t_last = time.perf_counter()
+        acks = count[ack_id] - a0
+        return {"offered": n * per_frame / (t_sent - t0), "achieved": acks * per_frame / (t_last - t0),
+                "acked": acks, "frames": n, "lag_ms": (t_last - t_sent) * 1e3}
+
+    def paced(self, dgrams: list[bytes], rate_hz: float, reply_id: int) -> list[float]:
+        """One frame per period, sleeping on the socket meanwhile (not spinning: the machine has
+        2 cores); the k-th `reply_id` frame answers the k-th frame (EST_LOAD: one per sample, in
+        order), so late replies are matched too, not censored at the period. Returns the round
+        trips (us) of the answered frames."""
+        count, drain, sock = self.count, self.drain, self.sock
+        drain()
+        c0 = count[reply_id]
+        sends: list[float] = []
+        arrivals: list[float] = []
+
+        def collect(until: float) -> None:
+            while True:
+                left = until - time.perf_counter()
+                if left <= 0 or not select.select([sock], [], [], left)[0]:
+                    return
+                drain()
+                now = time.perf_counter()
+                arrivals.extend([now] * (count[reply_id] - c0 - len(arrivals)))
+
+        period = 1.0 / rate_hz
+        t_next = time.perf_counter()
+        for g in dgrams:
+            collect(t_next)
+            t_next += period
+            sends.append(time.perf_counter())
+            self.send(g)
+        deadline = time.perf_counter() + 0.5
+        while len(arrivals) < len(sends) and time.perf_counter() < deadline:
+            collect(min(deadline, time.perf_counter() + 0.05))
+        return [(a - t) * 1e6 for t, a in zip(sends, arrivals)]
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU time (user + system, s) of a process so far."""
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _start_serve(ns: PrivateNetns, tmp: Path, fd: bool, tag: str,
+                 prefix: list[str] | None = None) -> tuple[subprocess.Popen, Path]:
+    summary, ready = tmp / f"{tag}.json", tmp / f"{tag}.ready"
+    argv = list(prefix or []) + [sys.executable, "-m", "fluxtrack.cli", "serve", "-i", "udp_multicast", "-c", UDP_CHANNEL,
+            "--algorithm", "stf", "--no-zenoh", "--summary", str(summary), "--ready-file", str(ready)]
+    if fd:
+        argv.append("--fd")
+    err = open(tmp / f"{tag}.err", "w")
+    with ns.entered():
+        proc = subprocess.Popen(argv, cwd=tmp, stdout=subprocess.DEVNULL, stderr=err)
+    err.close()
+    deadline = time.monotonic() + 60
+    while not ready.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    if not ready.exists():
+        proc.kill()
+        raise RuntimeError("fluxtrack serve did not start")
+    return proc, summary
+
+
+def _stop_serve(proc: subprocess.Popen, summary: Path) -> dict[str, Any]:
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
+    if not summary.exists():
+        err = summary.with_suffix(".err")
+        tail = err.read_text().strip().splitlines()[-3:] if err.exists() else []
+        raise RuntimeError(f"fluxtrack serve exited {proc.returncode} without a summary: {' | '.join(tail)}")
+    return json.loads(summary.read_text())["drives"]["0"]
+
+
+def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_samples: int = 5000,
+                  fd_window: int | None = None, rt_priority: int | None = None,
+                  open_loop_s: float = 1.0, open_loop_fraction: float = 0.9,
+                  feeder_sleep_s: float = 0.0002) -> dict[str, Any]:
+    """Run the measurements described in the module docstring; medians over `repeats`."""
+    if not netns_usable():
+        return _bench_virtual(n, window)
+    fd_window = fd_window or 7 * window
+    prefix = ["chrt", "-f", str(rt_priority)] if rt_priority else None
+    load0 = os.getloadavg()[0]
+    keys = ("svc", "fd", "echo", "ratio", "p50", "p99", "rtt50", "rtt99", "cpu_svc", "cpu_fd", "cpu_echo",
+            "cpu_feed", "state_per_sample", "ol_offered", "ol_achieved", "ol_lag")
+    out: dict[str, list[float]] = {k: [] for k in keys}
+    lost = 0
+    ol_kept = 0
+    id_load = _load_id()
+    # one continuous stream per run: the warm-up (through the estimator's INIT) and then the
+    # measured part, so that counters and SEQ continue as from a real drive
+    W = 301
+    n_ol = 0
+    ns = PrivateNetns()
+    try:
+        with tempfile.TemporaryDirectory(prefix="fluxtrack-bench-") as td:
+            tmp = Path(td)
+            with ns.entered():
+                bus = can.Bus(interface="udp_multicast", channel=UDP_CHANNEL, fd=True)
+            try:
+                feeder = Feeder(bus, {ID_STATE, ID_STATE_FD, id_load})
+                n_ol_max = int(40000 * open_loop_s)  # enough for an open-loop run at 40 kS/s
+                classic_all, fd_all = feeder.pack(_frames(W + n + n_ol_max, False)), feeder.pack(_frames(W + n, True))
+                warm, classic, ol_frames = classic_all[:W], classic_all[W:W + n], classic_all[W + n:]
+                warm_fd, fd_frames = fd_all[:W // 7], fd_all[W // 7:]
+                n_fd = sum(len(range(k, min(k + 7, W + n))) for k in range(0, W + n, 7)[W // 7:])
+                for r in range(repeats):
+                    rate = {}
+                    for fd in (False, True):
+                        proc, summary = _start_serve(ns, tmp, fd, f"s{r}{int(fd)}", prefix)
+                        win, per = (fd_window, 7) if fd else (window, 1)
+                        frames, n_s = (fd_frames, n_fd) if fd else (classic, n)
+                        state_id = ID_STATE_FD if fd else ID_STATE
+                        feeder.windowed(warm_fd if fd else warm, id_load, per, win)  # through INIT
+                        s0 = feeder.count[state_id]
+                        c0, f0 = _cpu_s(proc.pid), time.process_time()
+                        dt, acks = feeder.windowed(frames, id_load, per, win, feeder_sleep_s)
+                        c1, f1 = _cpu_s(proc.pid), time.process_time()
+                        states = feeder.count[state_id] - s0
+                        # a stall (no acknowledgement for 0.5 s) ends a run short: what was
+                        # answered counts for the rate, the rest as lost
+                        done = n_s if acks >= len(frames) else acks * per
+                        rate_r = done / dt if dt > 0 else 0.0
+                        if not fd and open_loop_s > 0 and rate_r > 0:
+                            # without flow control, at a fraction of the rate just measured
+                            rate_ol = open_loop_fraction * rate_r
+                            n_ol = min(len(ol_frames), max(100, int(rate_ol * open_loop_s)))
+                            ol = feeder.open_loop(ol_frames[:n_ol], id_load, 1, rate_ol)
+                            out["ol_offered"].append(ol["offered"])
+                            out["ol_achieved"].append(ol["achieved"])
+                            out["ol_lag"].append(ol["lag_ms"])
+                            ol_kept += ol["acked"] == ol["frames"] and ol["lag_ms"] < 20.0
+                        d = _stop_serve(proc, summary)
+                        lost += d["counters"]["samples_lost"] + d["counters"]["rejected"] + (n_s - done)
+                        rate[fd] = rate_r
+                        out["fd" if fd else "svc"].append(rate_r)
+                        out["cpu_fd" if fd else "cpu_svc"].append((c1 - c0) / n_s * 1e6)
+                        if not fd:
+                            out["cpu_feed"].append((f1 - f0) / n_s * 1e6)
+                            out["state_per_sample"].append(states / n_s)
+                    # latency at 1 kHz
+                    proc, summary = _start_serve(ns, tmp, False, f"l{r}", prefix)
+                    feeder.paced(warm, 2000.0, id_load)
+                    rtt = feeder.paced(classic[:latency_samples], 1000.0, id_load)  # > the latency ring
+                    d = _stop_serve(proc, summary)
+                    out["p50"].append(d["latency_us"].get("p50", float("nan")))
+                    out["p99"].append(d["latency_us"].get("p99", float("nan")))
+                    if rtt:
+                        rtt.sort()
+                        out["rtt50"].append(rtt[len(rtt) // 2])
+                        out["rtt99"].append(rtt[int(0.99 * (len(rtt) - 1))])
+                    # bare echo on the same bus, the same feeder
+                    with ns.entered():
+                        echo = subprocess.Popen(list(prefix or []) + [sys.executable, "-c", _ECHO, UDP_CHANNEL],
+                                                stdout=subprocess.PIPE, text=True)
+                    echo.stdout.readline()
+                    feeder.windowed(warm, ID_STATE, 1, window)
+                    c0 = _cpu_s(echo.pid)
+                    dt, acks_e = feeder.windowed(classic, ID_STATE, 1, window, feeder_sleep_s)
+                    out["cpu_echo"].append((_cpu_s(echo.pid) - c0) / n * 1e6)
+                    bus.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))
+                    echo.communicate(timeout=10)
+                    echo_rate = (n if acks_e >= n else acks_e) / dt if dt > 0 else float("nan")
+                    out["echo"].append(echo_rate)
+                    out["ratio"].append(rate[False] / echo_rate)
+            finally:
+                bus.shutdown()
+    finally:
+        ns.close()
+    med = {k: statistics.median(v) if v else float("nan") for k, v in out.items()}
+    res = {
+        "transport": "udp_multicast between processes in a private netns",
+        "service_samples_per_s": round(med["svc"]),
+        "service_fd_samples_per_s": round(med["fd"]),
+        "service_latency_p50_us": round(med["p50"], 1),
+        "service_latency_p99_us": round(med["p99"], 1),
+        "roundtrip_p50_us": round(med["rtt50"], 1),
+        "roundtrip_p99_us": round(med["rtt99"], 1),
+        "echo_samples_per_s": round(med["echo"]),
+        "throughput_vs_echo": round(med["ratio"], 2),
+        "samples_lost": lost,
+        "service_est_state_per_sample": round(med["state_per_sample"], 3),
+        "service_cpu_us_per_sample": round(med["cpu_svc"], 1),
+        "service_fd_cpu_us_per_sample": round(med["cpu_fd"], 1),
+        "echo_cpu_us_per_sample": round(med["cpu_echo"], 1),
+        "feeder_cpu_us_per_sample": round(med["cpu_feed"], 1),
+        "loadavg": [round(load0, 2), round(os.getloadavg()[0], 2)],
+        "n": n, "repeats": repeats, "window": window, "fd_window": fd_window, "rt_priority": rt_priority,
+    }
+    if open_loop_s > 0:
+        res.update({"open_loop_offered_per_s": round(med["ol_offered"]),
+                    "open_loop_samples_per_s": round(med["ol_achieved"]),
+                    "open_loop_lag_ms": round(med["ol_lag"], 1), "open_loop_kept": f"{ol_kept}/{repeats}",
+                    "open_loop_samples": n_ol})
+    return res
+
+
+def _bench_virtual(n: int, window: int) -> dict[str, Any]:
+    """Fallback without root: virtual bus, service in a thread of this process."""
+    import threading
+    from dataclasses import replace
+
+    from fluxtrack.runtime.loop import Service
+    from fluxtrack.runtime.config import apply_overrides, load_config
+
+    cfg = apply_overrides(load_config(), bus={"interface": "virtual", "channel": "bench"}, algorithm="stf")
+    cfg = replace(cfg, zenoh=replace(cfg.zenoh, enabled=False))
+    feeder = can.Bus(interface="virtual", channel="bench")
+    svc = Service(cfg, bus=can.Bus(interface="virtual", channel="bench"), publishers=[])
+    svc.open()
+    stop = threading.Event()
+    th = threading.Thread(target=svc.run, args=(stop,), daemon=True)
+    th.start()
+    id_load = _load_id()
+
+    def windowed(frames) -> float:  # python-can on both sides (no raw socket on a virtual bus)
+        sent = got = 0
+        t0 = time.perf_counter()
+        for fid, data, _fd in frames:
+            while sent - got >= window:
+                m = feeder.recv(0.5)
+                if m is None:
+                    got = sent  # a stall: do not wait forever (the counters tell)
+                elif m.arbitration_id == id_load:
+                    got += 1
+            feeder.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+            sent += 1
+        while got < sent and (m := feeder.recv(0.5)) is not None:
+            got += m.arbitration_id == id_load
+        return time.perf_counter() - t0
+
+    try:
+        windowed(_frames(301, False))
+        dt = windowed(_frames(n, False))
+    finally:
+        stop.set()
+        th.join(5)
+        svc.close()
+        feeder.shutdown()
+    d = svc.summary()["drives"]["0"]
+    return {"transport": "virtual, one process (fallback: no root for a private netns)",
+            "service_samples_per_s": round(n / dt), "service_latency_p50_us": d["latency_us"].get("p50"),
+            "service_latency_p99_us": d["latency_us"].get("p99"), "echo_samples_per_s": None,
+            "samples_lost": d["counters"]["samples_lost"], "n": n}
+
+
+if __name__ == "__main__":
+    print(json.dumps(bench_service(int(sys.argv[1]) if len(sys.argv) > 1 else 20000,
+                                   repeats=int(sys.argv[2]) if len(sys.argv) > 2 else 3,
+                                   rt_priority=int(sys.argv[3]) if len(sys.argv) > 3 else None), indent=1))

@@ -1,0 +1,188 @@
+"""`fluxtrack bench`: every speed figure of the project, measured in one run.
+
+Each part lives beside the code it measures (`service/tools/bench/codec.py`, `service/tools/bench/plant.py`,
+`service/tools/bench/im.py`, `pmsm_bench.py`, `service/tools/bench/zenoh.py`,
+`service/tools/bench/service.py`); this module runs them in order, prints one table of medians with
+the targets, and with `--json` prints one JSON object whose keys are stable (outside tools
+read them). The machines are shared and noisy: every figure is a median of repeats, and the
+comparisons (fast codec vs cantools, kernel vs numpy/filterpy EKF, service vs bare echo) are
+ratios measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+# (key, target, "max" = at most / "min" = at least, unit, what)
+TARGETS: list[tuple[str, float, str, str, str]] = [
+    ("decode_ratio", 10.0, "min", "x", "fast decode + E2E of DRIVE_SAMPLE vs cantools decode"),
+    ("induction_sample_us", 20.0, "max", "us", "IM plant + FOC per sample"),
+    ("pmsm_sample_us", 20.0, "max", "us", "PMSM plant + FOC per sample"),
+    ("stf_step_us", 3.0, "max", "us", "one STF step (5 states) from Python"),
+    ("ekf_pmsm_step_us", 2.0, "max", "us", "one PMSM EKF step from Python"),
+    ("replay_samples_per_s", 1e6, "min", "1/s", "batch replay, kernel only"),
+    ("pso_round_s", 0.5, "max", "s", "one PSO round, 50 x 200 on a 1000-sample window"),
+    ("service_samples_per_s", 8000.0, "min", "1/s", "service, classic frame per sample, STF"),
+    ("service_fd_samples_per_s", 20000.0, "min", "1/s", "service, FD batches"),
+    ("service_latency_p99_us", 1000.0, "max", "us", "input frame -> EST_STATE, p99 at 1 kHz"),
+    ("throughput_vs_echo", 0.5, "min", "x", "service vs bare python-can echo"),
+    ("zenoh_overhead_pct", 10.0, "max", "%", "zenoh publishing added to the per-sample cost"),
+]
+
+
+@dataclass(frozen=True)
+class Part:
+    name: str
+    run: Callable[[bool], dict[str, Any]]
+    what: str
+
+
+def _codec(quick: bool) -> dict[str, Any]:
+    from fluxtrack.tools.bench.codec import bench_codec
+
+    return bench_codec(n=2000 if quick else 10000, repeats=5 if quick else 9)
+
+
+def _plant(quick: bool) -> dict[str, Any]:
+    from fluxtrack.tools.bench.plant import bench_plant
+
+    return bench_plant(n=1000 if quick else 5000, repeats=3 if quick else 7)
+
+
+def _im(quick: bool) -> dict[str, Any]:
+    from fluxtrack.tools.bench.im import bench_im
+
+    return bench_im(quick=quick)
+
+
+def _im_realtime(quick: bool) -> dict[str, Any]:
+    from fluxtrack.tools.bench.im import bench_stf_pso_realtime
+
+    return bench_stf_pso_realtime(quick=quick)
+
+
+def _pmsm(quick: bool) -> dict[str, Any]:
+    from fluxtrack.tools.bench.pmsm import bench_pmsm
+
+    if quick:
+        return bench_pmsm(n_step=5000, n_batch=50000, repeats=3)
+    return bench_pmsm()
+
+
+def _service(quick: bool) -> dict[str, Any]:
+    from fluxtrack.tools.bench.service import bench_service
+
+    if quick:
+        return bench_service(n=4000, repeats=1, latency_samples=1000)
+    return bench_service()
+
+
+PARTS: list[Part] = [
+    Part("codec", _codec, "frame codec (fast path vs cantools)"),
+    Part("plant", _plant, "sim ECU plant + FOC"),
+    Part("im", _im, "induction-machine filters and PSO"),
+    Part("im-rt", _im_realtime, "stf-pso per-step cost while PSO rounds run (thread vs sync)"),
+    Part("pmsm", _pmsm, "PMSM EKF"),
+    Part("service", _service, "service between processes, and a bare echo"),
+    Part("zenoh", lambda quick: {}, "zenoh publishing cost (needs the service figure)"),
+    Part("hardening", lambda quick: __import__("fluxtrack.tools.bench.hardening", fromlist=["bench_guard"]).bench_guard(
+        n=5000 if quick else 20000, repeats=5 if quick else 9), "per-sample cost of BusGuard (+ health monitor) vs bare"),
+]
+
+
+def _zenoh(quick: bool, baseline_us: float | None) -> dict[str, Any]:
+    from fluxtrack.tools.bench.zenoh import bench_zenoh
+
+    return bench_zenoh(baseline_us=baseline_us, n=5000 if quick else 20000, repeats=3 if quick else 7)
+
+
+def run_all(only: set[str] | None, quick: bool, progress: bool) -> dict[str, Any]:
+    """Run the chosen parts; returns the flat figure dict (plus `bench_parts_s`)."""
+    figures: dict[str, Any] = {}
+    elapsed: dict[str, float] = {}
+    for part in PARTS:
+        if only and part.name not in only:
+            continue
+        t0 = time.perf_counter()
+        if progress:
+            print(f"bench: {part.name:8s} {part.what} ...", file=sys.stderr, flush=True)
+        if part.name == "zenoh":
+            rate = figures.get("service_samples_per_s")
+            baseline = 1e6 / rate if isinstance(rate, (int, float)) and rate > 0 else None
+            result = _zenoh(quick, baseline)
+        else:
+            result = part.run(quick)
+        for key, value in result.items():
+            figures.setdefault(key, value)
+        elapsed[part.name] = round(time.perf_counter() - t0, 2)
+    figures["bench_parts_s"] = elapsed
+    return figures
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        if value == 0 or not math.isfinite(value):
+            return str(value)
+        mag = abs(value)
+        if mag >= 1e5:
+            return f"{value:,.0f}"
+        if mag >= 100:
+            return f"{value:.1f}"
+        return f"{value:.3g}"
+    return str(value)
+
+
+def targets_table(figures: dict[str, Any]) -> str:
+    lines = ["| figure | measured | target | met | what |", "| --- | ---: | ---: | :---: | --- |"]
+    for key, target, sense, unit, what in TARGETS:
+        if key not in figures:
+            continue
+        v = figures[key]
+        ok = (v >= target) if sense == "min" else (v <= target)
+        bound = ">=" if sense == "min" else "<="
+        lines.append(f"| `{key}` | {_fmt(v)} {unit} | {bound} {_fmt(float(target))} {unit} | "
+                     f"{'yes' if ok else 'NO'} | {what} |")
+    return "\n".join(lines)
+
+
+def all_figures_table(figures: dict[str, Any]) -> str:
+    lines = ["| key | value |", "| --- | ---: |"]
+    for key in sorted(figures):
+        if key == "bench_parts_s":
+            continue
+        lines.append(f"| `{key}` | {_fmt(figures[key])} |")
+    return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print one JSON object with every figure")
+    parser.add_argument("--quick", action="store_true", help="fewer samples and repeats (a smoke run)")
+    parser.add_argument("--only", default=None,
+                        help=f"comma-separated parts to run: {','.join(p.name for p in PARTS)}")
+
+
+def run(args: argparse.Namespace) -> int:
+    from fluxtrack.core.errors import ConfigError
+
+    only = None
+    if args.only:
+        only = {s.strip() for s in args.only.split(",") if s.strip()}
+        unknown = sorted(only - {p.name for p in PARTS})
+        if unknown:
+            raise ConfigError(f"unknown bench part {unknown[0]!r}; choose from {', '.join(p.name for p in PARTS)}")
+    figures = run_all(only, args.quick, progress=not args.json)
+    if args.json:
+        print(json.dumps(figures, sort_keys=True, default=str))
+    else:
+        print("Targets (medians; ratios measured in the same run):\n")
+        print(targets_table(figures))
+        print("\nAll figures:\n")
+        print(all_figures_table(figures))
+        print(f"\nparts (s): {figures['bench_parts_s']}")
+    return 0

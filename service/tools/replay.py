@@ -1,0 +1,161 @@
+"""`fluxtrack replay FILE --params machine.toml [--algorithm NAME] --out est.csv`
+
+Runs one estimator over recorded samples (a sample CSV or a python-can CAN log, see
+`fluxtrack.tools.samples_io`) as fast as it can (`run_batch`, which equals per-sample `step`),
+writes the estimates as CSV and prints a metrics table (`fluxtrack.tools.metrics`) where the file
+carries truth: the whole run, plus the scenario's segments with `--scenario NAME`.
+
+Estimates CSV columns: t, w_M_hat (rad/s mech), w_m_hat (rad/s el), theta_e_hat (rad;
+induction: rotor-flux angle, PMSM: rotor angle), psi_r_alpha_hat, psi_r_beta_hat (Wb;
+induction: rotor flux; PMSM: psi_f on the estimated rotor axis, as `Estimate.psi_r_ab`),
+tau_L_hat (N m), R_s_hat, L_s_hat, J_hat, state (init/converging/valid/degraded/fault), then
+error columns where truth exists: w_M_err (rad/s), theta_e_err (rad, wrapped),
+psi_r_err_pct (%), tau_L_err (N m), R_s_err_pct, L_s_err_pct, J_err_pct (%).
+
+Angle truth: for the induction machine the estimate is the rotor-*flux* angle, so the truth
+is atan2(psi_r_beta, psi_r_alpha) when the file has the true flux; otherwise the file's
+theta_e column is used as given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from fluxtrack.tools import metrics as M
+from fluxtrack.tools import samples_io
+from fluxtrack.estimators import base as est_base
+from fluxtrack.core.signals import EstimateBatch, EstimatorState
+from fluxtrack.estimators.base import Estimator
+from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.machines import MachineParams, load_machine
+
+CAN_LOG_SUFFIXES = {".asc", ".blf", ".log", ".trc", ".mf4", ".db"}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("file", metavar="FILE", help="sample CSV, or a CAN log (.asc, .blf, candump .log, python-can .csv)")
+    parser.add_argument("--params", required=True, metavar="TOML", help="machine TOML ([machine], [sample] T_s)")
+    parser.add_argument("--algorithm", default=None, metavar="NAME",
+                        help="estimator name (ekf, stf, stf-pso, pmsm-ekf, pmsm-ekf-mech); default: the best for the machine type")
+    parser.add_argument("--out", required=True, metavar="CSV", help="estimates CSV to write")
+    parser.add_argument("--jitter-tol", type=float, default=samples_io.DEFAULT_JITTER_TOL, metavar="FRACTION",
+                        help="largest sample-period deviation from T_s, as a fraction of T_s (default 0.01 = 1 %%)")
+    parser.add_argument("--scenario", default=None, metavar="NAME",
+                        help="take the metrics segments (time windows) from this sim scenario")
+    parser.add_argument("--drive-id", type=int, default=0, help="CAN logs: the drive id of the DBC frames (default 0)")
+
+
+def is_can_log(path: Path) -> bool:
+    """CAN log by suffix, or a CSV whose header is python-can's (timestamp,arbitration_id,...)."""
+    if path.suffix.lower() in CAN_LOG_SUFFIXES:
+        return True
+    if path.suffix.lower() == ".csv":
+        try:
+            with open(path, encoding="utf-8", errors="replace") as fh:
+                first = fh.readline()
+        except OSError:
+            return False
+        return first.strip().lower().startswith("timestamp,arbitration_id")
+    return False
+
+
+def read_recording(path: str | Path, params: MachineParams, T_s: float,
+                   jitter_tol: float = samples_io.DEFAULT_JITTER_TOL, drive_id: int = 0) -> samples_io.Recording:
+    """Read a sample CSV or CAN log (chosen by `is_can_log`)."""
+    p = Path(path)
+    if not p.exists():
+        raise ConfigError(f"{p}: file not found")
+    if is_can_log(p):
+        return samples_io.read_can_log(p, T_s, params.n_p, drive_id=drive_id, jitter_tol=jitter_tol)
+    return samples_io.read_csv(p, T_s, params.n_p, jitter_tol=jitter_tol)
+
+
+def truth_signals(rec_truth: dict[str, np.ndarray], machine_type: str) -> dict[str, np.ndarray]:
+    """The truth in the metrics' naming, with the angle the estimator reports (see module doc)."""
+    truth = dict(rec_truth)
+    if machine_type == "induction" and "psi_r_ab" in truth:
+        truth["theta_e"] = np.arctan2(truth["psi_r_ab"][:, 1], truth["psi_r_ab"][:, 0])
+    return truth
+
+
+def estimate_signals(est: EstimateBatch) -> dict[str, np.ndarray]:
+    """An EstimateBatch in the metrics' naming."""
+    return {"w_M": est.w_M, "w_m": est.w_m, "theta_e": est.theta_e, "psi_r_ab": est.psi_r_ab,
+            "tau_L": est.tau_L, "R_s": est.R_s, "L_s": est.L_s, "J": est.J}
+
+
+def error_columns(est: EstimateBatch, truth: dict[str, np.ndarray],
+                  settings: M.MetricSettings = M.MetricSettings()) -> dict[str, np.ndarray]:
+    """w_M_err, theta_e_err, psi_r_err_pct, tau_L_err, R_s_err_pct, ... for the truth present."""
+    e = M.errors(estimate_signals(est), truth, settings)
+    out: dict[str, np.ndarray] = {}
+    if "w_M" in e:
+        out["w_M_err"] = e["w_M"]
+    if "theta_e" in e:
+        out["theta_e_err"] = e["theta_e"]
+    if "psi_r" in e:
+        out["psi_r_err_pct"] = e["psi_r"]
+    if "tau_L" in truth:
+        out["tau_L_err"] = est.tau_L - truth["tau_L"]
+    for p in M.PARAM_NAMES:
+        if p in e:
+            out[f"{p}_err_pct"] = e[p]
+    return out
+
+
+def run_estimator(estimator: Estimator, rec: samples_io.Recording) -> EstimateBatch:
+    """All samples through the estimator, in one batch."""
+    return estimator.run_batch(rec.samples)
+
+
+def replay(path: str | Path, params_path: str | Path, algorithm: str | None, out: str | Path,
+           jitter_tol: float = samples_io.DEFAULT_JITTER_TOL, segments: dict[str, tuple[float, float]] | None = None,
+           drive_id: int = 0) -> tuple[EstimateBatch, samples_io.Recording, list[M.SegmentMetrics]]:
+    """The whole command as a function: read, estimate, write; returns (estimates, recording, metrics rows)."""
+    spec = load_machine(params_path)
+    name = algorithm or est_base.default_name(spec.params.type)
+    # ConfigError on unknown / wrong machine type; realtime=False: deterministic (stf-pso rounds inline)
+    estimator = est_base.create(name, spec.params, spec.T_s, realtime=False)
+    try:
+        rec = read_recording(path, spec.params, spec.T_s, jitter_tol, drive_id)
+        est = run_estimator(estimator, rec)
+    finally:
+        estimator.close()
+    truth = truth_signals(rec.truth, spec.params.type)
+    samples_io.write_estimates_csv(out, est, error_columns(est, truth))
+    rows: list[M.SegmentMetrics] = []
+    if truth:
+        rows = M.segment_metrics(est.t, estimate_signals(est), truth, segments)
+    return est, rec, rows
+
+
+def _segments_of(scenario: str | None) -> dict[str, tuple[float, float]] | None:
+    if scenario is None:
+        return None
+    from fluxtrack.tools.closed_loop import load, segments_of
+
+    return segments_of(load(scenario))
+
+
+def run(args: argparse.Namespace) -> int:
+    if not args.jitter_tol > 0:
+        raise ConfigError(f"--jitter-tol must be > 0, got {args.jitter_tol}")
+    segments = _segments_of(args.scenario)
+    est, rec, rows = replay(args.file, args.params, args.algorithm, args.out, args.jitter_tol, segments, args.drive_id)
+    for n in rec.notes:
+        print(f"note: {n}", file=sys.stderr)
+    spec = load_machine(args.params)
+    name = args.algorithm or f"{est_base.default_name(spec.params.type)} (default)"
+    n_valid = int(np.sum(est.state == int(EstimatorState.VALID)))
+    print(f"{args.file}: {len(rec)} samples, {name} -> {args.out} ({n_valid} valid)")
+    if rec.stats:
+        print("  " + ", ".join(f"{k} {v}" for k, v in rec.stats.items()))
+    if rows:
+        print(M.segment_table(rows))
+    else:
+        print("(no truth columns in the input: no metrics)")
+    return 0

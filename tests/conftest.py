@@ -1,0 +1,163 @@
+"""Fixtures for the service tests: sim-ECU trajectories as fluxtrack frames, an in-process service
+on a python-can `virtual` bus, and `netns` (a private network namespace for udp_multicast between
+real processes)."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import can
+import pytest
+
+from fluxtrack.tools.netns import PrivateNetns, netns_unavailable
+
+ROOT = Path(__file__).resolve().parents[1]
+SQRT3 = math.sqrt(3.0)
+UDP_CHANNEL = "239.74.163.2"  # IPv4 group: routed on lo inside the namespace
+
+
+@pytest.fixture(scope="session")
+def im_trajectory():
+    from fluxtrack.sim_ecu.drive import run
+    from fluxtrack.sim_ecu.scenario import load_scenario
+
+    return run(load_scenario("im-load-step").shortened(0.8))
+
+
+@pytest.fixture(scope="session")
+def pmsm_trajectory():
+    from fluxtrack.sim_ecu.drive import run
+    from fluxtrack.sim_ecu.scenario import load_scenario
+
+    return run(load_scenario("pmsm-load-step").shortened(0.8))
+
+
+def sample_frames(tr, drive_id: int = 0, start: int = 0, stop: int | None = None):
+    """DRIVE_SAMPLE payloads (frame_id, data) of a trajectory, through the real codec (E2E on)."""
+    from fluxtrack.dbc.codec import Codec
+
+    enc = Codec.load(drive_id).encoder("DRIVE_SAMPLE")
+    i_al, i_be = tr.i_s_ab[:, 0], tr.i_s_ab[:, 1]
+    i_b = 0.5 * (-i_al + SQRT3 * i_be)
+    u = tr.u_s_ab
+    stop = len(tr) if stop is None else stop
+    return [(enc.frame_id, enc.encode(i_al[k], i_b[k], u[k, 0], u[k, 1])) for k in range(start, stop)]
+
+
+def msg(frame_id: int, data: bytes, is_fd: bool = False) -> can.Message:
+    return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_fd=is_fd)
+
+
+def wait_for(cond, timeout: float = 10.0, step: float = 0.005) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(step)
+    return cond()
+
+
+class RunningService:
+    """A `Service` on a virtual bus in a thread; `ecu` is a second bus on the same channel."""
+
+    def __init__(self, cfg, channel: str) -> None:
+        from fluxtrack.runtime.loop import Service
+
+        self.ecu = can.Bus(interface="virtual", channel=channel)
+        self.svc = Service(cfg, bus=can.Bus(interface="virtual", channel=channel), publishers=[])
+        self.svc.open()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self.svc.run, args=(self.stop,), daemon=True)
+        self.thread.start()
+        self.received: list[can.Message] = []
+
+    def drive(self, drive_id: int = 0):
+        return next(d for d in self.svc.drives if d.id == drive_id)
+
+    def handled(self) -> int:
+        """Frames the service loop has dealt with so far (any outcome)."""
+        sc = self.svc.service_counters
+        return sum(d.sup.frames_in for d in self.svc.drives) + sc["ignored"] + sc["unknown_id"] + sc["foreign_drive"]
+
+    def send(self, frames, sync: bool = True, timeout: float = 5.0) -> None:
+        """Send frames; with sync wait (bounded) until the loop has handled each one -- lockstep
+        on processing, so that the test never races the service thread."""
+        for fid, data in frames:
+            n = self.handled()
+            self.ecu.send(msg(fid, data))
+            if sync and not wait_for(lambda: self.handled() > n, timeout, step=0.0002):
+                raise AssertionError(f"the service did not handle frame {fid:#x} within {timeout} s")
+
+    def drain(self, quiet: float = 0.05) -> None:
+        while True:
+            m = self.ecu.recv(quiet)
+            if m is None:
+                return
+            self.received.append(m)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(5.0)
+        self.svc.close()
+        self.ecu.shutdown()
+
+
+@pytest.fixture
+def serve_virtual(request):
+    """Factory: serve_virtual(cfg_overrides...) -> RunningService; stopped at teardown."""
+    from fluxtrack.runtime.config import apply_overrides, load_config
+
+    made: list[RunningService] = []
+
+    def make(cfg=None, **overrides):
+        cfg = cfg or load_config()
+        channel = f"t-{request.node.name}-{len(made)}"
+        cfg = apply_overrides(cfg, bus={"interface": "virtual", "channel": channel}, **overrides)
+        cfg = replace(cfg, zenoh=replace(cfg.zenoh, enabled=False))
+        r = RunningService(cfg, channel)
+        made.append(r)
+        return r
+
+    yield make
+    for r in made:
+        r.close()
+
+
+# ------------------------------------------------------------------------------ netns
+
+class NetNs(PrivateNetns):
+    """fluxtrack.tools.netns.PrivateNetns plus a udp_multicast bus opened inside it."""
+
+    def bus(self, **kwargs) -> can.BusABC:
+        with self.entered():
+            return can.Bus(interface="udp_multicast", channel=UDP_CHANNEL, **kwargs)
+
+
+def netns_available() -> str | None:
+    """None when usable, else the reason to skip."""
+    return netns_unavailable()
+
+
+@pytest.fixture
+def netns_bus():
+    why = netns_available()
+    if why:
+        pytest.skip(why)
+    ns = NetNs()
+    try:
+        yield ns
+    finally:
+        ns.close()
+
+
+@pytest.fixture(scope="session")
+def kit():
+    """The helpers above for test modules (importlib import mode: conftest is not importable)."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(ROOT=ROOT, msg=msg, sample_frames=sample_frames, wait_for=wait_for,
+                           UDP_CHANNEL=UDP_CHANNEL)

@@ -1,0 +1,183 @@
+"""Parameter-tracking switch (set_tracking / tracking) and stf-pso's real-time mode."""
+
+import dataclasses
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fluxtrack.core.signals import SampleBatch, Sample, SpeedReference
+from fluxtrack.estimators.base import create, names
+from fluxtrack.estimators.im.filters import ImStfPso
+from fluxtrack.estimators.im.tuning import default_im_tuning, with_changes
+from fluxtrack.core.errors import ConfigError
+from fluxtrack.sim_ecu.drive import run
+from fluxtrack.sim_ecu.scenario import load_scenario
+
+
+@pytest.fixture(scope="module")
+def traj():
+    """im-stf-paper to 1.9 s with the encoder speed: R_s/J jump to 1.2x at 1.5 s."""
+    return run(load_scenario("im-stf-paper").shortened(1.9), seed=3)
+
+
+def _batch(tr, sl):
+    return SampleBatch(t=tr.t[sl], i_s_ab=tr.i_s_ab[sl], u_s_ab=tr.u_s_ab[sl], w_M_meas=tr.w_M_enc[sl])
+
+
+def _S(tr, k):
+    return Sample(float(tr.t[k]), k, tuple(tr.i_s_ab[k]), tuple(tr.u_s_ab[k]), float(tr.w_M_enc[k]))
+
+
+def _small(pr, T_s, **pso):
+    tun = default_im_tuning(pr, T_s)
+    return with_changes(tun, pso=dataclasses.replace(tun.pso, n_particles=8, iter_max=5, **pso))
+
+
+def test_set_tracking_on_every_estimator(traj):
+    im = traj.scenario.params
+    pm = load_scenario("pmsm-load-step").params
+    for name in names():
+        pr = im if name in names("induction") else pm
+        est = create(name, pr, 1e-4, realtime=False)
+        try:
+            if name == "stf-pso":
+                assert est.tracking is True
+                assert est.set_tracking(False) is False and est.tracking is False
+                est.reset()
+                assert est.tracking is False  # a switch, kept over reset
+                assert est.set_tracking(True) is True and est.tracking is True
+            else:
+                assert est.tracking is False
+                assert est.set_tracking(True) is False and est.tracking is False
+        finally:
+            est.close()
+
+
+def test_tracking_off_holds_the_parameters_and_on_resumes(traj):
+    pr, T_s = traj.scenario.params, traj.T_s
+    t = traj.t
+    f = ImStfPso(pr, T_s, _small(pr, T_s))
+    assert f.set_tracking(False) is False
+    off = f.run_batch(_batch(traj, slice(0, None)))
+    assert f.tracker.swarm.rounds == 0
+    assert np.all(off.R_s == pr.R_s) and np.all(off.L_s == pr.L_s)
+    assert np.all(off.extra["speed_ref"] == SpeedReference.NONE)
+    g = ImStfPso(pr, T_s, _small(pr, T_s))
+    on = g.run_batch(_batch(traj, slice(0, None)))
+    assert g.tracker.swarm.rounds > 0
+    # the plant's R_s is 1.2x from 1.5 s: only the tracking filter follows it
+    late = t > 1.8
+    assert np.abs(on.R_s[late] / traj.R_s[late] - 1.0).max() < 0.05
+    assert np.all(on.extra["speed_ref"] == SpeedReference.ENCODER)
+    # switched on again: rounds resume (they had stopped, the history kept recording)
+    f.set_tracking(True)
+    k = len(t) - 1
+    e = f.step(_S(traj, k))
+    assert f.tracker.swarm.rounds == 1 and e.speed_ref == SpeedReference.ENCODER
+    f.close(), g.close()
+
+
+def test_create_chooses_thread_for_real_time_and_sync_offline(traj):
+    pr, T_s = traj.scenario.params, traj.T_s
+    cases = [({}, True, "thread"), ({}, False, "sync"), ({"mode": "sync"}, True, "sync"),
+             ({"mode": "thread"}, False, "thread")]
+    for pso, realtime, mode in cases:
+        tun = with_changes(default_im_tuning(pr, T_s), pso=pso)  # a [drive.tuning.pso] table
+        est = create("stf-pso", pr, T_s, tun, realtime=realtime)
+        assert est.mode == mode and est.tracker.mode == mode, (pso, realtime)
+        est.close()
+    est = create("stf-pso", pr, T_s)
+    assert est.mode == "thread" and est.realtime
+    est.close()
+    assert ImStfPso(pr, T_s).mode == "sync"  # direct construction: offline
+    with pytest.raises(ConfigError, match="unknown key 'modus'"):
+        with_changes(default_im_tuning(pr, T_s), pso={"modus": "sync"})
+    with pytest.raises(ConfigError, match="pso.mode"):
+        with_changes(default_im_tuning(pr, T_s), pso={"mode": "fast"})
+
+
+def test_thread_mode_drops_and_counts_rounds_it_cannot_keep_up_with(traj):
+    """The paper's swarm (50 x 200, ~0.2 s a round) fed at full speed: one round in flight, the
+    rounds due meanwhile dropped and counted; the result is taken up once it is there."""
+    pr, T_s = traj.scenario.params, traj.T_s
+    # R_s 25 % off: the rounds have something to correct (a right R_s is kept: no significant gain)
+    f = create("stf-pso", dataclasses.replace(pr, R_s=1.25 * pr.R_s), T_s)  # real time: thread mode
+    try:
+        k0 = int(0.9 / T_s)
+        f.set_tracking(False)
+        f.run_batch(_batch(traj, slice(0, k0)))
+        f.set_tracking(True)
+        period = f.tuning.pso.period
+        n = 10 * period
+        for k in range(k0, k0 + n):
+            f.step(_S(traj, k))
+        due = n // period
+        busy = f.tracker.busy
+        assert f.dropped_rounds == f.tracker.dropped >= 1
+        assert f.tracker.swarm.rounds + f.dropped_rounds + int(busy) == due
+        assert f.tracker.wait_idle(60.0)
+        # a round's candidate is taken up after the next round has judged it on new samples
+        before = (f.p[0], f.p[1], f.p[2])
+        k = k0 + n
+        for _ in range(4):
+            for k in range(k, k + period):
+                f.step(_S(traj, k))
+            assert f.tracker.wait_idle(60.0)
+            k += 1
+            f.step(_S(traj, k))
+            if (f.p[0], f.p[1], f.p[2]) != before:
+                break
+        assert (f.p[0], f.p[1], f.p[2]) != before  # a finished round taken up between samples
+        assert abs(f.p[0] / pr.R_s - 1.0) < 0.25  # towards the plant's R_s
+        # a round in flight when tracking is switched off is not taken up
+        k += 1
+        for k in range(k, k + period):
+            f.step(_S(traj, k))
+        assert f.tracker.busy or f.tracker.swarm.rounds > 1
+        f.set_tracking(False)
+        assert f.tracker.wait_idle(60.0)
+        before = (f.p[0], f.p[1], f.p[2])
+        f.step(_S(traj, k + 1))
+        assert (f.p[0], f.p[1], f.p[2]) == before
+    finally:
+        f.close()
+
+
+_WORKER_POLICY = r"""
+import os, sys, threading, time
+import numpy as np
+from fluxtrack.estimators.im.pso import ImParamTracker
+from fluxtrack.estimators.im.tuning import default_im_tuning
+from fluxtrack.core.machines import load_machine
+pr = load_machine(sys.argv[1]).params
+s = default_im_tuning(pr, 1e-4).pso
+t = ImParamTracker(s, "thread")
+t._ensure_thread()
+deadline = time.monotonic() + 10.0
+while time.monotonic() < deadline:  # the worker sets its own policy first thing
+    tid = t._thread.native_id
+    if tid is not None and os.getpriority(os.PRIO_PROCESS, tid) == 19:
+        break
+    time.sleep(0.01)
+print(os.sched_getscheduler(threading.get_native_id()), os.sched_getscheduler(tid), os.getpriority(os.PRIO_PROCESS, tid))
+t.close()
+"""
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("chrt") is None, reason="SCHED_FIFO needs root and chrt")
+def test_worker_leaves_a_real_time_policy_to_the_sample_loop(tmp_path):
+    """Under SCHED_FIFO (systemd CPUSchedulingPolicy=fifo, chrt) a new thread inherits the
+    policy and nice is ignored: the PSO worker must fall back to SCHED_OTHER at nice 19, or a
+    0.2 s round would compete with the sample loop at real-time priority."""
+    machine = Path(__file__).resolve().parents[3] / "sim_ecu" / "machines" / "im-paper.toml"
+    out = subprocess.run(["chrt", "-f", "5", sys.executable, "-c", _WORKER_POLICY, str(machine)],
+                         capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parents[3])
+    assert out.returncode == 0, out.stderr
+    main_policy, worker_policy, worker_nice = map(int, out.stdout.split())
+    assert main_policy == os.SCHED_FIFO  # the sample loop keeps its real-time policy
+    assert worker_policy == os.SCHED_OTHER and worker_nice == 19
