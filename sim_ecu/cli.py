@@ -94,7 +94,7 @@ def _positive(name: str, v: float | None) -> None:
 
 def build(args: argparse.Namespace):
     """Validate everything and build (scenario, settings, bus kwargs, in_process); opens nothing."""
-    from fluxtrack.sim_ecu.ecu import EcuSettings
+    from fluxtrack.sim_ecu.ecu import EcuConfig
     from fluxtrack.sim_ecu.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
@@ -120,7 +120,7 @@ def build(args: argparse.Namespace):
     kw, in_process = _bus_config(args)
     fd = bool(kw.get("fd", False))
     batch = args.batch if args.batch is not None else (5 if fd and args.clock != "lockstep" else 1)
-    settings = EcuSettings(drive_id=args.drive, clock=args.clock, feedback=args.feedback,
+    settings = EcuConfig(drive_id=args.drive, clock=args.clock, feedback=args.feedback,
                            compensation=args.compensation, fd=fd, batch=batch, truth=not args.no_truth,
                            lockstep_timeout_s=args.lockstep_timeout, startup_wait_s=args.startup_wait,
                            record=bool(args.record_out or args.truth_out), progress_every=max(0, args.progress))

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from fluxtrack.core.machines import InductionMachineParams, MachineParams
+from fluxtrack.core.machines import ImParams, MachineParams
 from fluxtrack.sim_ecu import foc as _foc
 from fluxtrack.sim_ecu.foc import Feedback, derive_gains, gain_vector
 from fluxtrack.sim_ecu.inverter import SQRT3, Inverter, apply_into
@@ -92,7 +92,7 @@ class DriveSimulation:
         self.T_s = scenario.T_s
         self.n_samples = scenario.n_samples
         self.machine_type = scenario.params.type
-        self._is_im = isinstance(scenario.params, InductionMachineParams)
+        self._is_im = isinstance(scenario.params, ImParams)
         self._mod = _im if self._is_im else _pm
         self._imposed = scenario.mechanics == "imposed"
         self.seed = scenario.seed if seed is None else int(seed)

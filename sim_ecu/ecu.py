@@ -1,6 +1,6 @@
 """The simulated drive ECU on a CAN bus: `DriveSimulation` + the fluxtrack codec + a clock.
 
-    ecu = SimEcu(load_scenario("im-load-step"), bus, EcuSettings(clock="lockstep", feedback="sensorless"))
+    ecu = SimEcu(load_scenario("im-load-step"), bus, EcuConfig(clock="lockstep", feedback="sensorless"))
     summary = ecu.run(stop_event)          # EcuSummary; ecu.record holds the per-sample arrays
 
 Per sample k (the project's timing convention, see sim_ecu/drive.py): `measure()`, then the
@@ -23,7 +23,7 @@ GenMsgCycleTime (100 ms) of *sample* time. Then `actuate(feedback)` computes the
   or valid (else the last such value is held); before the first EST_LOAD (or with a DBC without
   it) TAU_L of EST_PARAMS page 1 (every 100 ms only).
 
-Clocks (`EcuSettings.clock`):
+Clocks (`EcuConfig.clock`):
 
 - fast: no pacing; frames as fast as the loop runs; received estimates are used as they come.
 - realtime: sample k is due at t0 + k T_s on the wall clock (T_s: the scenario's, or the
@@ -76,7 +76,7 @@ _M = {name: i for i, name in enumerate(MEAS_FIELDS)}
 
 
 @dataclass(frozen=True)
-class EcuSettings:
+class EcuConfig:
     """Runtime settings of the sim ECU (SI: seconds).
 
     drive_id 0..15; clock fast|realtime|lockstep; feedback sensored|sensorless; compensation:
@@ -233,7 +233,7 @@ def startup_feedback(sim: DriveSimulation) -> Feedback:
 class SimEcu:
     """One simulated drive on a bus (see the module doc). The bus is the caller's."""
 
-    def __init__(self, scenario: Scenario, bus: can.BusABC, settings: EcuSettings = EcuSettings(), *,
+    def __init__(self, scenario: Scenario, bus: can.BusABC, settings: EcuConfig = EcuConfig(), *,
                  seed: int | None = None, codec=None,
                  progress: Callable[[int, int, "EcuSummary"], None] | None = None) -> None:
         from fluxtrack.dbc.codec import Codec
@@ -562,7 +562,7 @@ def bench_ecu_loop(n: int = 20000, batch: int = 5, repeats: int = 3) -> dict[str
         for _ in range(repeats):
             bus = can.Bus(interface="virtual", channel=f"bench-ecu-{label}", receive_own_messages=False, fd=fd)
             try:
-                ecu = SimEcu(sc, bus, EcuSettings(fd=fd, batch=b))
+                ecu = SimEcu(sc, bus, EcuConfig(fd=fd, batch=b))
                 summ = ecu.run()
                 times.append(summ.wall_s / summ.samples * 1e6)
             finally:

@@ -38,7 +38,7 @@ import numpy as np
 from numba import njit
 
 from fluxtrack.core.errors import ConfigError
-from fluxtrack.core.machines import InductionMachineParams, MachineParams, PmsmParams
+from fluxtrack.core.machines import ImParams, MachineParams, PmsmParams
 from fluxtrack.sim_ecu.inverter import limit_circular
 
 
@@ -84,7 +84,7 @@ def torque_constant(params: MachineParams, psi_r: float = 0.0) -> float:
     return 1.5 * params.n_p * params.L_m / params.L_r * psi_r
 
 
-def default_psi_ref(params: InductionMachineParams) -> float:
+def default_psi_ref(params: ImParams) -> float:
     rating = params.nominal()
     return min(0.9, 0.85 * rating.u_n / (params.n_p * rating.w_M_n * params.L_s / params.L_m))
 
@@ -97,7 +97,7 @@ def derive_gains(params: MachineParams, T_s: float, overrides: Mapping[str, Any]
     if unknown:
         raise ConfigError(f"controller: unknown key {unknown[0]!r} (known: {', '.join(OVERRIDABLE)})")
     w_c = float(o.get("w_c", 0.05 * 2.0 * math.pi / T_s))
-    if isinstance(params, InductionMachineParams):
+    if isinstance(params, ImParams):
         L_i = params.sigma * params.L_s
         R_i = params.R_s + params.R_r * (params.L_m / params.L_r) ** 2
         psi_ref = float(o.get("psi_ref", default_psi_ref(params)))
@@ -119,7 +119,7 @@ def derive_gains(params: MachineParams, T_s: float, overrides: Mapping[str, Any]
         psi_ref=psi_ref,
         anti_windup=bool(o.get("anti_windup", True)),
     )
-    if isinstance(params, InductionMachineParams):
+    if isinstance(params, ImParams):
         w_psi = float(o.get("w_psi", min(5.0 / params.T_r, w_w)))
         gains = replace(
             gains,
@@ -133,7 +133,7 @@ def derive_gains(params: MachineParams, T_s: float, overrides: Mapping[str, Any]
             raise ConfigError(f"controller.{f.name} must be a finite number >= 0, got {v!r}")
     if gains.K_p_i <= 0 or gains.K_p_w <= 0 or gains.i_max <= 0:
         raise ConfigError("controller: K_p_i, K_p_w and i_max must be > 0")
-    if isinstance(params, InductionMachineParams) and not gains.psi_ref > 0:
+    if isinstance(params, ImParams) and not gains.psi_ref > 0:
         raise ConfigError("controller.psi_ref must be > 0 for an induction machine")
     return gains
 
@@ -156,7 +156,7 @@ def gain_vector(params: MachineParams, T_s: float, g: FocGains) -> np.ndarray:
     v[G_KP_W], v[G_KI_W] = g.K_p_w, g.K_i_w
     v[G_I_MAX] = g.i_max
     v[G_AW] = 1.0 if g.anti_windup else 0.0
-    if isinstance(params, InductionMachineParams):
+    if isinstance(params, ImParams):
         v[G_PSI_REF], v[G_KP_PSI], v[G_KI_PSI] = g.psi_ref, g.K_p_psi, g.K_i_psi
         v[G_L_I] = params.sigma * params.L_s
         v[G_L_M], v[G_L_R], v[G_T_R] = params.L_m, params.L_r, params.T_r
@@ -315,7 +315,7 @@ class FocController:
         self.g = gain_vector(params, T_s, self.gains)
         self.s = np.zeros(N_CTL_STATES)
         self._out = np.zeros(2)
-        self.is_induction = isinstance(params, InductionMachineParams)
+        self.is_im = isinstance(params, ImParams)
 
     def reset(self) -> None:
         self.s[:] = 0.0
@@ -326,7 +326,7 @@ class FocController:
     ) -> tuple[float, float]:
         tm = tau_ref is not None
         tr = 0.0 if tau_ref is None else float(tau_ref)
-        if self.is_induction:
+        if self.is_im:
             psi = -1.0 if feedback.psi_r is None else float(feedback.psi_r)
             im_foc_step(self.s, self.g, i_s_ab[0], i_s_ab[1], feedback.w_M, feedback.theta_e, psi,
                         w_ref, feedback.tau_L_ff, u_max, tm, tr, self._out)

@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 
 from fluxtrack.core.errors import ConfigError
-from fluxtrack.core.machines import (InductionMachineParams, MachineParams, builtin_machine_dir, load_machine,
+from fluxtrack.core.machines import (ImParams, MachineParams, builtin_machine_dir, load_machine,
                                      machine_from_dict, read_toml)
 from fluxtrack.sim_ecu.foc import OVERRIDABLE, derive_gains
 
@@ -113,7 +113,7 @@ class ParameterStep:
 
 
 @dataclass(frozen=True)
-class NoiseSettings:
+class NoiseParams:
     """i_sigma (A), i_lsb (A), dead_time_voltage (V), dead_time_band (A), tau_L_sigma (N m)."""
 
     i_sigma: float = 0.0
@@ -150,7 +150,7 @@ class Scenario:
     load: Profile = field(default_factory=Profile)
     load_k_w: float = 0.0
     parameter_steps: tuple[ParameterStep, ...] = ()
-    noise: NoiseSettings = field(default_factory=NoiseSettings)
+    noise: NoiseParams = field(default_factory=NoiseParams)
     initial: InitialState = field(default_factory=InitialState)
     feedback: str = "sensored"
     mechanics: str = "dynamic"
@@ -371,7 +371,7 @@ def scenario_from_dict(data: dict[str, Any], name: str = "scenario", base_dir: P
 
     nt = _table(data, "noise")
     _check_keys(nt, {"i_sigma", "i_lsb", "dead_time_voltage", "dead_time_band", "tau_L_sigma"}, "noise")
-    noise = NoiseSettings(*(_num(nt, k, "noise", 0.0, lo=0.0) for k in
+    noise = NoiseParams(*(_num(nt, k, "noise", 0.0, lo=0.0) for k in
                             ("i_sigma", "i_lsb", "dead_time_voltage", "dead_time_band", "tau_L_sigma")))
 
     ct = _table(data, "controller")
@@ -402,5 +402,5 @@ def scenario_from_dict(data: dict[str, Any], name: str = "scenario", base_dir: P
     )
 
 
-def is_induction(scenario: Scenario) -> bool:
-    return isinstance(scenario.params, InductionMachineParams)
+def is_im(scenario: Scenario) -> bool:
+    return isinstance(scenario.params, ImParams)

@@ -51,7 +51,7 @@ def closed_loop_over_virtual_bus(name: str, algorithm: str, fd: bool, feedback: 
 
     from fluxtrack.runtime.loop import Service
     from fluxtrack.runtime.config import config_from_dict
-    from fluxtrack.sim_ecu.ecu import EcuSettings, SimEcu
+    from fluxtrack.sim_ecu.ecu import EcuConfig, SimEcu
     from fluxtrack.sim_ecu.scenario import MACHINE_DIR
 
     sc = _scenario(name)
@@ -72,7 +72,7 @@ def closed_loop_over_virtual_bus(name: str, algorithm: str, fd: bool, feedback: 
     bus = can.Bus(**bus_kw)
     try:
         clock = "lockstep" if feedback == "sensorless" else "fast"
-        settings = EcuSettings(clock=clock, feedback=feedback, fd=fd, batch=7 if fd and clock != "lockstep" else 1,
+        settings = EcuConfig(clock=clock, feedback=feedback, fd=fd, batch=7 if fd and clock != "lockstep" else 1,
                                record=True)
         SimEcu(sc, bus, settings).run()
     finally:

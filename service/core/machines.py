@@ -58,7 +58,7 @@ class Rating:
 
 
 @dataclass(frozen=True)
-class InductionMachineParams:
+class ImParams:
     """Induction machine, T-model equivalent circuit, referred to the stator.
 
     n_p pole pairs; R_s, R_r in ohm; L_s, L_r, L_m in H (self inductances, L_s = L_ls + L_m);
@@ -156,7 +156,7 @@ class PmsmParams:
         return Rating(i_n=i_n, u_n=u_n, w_M_n=w_M_n, tau_n=self.K_t * i_n)
 
 
-MachineParams = Union[InductionMachineParams, PmsmParams]
+MachineParams = Union[ImParams, PmsmParams]
 
 
 @dataclass(frozen=True)
@@ -179,7 +179,7 @@ def _check_pole_pairs(n_p: Any) -> None:
         raise ConfigError(f"machine.n_p must be a positive integer, got {n_p!r}")
 
 
-_MACHINE_KEYS: dict[str, type] = {"induction": InductionMachineParams, "pmsm": PmsmParams}
+_MACHINE_KEYS: dict[str, type] = {"induction": ImParams, "pmsm": PmsmParams}
 
 
 def _init_field_names(cls: type) -> set[str]:

@@ -54,7 +54,7 @@ class Estimator(ABC):
         u_s_ab (V, the last good sample's) held. Returns the estimate at the end (t and seq
         advanced by n from the last sample). Its state is VALID only if the estimator was
         VALID and the speed and angle standard deviations stay within the estimator's VALID
-        bound (IM: ImFilterTuning.coast_*, PMSM: PmsmTuning.theta_sigma_max / coast_w_frac);
+        bound (IM: ImTuning.coast_*, PMSM: PmsmTuning.theta_sigma_max / coast_w_frac);
         else DEGRADED (INIT/CONVERGING stay as they were). The caller's supervision decides
         what is published. coast(0) changes nothing; a non-finite voltage is rejected and
         counted (state kept, reported at most DEGRADED). n < 0: ValueError."""

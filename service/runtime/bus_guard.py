@@ -55,7 +55,7 @@ COUNTERS = ("error_frames", "remote_frames", "bus_off", "bus_restarts", "rx_over
 
 
 @dataclass(frozen=True)
-class BusGuardSettings:
+class BusGuardConfig:
     """Reconnect backoff (s): first wait, factor, ceiling."""
 
     backoff_initial_s: float = 0.1
@@ -87,7 +87,7 @@ class BusGuard:
 
     def __init__(self, bus: can.BusABC, make_io: Callable[[can.BusABC], Any],
                  reopen: Callable[[], can.BusABC] | None = None, counters: dict[str, Any] | None = None,
-                 log: logging.Logger | None = None, settings: BusGuardSettings = BusGuardSettings(),
+                 log: logging.Logger | None = None, settings: BusGuardConfig = BusGuardConfig(),
                  probe: Callable[[can.BusABC], bool] | None = None,
                  clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep) -> None:
         self.bus = bus

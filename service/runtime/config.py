@@ -21,7 +21,7 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Mapping
 
-from fluxtrack.runtime.health import HealthSettings
+from fluxtrack.runtime.health import HealthConfig
 from fluxtrack.runtime.inputs import InputMapping, check_against_dbc, load_dbc, mapping_from_dict
 from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.machines import MachineSpec, load_machine, read_toml, spec_from_dict
@@ -35,7 +35,7 @@ FD_MODES = ("auto", "on", "off")
 
 
 @dataclass(frozen=True)
-class DriveSettings:
+class DriveConfig:
     """One served drive: id 0..15 (offsets every frame id), machine parameters and sample period
     T_s (s), algorithm (None: the default for the machine type), tuning overrides (passed to the
     estimator factory), decimation (EST_STATE every k-th sample), input mapping."""
@@ -53,7 +53,7 @@ class DriveSettings:
 
 
 @dataclass(frozen=True)
-class PublishSettings:
+class PublishConfig:
     """can: publish EST_* on the bus; fd: 'auto' (EST_STATE_FD when the input is FD-batched),
     'on', 'off'; commands: accept EST_COMMAND from the bus; load: EST_LOAD for every processed
     sample (the lockstep ECU's acknowledgement, the load feed-forward); status_period_s /
@@ -68,7 +68,7 @@ class PublishSettings:
 
 
 @dataclass(frozen=True)
-class LogSettings:
+class LogConfig:
     """level, format ('json' lines or 'kv' key=value), file ('' = stderr), record: path of a CAN
     recording of every received frame ('' = off; format by suffix: .asc .blf .log .csv .trc .txt),
     report_interval_s: period of the status log line (0 = only at exit)."""
@@ -81,7 +81,7 @@ class LogSettings:
 
 
 @dataclass(frozen=True)
-class SupervisionSettings:
+class SupervisionConfig:
     """All in sample periods T_s. coast_cycles: a gap up to this long is bridged by predicting only;
     fault_cycles: no good sample for this long -> fault (between the two: degraded, estimates not
     valid); recover_samples: good samples after a degraded gap before the estimate is valid again;
@@ -98,20 +98,20 @@ class SupervisionSettings:
     late_cycles: int = 10
     latency_window: int = 4096
     converge_cycles: int = 5000
-    health: HealthSettings | None = field(default_factory=HealthSettings)
+    health: HealthConfig | None = field(default_factory=HealthConfig)
 
 
 @dataclass(frozen=True)
 class ServiceConfig:
-    """Everything `serve` runs with. bus: python-can kwargs; zenoh: the validated ZenohSettings."""
+    """Everything `serve` runs with. bus: python-can kwargs; zenoh: the validated ZenohConfig."""
 
     source: str
     bus: Mapping[str, Any]
-    drives: tuple[DriveSettings, ...]
-    publish: PublishSettings
+    drives: tuple[DriveConfig, ...]
+    publish: PublishConfig
     zenoh: Any
-    log: LogSettings
-    supervision: SupervisionSettings
+    log: LogConfig
+    supervision: SupervisionConfig
 
 
 _TOP_KEYS = {"bus", "drive", "input", "publish", "zenoh", "log", "supervision"}
@@ -162,8 +162,8 @@ _HEALTH_FLOATS = ("nis_alpha", "sym_tol", "cond_max", "speed_tol_frac", "speed_t
                   "t_retry", "t_fault_retry")
 
 
-def _health(v: Any, drives: list[DriveSettings]) -> HealthSettings | None:
-    """`[supervision.health]` -> HealthSettings (None: enabled = false). The fallback table maps an
+def _health(v: Any, drives: list[DriveConfig]) -> HealthConfig | None:
+    """`[supervision.health]` -> HealthConfig (None: enabled = false). The fallback table maps an
     algorithm to the one to switch to; every drive's chain must stay within its machine type."""
     from fluxtrack.core.signals import ALGORITHM_IDS
     from fluxtrack.estimators.base import names
@@ -174,7 +174,7 @@ def _health(v: Any, drives: list[DriveSettings]) -> HealthSettings | None:
     enabled = h.get("enabled", True)
     if not isinstance(enabled, bool):
         raise ConfigError(f"{where}.enabled must be true or false, got {enabled!r}")
-    d0 = HealthSettings()
+    d0 = HealthConfig()
     kw: dict[str, Any] = {k: _int(f"{where}.{k}", h.get(k, getattr(d0, k)), lo) for k, lo in _HEALTH_INTS.items()}
     kw.update({k: _pos(f"{where}.{k}", h.get(k, getattr(d0, k))) for k in _HEALTH_FLOATS})
     fb = h.get("fallback", dict(d0.fallback))
@@ -186,7 +186,7 @@ def _health(v: Any, drives: list[DriveSettings]) -> HealthSettings | None:
                 raise ConfigError(f"{where}.fallback: {x!r} is not an algorithm (expected one of {', '.join(ALGORITHM_IDS)})")
         if a == b:
             raise ConfigError(f"{where}.fallback: {a!r} falls back to itself")
-    out = HealthSettings(**kw, fallback=MappingProxyType(dict(fb)))
+    out = HealthConfig(**kw, fallback=MappingProxyType(dict(fb)))
     out.validate(where)  # ranges and relations (window a multiple of check_every, nis_alpha < 1)
     if not enabled:
         return None
@@ -204,7 +204,7 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     """Validate a parsed config document. Paths are relative to `base_dir` (the file's folder).
     `params_override` (the `--params` file) replaces every drive's machine."""
     from fluxtrack.core.signals import ALGORITHM_IDS
-    from fluxtrack.runtime.zenoh_config import zenoh_settings_from_dict
+    from fluxtrack.runtime.zenoh_config import zenoh_config_from_dict
 
     base_dir = base_dir or Path.cwd()
     try:
@@ -215,7 +215,7 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
         if not isinstance(drives_raw, list) or not drives_raw:
             raise ConfigError("[[drive]] must be one or more tables")
         dbcs: dict[tuple[Path, ...], Any] = {}
-        drives: list[DriveSettings] = []
+        drives: list[DriveConfig] = []
         for n, d in enumerate(drives_raw):
             where = f"drive[{n}]"
             d = _table(where, d)
@@ -241,7 +241,7 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
             if mapping.dbc not in dbcs:
                 dbcs[mapping.dbc] = load_dbc(mapping.dbc, where="input.dbc")
             check_against_dbc(mapping, dbcs[mapping.dbc], where=f"{where}.input" if "input" in d else "input")
-            drives.append(DriveSettings(did, spec, algo, MappingProxyType(dict(tuning)), dec, mapping))
+            drives.append(DriveConfig(did, spec, algo, MappingProxyType(dict(tuning)), dec, mapping))
         foreign = [x for x in drives if not x.input.builtin]
         used: set[tuple[tuple[Path, ...], tuple[str, ...]]] = set()
         for x in foreign:
@@ -255,7 +255,7 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
         for k in ("can", "commands", "load"):
             if k in pub and not isinstance(pub[k], bool):
                 raise ConfigError(f"publish.{k} must be true or false, got {pub[k]!r}")
-        publish = PublishSettings(
+        publish = PublishConfig(
             can=pub.get("can", True), fd=_choice("publish.fd", pub.get("fd", "auto"), FD_MODES),
             commands=pub.get("commands", True), load=pub.get("load", True),
             status_period_s=_pos("publish.status_period_s", pub["status_period_s"]) if "status_period_s" in pub else None,
@@ -273,7 +273,7 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
         logfile = lg.get("file", "")
         if not isinstance(logfile, str):
             raise ConfigError(f"log.file must be a path string, got {logfile!r}")
-        log = LogSettings(level=_choice("log.level", lg.get("level", "info"), LOG_LEVELS),
+        log = LogConfig(level=_choice("log.level", lg.get("level", "info"), LOG_LEVELS),
                           format=_choice("log.format", lg.get("format", "kv"), LOG_FORMATS),
                           file=logfile, record=record,
                           report_interval_s=_pos("log.report_interval_s", lg.get("report_interval_s", 5.0), True))
@@ -281,8 +281,8 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
         sv = _table("supervision", data.get("supervision", {}))
         _unknown("supervision", sv, {"coast_cycles", "fault_cycles", "recover_samples", "late_cycles", "latency_window",
                                      "converge_cycles", "health"})
-        d0 = SupervisionSettings()
-        sup = SupervisionSettings(
+        d0 = SupervisionConfig()
+        sup = SupervisionConfig(
             coast_cycles=_int("supervision.coast_cycles", sv.get("coast_cycles", d0.coast_cycles), 0),
             fault_cycles=_int("supervision.fault_cycles", sv.get("fault_cycles", d0.fault_cycles), 1),
             recover_samples=_int("supervision.recover_samples", sv.get("recover_samples", d0.recover_samples), 0),
@@ -292,7 +292,7 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
             health=_health(sv.get("health", {}), drives))
         if sup.fault_cycles <= sup.coast_cycles:
             raise ConfigError(f"supervision.fault_cycles ({sup.fault_cycles}) must be larger than coast_cycles ({sup.coast_cycles})")
-        zenoh = zenoh_settings_from_dict(data.get("zenoh"))
+        zenoh = zenoh_config_from_dict(data.get("zenoh"))
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
     return ServiceConfig(source=source, bus=MappingProxyType(dict(bus)), drives=tuple(drives),

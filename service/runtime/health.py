@@ -27,7 +27,7 @@ An alarm is a check failing for t_detect (consecutive checks). Policy (state mac
 Published state: OK passes the estimator's own state; DEGRADED/FALLBACK make it at least
 DEGRADED; FAULT makes it FAULT. So no estimate is published as VALID from the first alarm on.
 
-    mon = HealthMonitor(HealthSettings(), T_s, "stf-pso", w_M_n, covariance=covariance_of(est))
+    mon = HealthMonitor(HealthConfig(), T_s, "stf-pso", w_M_n, covariance=covariance_of(est))
     act = mon.observe(e, sample.w_M_meas)   # NONE / RESET / FALLBACK (then mon.switched(...));
                                             # mon.last_action: what the last action asked for
     state = mon.publish_state(e.state)      # only needed while mon.state (Health.OK is 0)
@@ -71,7 +71,7 @@ class Health(enum.IntEnum):
 _OK = Health.OK
 
 @dataclass(frozen=True)
-class HealthSettings:
+class HealthConfig:
     """Health checks and fallback policy. Times in s, rates as fractions.
 
     check_every: samples between checks; window: samples in the NIS / speed means (a multiple
@@ -232,7 +232,7 @@ class HealthMonitor:
     COUNTERS = ("checks", "alarms", "resets", "fallbacks", "faults", "nis_high", "nis_low", "cov_bad",
                 "speed_mismatch", "not_converged", "recoveries")
 
-    def __init__(self, settings: HealthSettings, T_s: float, algorithm: str, w_M_n: float,
+    def __init__(self, settings: HealthConfig, T_s: float, algorithm: str, w_M_n: float,
                  covariance: Callable[[], np.ndarray] | None = None) -> None:
         settings.validate()
         _load_kernel()
@@ -414,12 +414,12 @@ class HealthGuard:
     Duck-types the parts of `Estimator` the offline runner uses (step, reset, close)."""
 
     def __init__(self, est: Estimator, params: Any, T_s: float, algorithm: str,
-                 settings: HealthSettings | None = None, w_M_n: float | None = None) -> None:
+                 settings: HealthConfig | None = None, w_M_n: float | None = None) -> None:
         self.est = est
         self.params = params
         self.T_s = float(T_s)
         w_M_n = w_M_n if w_M_n is not None else params.nominal().w_M_n
-        self.monitor = HealthMonitor(settings or HealthSettings(), T_s, algorithm, w_M_n, covariance_of(est))
+        self.monitor = HealthMonitor(settings or HealthConfig(), T_s, algorithm, w_M_n, covariance_of(est))
         self.events: list[tuple[int, str]] = []
 
     @property

@@ -20,7 +20,7 @@ import numpy as _np
 
 from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.signals import ALGORITHM_IDS, Estimate, EstimatorState, Sample, SampleBatch, SpeedReference
-from fluxtrack.runtime.config import DriveSettings, ServiceConfig
+from fluxtrack.runtime.config import DriveConfig, ServiceConfig
 from fluxtrack.runtime.health import FALLBACK as _H_FALLBACK, HealthMonitor, covariance_of
 from fluxtrack.runtime.logs import event
 from fluxtrack.runtime.publish.base import Publisher, StatusSnapshot
@@ -69,9 +69,9 @@ def make_tuning(params: Any, T_s: float, overrides: dict[str, Any]) -> Any:
         return dict(overrides)  # resolve_tuning takes a table of overrides
     from dataclasses import fields
 
-    from fluxtrack.estimators.im.tuning import ImFilterTuning, default_im_tuning, with_changes
+    from fluxtrack.estimators.im.tuning import ImTuning, default_im_tuning, with_changes
 
-    known = {f.name for f in fields(ImFilterTuning)}
+    known = {f.name for f in fields(ImTuning)}
     bad = sorted(set(overrides) - known)
     if bad:
         raise ConfigError(f"tuning: unknown key {bad[0]!r} for the induction-machine filters")
@@ -79,7 +79,7 @@ def make_tuning(params: Any, T_s: float, overrides: dict[str, Any]) -> Any:
     return with_changes(default_im_tuning(params, T_s), **conv)
 
 
-def make_estimator(name: str | None, d: DriveSettings) -> Any:
+def make_estimator(name: str | None, d: DriveConfig) -> Any:
     from fluxtrack.estimators.base import create
 
     try:
@@ -106,7 +106,7 @@ def coast(est: Any, n: int, u_s_ab: tuple[float, float]) -> bool:
 class DrivePipe:
     """Codec/receiver, estimator, supervisor and CAN encoders of one drive."""
 
-    def __init__(self, svc: PipelineHost, d: DriveSettings) -> None:
+    def __init__(self, svc: PipelineHost, d: DriveConfig) -> None:
         from fluxtrack.dbc.codec import Codec, E2EStatus
 
         self.svc = svc
@@ -648,7 +648,7 @@ def _warm_up(est: Any, T_s: float) -> None:
     est.reset()
 
 
-def _default_algorithm(d: DriveSettings) -> str:
+def _default_algorithm(d: DriveConfig) -> str:
     from fluxtrack.estimators.base import default_name
 
     return default_name(d.spec.params.type)

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from fluxtrack.runtime.config import SupervisionSettings
+from fluxtrack.runtime.config import SupervisionConfig
 from fluxtrack.core.signals import EstimatorState
 
 STEP, COAST, RESET = 0, 1, 2
@@ -73,7 +73,7 @@ class DriveSupervisor:
                 "suppressed", "nonfinite", "late", "resets", "commands", "commands_rejected",
                 "unknown_id", "foreign_drive", "discontinuities", "stuck_converging")
 
-    def __init__(self, drive_id: int, T_s: float, settings: SupervisionSettings) -> None:
+    def __init__(self, drive_id: int, T_s: float, settings: SupervisionConfig) -> None:
         self.drive_id = drive_id
         self.T_s = T_s
         self.settings = settings

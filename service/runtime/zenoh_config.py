@@ -1,4 +1,4 @@
-"""The `[zenoh]` table of the service configuration -> `ZenohSettings` -> `zenoh.Config`.
+"""The `[zenoh]` table of the service configuration -> `ZenohConfig` -> `zenoh.Config`.
 
 One zenoh session per service process. The defaults are closed: peer mode, multicast
 scouting off, listening on loopback only. A deployment opens them up explicitly::
@@ -46,7 +46,7 @@ _KEY_CHARS = re.compile(r"^[A-Za-z0-9_\-.~]+(/[A-Za-z0-9_\-.~]+)*$")
 
 
 @dataclass(frozen=True)
-class ZenohSettings:
+class ZenohConfig:
     """Runtime settings of the zenoh output (see the module docstring for each key).
 
     mode/listen/connect/multicast_scouting are None when not given in the table: the
@@ -131,10 +131,10 @@ def _check_endpoint(key: str, ep: str) -> None:
         raise ConfigError(f"zenoh: {key!r} endpoint {ep!r} is not of the form proto/address, e.g. {DEFAULT_ENDPOINT!r}")
 
 
-def zenoh_settings_from_dict(table: Mapping[str, Any] | None) -> ZenohSettings:
+def zenoh_config_from_dict(table: Mapping[str, Any] | None) -> ZenohConfig:
     """Validate the `[zenoh]` table (None or {} -> defaults). Raises `ConfigError` (one line)."""
     if table is None:
-        return ZenohSettings()
+        return ZenohConfig()
     if not isinstance(table, Mapping):
         raise ConfigError(f"zenoh: the [zenoh] section must be a table, got {type(table).__name__}")
     values: dict[str, Any] = {}
@@ -166,7 +166,7 @@ def zenoh_settings_from_dict(table: Mapping[str, Any] | None) -> ZenohSettings:
         raise ConfigError(f"zenoh: 'batch_interval_s' must be within [0.001, 1] s, got {values['batch_interval_s']}")
     if not 1 <= values.get("queue_size", 4096) <= 1_000_000:
         raise ConfigError(f"zenoh: 'queue_size' must be within [1, 1000000], got {values['queue_size']}")
-    return ZenohSettings(**values)
+    return ZenohConfig(**values)
 
 
 def _zerr(context: str, exc: Exception) -> ConfigError:
@@ -184,7 +184,7 @@ def _insert(cfg: Any, key: str, value: Any, context: str) -> None:
         raise _zerr(context, exc) from None
 
 
-def to_zenoh_config(settings: ZenohSettings) -> Any:
+def to_zenoh_config(settings: ZenohConfig) -> Any:
     """Build the `zenoh.Config` for one session from validated settings."""
     import zenoh
 

@@ -481,7 +481,7 @@ def _run_in_process(plan: DemoPlan, args: argparse.Namespace) -> int:
     from fluxtrack.runtime.config import config_from_dict
     import tomllib
 
-    from fluxtrack.sim_ecu.ecu import EcuSettings, SimEcu
+    from fluxtrack.sim_ecu.ecu import EcuConfig, SimEcu
 
     how = "python-can virtual bus in one process (no netns, no vcan0: service in a thread)"
     print(f"demo: transport {how}", flush=True)
@@ -500,7 +500,7 @@ def _run_in_process(plan: DemoPlan, args: argparse.Namespace) -> int:
     ecu_stop = threading.Event()
     deadline = _Deadline(plan.deadline_s, ecu_stop.set)
     try:
-        settings = EcuSettings(clock=plan.clock, feedback="sensorless", compensation=plan.compensation,
+        settings = EcuConfig(clock=plan.clock, feedback="sensorless", compensation=plan.compensation,
                                fd=plan.fd, batch=plan.batch, record=True, progress_every=200 if bar else 0)
         ecu = SimEcu(plan.scenario, bus, settings, seed=plan.seed,
                      progress=(lambda k, n, sm: bar.update(k - bar.n)) if bar else None)

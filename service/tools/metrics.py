@@ -36,7 +36,7 @@ PARAM_NAMES = ("R_s", "L_s", "J")
 
 
 @dataclass(frozen=True)
-class MetricSettings:
+class MetricConfig:
     """Thresholds of the event metrics (SI).
 
     speed_tol: convergence band of the speed error (rad/s, mechanical);
@@ -294,7 +294,7 @@ class RunEvents:
 
 
 def errors(est: Mapping[str, np.ndarray], truth: Mapping[str, np.ndarray],
-           settings: MetricSettings = MetricSettings()) -> dict[str, np.ndarray]:
+           settings: MetricConfig = MetricConfig()) -> dict[str, np.ndarray]:
     """Error signals for whatever both sides have: w_M (rad/s), theta_e (rad), psi_r (%), R_s/L_s/J (%)."""
     out: dict[str, np.ndarray] = {}
     if "w_M" in est and "w_M" in truth:
@@ -311,7 +311,7 @@ def errors(est: Mapping[str, np.ndarray], truth: Mapping[str, np.ndarray],
 
 def segment_metrics(t: np.ndarray, est: Mapping[str, np.ndarray], truth: Mapping[str, np.ndarray],
                     segments: Mapping[str, tuple[float, float]] | None = None,
-                    settings: MetricSettings = MetricSettings()) -> list[SegmentMetrics]:
+                    settings: MetricConfig = MetricConfig()) -> list[SegmentMetrics]:
     """Per-segment errors; the first row is always the whole run ("all").
 
     segments: name -> (t0, t1), the window [t0, t1) in s; windows without samples are left out.
@@ -345,7 +345,7 @@ def segment_metrics(t: np.ndarray, est: Mapping[str, np.ndarray], truth: Mapping
 
 
 def run_events(t: np.ndarray, est: Mapping[str, np.ndarray], truth: Mapping[str, np.ndarray],
-               w_M_ref: np.ndarray | None = None, settings: MetricSettings = MetricSettings()) -> RunEvents:
+               w_M_ref: np.ndarray | None = None, settings: MetricConfig = MetricConfig()) -> RunEvents:
     """Convergence times, delays across the steps of `w_M_ref` (or of the truth's parameters)."""
     t = np.asarray(t, dtype=float)
     err = errors(est, truth, settings)

@@ -28,7 +28,7 @@ import time
 from typing import Any, TextIO
 
 from fluxtrack.core.errors import ConfigError
-from fluxtrack.runtime.zenoh_config import DEFAULT_ENDPOINT, to_zenoh_config, zenoh_settings_from_dict
+from fluxtrack.runtime.zenoh_config import DEFAULT_ENDPOINT, to_zenoh_config, zenoh_config_from_dict
 
 RATE_WINDOW_S = 2.0
 
@@ -203,7 +203,7 @@ def _open_session(args: argparse.Namespace) -> Any:
     table: dict[str, Any] = {"mode": args.mode, "connect": endpoints, "listen": [], "multicast_scouting": False}
     if args.zenoh_config:
         table["config_file"] = args.zenoh_config
-    cfg = to_zenoh_config(zenoh_settings_from_dict(table))
+    cfg = to_zenoh_config(zenoh_config_from_dict(table))
     try:
         return zenoh.open(cfg)
     except Exception as exc:
@@ -217,7 +217,7 @@ def run(args: argparse.Namespace, out: TextIO | None = None) -> int:
         raise ConfigError(f"drive id must be >= 0, got {args.drive}")
     if args.interval <= 0 or (args.duration is not None and args.duration < 0) or args.timeout <= 0:
         raise ConfigError("--interval and --timeout must be > 0, --duration >= 0")
-    prefix = zenoh_settings_from_dict({"key_prefix": args.key_prefix}).key_prefix
+    prefix = zenoh_config_from_dict({"key_prefix": args.key_prefix}).key_prefix
     state = MonitorState(prefix, args.drive)
     d = "*" if args.drive is None else str(args.drive)
     session = _open_session(args)

@@ -89,7 +89,7 @@ def estimate_signals(est: EstimateBatch) -> dict[str, np.ndarray]:
 
 
 def error_columns(est: EstimateBatch, truth: dict[str, np.ndarray],
-                  settings: M.MetricSettings = M.MetricSettings()) -> dict[str, np.ndarray]:
+                  settings: M.MetricConfig = M.MetricConfig()) -> dict[str, np.ndarray]:
     """w_M_err, theta_e_err, psi_r_err_pct, tau_L_err, R_s_err_pct, ... for the truth present."""
     e = M.errors(estimate_signals(est), truth, settings)
     out: dict[str, np.ndarray] = {}

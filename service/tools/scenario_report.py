@@ -57,7 +57,7 @@ def tracks(r, p: str) -> bool:
     return x.size > 1 and float(np.ptp(x)) > 1e-9 * max(abs(float(x[0])), 1e-30)
 
 
-def run_metrics(r, settings: M.MetricSettings = M.MetricSettings()) -> tuple[list[M.SegmentMetrics], M.RunEvents]:
+def run_metrics(r, settings: M.MetricConfig = M.MetricConfig()) -> tuple[list[M.SegmentMetrics], M.RunEvents]:
     est, truth = estimate_signals(r), truth_signals(r)
     rows = M.segment_metrics(r.t, est, truth, r.segments, settings)
     events = M.run_events(r.t, est, truth, r.truth.get("w_M_ref"), settings)
@@ -94,8 +94,8 @@ def write_report(results: Sequence, out: str | Path, scenario=None) -> dict[str,
            "## Convergence, speed steps, parameter settling", "",
            "| algorithm | variant | conv. w_M (s) | conv. theta_e (s) | conv. psi_r (s) | step delays t50 / lag (ms) | settling after jumps (s) |",
            "|---|---|---|---|---|---|---|", *event_lines, "",
-           f"Convergence: first time after which |error| stays below {M.MetricSettings().speed_tol:g} rad/s, "
-           f"{M.MetricSettings().angle_tol:g} rad, {M.MetricSettings().flux_tol_pct:g} %. "
+           f"Convergence: first time after which |error| stays below {M.MetricConfig().speed_tol:g} rad/s, "
+           f"{M.MetricConfig().angle_tol:g} rad, {M.MetricConfig().flux_tol_pct:g} %. "
            "Step delay: estimate's time to 50 % of the step minus the truth's; lag: least-squares alignment. "
            "Settling: time from the jump of the true parameter until the estimate stays within 5 %.", ""]
     if r0.scenario == "pmsm-inertia-paper":

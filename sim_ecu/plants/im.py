@@ -31,7 +31,7 @@ import sys
 import numpy as np
 from numba import njit
 
-from fluxtrack.core.machines import InductionMachineParams
+from fluxtrack.core.machines import ImParams
 from fluxtrack.sim_ecu.plants.rk4 import make_rk4_step
 from fluxtrack.sim_ecu.plants.wrapper import PlantWrapper
 
@@ -48,7 +48,7 @@ N_OUTPUTS = 8
 PARAM_INDEX = {"R_s": P_R_S, "L_s": P_L_S, "R_r": P_R_R, "L_r": P_L_R, "L_m": P_L_M, "J": P_J, "B": P_B}
 
 
-def param_vector(params: InductionMachineParams) -> np.ndarray:
+def param_vector(params: ImParams) -> np.ndarray:
     """The kernel parameter vector of a parameter set."""
     return np.array(
         [params.n_p, params.R_s, params.L_s, params.R_r, params.L_r, params.L_m, params.J, params.B],
@@ -57,7 +57,7 @@ def param_vector(params: InductionMachineParams) -> np.ndarray:
 
 
 def state_from_currents(
-    params: InductionMachineParams, i_s_ab: tuple[float, float], psi_r_ab: tuple[float, float],
+    params: ImParams, i_s_ab: tuple[float, float], psi_r_ab: tuple[float, float],
     w_M: float = 0.0, theta_M: float = 0.0,
 ) -> np.ndarray:
     """Plant state for a given stator current (A) and rotor flux (Wb)."""
@@ -155,7 +155,7 @@ def copper_losses(x, p):
     return 1.5 * (p[P_R_S] * (i_sa * i_sa + i_sb * i_sb) + p[P_R_R] * (i_ra * i_ra + i_rb * i_rb))
 
 
-class InductionPlant(PlantWrapper):
+class ImPlant(PlantWrapper):
     """Convenience wrapper (tests, notebooks): holds state, parameters and scratch arrays."""
 
     machine_type = "induction"

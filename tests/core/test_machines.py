@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from fluxtrack.core.errors import ConfigError
-from fluxtrack.core.machines import (InductionMachineParams, PmsmParams, load_machine, machine_from_dict,
+from fluxtrack.core.machines import (ImParams, PmsmParams, load_machine, machine_from_dict,
                                      machine_to_dict, spec_from_dict)
 
 IM = {"type": "induction", "n_p": 2, "R_s": 1.54, "L_s": 0.1004, "R_r": 1.294, "L_r": 0.0969,
@@ -18,7 +18,7 @@ PM = {"type": "pmsm", "n_p": 2, "R_s": 2.875, "L_s": 0.0085, "psi_f": 0.175, "J"
 
 def test_induction_derived_quantities():
     p = machine_from_dict(IM)
-    assert isinstance(p, InductionMachineParams)
+    assert isinstance(p, ImParams)
     assert p.sigma == pytest.approx(1 - 0.0915**2 / (0.1004 * 0.0969))
     assert p.T_r == pytest.approx(0.0969 / 1.294)
     assert p.B == 0.0

@@ -296,12 +296,12 @@ def test_bad_health_config_is_one_line_error(table, message):
 def test_shipped_config_documents_every_health_key():
     from dataclasses import fields
 
-    from fluxtrack.runtime.health import HealthSettings
+    from fluxtrack.runtime.health import HealthConfig
 
     shipped = tomllib.loads(DEFAULT_CONFIG.read_text())["supervision"]["health"]
-    keys = {f.name for f in fields(HealthSettings)} | {"enabled"}
+    keys = {f.name for f in fields(HealthConfig)} | {"enabled"}
     assert set(shipped) == keys
     cfg = _config(**shipped)
-    assert cfg.supervision.health == HealthSettings(**{k: v for k, v in shipped.items() if k != "enabled"})
+    assert cfg.supervision.health == HealthConfig(**{k: v for k, v in shipped.items() if k != "enabled"})
     doc = (DEFAULT_CONFIG.parent / "CONFIG.md").read_text()
     assert all(f"| `{k}` |" in doc for k in keys)

@@ -375,7 +375,7 @@ def test_lockstep_with_the_ecu_survives_a_reset_and_a_pause_every_sample_answere
     import can
 
     from fluxtrack.dbc.codec import Codec
-    from fluxtrack.sim_ecu.ecu import EcuSettings, SimEcu
+    from fluxtrack.sim_ecu.ecu import EcuConfig, SimEcu
     from fluxtrack.sim_ecu.scenario import load_scenario
 
     s = serve_virtual(algorithm="stf")
@@ -396,7 +396,7 @@ def test_lockstep_with_the_ecu_survives_a_reset_and_a_pause_every_sample_answere
             tool.send(can.Message(arbitration_id=cmd.frame_id, is_extended_id=False,
                                   data=cmd.encode_dict({"RESET": 1})))
     try:
-        ecu = SimEcu(sc, ecu_bus, EcuSettings(clock="lockstep", feedback="sensorless", record=True,
+        ecu = SimEcu(sc, ecu_bus, EcuConfig(clock="lockstep", feedback="sensorless", record=True,
                                                lockstep_timeout_s=30.0, startup_wait_s=30.0, progress_every=100),
                      progress=progress)
         summ = ecu.run()

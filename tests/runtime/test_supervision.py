@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from fluxtrack.runtime.config import SupervisionSettings
+from fluxtrack.runtime.config import SupervisionConfig
 from fluxtrack.core.signals import EstimatorState as S
 from fluxtrack.runtime.supervision import COAST, RESET, STEP, DriveSupervisor, LatencyRing
 
 T_s = 1e-4
-CFG = SupervisionSettings(coast_cycles=10, fault_cycles=1000, recover_samples=5)
+CFG = SupervisionConfig(coast_cycles=10, fault_cycles=1000, recover_samples=5)
 
 
 def _sup(t0=100.0):
@@ -96,11 +96,11 @@ def test_stuck_converging_is_withheld_then_reset():
     """An estimator that never leaves CONVERGING (a filter settled on a wrong solution after a
     reset at speed) is published DEGRADED after converge_cycles samples, and a reset is asked
     for after twice as many; a VALID sample in between clears the run."""
-    from fluxtrack.runtime.config import SupervisionSettings
+    from fluxtrack.runtime.config import SupervisionConfig
     from fluxtrack.core.signals import EstimatorState as S
     from fluxtrack.runtime.supervision import DriveSupervisor
 
-    sup = DriveSupervisor(0, 1e-4, SupervisionSettings(converge_cycles=50))
+    sup = DriveSupervisor(0, 1e-4, SupervisionConfig(converge_cycles=50))
     states = [sup.publish_state(S.CONVERGING) for _ in range(50)]
     assert set(states) == {S.CONVERGING}
     assert sup.publish_state(S.CONVERGING) == S.DEGRADED and sup.stuck_converging == 1

@@ -10,7 +10,7 @@ import pytest
 import zenoh
 
 from fluxtrack.core.errors import ConfigError
-from fluxtrack.runtime.zenoh_config import to_zenoh_config, zenoh_settings_from_dict
+from fluxtrack.runtime.zenoh_config import to_zenoh_config, zenoh_config_from_dict
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
 
@@ -20,7 +20,7 @@ def get(cfg: zenoh.Config, key: str):
 
 
 def test_defaults_are_closed_peer_on_loopback_without_multicast():
-    cfg = to_zenoh_config(zenoh_settings_from_dict(None))
+    cfg = to_zenoh_config(zenoh_config_from_dict(None))
     assert get(cfg, "mode") == "peer"
     assert get(cfg, "listen/endpoints") == ["tcp/127.0.0.1:7447"]
     assert get(cfg, "connect/endpoints") == []
@@ -30,7 +30,7 @@ def test_defaults_are_closed_peer_on_loopback_without_multicast():
 
 
 def test_client_mode_does_not_listen_by_default():
-    cfg = to_zenoh_config(zenoh_settings_from_dict({"mode": "client", "connect": ["tcp/127.0.0.1:7000"]}))
+    cfg = to_zenoh_config(zenoh_config_from_dict({"mode": "client", "connect": ["tcp/127.0.0.1:7000"]}))
     assert get(cfg, "mode") == "client" and get(cfg, "listen/endpoints") == []
     assert get(cfg, "connect/endpoints") == ["tcp/127.0.0.1:7000"]
 
@@ -56,7 +56,7 @@ def test_client_mode_does_not_listen_by_default():
 )
 def test_invalid_tables_are_one_line_config_errors(table, words):
     with pytest.raises(ConfigError) as exc:
-        zenoh_settings_from_dict(table)
+        zenoh_config_from_dict(table)
     assert words in str(exc.value) and "\n" not in str(exc.value)
 
 
@@ -69,7 +69,7 @@ def test_invalid_tables_are_one_line_config_errors(table, words):
 )
 def test_invalid_zenoh_sections_are_reported_by_name(table, words):
     with pytest.raises(ConfigError) as exc:
-        to_zenoh_config(zenoh_settings_from_dict(table))
+        to_zenoh_config(zenoh_config_from_dict(table))
     assert words in str(exc.value) and "\n" not in str(exc.value)
 
 
@@ -77,12 +77,12 @@ def test_config_file_values_survive_unless_the_table_sets_them(tmp_path):
     f = tmp_path / "z.json5"
     f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7999"] },'
                  ' scouting: { multicast: { enabled: true } } }')
-    cfg = to_zenoh_config(zenoh_settings_from_dict({"config_file": str(f)}))
+    cfg = to_zenoh_config(zenoh_config_from_dict({"config_file": str(f)}))
     assert get(cfg, "mode") == "client"
     assert get(cfg, "connect/endpoints") == ["tcp/127.0.0.1:7999"]
     assert get(cfg, "scouting/multicast/enabled") is True  # an explicit choice in the file
     assert get(cfg, "listen/endpoints") == []  # a client: no default listener added
-    cfg = to_zenoh_config(zenoh_settings_from_dict(
+    cfg = to_zenoh_config(zenoh_config_from_dict(
         {"config_file": str(f), "mode": "peer", "connect": [], "multicast_scouting": False}))
     assert get(cfg, "mode") == "peer" and get(cfg, "connect/endpoints") == []
     assert get(cfg, "scouting/multicast/enabled") is False
@@ -92,7 +92,7 @@ def test_config_file_values_survive_unless_the_table_sets_them(tmp_path):
 def test_file_silent_on_scouting_still_gets_it_off(tmp_path):
     f = tmp_path / "z.json5"
     f.write_text('{ mode: "peer" }')
-    cfg = to_zenoh_config(zenoh_settings_from_dict({"config_file": str(f)}))
+    cfg = to_zenoh_config(zenoh_config_from_dict({"config_file": str(f)}))
     assert get(cfg, "scouting/multicast/enabled") is False
     assert get(cfg, "listen/endpoints") == ["tcp/127.0.0.1:7447"]
 
@@ -101,7 +101,7 @@ def test_broken_config_file_is_a_one_line_error(tmp_path):
     f = tmp_path / "z.json5"
     f.write_text("{ mode: peer ")
     with pytest.raises(ConfigError) as exc:
-        to_zenoh_config(zenoh_settings_from_dict({"config_file": str(f)}))
+        to_zenoh_config(zenoh_config_from_dict({"config_file": str(f)}))
     assert "config_file" in str(exc.value) and "\n" not in str(exc.value)
 
 
@@ -109,7 +109,7 @@ def test_inline_access_control_is_passed_through():
     acl = {"enabled": True, "default_permission": "deny", "rules": [
         {"id": "r", "messages": ["put"], "flows": ["egress"], "permission": "allow", "key_exprs": ["fluxtrack/**"]}],
         "subjects": [{"id": "s", "usernames": ["svc"]}], "policies": [{"rules": ["r"], "subjects": ["s"]}]}
-    cfg = to_zenoh_config(zenoh_settings_from_dict({"access_control": acl}))
+    cfg = to_zenoh_config(zenoh_config_from_dict({"access_control": acl}))
     got = get(cfg, "access_control")
     assert got["enabled"] is True and got["default_permission"] == "deny"
     assert got["rules"][0]["key_exprs"] == ["fluxtrack/**"]
@@ -131,7 +131,7 @@ def test_deploy_service_tables_validate(name, tmp_path):
         auth = tmp_path / "auth.json5"
         auth.write_text('{ transport: { auth: { usrpwd: { user: "fluxtrack-svc", password: "x" } } } }')
         table["config_file"] = str(auth)
-    settings = zenoh_settings_from_dict(table)
+    settings = zenoh_config_from_dict(table)
     cfg = to_zenoh_config(settings)
     assert get(cfg, "mode") == "client" and get(cfg, "listen/endpoints") == []
     assert get(cfg, "scouting/multicast/enabled") is False

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from fluxtrack.sim_ecu.drive import DriveSimulation, run
-from fluxtrack.sim_ecu.scenario import NoiseSettings, load_scenario
+from fluxtrack.sim_ecu.scenario import NoiseParams, load_scenario
 
 
 def short(name: str, duration: float, **kw):
@@ -40,13 +40,13 @@ def test_measure_is_idempotent_within_a_sample_and_reports_truth():
 
 
 def test_current_noise_is_seeded_gaussian_and_quantised():
-    s = short("pmsm-load-step", 0.3, noise=NoiseSettings(i_sigma=0.05))
+    s = short("pmsm-load-step", 0.3, noise=NoiseParams(i_sigma=0.05))
     tr1, tr2, tr3 = run(s), run(s), run(s, seed=99)
     np.testing.assert_array_equal(tr1.i_s_ab, tr2.i_s_ab)
     assert not np.array_equal(tr1.i_s_ab, tr3.i_s_ab)
     err = (tr1.i_s_ab - tr1.i_s_ab_true).ravel()
     assert np.std(err) == pytest.approx(0.05, rel=0.05) and abs(np.mean(err)) < 0.002
-    q = run(short("pmsm-load-step", 0.1, noise=NoiseSettings(i_lsb=0.01)))
+    q = run(short("pmsm-load-step", 0.1, noise=NoiseParams(i_lsb=0.01)))
     np.testing.assert_allclose(q.i_s_ab / 0.01, np.round(q.i_s_ab / 0.01), atol=1e-9)
     assert np.abs(q.i_s_ab - q.i_s_ab_true).max() <= 0.005 + 1e-12
 
@@ -80,7 +80,7 @@ def test_reported_voltage_is_limited_and_dead_time_enters_the_plant_only():
 
 
 def test_imposed_mechanics_holds_the_profile_speed_and_commands_torque():
-    s = replace(load_scenario("pmsm-load-step"), mechanics="imposed", noise=NoiseSettings()).shortened(0.7)
+    s = replace(load_scenario("pmsm-load-step"), mechanics="imposed", noise=NoiseParams()).shortened(0.7)
     tr = run(s)
     np.testing.assert_allclose(tr.w_M[1:], tr.w_M_ref[:-1], atol=1e-12)
     m = (tr.t > 0.6) & (tr.t < 0.7)  # load profile 2 N m acts as torque command

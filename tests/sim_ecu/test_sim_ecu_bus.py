@@ -17,7 +17,7 @@ import pytest
 from fluxtrack.dbc.codec import Codec
 from fluxtrack.core.errors import ConfigError
 from fluxtrack.sim_ecu.drive import run as run_sensored
-from fluxtrack.sim_ecu.ecu import EcuSettings, SimEcu
+from fluxtrack.sim_ecu.ecu import EcuConfig, SimEcu
 from fluxtrack.sim_ecu.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -42,7 +42,7 @@ def test_frames_carry_the_trajectory(request, fd, batch):
     ch = f"ecu-{request.node.name}"
     tx, listener = _bus(ch, fd), _bus(ch, fd)
     try:
-        summ = SimEcu(sc, tx, EcuSettings(fd=fd, batch=batch)).run()
+        summ = SimEcu(sc, tx, EcuConfig(fd=fd, batch=batch)).run()
         msgs = _collect(listener)
     finally:
         tx.shutdown()
@@ -96,7 +96,7 @@ def test_frame_order_encoder_truth_then_sample(request):
     ch = f"ecu-{request.node.name}"
     tx, listener = _bus(ch), _bus(ch)
     try:
-        SimEcu(sc, tx, EcuSettings()).run()
+        SimEcu(sc, tx, EcuConfig()).run()
         names = [Codec.load(0).message_name(m.arbitration_id) for m in _collect(listener)]
     finally:
         tx.shutdown()
@@ -152,7 +152,7 @@ def test_lockstep_sensorless_uses_est_state_and_rejects_bad_crc(request):
     est = _Estimator(svc_bus, lambda k: (ref.w_M[k], ref.theta_e[k], 0.1), corrupt=lambda k: k % 10 == 9)
     est.start()
     try:
-        ecu = SimEcu(sc, ecu_bus, EcuSettings(clock="lockstep", feedback="sensorless", record=True,
+        ecu = SimEcu(sc, ecu_bus, EcuConfig(clock="lockstep", feedback="sensorless", record=True,
                                                lockstep_timeout_s=0.06))
         summ = ecu.run()
     finally:
@@ -187,7 +187,7 @@ def test_lockstep_est_load_answers_suppressed_samples_and_gates_the_feed_forward
                      load=lambda k: (0 if k < 20 else 3, 99.0, 1.0) if suppressed(k) else (2, 0.001 * k, 1.0))
     est.start()
     try:
-        ecu = SimEcu(sc, ecu_bus, EcuSettings(clock="lockstep", feedback="sensorless", compensation=True,
+        ecu = SimEcu(sc, ecu_bus, EcuConfig(clock="lockstep", feedback="sensorless", compensation=True,
                                                record=True, lockstep_timeout_s=5.0, startup_wait_s=5.0))
         summ = ecu.run()
     finally:
@@ -212,7 +212,7 @@ def test_sensorless_start_up_feedback_before_any_estimate(request):
     ch = f"ecu-{request.node.name}"
     bus = _bus(ch)
     try:
-        ecu = SimEcu(sc, bus, EcuSettings(clock="lockstep", feedback="sensorless", record=True, startup_wait_s=0.001))
+        ecu = SimEcu(sc, bus, EcuConfig(clock="lockstep", feedback="sensorless", record=True, startup_wait_s=0.001))
         summ = ecu.run()
     finally:
         bus.shutdown()
@@ -226,7 +226,7 @@ def test_settings_are_validated():
     for bad in (dict(clock="slow"), dict(feedback="encoder"), dict(batch=3), dict(fd=True, batch=8),
                 dict(fd=True, batch=2, clock="lockstep"), dict(lockstep_timeout_s=0.0), dict(drive_id=16)):
         with pytest.raises(ConfigError):
-            EcuSettings(**bad).validate()
+            EcuConfig(**bad).validate()
 
 
 def _cli(*args, env=None, timeout=60):

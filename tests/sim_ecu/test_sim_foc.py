@@ -12,7 +12,7 @@ import pytest
 from fluxtrack.sim_ecu.drive import DriveSimulation, run
 from fluxtrack.sim_ecu.foc import FocController, Feedback, derive_gains
 from fluxtrack.sim_ecu.plants import pmsm as pm
-from fluxtrack.sim_ecu.scenario import NoiseSettings, Profile, load_scenario, scenario_names
+from fluxtrack.sim_ecu.scenario import NoiseParams, Profile, load_scenario, scenario_names
 
 TRANSIENT_WORDS = ("transition", "load on", "load off", "load step", "start")
 
@@ -82,7 +82,7 @@ def test_pmsm_paper_reaches_300_rpm(trajectories):
 
 def _overshoot(anti_windup: bool) -> tuple[float, float]:
     base = load_scenario("pmsm-inertia-paper")
-    s = replace(base, speed=Profile(initial=150.0), load=Profile(), noise=NoiseSettings(),
+    s = replace(base, speed=Profile(initial=150.0), load=Profile(), noise=NoiseParams(),
                 controller=(("anti_windup", anti_windup), ("i_max", 4.0)), segments=()).shortened(0.4)
     sim = DriveSimulation(s)
     w, integ = [], []
@@ -127,7 +127,7 @@ def test_current_loop_is_first_order_at_the_design_bandwidth():
 
 def _load_step_dip(feed_forward: bool) -> float:
     s = load_scenario("pmsm-load-step")
-    s = replace(s, noise=NoiseSettings())
+    s = replace(s, noise=NoiseParams())
     sim = DriveSimulation(s)
     dip = 0.0
     for _ in range(s.n_samples):

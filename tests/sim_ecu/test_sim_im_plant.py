@@ -8,13 +8,13 @@ import math
 import numpy as np
 import pytest
 
-from fluxtrack.core.machines import InductionMachineParams
+from fluxtrack.core.machines import ImParams
 from fluxtrack.sim_ecu.plants import im as im
 
-PARAMS = InductionMachineParams(n_p=2, R_s=1.54, L_s=0.1004, R_r=1.294, L_r=0.0969, L_m=0.0915, J=0.15, B=0.0)
+PARAMS = ImParams(n_p=2, R_s=1.54, L_s=0.1004, R_r=1.294, L_r=0.0969, L_m=0.0915, J=0.15, B=0.0)
 
 
-def equivalent_circuit(p: InductionMachineParams, U: float, w_e: float, slip: float) -> tuple[float, float]:
+def equivalent_circuit(p: ImParams, U: float, w_e: float, slip: float) -> tuple[float, float]:
     """(|I_s| peak, torque) of the steady-state T-equivalent circuit, amplitude-invariant."""
     L_ls, L_lr = p.L_s - p.L_m, p.L_r - p.L_m
     Z_r = p.R_r / slip + 1j * w_e * L_lr
@@ -28,7 +28,7 @@ def equivalent_circuit(p: InductionMachineParams, U: float, w_e: float, slip: fl
 
 def run_voltage_fed(p, U, w_e, w_M, T_s=1e-4, t_end=1.0, t_avg=0.2):
     """Sinusoidal voltage U at w_e (each period gets the exact mean of the sinusoid), speed held."""
-    plant = im.InductionPlant(p, T_s, n_sub=4, imposed=True)
+    plant = im.ImPlant(p, T_s, n_sub=4, imposed=True)
     plant.x[im.X_W_M] = w_M
     n = int(round(t_end / T_s))
     n_avg = int(round(t_avg / T_s))
@@ -59,9 +59,9 @@ def test_torque_slip_curve_matches_equivalent_circuit(slip):
 
 def test_power_balance_over_a_transient(power_balance):
     """1.5 u.i = copper losses + dW_mag/dt + mechanical power, integrated over a start-up."""
-    p = InductionMachineParams(n_p=2, R_s=1.54, L_s=0.1004, R_r=1.294, L_r=0.0969, L_m=0.0915, J=0.05, B=0.01)
+    p = ImParams(n_p=2, R_s=1.54, L_s=0.1004, R_r=1.294, L_r=0.0969, L_m=0.0915, J=0.05, B=0.01)
     h_sub, n_per = 5e-6, 20  # voltage held for 100 us periods, energy integrated on 5 us
-    plant = im.InductionPlant(p, h_sub, n_sub=1)
+    plant = im.ImPlant(p, h_sub, n_sub=1)
     rng = np.random.default_rng(0)
 
     def voltage(k):  # 0.2 s: magnetising, accelerating, load

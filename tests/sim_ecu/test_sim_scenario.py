@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from fluxtrack.core.errors import ConfigError
-from fluxtrack.core.machines import InductionMachineParams, PmsmParams
+from fluxtrack.core.machines import ImParams, PmsmParams
 from fluxtrack.sim_ecu.scenario import Profile, load_scenario, scenario_names
 
 REQUIRED = {"im-stf-paper", "pmsm-inertia-paper", "im-low-speed-reversal", "pmsm-low-speed-reversal",
@@ -26,7 +26,7 @@ def test_builtin_scenarios_load():
 def test_im_paper_scenario_settings():
     s = load_scenario("im-stf-paper")
     p = s.params
-    assert isinstance(p, InductionMachineParams)
+    assert isinstance(p, ImParams)
     assert (p.R_s, p.L_s, p.R_r, p.L_r, p.L_m, p.J, p.n_p) == (1.54, 0.1004, 1.294, 0.0969, 0.0915, 0.15, 2)
     assert s.T_s == 1e-4
     assert s.speed(1.0) == 2.0 and s.speed(2.0) == 80.0 and s.speed(5.9) == 80.0 and s.speed(6.0) == 50.0

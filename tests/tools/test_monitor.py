@@ -19,7 +19,7 @@ import pytest
 from fluxtrack.core.signals import Estimate, EstimatorState, SpeedReference
 from fluxtrack.runtime.publish.base import StatusSnapshot
 from fluxtrack.runtime.publish.zenoh_pub import ZenohPublisher
-from fluxtrack.runtime.zenoh_config import zenoh_settings_from_dict
+from fluxtrack.runtime.zenoh_config import zenoh_config_from_dict
 
 REPO = Path(__file__).resolve().parents[2]
 T_S = 1.0 / 8000.0
@@ -45,7 +45,7 @@ def w_M_of(drive: int) -> float:
 def service() -> Iterator[int]:
     """A publisher for drives 0 and 3, fed from a thread like the service loop; yields its port."""
     port = free_port()
-    pub = ZenohPublisher(zenoh_settings_from_dict({"listen": [f"tcp/127.0.0.1:{port}"], "batch_interval_s": 0.01}),
+    pub = ZenohPublisher(zenoh_config_from_dict({"listen": [f"tcp/127.0.0.1:{port}"], "batch_interval_s": 0.01}),
                          drives=(0, 3))
     base = Estimate(t=0.0, seq=0, w_M=0.0, w_m=0.0, theta_e=-1.2, psi_r_ab=(0.3, 0.4), tau_L=3.5, R_s=1.54,
                     L_s=0.1004, J=0.15, lam=1.0, nis=1.0, state=EstimatorState.VALID, speed_ref=SpeedReference.NONE)
@@ -102,7 +102,7 @@ def test_monitor_duration_table_lists_all_drives_with_rates(service):
 
 def test_monitor_live_json_lines_follow_liveliness():
     port = free_port()
-    pub = ZenohPublisher(zenoh_settings_from_dict({"listen": [f"tcp/127.0.0.1:{port}"]}), drives=(5,))
+    pub = ZenohPublisher(zenoh_config_from_dict({"listen": [f"tcp/127.0.0.1:{port}"]}), drives=(5,))
     proc = subprocess.Popen([sys.executable, "-m", "fluxtrack.cli", "monitor", "--connect", f"tcp/127.0.0.1:{port}",
                              "--json", "--interval", "0.05"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})

@@ -57,7 +57,7 @@ def test_report_files_and_metrics_agree_with_the_arrays(tmp_path, capsys):
     th = np.arctan2(r.truth["psi_r_ab"][:, 1], r.truth["psi_r_ab"][:, 0])  # IM: rotor-flux angle
     assert all_row["theta_e_rms"] == pytest.approx(M.rms(M.wrap_angle(r.est.theta_e - th)), rel=1e-12)
     mag, mag_hat = np.hypot(*r.truth["psi_r_ab"].T), np.hypot(*r.est.psi_r_ab.T)
-    ok = mag >= M.MetricSettings().psi_floor
+    ok = mag >= M.MetricConfig().psi_floor
     assert all_row["psi_r_rms_pct"] == pytest.approx(
         math.sqrt(np.mean((100 * (mag_hat[ok] - mag[ok]) / mag[ok]) ** 2)), rel=1e-12)
     # segment "2 rad/s" = [0.5, 2.0] is beyond 0.25 s: dropped by Scenario.shortened

@@ -20,10 +20,10 @@ from fluxtrack.core.signals import (Estimate, EstimateBatch, EstimatorState, Sam
                                     SpeedReference)
 from fluxtrack.estimators.base import Estimator, register, set_default
 from fluxtrack.estimators.im.model import DISCRETISATIONS, P_J, P_LS, P_RS, pack_params
-from fluxtrack.estimators.im.tuning import ImFilterTuning, default_im_tuning
+from fluxtrack.estimators.im.tuning import ImTuning, default_im_tuning
 from fluxtrack.estimators.im.pso import ImParamTracker
 from fluxtrack.core.errors import ConfigError
-from fluxtrack.core.machines import InductionMachineParams
+from fluxtrack.core.machines import ImParams
 
 _HEALTH = tuple(EstimatorState)
 _SPEED_REF = {0: SpeedReference.NONE, 1: SpeedReference.ENCODER, 2: SpeedReference.ESTIMATE}
@@ -37,15 +37,15 @@ class ImFilter(Estimator):
     _tracking = False
     _tracking_on = False
 
-    def __init__(self, params: InductionMachineParams, T_s: float, tuning: ImFilterTuning | None = None, *,
+    def __init__(self, params: ImParams, T_s: float, tuning: ImTuning | None = None, *,
                  realtime: bool = False) -> None:
         super().__init__(params, T_s, tuning, realtime=realtime)
         if not (math.isfinite(self.T_s) and 0.0 < self.T_s < 1.0):
             raise ConfigError(f"T_s must be a sample period in seconds (0 < T_s < 1), got {T_s!r}")
         if tuning is None:
             tuning = default_im_tuning(params, self.T_s)
-        elif not isinstance(tuning, ImFilterTuning):
-            raise ConfigError(f"{self.name}: tuning must be an ImFilterTuning, got {type(tuning).__name__}")
+        elif not isinstance(tuning, ImTuning):
+            raise ConfigError(f"{self.name}: tuning must be an ImTuning, got {type(tuning).__name__}")
         tuning.validate()
         self.tuning = tuning
         self.nx = tuning.nx
@@ -64,7 +64,7 @@ class ImFilter(Estimator):
         self.tracker: ImParamTracker | None = None
         self.reset()
 
-    def _build_cfg(self, t: ImFilterTuning) -> np.ndarray:
+    def _build_cfg(self, t: ImTuning) -> np.ndarray:
         c = np.zeros(K.N_CF)
         c[K.CF_NX] = t.nx
         c[K.CF_DISC] = DISCRETISATIONS[t.discretisation]
@@ -107,8 +107,8 @@ class ImFilter(Estimator):
         self._rounds_at = 0
         self._t_last, self._seq_last = 0.0, -1
 
-    def set_params(self, params: InductionMachineParams) -> None:
-        if not isinstance(params, InductionMachineParams):
+    def set_params(self, params: ImParams) -> None:
+        if not isinstance(params, ImParams):
             raise ConfigError(f"{self.name}: expected induction-machine parameters")
         self.params = params
         self.p[:] = pack_params(params, self.T_s)
@@ -262,7 +262,7 @@ class ImStfPso(ImStf):
     name = "stf-pso"
     _tracking = True  # has a tracker (the service reads it); `tracking` says whether it is on
 
-    def __init__(self, params: InductionMachineParams, T_s: float, tuning: ImFilterTuning | None = None, *,
+    def __init__(self, params: ImParams, T_s: float, tuning: ImTuning | None = None, *,
                  realtime: bool = False) -> None:
         super().__init__(params, T_s, tuning, realtime=realtime)
         self.tuning.pso.validate()

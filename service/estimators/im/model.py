@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fluxtrack.core.machines import InductionMachineParams
+from fluxtrack.core.machines import ImParams
 
 # Layout of the parameter vector read by the kernels.
 P_RS, P_LS, P_RR, P_LR, P_LM, P_NP, P_J, P_B, P_TS = range(9)
@@ -44,7 +44,7 @@ STATE_NAMES_5 = ("i_alpha", "i_beta", "psi_alpha", "psi_beta", "w_m")
 STATE_NAMES_6 = STATE_NAMES_5 + ("tau_L",)
 
 
-def pack_params(params: InductionMachineParams, T_s: float) -> np.ndarray:
+def pack_params(params: ImParams, T_s: float) -> np.ndarray:
     """The kernels' parameter vector [R_s, L_s, R_r, L_r, L_m, n_p, J, B, T_s] (SI)."""
     p = np.empty(N_P)
     p[P_RS], p[P_LS], p[P_RR] = params.R_s, params.L_s, params.R_r
@@ -53,7 +53,7 @@ def pack_params(params: InductionMachineParams, T_s: float) -> np.ndarray:
     return p
 
 
-def rated_flux(params: InductionMachineParams) -> float:
+def rated_flux(params: ImParams) -> float:
     """Nominal rotor flux (Wb) estimated from the rating: stator flux u_n / w_m_n scaled by
     L_m / L_s (the rotor flux seen through the magnetising branch)."""
     r = params.nominal()

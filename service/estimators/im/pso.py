@@ -64,11 +64,11 @@ from numba import njit, prange
 from fluxtrack.estimators.im import kernels as K
 from fluxtrack.estimators.im.model import P_B, P_J, P_LM, P_LR, P_LS, P_NP, P_RR, P_RS, P_TS
 from fluxtrack.core.errors import ConfigError
-from fluxtrack.core.machines import InductionMachineParams
+from fluxtrack.core.machines import ImParams
 
 
 @dataclass(frozen=True)
-class PsoSettings:
+class PsoTuning:
     """Swarm and window settings (the paper's defaults). Parameter order (R_s, L_s, J).
 
     window, period: samples in the fitness window and between rounds; lo, hi: bounds (ohm,
@@ -160,7 +160,7 @@ class PsoSettings:
         return tuple(c if c > 0.0 else n for c, n in zip(self.scale, self.nominal))
 
 
-def default_pso_settings(params: InductionMachineParams | None, T_s: float, sig_i: float) -> PsoSettings:
+def default_pso_tuning(params: ImParams | None, T_s: float, sig_i: float) -> PsoTuning:
     """The paper's swarm, bounds 0.5x..2x the nominal (R_s, L_s, J) (L_s: at least the value where
     sigma is half the nominal), window N = 1000 samples,
     a round every N/4 samples (overlapping windows: a parameter jump is seen 4x sooner than with
@@ -170,11 +170,11 @@ def default_pso_settings(params: InductionMachineParams | None, T_s: float, sig_
     L_r fixed), J, a step of at most 10 % of them per round (R_s 20 % off, its temperature range
     in the filter tuning, is followed in two rounds)."""
     if params is None:
-        return PsoSettings()
+        return PsoTuning()
     nom = (params.R_s, params.L_s, params.J)
     r = params.nominal()
     w_m_n = r.w_M_n * params.n_p
-    s = PsoSettings()
+    s = PsoTuning()
     # J shows only where the drive accelerates the rotor: a window must see at least the speed
     # change the rated torque makes over a quarter of it (load steps under speed control move the
     # speed far less, and a constant-load fit would read them as inertia)
@@ -183,7 +183,7 @@ def default_pso_settings(params: InductionMachineParams | None, T_s: float, sig_
     # L_s bound keeps at least half the nominal leakage, sigma >= sigma_n / 2
     lo = [0.5 * v for v in nom]
     lo[1] = max(lo[1], params.L_m**2 / (params.L_r * (1.0 - 0.5 * params.sigma)))
-    return PsoSettings(
+    return PsoTuning(
         lo=tuple(lo), hi=tuple(2.0 * v for v in nom), nominal=nom,
         i_scale=float(sig_i), w_scale=0.01 * w_m_n, j_min_dw=float(j_min_dw),
         scale=(params.R_s, params.sigma * params.L_s, params.J),
@@ -368,7 +368,7 @@ pso_round_parallel = njit(cache=True, nogil=True, parallel=True)(_pso_round_impl
 class Swarm:
     """Swarm state and one seeded Generator; ``round(win, pfix, anchor)`` -> (theta, fitness)."""
 
-    def __init__(self, s: PsoSettings, seed: int | None = None) -> None:
+    def __init__(self, s: PsoTuning, seed: int | None = None) -> None:
         s.validate()
         self.s = s
         self.rng = np.random.default_rng(s.seed if seed is None else seed)
@@ -508,7 +508,7 @@ class ImParamTracker:
        the window with them (``RoundResult.x_new``): the state to take up with them.
     """
 
-    def __init__(self, s: PsoSettings, mode: str | None = None) -> None:
+    def __init__(self, s: PsoTuning, mode: str | None = None) -> None:
         self.s = s
         self.swarm = Swarm(s)
         mode = s.mode if mode is None else mode

@@ -12,9 +12,9 @@ import math
 from dataclasses import dataclass, field, fields, replace
 
 from fluxtrack.estimators.im.model import DISCRETISATIONS, rated_flux
-from fluxtrack.estimators.im.pso import PsoSettings, default_pso_settings
+from fluxtrack.estimators.im.pso import PsoTuning, default_pso_tuning
 from fluxtrack.core.errors import ConfigError
-from fluxtrack.core.machines import InductionMachineParams
+from fluxtrack.core.machines import ImParams
 
 # Assumptions of the derivation (documented constants, not scenario fits).
 SENSOR_FULL_SCALE = 2.5  # current-sensor range +-2.5 i_n (rated peak current: overload headroom)
@@ -31,7 +31,7 @@ TORQUE_MODEL_FRAC = 0.05  # 6-state: torque-model error on the speed row (fracti
 
 
 @dataclass(frozen=True)
-class ImFilterTuning:
+class ImTuning:
     """Settings of the IM EKF/STF (SI units; state order i_a, i_b, psi_a, psi_b, w_m[, tau_L]).
 
     P0, Q: diagonals (length 5, or 6 with tau_L_state); R: current-noise variances (A^2).
@@ -67,7 +67,7 @@ class ImFilterTuning:
     t_degraded: float = 0.05
     coast_w_frac: float = 0.02
     coast_theta_sigma: float = 0.2
-    pso: PsoSettings = field(default_factory=PsoSettings)
+    pso: PsoTuning = field(default_factory=PsoTuning)
 
     @property
     def nx(self) -> int:
@@ -106,12 +106,12 @@ class ImFilterTuning:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
                 raise ConfigError(f"tuning.{name} must be a positive number, got {v!r}")
-        if not isinstance(self.pso, PsoSettings):
-            raise ConfigError(f"tuning.pso must be PsoSettings (or a table of its fields), got {type(self.pso).__name__}")
+        if not isinstance(self.pso, PsoTuning):
+            raise ConfigError(f"tuning.pso must be PsoTuning (or a table of its fields), got {type(self.pso).__name__}")
 
 
-def default_im_tuning(params: InductionMachineParams, T_s: float, tau_L_state: bool = True,
-                      discretisation: str = "heun") -> ImFilterTuning:
+def default_im_tuning(params: ImParams, T_s: float, tau_L_state: bool = True,
+                      discretisation: str = "heun") -> ImTuning:
     """Derive the filter tuning from the machine, its rating and T_s (s).
 
     With i_n, u_n, w_M_n, tau_n the rating, w_m_n = n_p w_M_n, psi_n the rated rotor flux
@@ -136,7 +136,7 @@ def default_im_tuning(params: InductionMachineParams, T_s: float, tau_L_state: b
       the paper's 1.2 with a correct R fades on ~20 % of nominal samples and diverges at 2 rad/s).
       A single fading factor capped at 10.
     - Health: NIS averaged over 20 ms, in band below 6 (3x its chi-square mean of 2).
-    - PSO: ``pso.default_pso_settings`` (bounds 0.5x..2x the nominal R_s, L_s, J).
+    - PSO: ``pso.default_pso_tuning`` (bounds 0.5x..2x the nominal R_s, L_s, J).
     """
     if not (isinstance(T_s, (int, float)) and 0.0 < T_s < 1.0):
         raise ConfigError(f"T_s must be a sample period in seconds (0 < T_s < 1), got {T_s!r}")
@@ -166,33 +166,33 @@ def default_im_tuning(params: InductionMachineParams, T_s: float, tau_L_state: b
     # probability exp(-beta R / (a S)) (chi-square, 2 dof, S ~ R + Q_i the nominal residual variance)
     rho = 0.95
     beta = (1.0 / (1.0 + rho)) * math.log(1.0 / FADING_FALSE_ALARM) * (R + q_i) / R
-    tun = ImFilterTuning(
+    tun = ImTuning(
         P0=P0, Q=Q, R=(R, R), rho=rho, beta=beta, lam_max=10.0, discretisation=discretisation,
         tau_L_state=tau_L_state,
-        pso=default_pso_settings(params, T_s, sig_i),
+        pso=default_pso_tuning(params, T_s, sig_i),
     )
     tun.validate()
     return tun
 
 
-def paper_im_tuning(params: InductionMachineParams | None = None, T_s: float = 1e-4) -> ImFilterTuning:
+def paper_im_tuning(params: ImParams | None = None, T_s: float = 1e-4) -> ImTuning:
     """The seed paper's settings: P0 = diag(1e-6 I4, 1e-4), Q = diag(2e-6 I4, 5e-5),
     R = 3e-2 I2, rho 0.95, beta 1.2, 5 states, forward Euler, uncapped single fading factor.
     The PSO settings are the paper's (50 x 200, gamma 0.2) with bounds from ``params`` when given.
     """
-    pso = default_pso_settings(params, T_s, math.sqrt(3e-2)) if params is not None else PsoSettings()
-    return ImFilterTuning(
+    pso = default_pso_tuning(params, T_s, math.sqrt(3e-2)) if params is not None else PsoTuning()
+    return ImTuning(
         P0=(1e-6, 1e-6, 1e-6, 1e-6, 1e-4), Q=(2e-6, 2e-6, 2e-6, 2e-6, 5e-5), R=(3e-2, 3e-2),
         rho=0.95, beta=1.2, lam_max=1e12, discretisation="euler", tau_L_state=False, pso=pso,
     )
 
 
-def with_changes(tuning: ImFilterTuning, **changes) -> ImFilterTuning:
-    """A copy with some fields replaced, validated. ``pso`` may be a dict of PsoSettings fields
+def with_changes(tuning: ImTuning, **changes) -> ImTuning:
+    """A copy with some fields replaced, validated. ``pso`` may be a dict of PsoTuning fields
     (a ``[drive.tuning.pso]`` table): they replace those of the current ``tuning.pso``."""
     pso = changes.get("pso")
     if isinstance(pso, dict):
-        known = {f.name for f in fields(PsoSettings)}
+        known = {f.name for f in fields(PsoTuning)}
         bad = sorted(set(pso) - known)
         if bad:
             raise ConfigError(f"tuning.pso: unknown key {bad[0]!r}")

@@ -32,7 +32,7 @@ from fluxtrack.core.signals import Estimate
 from fluxtrack.core.errors import ConfigError
 from fluxtrack.runtime.publish import zenoh_payloads as payloads
 from fluxtrack.runtime.publish.base import Publisher, StatusSnapshot
-from fluxtrack.runtime.zenoh_config import ZenohSettings, to_zenoh_config
+from fluxtrack.runtime.zenoh_config import ZenohConfig, to_zenoh_config
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +65,7 @@ class _Drive:
 class ZenohPublisher(Publisher):
     """One zenoh session for the whole service, entities per drive.
 
-    settings: validated `ZenohSettings` (`zenoh_settings_from_dict(table)`);
+    settings: validated `ZenohConfig` (`zenoh_config_from_dict(table)`);
     drives: drive ids to declare at once (liveliness shows up before the first sample); other ids
         are declared by the worker the first time they are published;
     config_provider(drive_id) -> dict: the running configuration, for the config queryable;
@@ -76,7 +76,7 @@ class ZenohPublisher(Publisher):
 
     def __init__(
         self,
-        settings: ZenohSettings,
+        settings: ZenohConfig,
         drives: Iterable[int] = (),
         config_provider: ConfigProvider | None = None,
         command_handler: CommandHandler | None = None,

@@ -17,11 +17,11 @@ import time
 import numpy as np
 
 from fluxtrack.estimators.im import kernels as K
-from fluxtrack.core.machines import InductionMachineParams
+from fluxtrack.core.machines import ImParams
 
 
-def _paper_machine() -> InductionMachineParams:
-    return InductionMachineParams(n_p=2, R_s=1.54, L_s=0.1004, R_r=1.294, L_r=0.0969, L_m=0.0915, J=0.15)
+def _paper_machine() -> ImParams:
+    return ImParams(n_p=2, R_s=1.54, L_s=0.1004, R_r=1.294, L_r=0.0969, L_m=0.0915, J=0.15)
 
 
 class NumpyImEkf:
@@ -31,7 +31,7 @@ class NumpyImEkf:
     it is the "what plain Python costs" point of the benchmark.
     """
 
-    def __init__(self, params: InductionMachineParams, T_s: float, Q, R, P0, x0=None,
+    def __init__(self, params: ImParams, T_s: float, Q, R, P0, x0=None,
                  discretisation: str = "heun") -> None:
         self.pr, self.T = params, T_s
         self.nx = len(Q)
@@ -131,7 +131,7 @@ def bench_im(quick: bool = False) -> dict[str, float]:
     """Medians of the IM estimator timings (see the module docstring). quick: fewer samples."""
     from fluxtrack.estimators.im.filters import ImStf
     from fluxtrack.estimators.im.tuning import default_im_tuning
-    from fluxtrack.estimators.im.pso import PsoSettings, Swarm
+    from fluxtrack.estimators.im.pso import PsoTuning, Swarm
 
     pr = _paper_machine()
     T_s = 1e-4
@@ -195,7 +195,7 @@ def bench_im(quick: bool = False) -> dict[str, float]:
     win[:, 7] = 0.8
     s = tun5.pso
     for key, par in (("pso_round_s", False), ("pso_round_parallel_s", True)):
-        sw = Swarm(PsoSettings(**{**s.__dict__, "parallel": par}))
+        sw = Swarm(PsoTuning(**{**s.__dict__, "parallel": par}))
         anchor = np.array(s.nominal)
         sw.round(win, p, anchor, 1)  # compile / warm
         times = []

@@ -24,7 +24,7 @@ from fluxtrack.core.signals import Estimate, EstimatorState
 from fluxtrack.runtime.publish import zenoh_payloads as payloads
 from fluxtrack.runtime.publish.base import Publisher, StatusSnapshot
 from fluxtrack.runtime.publish.zenoh_pub import ZenohPublisher
-from fluxtrack.runtime.zenoh_config import zenoh_settings_from_dict
+from fluxtrack.runtime.zenoh_config import zenoh_config_from_dict
 
 T_S = 1.0 / 8000.0
 
@@ -66,7 +66,7 @@ def bench_zenoh(baseline_us: float | None = None, n: int = 20_000, repeats: int 
     import zenoh
 
     port = _free_port()
-    settings = zenoh_settings_from_dict({"listen": [f"tcp/127.0.0.1:{port}"], **(table or {})})
+    settings = zenoh_config_from_dict({"listen": [f"tcp/127.0.0.1:{port}"], **(table or {})})
     base = Estimate(t=0.0, seq=0, w_M=100.0, w_m=200.0, theta_e=0.5, psi_r_ab=(0.9, 0.1), tau_L=5.0, R_s=1.5,
                     L_s=0.1, J=0.15, lam=1.0, nis=2.0, state=EstimatorState.VALID)
     received = [0]

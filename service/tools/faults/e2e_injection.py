@@ -34,7 +34,7 @@ from typing import Callable, Iterable, Sequence
 from fluxtrack.dbc.codec import Codec
 from fluxtrack.dbc.e2e import check as e2e_check
 from fluxtrack.dbc.e2e import protect as e2e_protect
-from fluxtrack.runtime.config import SupervisionSettings
+from fluxtrack.runtime.config import SupervisionConfig
 from fluxtrack.core.signals import EstimatorState
 from fluxtrack.runtime.supervision import DriveSupervisor
 
@@ -282,11 +282,11 @@ class SupervisedLink:
     `feed(frame_id, data, true_index, t_rx)`: one frame on the wire; `true_index` is the sample
     number the sender gave it (to find accepted data the service numbers wrongly)."""
 
-    def __init__(self, settings: SupervisionSettings | None = None, T_s: float = 1e-4) -> None:
+    def __init__(self, settings: SupervisionConfig | None = None, T_s: float = 1e-4) -> None:
         from fluxtrack.dbc.codec import E2EStatus
 
         self.rx = Codec.load(0).receiver()
-        self.settings = settings or SupervisionSettings()
+        self.settings = settings or SupervisionConfig()
         self.sup = DriveSupervisor(0, T_s, self.settings)
         self.sup.last_rx = 0.0
         self.T_s = T_s
@@ -418,7 +418,7 @@ def sequence_fault_cases() -> list[SequenceFault]:
     return _faults()
 
 
-def run_sequence_fault(fault: SequenceFault, settings: SupervisionSettings | None = None,
+def run_sequence_fault(fault: SequenceFault, settings: SupervisionConfig | None = None,
                        n_before: int = 60, n_after: int = 200, T_s: float = 1e-4) -> SequenceResult:
     """A good stream, then `fault` from frame n_before on, then good frames; see SequenceResult."""
     frames = sample_frames(n_before + n_after + 60, seed=11)
@@ -443,7 +443,7 @@ def run_sequence_fault(fault: SequenceFault, settings: SupervisionSettings | Non
         offset=recs[-1].offset if recs else 0, max_state=max((s.state for s in recs), default=EstimatorState.VALID).name)
 
 
-def sequence_faults(settings: SupervisionSettings | None = None) -> list[SequenceResult]:
+def sequence_faults(settings: SupervisionConfig | None = None) -> list[SequenceResult]:
     return [run_sequence_fault(f, settings) for f in _faults()]
 
 

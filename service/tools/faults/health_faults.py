@@ -30,7 +30,7 @@ import numpy as np
 
 SQRT3 = 3.0 ** 0.5
 
-from fluxtrack.runtime.health import HealthGuard, HealthSettings
+from fluxtrack.runtime.health import HealthGuard, HealthConfig
 
 
 @dataclass(frozen=True)
@@ -92,14 +92,14 @@ def cases(quick: bool = False) -> list[HealthCase]:
     return out
 
 
-def run_case(case: HealthCase, settings: HealthSettings | None = None) -> HealthResult:
+def run_case(case: HealthCase, settings: HealthConfig | None = None) -> HealthResult:
     from fluxtrack.estimators.base import create
     from fluxtrack.tools.closed_loop import load, run_closed_loop
 
     sc = load(case.scenario)
     T_s = float(sc.T_s)
     params = wrong_params(sc.params, case.change)
-    settings = settings or HealthSettings()
+    settings = settings or HealthConfig()
     guard = HealthGuard(create(case.algorithm, params, T_s), params, T_s, case.algorithm, settings,
                         w_M_n=sc.params.nominal().w_M_n)
     wall0 = time.perf_counter()
@@ -131,7 +131,7 @@ def run_case(case: HealthCase, settings: HealthSettings | None = None) -> Health
         events=tuple(f"{k * T_s:.4f} s: {w}" for k, w in guard.events), wall_s=wall)
 
 
-def run_cases(quick: bool = False, settings: HealthSettings | None = None,
+def run_cases(quick: bool = False, settings: HealthConfig | None = None,
               progress: Callable[[str], None] | None = None) -> list[HealthResult]:
     out = []
     for c in cases(quick):

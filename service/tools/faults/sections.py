@@ -70,9 +70,9 @@ def e2e_masquerade(quick: bool) -> SectionResult:
 
 
 def e2e_sequence(quick: bool) -> SectionResult:
-    from fluxtrack.runtime.config import SupervisionSettings
+    from fluxtrack.runtime.config import SupervisionConfig
 
-    st = SupervisionSettings()
+    st = SupervisionConfig()
     res = E.sequence_faults(st)
     rows = [{"fault": r.name, "what": r.description, "rejected": r.rejected, "lost (counted)": r.lost,
              "slots to DEGRADED": "-" if r.to_degraded is None else r.to_degraded,
@@ -82,7 +82,7 @@ def e2e_sequence(quick: bool) -> SectionResult:
     m = E.counter_modulo()
     notes = [
         "Measured with fluxtrack.runtime.supervision.DriveSupervisor driven as service/runtime/pipeline.py does (decode -> lost / INITIAL -> "
-        f"on_sample -> publish_state; tick at every slot), SupervisionSettings defaults (coast {st.coast_cycles}, "
+        f"on_sample -> publish_state; tick at every slot), SupervisionConfig defaults (coast {st.coast_cycles}, "
         f"recover {st.recover_samples}, fault {st.fault_cycles} periods), receiver max_delta 3, resync 3, counter modulo {m}; "
         "the estimator's own state taken as VALID.",
         "A gap of 3+ frames exceeds the receiver's max_delta: 2 more good frames are rejected (WRONG_SEQUENCE) before the "
@@ -100,12 +100,12 @@ def e2e_sequence(quick: bool) -> SectionResult:
 def health_section(quick: bool) -> SectionResult:
     res = H.run_cases(quick)
     rows = H.results_rows(res)
-    from fluxtrack.runtime.health import HealthSettings, nis_band
+    from fluxtrack.runtime.health import HealthConfig, nis_band
 
-    s = HealthSettings()
+    s = HealthConfig()
     lo, hi = nis_band(s.window, s.nis_alpha)
     notes = [
-        f"HealthSettings defaults: checks every {s.check_every} samples, window {s.window} samples, chi-square band of the "
+        f"HealthConfig defaults: checks every {s.check_every} samples, window {s.window} samples, chi-square band of the "
         f"mean NIS [{lo:.2f}, {hi:.2f}] (alpha {s.nis_alpha}), speed tolerance 5 % of w_M_n (encoder), "
         f"t_detect {s.t_detect * 1e3:.0f} ms, t_clear {s.t_clear * 1e3:.0f} ms, t_retry {s.t_retry * 1e3:.0f} ms.",
         "Times from the fault onset (0: the estimator got the wrong machine TOML from the start; the plant-step cases: "

@@ -164,9 +164,9 @@ def run_stall_steady(n_stall: int, kind: str, k0: int, after: int, retries: int 
     """run_stall, repeated (up to `retries` times) when the feeder's own lockstep round trip
     exceeded half of fault_cycles: on a shared machine that is a silence the ECU did not mean
     (the supervisor would rightly reset), not the stall under test."""
-    from fluxtrack.runtime.config import SupervisionSettings
+    from fluxtrack.runtime.config import SupervisionConfig
 
-    limit_ms = 0.5 * SupervisionSettings().fault_cycles * 0.1
+    limit_ms = 0.5 * SupervisionConfig().fault_cycles * 0.1
     r = run_stall(n_stall, kind, k0=k0, after=after)
     for _ in range(retries):
         if r.max_lag_ms <= limit_ms:
@@ -188,11 +188,11 @@ def run_all(quick: bool) -> list[StallResult]:
 
 
 def section(quick: bool):
-    from fluxtrack.runtime.config import SupervisionSettings
+    from fluxtrack.runtime.config import SupervisionConfig
     from fluxtrack.tools.faults.fault_report import SectionResult
 
     res = run_all(quick)
-    st = SupervisionSettings()
+    st = SupervisionConfig()
     rows = [{"stall (periods)": r.stall, "kind": r.kind, "supervisor on return": r.action,
              "state reached": r.state_reached, "time to flag (ms)": "-" if r.t_flag_ms is None else r.t_flag_ms,
              "stale valid frames": r.stale_valid, "time to VALID again (ms)": "-" if r.recovery_ms is None else r.recovery_ms,

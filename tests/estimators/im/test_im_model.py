@@ -6,7 +6,7 @@ import pytest
 
 from fluxtrack.estimators.im import kernels as k
 from fluxtrack.estimators.im.model import DISCRETISATIONS, pack_params
-from fluxtrack.core.machines import InductionMachineParams
+from fluxtrack.core.machines import ImParams
 
 
 class ImModel:
@@ -15,7 +15,7 @@ class ImModel:
     ``discrete(x, u)`` returns x+ (shape nx), ``jacobian(x, u)`` the exact F of that map.
     """
 
-    def __init__(self, params: InductionMachineParams, T_s: float, discretisation: str = "heun",
+    def __init__(self, params: ImParams, T_s: float, discretisation: str = "heun",
                  tau_L_state: bool = False) -> None:
         self._k = k
         self.p = pack_params(params, T_s)
@@ -48,7 +48,7 @@ class ImModel:
                               self._scr, self._v, True)
         return self._F[: self.nx, : self.nx].copy()
 
-PR = InductionMachineParams(n_p=2, R_s=1.54, L_s=0.1004, R_r=1.294, L_r=0.0969, L_m=0.0915, J=0.15, B=0.01)
+PR = ImParams(n_p=2, R_s=1.54, L_s=0.1004, R_r=1.294, L_r=0.0969, L_m=0.0915, J=0.15, B=0.01)
 
 
 @pytest.mark.parametrize("disc", ["euler", "heun"])

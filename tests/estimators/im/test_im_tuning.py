@@ -6,14 +6,14 @@ import pytest
 from fluxtrack.core.signals import Sample
 from fluxtrack.estimators.im.filters import ImStf
 from fluxtrack.estimators.im.tuning import default_im_tuning, paper_im_tuning
-from fluxtrack.core.machines import InductionMachineParams, Rating
+from fluxtrack.core.machines import ImParams, Rating
 
 # Made-up but plausible: a 0.75 kW 4-pole 400 V machine and a 30 kW 4-pole one.
-SMALL = InductionMachineParams(n_p=2, R_s=10.5, L_s=0.62, R_r=9.0, L_r=0.62, L_m=0.58, J=0.0023,
+SMALL = ImParams(n_p=2, R_s=10.5, L_s=0.62, R_r=9.0, L_r=0.62, L_m=0.58, J=0.0023,
                                rating=Rating(i_n=2.6, u_n=325.0, w_M_n=148.0, tau_n=5.1))
-LARGE = InductionMachineParams(n_p=2, R_s=0.11, L_s=0.0345, R_r=0.085, L_r=0.0345, L_m=0.0335, J=0.35,
+LARGE = ImParams(n_p=2, R_s=0.11, L_s=0.0345, R_r=0.085, L_r=0.0345, L_m=0.0335, J=0.35,
                                rating=Rating(i_n=80.0, u_n=325.0, w_M_n=154.0, tau_n=195.0))
-NO_RATING = InductionMachineParams(n_p=3, R_s=0.9, L_s=0.15, R_r=0.8, L_r=0.15, L_m=0.143, J=0.08)
+NO_RATING = ImParams(n_p=3, R_s=0.9, L_s=0.15, R_r=0.8, L_r=0.15, L_m=0.143, J=0.08)
 
 
 @pytest.mark.parametrize("pr", [SMALL, LARGE, NO_RATING], ids=["0.75kW", "30kW", "derived-rating"])

@@ -9,7 +9,7 @@ from fluxtrack.core.signals import EstimatorState, Sample, SampleBatch
 from fluxtrack.estimators.pmsm.ekf import PmsmEkf, PmsmEkfMech
 from fluxtrack.estimators.pmsm.model import wrap_angle
 from fluxtrack.core.errors import ConfigError
-from fluxtrack.core.machines import InductionMachineParams, PmsmParams, Rating
+from fluxtrack.core.machines import ImParams, PmsmParams, Rating
 from fluxtrack.sim_ecu.foc import Feedback, FocController
 from fluxtrack.sim_ecu.plants.pmsm import PmsmPlant
 
@@ -182,7 +182,7 @@ def test_estimate_fields_and_set_params(fast_run):
     np.testing.assert_array_equal(est.x, x)
     assert est.step(Sample(0.1, 1001, (0.0, 0.0), (0.0, 0.0))).R_s == 3.0
     with pytest.raises(ConfigError):
-        est.set_params(InductionMachineParams(n_p=2, R_s=1.5, L_s=0.1, R_r=1.3, L_r=0.1, L_m=0.09, J=0.1))
+        est.set_params(ImParams(n_p=2, R_s=1.5, L_s=0.1, R_r=1.3, L_r=0.1, L_m=0.09, J=0.1))
     with pytest.raises(ConfigError):
         PmsmEkf(P, T_S, {"no_such_key": 1.0})
     with pytest.raises(ConfigError):

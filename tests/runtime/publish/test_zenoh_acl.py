@@ -16,7 +16,7 @@ import zenoh
 from fluxtrack.core.signals import Estimate, EstimatorState
 from fluxtrack.core.errors import ConfigError
 from fluxtrack.runtime.publish.zenoh_pub import ZenohPublisher
-from fluxtrack.runtime.zenoh_config import to_zenoh_config, zenoh_settings_from_dict
+from fluxtrack.runtime.zenoh_config import to_zenoh_config, zenoh_config_from_dict
 
 DEPLOY = Path(__file__).resolve().parents[3] / "deploy" / "zenoh"
 USERS = {"fluxtrack-svc": "svc-pw", "monitor": "mon-pw", "operator": "op-pw"}
@@ -49,7 +49,7 @@ def deployment(tmp_path) -> Iterator[tuple[int, list[dict]]]:
     pub = None
     try:
         pub = ZenohPublisher(
-            zenoh_settings_from_dict(client_table(port, "fluxtrack-svc", USERS["fluxtrack-svc"],
+            zenoh_config_from_dict(client_table(port, "fluxtrack-svc", USERS["fluxtrack-svc"],
                                                   commands=True, max_rate_hz=0.0, batch_interval_s=0.005)),
             drives=(0,), config_provider=lambda d: {"algorithm": "stf"},
             command_handler=lambda d, c: commands.append(c) or {"accepted": True},
@@ -72,7 +72,7 @@ def feed(pub: ZenohPublisher) -> None:
 
 
 def open_as(port: int, user: str | None, password: str | None) -> zenoh.Session:
-    return zenoh.open(to_zenoh_config(zenoh_settings_from_dict(client_table(port, user, password))))
+    return zenoh.open(to_zenoh_config(zenoh_config_from_dict(client_table(port, user, password))))
 
 
 @pytest.mark.parametrize("user", ["monitor", "operator"])
@@ -123,5 +123,5 @@ def test_unauthenticated_clients_cannot_connect(deployment, user, password):
 def test_service_with_bad_credentials_fails_with_one_line_config_error(deployment):
     port, _, _ = deployment
     with pytest.raises(ConfigError) as exc:
-        ZenohPublisher(zenoh_settings_from_dict(client_table(port, "fluxtrack-svc", "nope")), drives=(1,))
+        ZenohPublisher(zenoh_config_from_dict(client_table(port, "fluxtrack-svc", "nope")), drives=(1,))
     assert "cannot open the session" in str(exc.value) and "\n" not in str(exc.value)

@@ -15,7 +15,7 @@ import zenoh
 from fluxtrack.core.signals import Estimate, EstimatorState, SpeedReference
 from fluxtrack.runtime.publish.base import StatusSnapshot
 from fluxtrack.runtime.publish.zenoh_pub import ZenohPublisher
-from fluxtrack.runtime.zenoh_config import zenoh_settings_from_dict
+from fluxtrack.runtime.zenoh_config import zenoh_config_from_dict
 
 T_S = 1.0 / 8000.0
 WAIT_S = 5.0
@@ -119,7 +119,7 @@ def make(port: int) -> Iterator[Callable[..., tuple[ZenohPublisher, Listener]]]:
     opened: list[Any] = []
 
     def _make(table: dict | None = None, drives=(0,), **kw: Any) -> tuple[ZenohPublisher, Listener]:
-        settings = zenoh_settings_from_dict({"listen": [f"tcp/127.0.0.1:{port}"], **(table or {})})
+        settings = zenoh_config_from_dict({"listen": [f"tcp/127.0.0.1:{port}"], **(table or {})})
         pub = ZenohPublisher(settings, drives=drives, **kw)
         opened.append(pub)
         lis = Listener(port)

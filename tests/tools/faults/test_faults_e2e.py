@@ -7,7 +7,7 @@ import itertools
 import pytest
 
 from fluxtrack.dbc.e2e import check as e2e_check
-from fluxtrack.runtime.config import SupervisionSettings
+from fluxtrack.runtime.config import SupervisionConfig
 from fluxtrack.core.signals import EstimatorState
 from fluxtrack.tools.faults import e2e_injection as E
 
@@ -101,7 +101,7 @@ def test_masquerade_always_rejected():
 
 def _result(name):
     case = next(c for c in E.sequence_fault_cases() if c.name == name)
-    return E.run_sequence_fault(case, SupervisionSettings())
+    return E.run_sequence_fault(case, SupervisionConfig())
 
 
 def test_single_corrupt_frame_is_coasted_not_degraded():
@@ -110,7 +110,7 @@ def test_single_corrupt_frame_is_coasted_not_degraded():
 
 
 def test_long_corruption_degrades_then_recovers():
-    st = SupervisionSettings()
+    st = SupervisionConfig()
     r = _result("corrupt x5")
     assert r.rejected >= 5 and r.stale == 0
     assert r.to_degraded is not None and r.to_degraded <= 5 + 2  # + the resync frames

@@ -8,7 +8,7 @@ import pytest
 
 from fluxtrack.core.signals import Estimate, EstimatorState
 from fluxtrack.tools.faults import health_faults as H
-from fluxtrack.runtime.health import (FALLBACK, NONE, RESET, Health, HealthMonitor, HealthSettings,
+from fluxtrack.runtime.health import (FALLBACK, NONE, RESET, Health, HealthMonitor, HealthConfig,
                                       check_covariance, nis_band)
 from fluxtrack.core.errors import ConfigError
 
@@ -47,13 +47,13 @@ def test_nis_band_is_the_chi_square_band_of_the_mean():
 
 
 def test_chi_square_nis_raises_no_alarm():
-    mon = HealthMonitor(HealthSettings(), T_S, "stf", 150.0)
+    mon = HealthMonitor(HealthConfig(), T_S, "stf", 150.0)
     acts = _feed(mon, np.random.default_rng(1).chisquare(2, 50_000))
     assert acts == [] and mon.state == Health.OK and mon.alarms == 0
 
 
 def test_fallback_policy_transitions():
-    s = HealthSettings()
+    s = HealthConfig()
     mon = HealthMonitor(s, T_S, "stf-pso", 150.0)
     rng = np.random.default_rng(2)
     good = lambda: rng.chisquare(2)  # noqa: E731
@@ -84,7 +84,7 @@ def test_fallback_policy_transitions():
 
 
 def test_degraded_clears_when_the_reset_helped():
-    s = HealthSettings()
+    s = HealthConfig()
     mon = HealthMonitor(s, T_S, "stf", 150.0)
     rng = np.random.default_rng(5)
     _, a = _until_action(mon, lambda: 4.0 * rng.chisquare(2))
@@ -95,7 +95,7 @@ def test_degraded_clears_when_the_reset_helped():
 
 
 def test_not_converging_after_reset_escalates():
-    s = HealthSettings()
+    s = HealthConfig()
     mon = HealthMonitor(s, T_S, "pmsm-ekf", 314.0)
     rng = np.random.default_rng(3)
     _, a = _until_action(mon, lambda: 4.0 * rng.chisquare(2))
@@ -107,7 +107,7 @@ def test_not_converging_after_reset_escalates():
 
 
 def test_encoder_speed_mismatch_is_an_alarm():
-    mon = HealthMonitor(HealthSettings(), T_S, "stf", 150.0)
+    mon = HealthMonitor(HealthConfig(), T_S, "stf", 150.0)
     rng = np.random.default_rng(4)
     assert _feed(mon, rng.chisquare(2, 3000), w_meas=50.0 + 0.5 * 7.5) == []
     acts = _feed(mon, rng.chisquare(2, 3000), w_meas=50.0 + 2 * 7.5)
@@ -129,9 +129,9 @@ def test_covariance_checks():
 
 def test_settings_validation_one_line():
     with pytest.raises(ConfigError, match="window"):
-        HealthSettings(window=120, check_every=50).validate()
+        HealthConfig(window=120, check_every=50).validate()
     with pytest.raises(ConfigError, match="t_detect"):
-        HealthSettings(t_detect=0.0).validate()
+        HealthConfig(t_detect=0.0).validate()
 
 
 def _case(name, scenario, algorithm, variant, change, duration):

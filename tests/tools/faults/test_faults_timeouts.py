@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from fluxtrack.runtime.config import SupervisionSettings
+from fluxtrack.runtime.config import SupervisionConfig
 from fluxtrack.tools.faults.timeouts import run_stall_steady
 
-ST = SupervisionSettings()
+ST = SupervisionConfig()
 
 
 def test_one_missing_period_is_coasted_and_stays_valid():
