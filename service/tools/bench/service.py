@@ -320,6 +320,20 @@ def _stop_serve(proc: subprocess.Popen, summary: Path) -> dict[str, Any]:
     return json.loads(summary.read_text())["drives"]["0"]
 
 
+def run_counts(expected: int, acknowledged: int, samples_lost: int = 0, rejected: int = 0) -> str | None:
+    """The rule a measured run must keep to count as a rate (README, "How the service figures are
+    measured"): every one of the `expected` samples acknowledged and the service reporting 0
+    samples lost and 0 rejected. None when the run counts, else the one-line reason it failed."""
+    why = []
+    if acknowledged < expected:
+        why.append(f"{expected - acknowledged} of {expected} samples not acknowledged")
+    if samples_lost:
+        why.append(f"service lost {samples_lost}")
+    if rejected:
+        why.append(f"service rejected {rejected}")
+    return "; ".join(why) or None
+
+
 def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_samples: int = 5000,
                   fd_window: int | None = None, rt_priority: int | None = None,
                   open_loop_s: float = 1.0, open_loop_fraction: float = 0.9,
@@ -334,6 +348,7 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
             "cpu_feed", "state_per_sample", "ol_offered", "ol_achieved", "ol_lag")
     out: dict[str, list[float]] = {k: [] for k in keys}
     lost = 0
+    failed: dict[str, list[str]] = {"svc": [], "fd": [], "echo": []}  # runs that broke the rule
     ol_kept = 0
     id_load = _load_id()
     # one continuous stream per run: the warm-up (through the estimator's INIT) and then the
@@ -367,7 +382,7 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
                         c1, f1 = _cpu_s(proc.pid), time.process_time()
                         states = feeder.count[state_id] - s0
                         # a stall (no acknowledgement for 0.5 s) ends a run short: what was
-                        # answered counts for the rate, the rest as lost
+                        # answered gives the open-loop check its rate, but the run fails the rule
                         done = n_s if acks >= len(frames) else acks * per
                         rate_r = done / dt if dt > 0 else 0.0
                         if not fd and open_loop_s > 0 and rate_r > 0:
@@ -381,8 +396,12 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
                             ol_kept += ol["acked"] == ol["frames"] and ol["lag_ms"] < 20.0
                         d = _stop_serve(proc, summary)
                         lost += d["counters"]["samples_lost"] + d["counters"]["rejected"] + (n_s - done)
-                        rate[fd] = rate_r
-                        out["fd" if fd else "svc"].append(rate_r)
+                        why = run_counts(n_s, done, d["counters"]["samples_lost"], d["counters"]["rejected"])
+                        rate[fd] = rate_r if why is None else math.nan
+                        if why is None:
+                            out["fd" if fd else "svc"].append(rate_r)
+                        else:
+                            failed["fd" if fd else "svc"].append(f"repeat {r}: {why}")
                         out["cpu_fd" if fd else "cpu_svc"].append((c1 - c0) / n_s * 1e6)
                         if not fd:
                             out["cpu_feed"].append((f1 - f0) / n_s * 1e6)
@@ -409,24 +428,35 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
                     out["cpu_echo"].append((_cpu_s(echo.pid) - c0) / n * 1e6)
                     bus.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))
                     echo.communicate(timeout=10)
-                    echo_rate = (n if acks_e >= n else acks_e) / dt if dt > 0 else float("nan")
-                    out["echo"].append(echo_rate)
-                    out["ratio"].append(rate[False] / echo_rate)
+                    why = run_counts(n, acks_e)
+                    echo_rate = n / dt if dt > 0 and why is None else math.nan
+                    if why is None:
+                        out["echo"].append(echo_rate)
+                    else:
+                        failed["echo"].append(f"repeat {r}: {why}")
+                    if math.isfinite(rate[False]) and math.isfinite(echo_rate):
+                        out["ratio"].append(rate[False] / echo_rate)
             finally:
                 bus.shutdown()
     finally:
         ns.close()
     med = {k: statistics.median(v) if v else float("nan") for k, v in out.items()}
+    # a figure whose runs broke the rule is reported as failed (None), never as a rate
+    svc = None if failed["svc"] or not out["svc"] else round(med["svc"])
+    fd_rate = None if failed["fd"] or not out["fd"] else round(med["fd"])
+    echo_ok = not failed["echo"] and out["echo"]
     res = {
         "transport": "udp_multicast between processes in a private netns",
-        "service_samples_per_s": round(med["svc"]),
-        "service_fd_samples_per_s": round(med["fd"]),
+        "service_samples_per_s": svc,
+        "service_fd_samples_per_s": fd_rate,
+        "service_runs_failed": {k: v for k, v in (("classic", failed["svc"]), ("fd", failed["fd"]),
+                                                  ("echo", failed["echo"])) if v},
         "service_latency_p50_us": round(med["p50"], 1),
         "service_latency_p99_us": round(med["p99"], 1),
         "roundtrip_p50_us": round(med["rtt50"], 1),
         "roundtrip_p99_us": round(med["rtt99"], 1),
-        "echo_samples_per_s": round(med["echo"]),
-        "throughput_vs_echo": round(med["ratio"], 2),
+        "echo_samples_per_s": round(med["echo"]) if echo_ok else None,
+        "throughput_vs_echo": round(med["ratio"], 2) if svc is not None and echo_ok else None,
         "samples_lost": lost,
         "service_est_state_per_sample": round(med["state_per_sample"], 3),
         "service_cpu_us_per_sample": round(med["cpu_svc"], 1),
@@ -462,33 +492,36 @@ def _bench_virtual(n: int, window: int) -> dict[str, Any]:
     th.start()
     id_load = _load_id()
 
-    def windowed(frames) -> float:  # python-can on both sides (no raw socket on a virtual bus)
-        sent = got = 0
+    def windowed(frames) -> tuple[float, int]:  # python-can on both sides (no raw socket on a virtual bus)
+        sent = got = stalled = 0
         t0 = time.perf_counter()
         for fid, data, _fd in frames:
             while sent - got >= window:
                 m = feeder.recv(0.5)
                 if m is None:
-                    got = sent  # a stall: do not wait forever (the counters tell)
+                    stalled += sent - got  # a stall: do not wait forever; these were never answered
+                    got = sent
                 elif m.arbitration_id == id_load:
                     got += 1
             feeder.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
             sent += 1
         while got < sent and (m := feeder.recv(0.5)) is not None:
             got += m.arbitration_id == id_load
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, got - stalled
 
     try:
         windowed(_frames(301, False))
-        dt = windowed(_frames(n, False))
+        dt, acked = windowed(_frames(n, False))
     finally:
         stop.set()
         th.join(5)
         svc.close()
         feeder.shutdown()
     d = svc.summary()["drives"]["0"]
+    why = run_counts(n, acked, d["counters"]["samples_lost"], d["counters"]["rejected"])
     return {"transport": "virtual, one process (fallback: no root for a private netns)",
-            "service_samples_per_s": round(n / dt), "service_latency_p50_us": d["latency_us"].get("p50"),
+            "service_samples_per_s": round(n / dt) if why is None else None,
+            "service_runs_failed": {"classic": [why]} if why else {}, "service_latency_p50_us": d["latency_us"].get("p50"),
             "service_latency_p99_us": d["latency_us"].get("p99"), "echo_samples_per_s": None,
             "samples_lost": d["counters"]["samples_lost"], "n": n}
 

@@ -144,8 +144,12 @@ def targets_table(figures: dict[str, Any]) -> str:
         if key not in figures:
             continue
         v = figures[key]
-        ok = (v >= target) if sense == "min" else (v <= target)
         bound = ">=" if sense == "min" else "<="
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+            # a figure whose runs broke their rule (e.g. a sample lost) is failed, not a rate
+            lines.append(f"| `{key}` | FAILED | {bound} {_fmt(float(target))} {unit} | NO | {what} |")
+            continue
+        ok = (v >= target) if sense == "min" else (v <= target)
         lines.append(f"| `{key}` | {_fmt(v)} {unit} | {bound} {_fmt(float(target))} {unit} | "
                      f"{'yes' if ok else 'NO'} | {what} |")
     return "\n".join(lines)
