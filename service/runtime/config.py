@@ -112,6 +112,24 @@ class ServiceConfig:
     zenoh: Any
     log: LogConfig
     supervision: SupervisionConfig
+    warnings: tuple[str, ...] = ()  # one line each, logged by the service once it has a logger
+
+
+def fit_algorithm(algorithm: str | None, spec: MachineSpec, where: str, from_params: bool) -> tuple[str | None, str | None]:
+    """(algorithm, warning): a configured algorithm checked against the drive's machine. One that
+    is for another machine type is an error in the file itself, but when the machine came from
+    `--params` (the file's algorithm was chosen for its own machine) it is replaced by the
+    machine's default, with a one-line warning."""
+    from fluxtrack.estimators.base import default_name, names
+
+    mtype = spec.params.type
+    if algorithm is None or algorithm in names(mtype):
+        return algorithm, None
+    if not from_params:
+        raise ConfigError(f"{where} {algorithm!r} is not for {mtype} machines (choose from {', '.join(names(mtype))})")
+    default = default_name(mtype)
+    return default, (f"{where} {algorithm!r} does not fit the {mtype} machine of --params: using {default!r}, "
+                     f"the {mtype} default (--algorithm chooses another)")
 
 
 _TOP_KEYS = {"bus", "drive", "input", "publish", "zenoh", "log", "supervision"}
@@ -216,6 +234,7 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
             raise ConfigError("[[drive]] must be one or more tables")
         dbcs: dict[tuple[Path, ...], Any] = {}
         drives: list[DriveConfig] = []
+        warnings: list[str] = []
         for n, d in enumerate(drives_raw):
             where = f"drive[{n}]"
             d = _table(where, d)
@@ -232,6 +251,9 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
             algo = d.get("algorithm")
             if algo is not None and (not isinstance(algo, str) or algo not in ALGORITHM_IDS):
                 raise ConfigError(f"{where}.algorithm must be one of {', '.join(ALGORITHM_IDS)}, got {algo!r}")
+            algo, warning = fit_algorithm(algo, spec, f"{where}.algorithm", params_override is not None)
+            if warning:
+                warnings.append(f"{source}: {warning}")
             tuning = d.get("tuning", {})
             if not isinstance(tuning, dict):
                 raise ConfigError(f"{where}.tuning must be a table")
@@ -296,7 +318,7 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
     return ServiceConfig(source=source, bus=MappingProxyType(dict(bus)), drives=tuple(drives),
-                         publish=publish, zenoh=zenoh, log=log, supervision=sup)
+                         publish=publish, zenoh=zenoh, log=log, supervision=sup, warnings=tuple(warnings))
 
 
 def load_config(path: str | Path | None = None, params: str | Path | None = None) -> ServiceConfig:
@@ -339,6 +361,10 @@ def apply_overrides(cfg: ServiceConfig, bus: Mapping[str, Any] | None = None,
     if algorithm is not None:
         if algorithm not in ALGORITHM_IDS:
             raise ConfigError(f"--algorithm must be one of {', '.join(ALGORITHM_IDS)}, got {algorithm!r}")
+        for d in out.drives:  # given on the command line: never replaced, a mismatch is an error
+            fit_algorithm(algorithm, d.spec, f"--algorithm (drive {d.id})", from_params=False)
+        # the file's algorithm is overridden, so its warning no longer applies
+        out = replace(out, warnings=tuple(w for w in out.warnings if "does not fit the" not in w))
         out = replace(out, drives=tuple(replace(d, algorithm=algorithm) for d in out.drives))
     if record is not None:
         if record and Path(record).suffix.lower() not in RECORD_SUFFIXES:

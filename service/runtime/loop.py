@@ -43,6 +43,8 @@ class Service:
                  publishers: Sequence[Publisher] | None = None) -> None:
         self.cfg = cfg
         self.log = setup_logging(cfg.log.level, cfg.log.format, cfg.log.file)
+        for w in cfg.warnings:
+            event(self.log, "config_warning", 30, message=w)
         self.drives = [DrivePipe(self, d) for d in cfg.drives]  # validates algorithms and tuning
         self.bus = bus
         self._own_bus = bus is None

@@ -467,3 +467,52 @@ def test_est_load_per_sample_unless_switched_off(kit, serve_virtual, im_trajecto
     data["publish"]["load"] = "no"
     with pytest.raises(ConfigError, match="publish.load must be true or false"):
         config_from_dict(data, source="t.toml", base_dir=DEFAULT_CONFIG.parent)
+
+
+def test_params_of_another_machine_type_replaces_the_config_algorithm(kit, serve_virtual, pmsm_trajectory):
+    """`serve --params pmsm.toml` with the shipped config (algorithm = "stf"): the drive runs the
+    PMSM default instead, one warning says so, and its estimates follow the PMSM drive."""
+    from dataclasses import replace
+
+    from fluxtrack.runtime.config import load_config
+
+    cfg = load_config(params=str(kit.ROOT / "sim_ecu/machines/pmsm-paper.toml"))
+    assert cfg.drives[0].algorithm == "pmsm-ekf"
+    assert len(cfg.warnings) == 1 and "'stf' does not fit the pmsm machine" in cfg.warnings[0]
+    cfg = replace(cfg, supervision=replace(cfg.supervision, fault_cycles=10**6))  # a stalled test host is no fault
+    s = serve_virtual(cfg)
+    n = 4000
+    s.send(kit.sample_frames(pmsm_trajectory, stop=n))
+    s.drain()
+    assert s.drive(0).algorithm == "pmsm-ekf" and s.drive(0).sup.samples == n
+    w = np.array([v[0] for v in _est_states(s.received, EST_STATE_0)])
+    true_w = pmsm_trajectory.w_M[n - 300:n]
+    assert abs(np.mean(true_w)) > 10
+    assert np.max(np.abs(w[-300:] - true_w)) < 0.1 * abs(np.mean(true_w))
+
+
+@pytest.mark.parametrize("extra, rc, algorithm, warned", [
+    ([], 0, "pmsm-ekf", True),                               # the file's stf replaced, with a warning
+    (["--algorithm", "pmsm-ekf-mech"], 0, "pmsm-ekf-mech", False),  # the command line chose: no warning
+    (["--algorithm", "stf"], 2, None, False),                # the command line chose wrong: an error
+], ids=["default", "explicit", "explicit-wrong"])
+def test_serve_cli_with_pmsm_params_and_the_shipped_config(kit, tmp_path, capsys, extra, rc, algorithm, warned):
+    import json
+
+    from fluxtrack.cli import main
+
+    summary = tmp_path / "summary.json"
+    argv = ["serve", "--params", str(kit.ROOT / "sim_ecu/machines/pmsm-paper.toml"), "-i", "virtual",
+            "-c", f"t-{tmp_path.name}", "--no-zenoh", "--duration", "0.05", "--summary", str(summary), *extra]
+    assert main(argv) == rc
+    err = capsys.readouterr().err.strip().splitlines()
+    warnings = [ln for ln in err if "config_warning" in ln]
+    assert len(warnings) == (1 if warned else 0), err
+    if warned:
+        assert "'stf' does not fit the pmsm machine of --params: using 'pmsm-ekf'" in warnings[0]
+    if rc == 0:
+        assert json.loads(summary.read_text())["drives"]["0"]["algorithm"] == algorithm
+    else:
+        assert len(err) == 1 and err[0].startswith("fluxtrack serve: error:")
+        assert "--algorithm (drive 0) 'stf' is not for pmsm machines" in err[0]
+        assert not summary.exists()

@@ -62,7 +62,9 @@ def test_demo_lockstep_two_processes_in_netns(tmp_path):
     r = _demo("--transport", "netns", "--scenario", "pmsm-load-step", "--duration", "0.2", "--out", str(out))
     assert r.returncode == 0, r.stderr[-2000:]
     assert "udp_multicast in a private network namespace" in r.stdout
-    _check(out, r.stdout, 2000, pmsm=True)
+    s = _check(out, r.stdout, 2000, pmsm=True)
+    # no --algorithm: the PMSM scenario's machine default, on both sides of the bus
+    assert s["algorithm"] == "pmsm-ekf" and s["service"]["drives"]["0"]["algorithm"] == "pmsm-ekf"
 
 
 def test_demo_lockstep_in_process_virtual_fd(tmp_path):
@@ -77,6 +79,7 @@ def test_demo_lockstep_in_process_virtual_fd(tmp_path):
 @pytest.mark.parametrize("args,needle", [
     (["--scenario", "no-such"], "unknown scenario"),
     (["--algorithm", "pmsm-ekf"], "not one for induction"),
+    (["--scenario", "pmsm-load-step", "--algorithm", "stf"], "algorithm 'stf' is not one for pmsm machines"),
     (["--batch", "3"], "--batch needs --fd"),
     (["--compensation"], "PMSM"),
 ])
@@ -87,6 +90,23 @@ def test_demo_bad_input(tmp_path, args, needle):
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("fluxtrack demo: error:") and needle in lines[0], r.stderr
     assert not out.exists()  # nothing started, nothing written
+
+
+@pytest.mark.parametrize("scenario, default", [("im-load-step", "stf-pso"), ("pmsm-load-step", "pmsm-ekf")])
+def test_demo_without_algorithm_runs_the_machines_default(tmp_path, scenario, default):
+    """As serve and replay: no --algorithm is the scenario machine's default, and the service
+    config the demo writes names it (so serve never sees an algorithm of another machine)."""
+    import argparse
+    import tomllib
+
+    from fluxtrack.tools import demo
+
+    parser = argparse.ArgumentParser()
+    demo.add_arguments(parser)
+    plan = demo._plan(parser.parse_args(["--scenario", scenario, "--out", str(tmp_path)]))
+    assert plan.algorithm == default
+    cfg = tomllib.loads(demo._service_config(plan, {"interface": "virtual", "channel": "x"}))
+    assert cfg["drive"][0]["algorithm"] == default
 
 
 def test_demo_deadline_stops_the_run_reports_it_and_exits_1(tmp_path):

@@ -263,3 +263,17 @@ def test_cli_bad_file_names_the_line(im_case, tmp_path, capsys):
     (tmp_path / "j.csv").write_text("\n".join(lines) + "\n")
     assert main(["replay", str(tmp_path / "j.csv"), "--params", str(machine), "--out", str(tmp_path / "e.csv")]) == 2
     assert "line 11: time not increasing" in capsys.readouterr().err
+
+
+def test_cli_pmsm_params_take_the_pmsm_default_and_refuse_an_im_algorithm(pmsm_case, tmp_path, capsys):
+    """As serve: without --algorithm the machine's default runs; an --algorithm given for the
+    other machine type is one error line (never silently replaced)."""
+    _, machine = pmsm_case
+    src = _small_csv(tmp_path / "s.csv", ["t", "i_a", "i_b", "u_alpha", "u_beta"])
+    assert main(["replay", str(src), "--params", str(machine), "--out", str(tmp_path / "e.csv")]) == 0
+    assert "pmsm-ekf (default)" in capsys.readouterr().out
+    assert main(["replay", str(src), "--params", str(machine), "--out", str(tmp_path / "f.csv"), "--algorithm", "stf"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("fluxtrack replay: error:") and len(err.splitlines()) == 1
+    assert "algorithm 'stf' is for induction machines, not pmsm" in err
+    assert not (tmp_path / "f.csv").exists()
