@@ -19,6 +19,7 @@ from fluxtrack.estimators.im import kernels as K
 from fluxtrack.core.signals import (Estimate, EstimateBatch, EstimatorState, Sample, SampleBatch,
                                     SpeedReference)
 from fluxtrack.estimators.base import Estimator, register, set_default
+from fluxtrack.estimators.im import model as M
 from fluxtrack.estimators.im.model import DISCRETISATIONS, P_J, P_LS, P_RS, pack_params
 from fluxtrack.estimators.im.tuning import ImTuning, default_im_tuning
 from fluxtrack.estimators.im.pso import ImParamTracker
@@ -26,6 +27,7 @@ from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.machines import ImParams
 
 _HEALTH = tuple(EstimatorState)
+_torque = M.torque.py_func  # the model's torque equation, on floats and numpy arrays
 _SPEED_REF = {0: SpeedReference.NONE, 1: SpeedReference.ENCODER, 2: SpeedReference.ESTIMATE}
 
 
@@ -185,7 +187,7 @@ class ImFilter(Estimator):
         if self.nx == 6:
             return x5
         pr = self.params
-        tau_M = 1.5 * pr.n_p * pr.L_m / pr.L_r * (pa * i_b - pb * i_a)
+        tau_M = _torque(i_a, i_b, pa, pb, pr.n_p, pr.L_m, pr.L_r)
         return tau_M - pr.B * w_m / pr.n_p
 
     def run_batch(self, batch: SampleBatch) -> EstimateBatch:
@@ -219,7 +221,7 @@ class ImFilter(Estimator):
         if self.nx == 6:
             tau_L = x[:, 5].copy()
         else:
-            tau_L = 1.5 * pr.n_p * pr.L_m / pr.L_r * (psi[:, 0] * x[:, 1] - psi[:, 1] * x[:, 0]) - pr.B * w_m / pr.n_p
+            tau_L = _torque(x[:, 0], x[:, 1], psi[:, 0], psi[:, 1], pr.n_p, pr.L_m, pr.L_r) - pr.B * w_m / pr.n_p
         ref = out[:, K.O_REF].astype(np.int8) if self._tracking_on else np.zeros(len(t), np.int8)
         return EstimateBatch(
             t=t, w_M=w_m / pr.n_p, w_m=w_m, theta_e=np.arctan2(psi[:, 1], psi[:, 0]), psi_r_ab=psi,

@@ -31,6 +31,7 @@ import math
 import numpy as np
 from numba import njit
 
+from fluxtrack.estimators.im import model as M
 from fluxtrack.estimators.im.model import P_B, P_J, P_LM, P_LR, P_LS, P_NP, P_RR, P_RS, P_TS
 
 # --- st: filter state vector -------------------------------------------------------------
@@ -87,25 +88,14 @@ INIT, CONVERGING, VALID, DEGRADED = 0, 1, 2, 3
 
 @njit(cache=True, nogil=True, inline="always")
 def _coefs(p: np.ndarray):
-    """Derived model coefficients (SI)."""
-    R_s, L_s, R_r, L_r, L_m = p[P_RS], p[P_LS], p[P_RR], p[P_LR], p[P_LM]
-    n_p, J = p[P_NP], p[P_J]
-    sig = 1.0 - L_m * L_m / (L_s * L_r)
-    sLs = sig * L_s
-    eta = L_m / (sLs * L_r)
-    xi = (R_s * L_r * L_r + R_r * L_m * L_m) / (sLs * L_r * L_r)
-    inv_Tr = R_r / L_r
-    return xi, eta * inv_Tr, eta, L_m * inv_Tr, inv_Tr, 1.0 / sLs, 1.5 * n_p * n_p * L_m / (J * L_r), p[P_B] / J, n_p / J
+    """Derived model coefficients (SI) of the parameter vector p (``model.coefficients``)."""
+    return M.coefficients(p[P_RS], p[P_LS], p[P_RR], p[P_LR], p[P_LM], p[P_NP], p[P_J], p[P_B])
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _f(ia, ib, pa, pb, w, tl, ua, ub, xi, etr, eta, lmtr, itr, isl, zeta, bj, npj):
-    dia = -xi * ia + etr * pa + eta * w * pb + isl * ua
-    dib = -xi * ib + etr * pb - eta * w * pa + isl * ub
-    dpa = lmtr * ia - itr * pa - w * pb
-    dpb = lmtr * ib - itr * pb + w * pa
-    dw = zeta * (pa * ib - pb * ia) - bj * w - npj * tl
-    return dia, dib, dpa, dpb, dw
+    dia, dib, dpa, dpb = M.electrical(ia, ib, pa, pb, w, ua, ub, xi, etr, eta, lmtr, itr, isl)
+    return dia, dib, dpa, dpb, M.speed_rate(ia, ib, pa, pb, w, tl, zeta, bj, npj)
 
 
 @njit(cache=True, nogil=True)
@@ -117,36 +107,6 @@ def deriv(x: np.ndarray, u_a: float, u_b: float, p: np.ndarray, nx: int, out: np
     for i in range(5):
         out[i] = d[i]
     out[5] = 0.0
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _jac(x0, x1, x2, x3, x4, A, xi, etr, eta, lmtr, itr, zeta, bj, npj):
-    """Continuous Jacobian A = df/dx (6x6, the tau_L column/row included) into A."""
-    for i in range(6):
-        for j in range(6):
-            A[i, j] = 0.0
-    A[0, 0] = -xi
-    A[0, 2] = etr
-    A[0, 3] = eta * x4
-    A[0, 4] = eta * x3
-    A[1, 1] = -xi
-    A[1, 2] = -eta * x4
-    A[1, 3] = etr
-    A[1, 4] = -eta * x2
-    A[2, 0] = lmtr
-    A[2, 2] = -itr
-    A[2, 3] = -x4
-    A[2, 4] = -x3
-    A[3, 1] = lmtr
-    A[3, 2] = x4
-    A[3, 3] = -itr
-    A[3, 4] = x2
-    A[4, 0] = -zeta * x3
-    A[4, 1] = zeta * x2
-    A[4, 2] = zeta * x1
-    A[4, 3] = -zeta * x0
-    A[4, 4] = -bj
-    A[4, 5] = -npj
 
 
 @njit(cache=True, nogil=True)
@@ -170,7 +130,7 @@ def _predict(x, u_a, u_b, p, nx, disc, xo, F, A1, A2, G, x1, want_F):
             xo[i] = x[i] + T * k1[i]
         xo[5] = tl
         if want_F:
-            _jac(x[0], x[1], x[2], x[3], x[4], A1, xi, etr, eta, lmtr, itr, zeta, bj, npj)
+            M.jacobian(x[0], x[1], x[2], x[3], x[4], A1, xi, etr, eta, lmtr, itr, zeta, bj, npj)
             for i in range(nx):
                 for j in range(nx):
                     F[i, j] = T * A1[i, j]
@@ -184,8 +144,8 @@ def _predict(x, u_a, u_b, p, nx, disc, xo, F, A1, A2, G, x1, want_F):
         xo[i] = x[i] + h * (k1[i] + k2[i])
     xo[5] = tl
     if want_F:
-        _jac(x[0], x[1], x[2], x[3], x[4], A1, xi, etr, eta, lmtr, itr, zeta, bj, npj)
-        _jac(x1[0], x1[1], x1[2], x1[3], x1[4], A2, xi, etr, eta, lmtr, itr, zeta, bj, npj)
+        M.jacobian(x[0], x[1], x[2], x[3], x[4], A1, xi, etr, eta, lmtr, itr, zeta, bj, npj)
+        M.jacobian(x1[0], x1[1], x1[2], x1[3], x1[4], A2, xi, etr, eta, lmtr, itr, zeta, bj, npj)
         # G = I + T A1 = d x1 / d x
         for i in range(nx):
             for j in range(nx):
@@ -514,20 +474,18 @@ def _coast(st, P, scr, cfg, p, n, u_a, u_b):
             Ps[i, j] = P[i, j]
     disc = int(cfg[CF_DISC])
     T = p[P_TS]
-    R_r, L_r, L_m = p[P_RR], p[P_LR], p[P_LM]
+    xi, etr, eta, lmtr, itr, isl, zeta, bj, npj = _coefs(p)
     phi = st[ST_COAST_PHI]
     # the held voltage is off by about the sample-to-sample voltage change (per axis du2 / 2):
     # current process noise of the hold, (T_s du / (sigma L_s))^2 per sample
-    sLs = p[P_LS] - L_m * L_m / L_r
-    q_hold = 0.5 * st[ST_DU2] * (T / sLs) ** 2
+    q_hold = 0.5 * st[ST_DU2] * (T * isl) ** 2
     for _ in range(n):
         # the drive's voltage turns with the field: hold it in the rotor-flux frame, i.e. turn
         # the last voltage by the flux angle advanced since (w_s from the flux equation)
         pa, pb = x[2], x[3]
         r2 = pa * pa + pb * pb
         if r2 > 0.0:
-            dpa = L_m * R_r / L_r * x[0] - R_r / L_r * pa - x[4] * pb
-            dpb = L_m * R_r / L_r * x[1] - R_r / L_r * pb + x[4] * pa
+            _, _, dpa, dpb = M.electrical(x[0], x[1], pa, pb, x[4], 0.0, 0.0, xi, etr, eta, lmtr, itr, isl)
             phi += T * (pa * dpb - pb * dpa) / r2
         c, sn = math.cos(phi), math.sin(phi)
         ua = c * u_a - sn * u_b

@@ -24,11 +24,17 @@ F is the exact derivative of the map used: Euler ``F = I + T A(x)``; Heun
 
 Runtime parameters R_s, L_s, J (tracked by the PSO) live in a small float64 vector (see
 ``pack_params``) that the compiled kernels read every step; R_r, L_r, L_m, n_p, B are fixed.
+
+This module is the one source of these equations: ``coefficients``, ``electrical``, ``speed_rate``
+and ``jacobian`` below are written once, compiled by numba and inlined (``inline="always"``) into
+the filter kernels (``kernels.py``) and the PSO fitness (``pso.py``); plain numpy code (the bench's
+reference EKF) calls the same functions' Python originals (``.py_func``).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from fluxtrack.core.machines import ImParams
 
@@ -59,3 +65,72 @@ def rated_flux(params: ImParams) -> float:
     r = params.nominal()
     w_m_n = r.w_M_n * params.n_p
     return r.u_n / w_m_n * params.L_m / params.L_s
+
+
+# --- the equations (one source; inlined by numba into the kernels and the PSO fitness) -------
+_inline = njit(cache=True, nogil=True, inline="always")
+
+
+@_inline
+def coefficients(R_s, L_s, R_r, L_r, L_m, n_p, J, B):
+    """Derived model coefficients (SI): (xi, eta/T_r, eta, L_m/T_r, 1/T_r, 1/(sigma L_s), zeta,
+    B/J, n_p/J) with the names of the module docstring."""
+    sig = 1.0 - L_m * L_m / (L_s * L_r)
+    sLs = sig * L_s
+    eta = L_m / (sLs * L_r)
+    xi = (R_s * L_r * L_r + R_r * L_m * L_m) / (sLs * L_r * L_r)
+    inv_Tr = R_r / L_r
+    return (xi, eta * inv_Tr, eta, L_m * inv_Tr, inv_Tr, 1.0 / sLs, 1.5 * n_p * n_p * L_m / (J * L_r),
+            B / J, n_p / J)
+
+
+@_inline
+def electrical(ia, ib, pa, pb, w, ua, ub, xi, etr, eta, lmtr, itr, isl):
+    """d(i_a, i_b, psi_a, psi_b)/dt at speed w (electrical rad/s) and voltage (ua, ub)."""
+    dia = -xi * ia + etr * pa + eta * w * pb + isl * ua
+    dib = -xi * ib + etr * pb - eta * w * pa + isl * ub
+    dpa = lmtr * ia - itr * pa - w * pb
+    dpb = lmtr * ib - itr * pb + w * pa
+    return dia, dib, dpa, dpb
+
+
+@_inline
+def speed_rate(ia, ib, pa, pb, w, tl, zeta, bj, npj):
+    """d w_m/dt = n_p/J (tau_M - tau_L - B w_M), tau_M = 1.5 n_p L_m/L_r (psi_a i_b - psi_b i_a)."""
+    return zeta * (pa * ib - pb * ia) - bj * w - npj * tl
+
+
+@_inline
+def torque(ia, ib, pa, pb, n_p, L_m, L_r):
+    """Air-gap torque tau_M (N m)."""
+    return 1.5 * n_p * L_m / L_r * (pa * ib - pb * ia)
+
+
+@_inline
+def jacobian(x0, x1, x2, x3, x4, A, xi, etr, eta, lmtr, itr, zeta, bj, npj):
+    """Continuous Jacobian A = df/dx (6x6, the tau_L column/row included) into A."""
+    for i in range(6):
+        for j in range(6):
+            A[i, j] = 0.0
+    A[0, 0] = -xi
+    A[0, 2] = etr
+    A[0, 3] = eta * x4
+    A[0, 4] = eta * x3
+    A[1, 1] = -xi
+    A[1, 2] = -eta * x4
+    A[1, 3] = etr
+    A[1, 4] = -eta * x2
+    A[2, 0] = lmtr
+    A[2, 2] = -itr
+    A[2, 3] = -x4
+    A[2, 4] = -x3
+    A[3, 1] = lmtr
+    A[3, 2] = x4
+    A[3, 3] = -itr
+    A[3, 4] = x2
+    A[4, 0] = -zeta * x3
+    A[4, 1] = zeta * x2
+    A[4, 2] = zeta * x1
+    A[4, 3] = -zeta * x0
+    A[4, 4] = -bj
+    A[4, 5] = -npj

@@ -62,6 +62,7 @@ import numpy as np
 from numba import njit, prange
 
 from fluxtrack.estimators.im import kernels as K
+from fluxtrack.estimators.im import model as M
 from fluxtrack.estimators.im.model import P_B, P_J, P_LM, P_LR, P_LS, P_NP, P_RR, P_RS, P_TS
 from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.machines import ImParams
@@ -210,16 +211,8 @@ def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarra
     beside the model (forward Euler: a sensitivity needs no second-order accuracy). The best d
     leaves the residual sum |e|^2 - b^T A^-1 b, A = sum G^T G, b = sum G^T e."""
     R_s, L_s, J = th0, th1, th2
-    R_r, L_r, L_m, n_p, B, T = pfix[P_RR], pfix[P_LR], pfix[P_LM], pfix[P_NP], pfix[P_B], pfix[P_TS]
-    sig = 1.0 - L_m * L_m / (L_s * L_r)
-    sLs = sig * L_s
-    eta = L_m / (sLs * L_r)
-    xi = (R_s * L_r * L_r + R_r * L_m * L_m) / (sLs * L_r * L_r)
-    itr = R_r / L_r
-    etr = eta * itr
-    lmtr = L_m * itr
-    isl = 1.0 / sLs
-    kt = 1.5 * n_p * L_m / L_r
+    L_r, L_m, n_p, B, T = pfix[P_LR], pfix[P_LM], pfix[P_NP], pfix[P_B], pfix[P_TS]
+    xi, etr, eta, lmtr, itr, isl, _, _, _ = M.coefficients(R_s, L_s, pfix[P_RR], L_r, L_m, n_p, J, B)
     heun = cfg[C_DISC] != 0.0
     ia, ib, pa, pb = win[0, 5], win[0, 6], win[0, 7], win[0, 8]
     w0 = win[0, 4]
@@ -241,18 +234,12 @@ def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarra
     yia, yib, ypa, ypb = 0.0, 0.0, 0.0, 1.0
     for k in range(1, n):
         w = win[k - 1, 4]
-        S += kt * (pa * ib - pb * ia) - B * w / n_p
+        S += M.torque(ia, ib, pa, pb, n_p, L_m, L_r) - B * w / n_p
         ua, ub = win[k, 0], win[k, 1]
-        d0 = -xi * ia + etr * pa + eta * w * pb + isl * ua
-        d1 = -xi * ib + etr * pb - eta * w * pa + isl * ub
-        d2 = lmtr * ia - itr * pa - w * pb
-        d3 = lmtr * ib - itr * pb + w * pa
+        d0, d1, d2, d3 = M.electrical(ia, ib, pa, pb, w, ua, ub, xi, etr, eta, lmtr, itr, isl)
         if heun:
             ja, jb, qa, qb = ia + T * d0, ib + T * d1, pa + T * d2, pb + T * d3
-            e0 = -xi * ja + etr * qa + eta * w * qb + isl * ua
-            e1 = -xi * jb + etr * qb - eta * w * qa + isl * ub
-            e2 = lmtr * ja - itr * qa - w * qb
-            e3 = lmtr * jb - itr * qb + w * qa
+            e0, e1, e2, e3 = M.electrical(ja, jb, qa, qb, w, ua, ub, xi, etr, eta, lmtr, itr, isl)
             ia += h * (d0 + e0)
             ib += h * (d1 + e1)
             pa += h * (d2 + e2)
@@ -267,18 +254,12 @@ def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarra
         e_i += ea * ea + eb * eb
         if fit_psi0:
             wp = win[k - 1, 4]
-            q0 = -xi * xia + etr * xpa + eta * wp * xpb
-            q1 = -xi * xib + etr * xpb - eta * wp * xpa
-            q2 = lmtr * xia - itr * xpa - wp * xpb
-            q3 = lmtr * xib - itr * xpb + wp * xpa
+            q0, q1, q2, q3 = M.electrical(xia, xib, xpa, xpb, wp, 0.0, 0.0, xi, etr, eta, lmtr, itr, isl)
             xia += T * q0
             xib += T * q1
             xpa += T * q2
             xpb += T * q3
-            q0 = -xi * yia + etr * ypa + eta * wp * ypb
-            q1 = -xi * yib + etr * ypb - eta * wp * ypa
-            q2 = lmtr * yia - itr * ypa - wp * ypb
-            q3 = lmtr * yib - itr * ypb + wp * ypa
+            q0, q1, q2, q3 = M.electrical(yia, yib, ypa, ypb, wp, 0.0, 0.0, xi, etr, eta, lmtr, itr, isl)
             yia += T * q0
             yib += T * q1
             ypa += T * q2

@@ -17,7 +17,14 @@ import time
 import numpy as np
 
 from fluxtrack.estimators.im import kernels as K
+from fluxtrack.estimators.im import model as M
 from fluxtrack.core.machines import ImParams
+
+# the model's equations as plain Python (the numpy reference stays numba-free)
+_coefficients = M.coefficients.py_func
+_electrical = M.electrical.py_func
+_speed_rate = M.speed_rate.py_func
+_jacobian = M.jacobian.py_func
 
 
 def _paper_machine() -> ImParams:
@@ -27,8 +34,10 @@ def _paper_machine() -> ImParams:
 class NumpyImEkf:
     """A plain numpy EKF on the same 5/6-state model (Euler or Heun, Joseph update).
 
-    An independent, readable implementation: the compiled kernel is tested against it, and
-    it is the "what plain Python costs" point of the benchmark.
+    An independent, readable implementation of the filter (the compiled kernel's step, Heun
+    chain rule and Joseph update are tested against it), and the "what plain Python costs" point
+    of the benchmark. The model equations are the one source's (``estimators/im/model.py``),
+    called as plain Python (``.py_func``: no numba on this path).
     """
 
     def __init__(self, params: ImParams, T_s: float, Q, R, P0, x0=None,
@@ -45,39 +54,21 @@ class NumpyImEkf:
 
     def _c(self):
         pr = self.pr
-        sig = 1.0 - pr.L_m**2 / (self.L_s * pr.L_r)
-        eta = pr.L_m / (sig * self.L_s * pr.L_r)
-        xi = (self.R_s * pr.L_r**2 + pr.R_r * pr.L_m**2) / (sig * self.L_s * pr.L_r**2)
-        itr = pr.R_r / pr.L_r
-        zeta = 1.5 * pr.n_p**2 * pr.L_m / (self.J * pr.L_r)
-        return xi, eta, itr, 1.0 / (sig * self.L_s), zeta, pr.B / self.J, pr.n_p / self.J
+        return _coefficients(self.R_s, self.L_s, pr.R_r, pr.L_r, pr.L_m, pr.n_p, self.J, pr.B)
 
     def f(self, x, u):
-        xi, eta, itr, isl, zeta, bj, npj = self._c()
+        xi, etr, eta, lmtr, itr, isl, zeta, bj, npj = self._c()
         ia, ib, pa, pb, w = x[:5]
         tl = x[5] if self.nx == 6 else 0.0
-        d = np.array([
-            -xi * ia + eta * itr * pa + eta * w * pb + isl * u[0],
-            -xi * ib + eta * itr * pb - eta * w * pa + isl * u[1],
-            self.pr.L_m * itr * ia - itr * pa - w * pb,
-            self.pr.L_m * itr * ib - itr * pb + w * pa,
-            zeta * (pa * ib - pb * ia) - bj * w - npj * tl,
-            0.0,
-        ])
+        d = np.zeros(6)
+        d[:4] = _electrical(ia, ib, pa, pb, w, u[0], u[1], xi, etr, eta, lmtr, itr, isl)
+        d[4] = _speed_rate(ia, ib, pa, pb, w, tl, zeta, bj, npj)
         return d[: self.nx]
 
     def A(self, x):
-        xi, eta, itr, isl, zeta, bj, npj = self._c()
-        ia, ib, pa, pb, w = x[:5]
-        lmtr = self.pr.L_m * itr
-        A = np.array([
-            [-xi, 0, eta * itr, eta * w, eta * pb, 0],
-            [0, -xi, -eta * w, eta * itr, -eta * pa, 0],
-            [lmtr, 0, -itr, -w, -pb, 0],
-            [0, lmtr, w, -itr, pa, 0],
-            [-zeta * pb, zeta * pa, zeta * ib, -zeta * ia, -bj, -npj],
-            [0, 0, 0, 0, 0, 0],
-        ], dtype=float)
+        xi, etr, eta, lmtr, itr, isl, zeta, bj, npj = self._c()
+        A = np.zeros((6, 6))
+        _jacobian(x[0], x[1], x[2], x[3], x[4], A, xi, etr, eta, lmtr, itr, zeta, bj, npj)
         return A[: self.nx, : self.nx]
 
     def fx(self, x, u):
