@@ -21,6 +21,7 @@ from typing import Any, Sequence
 import can
 
 from fluxtrack.core.bus import enlarge_udp_buffer, open_bus
+from fluxtrack.core.errors import ConfigError
 from fluxtrack.runtime.config import ServiceConfig
 from fluxtrack.runtime.frame_io import frame_io
 from fluxtrack.runtime.logs import event, flush as flush_logs, setup_logging
@@ -42,6 +43,7 @@ class Service:
     def __init__(self, cfg: ServiceConfig, bus: can.BusABC | None = None,
                  publishers: Sequence[Publisher] | None = None) -> None:
         self.cfg = cfg
+        check_fd_output(cfg, bus)
         self.log = setup_logging(cfg.log.level, cfg.log.format, cfg.log.file)
         for w in cfg.warnings:
             event(self.log, "config_warning", 30, message=w)
@@ -306,6 +308,18 @@ class Service:
                  for k, v in s["drives"].items()},
               errors="; ".join(errors) or "-")
         flush_logs(self.log)
+
+
+def check_fd_output(cfg: ServiceConfig, bus: can.BusABC | None = None) -> None:
+    """`[publish] fd = "on"` needs a CAN FD bus: `[bus] fd = true` (or `--fd`), or a given bus
+    that says it is CAN FD; else one ConfigError before anything is opened ("auto" falls back to
+    EST_STATE on a classic bus, "on" never does)."""
+    if cfg.publish.fd != "on" or cfg.bus.get("fd") is True:
+        return
+    if bus is not None and getattr(bus, "protocol", None) is can.CanProtocol.CAN_FD:
+        return
+    raise ConfigError(f"{cfg.source}: publish.fd = \"on\" needs a CAN FD bus: set [bus] fd = true or pass --fd "
+                      "(or use fd = \"auto\")")
 
 
 def _describe_bus(bus: Any) -> str:

@@ -456,10 +456,22 @@ class DrivePipe:
 
     def publish_batch(self, rows: list[Estimate], t_rx: float) -> None:
         sup = self.sup
+        k = self.decimation
+        if k > 1:  # every k-th sample, counted across batches as on the classic path
+            sel = []
+            for e in rows:
+                self._dec += 1
+                if self._dec >= k:
+                    self._dec = 0
+                    sel.append(e)
+            if not sel:
+                return
+            rows = sel
         ok = [e for e in rows if may_publish_on_can(e.state)]
         sup.suppressed += len(rows) - len(ok)
         if ok and self.svc.can_out:
-            # EST_STATE_FD rows are consecutive samples: send runs of consecutive seqs
+            # EST_STATE_FD rows are consecutive samples: send runs of consecutive seqs (decimated
+            # estimates are not consecutive: one row per frame)
             run: list[Estimate] = []
             for e in ok:
                 if run and (e.seq != run[-1].seq + 1 or len(run) == self.enc_state_fd.n_rows):
