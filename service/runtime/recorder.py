@@ -1,7 +1,8 @@
 """Recording of every received CAN frame in python-can's log formats, for `fluxtrack replay`.
 
 The format follows the file suffix (python-can's `can.Logger`): .asc, .blf, .log (candump),
-.csv, .trc, .txt. The loop only appends the received `can.Message` to a list (no formatting on
+.csv, .trc (all replayable); .txt is python-can's print-only text (`can.Printer`), which no
+reader parses: `fluxtrack replay` refuses it. The loop only appends the received `can.Message` to a list (no formatting on
 the hot path); the list is written out every `flush_every` frames and at every status tick, and
 the file is flushed to the OS each time, so a SIGTERM (which ends the loop normally) loses
 nothing already received, and a hard kill loses at most the last batch. BLF compresses whole

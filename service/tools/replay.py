@@ -34,6 +34,7 @@ from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.machines import MachineParams, load_machine
 
 CAN_LOG_SUFFIXES = {".asc", ".blf", ".log", ".trc", ".mf4", ".db"}
+PRINT_ONLY_SUFFIXES = {".txt"}  # python-can's can.Printer text: for reading by eye, no reader exists
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -69,6 +70,9 @@ def read_recording(path: str | Path, params: MachineParams, T_s: float,
     p = Path(path)
     if not p.exists():
         raise ConfigError(f"{p}: file not found")
+    if p.suffix.lower() in PRINT_ONLY_SUFFIXES:
+        raise ConfigError(f"{p}: a .txt recording is python-can's print-only text format and cannot be replayed; "
+                          "record as .log (candump), .asc, .blf, .csv or .trc for fluxtrack replay")
     if is_can_log(p):
         return samples_io.read_can_log(p, T_s, params.n_p, drive_id=drive_id, jitter_tol=jitter_tol)
     return samples_io.read_csv(p, T_s, params.n_p, jitter_tol=jitter_tol)
