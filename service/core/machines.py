@@ -19,6 +19,25 @@ Machine TOML (the replay/serve `--params` format)::
     J    = 0.15                 # kg m^2
     B    = 0.0                  # N m s/rad, viscous friction
 
+    An induction machine may be given in any of its equivalent circuits (`model`, default "T"):
+
+    model = "T"              R_s, L_s, R_r, L_r, L_m     the T-model; one leakage may be zero
+                                                         (L_m = L_s or L_m = L_r), not both
+    model = "gamma"          R_s, R_R, L_M, L_l          zero stator leakage: L_M magnetising
+                                                         (= stator) inductance, L_l rotor leakage
+    model = "inverse-gamma"  R_s, R_R, L_sgm, L_M        zero rotor leakage: L_sgm stator leakage
+                                                         (total leakage), L_M magnetising
+
+    All three become one `ImParams` (a T-model) here, in `im_from_circuit`, with the rotor side
+    scaled by a = 1, so the rotor flux the estimators carry and publish (`PSI_R`) is the rotor
+    flux *of the circuit the file gives*. The forms of one machine are related by the T-model's
+    free rotor-side scaling a: (L_s, L_r, L_m, R_r) ~ (L_s, a^2 L_r, a L_m, a^2 R_r), flux a psi_r:
+      gamma, a = L_s / L_m:         L_M = L_s, L_l = a^2 L_r - L_s, R_R = a^2 R_r,
+                                    psi_R(gamma) = (L_s / L_m) psi_r(T);
+      inverse-gamma, a = L_m / L_r: L_M = L_m^2 / L_r, L_sgm = L_s - L_M (= sigma L_s),
+                                    R_R = a^2 R_r, psi_R(inverse-gamma) = (L_m / L_r) psi_r(T).
+    Speed, angle of the rotor flux, torque and currents are the same in every form.
+
     [rating]                    # optional; derived from the parameters when absent
     i_n   = 10.0                # A, peak phase current
     u_n   = 325.0               # V, peak phase voltage
@@ -81,9 +100,15 @@ class ImParams:
         _check_pole_pairs(self.n_p)
         if self.B < 0:
             raise ConfigError(f"machine.B must be >= 0, got {self.B}")
-        if self.L_m >= min(self.L_s, self.L_r):
+        # one leakage may be zero (Gamma: L_m = L_s, inverse-Gamma: L_m = L_r), not both (sigma = 0)
+        if self.L_m > min(self.L_s, self.L_r):
             raise ConfigError(
-                f"machine.L_m ({self.L_m}) must be smaller than L_s ({self.L_s}) and L_r ({self.L_r})"
+                f"machine.L_m ({self.L_m}) must not exceed L_s ({self.L_s}) or L_r ({self.L_r})"
+            )
+        if not self.L_m**2 < self.L_s * self.L_r:
+            raise ConfigError(
+                f"machine: L_m = L_s = L_r ({self.L_m}) leaves no leakage (sigma = 0); at most one of "
+                "the stator and rotor leakages may be zero"
             )
 
     @property
@@ -99,18 +124,21 @@ class ImParams:
     def nominal(self) -> Rating:
         """The rating, or one derived from the parameters when the TOML gives none.
 
-        Without a `[rating]` table we assume a typical low-voltage design point: rotor flux
-        0.9 Wb, torque current 1.7x the magnetising current, 50 Hz electrical at nominal
-        speed. Give `[rating]` for anything unusual.
+        Without a `[rating]` table we assume a typical low-voltage design point: 0.9 Wb rotor
+        flux in the inverse-Gamma form (psi_R = L_M i_d, L_M = L_m^2 / L_r), torque current 1.7x
+        the magnetising current, 50 Hz electrical at nominal speed. Written with the
+        circuit-invariant L_M and L_s only, so every equivalent circuit of one machine derives
+        the same rating. Give `[rating]` for anything unusual.
         """
         if self.rating is not None:
             return self.rating
         psi_n = 0.9  # Wb, typical low-voltage IM rotor flux; overridable through [rating]
-        i_d = psi_n / self.L_m
+        L_M = self.L_m**2 / self.L_r
+        i_d = psi_n / L_M
         i_n = 2.0 * i_d  # typical torque current about 1.7x magnetising current
         w_m_n = 2.0 * math.pi * 50.0
-        u_n = w_m_n * psi_n * self.L_s / self.L_m + self.R_s * i_n
-        tau_n = 1.5 * self.n_p * (self.L_m / self.L_r) * psi_n * (i_n * math.sqrt(3) / 2)
+        u_n = w_m_n * self.L_s * i_d + self.R_s * i_n  # no-load stator flux L_s i_d
+        tau_n = 1.5 * self.n_p * psi_n * (i_n * math.sqrt(3) / 2)
         return Rating(i_n=i_n, u_n=u_n, w_M_n=w_m_n / self.n_p, tau_n=tau_n)
 
 
@@ -181,6 +209,41 @@ def _check_pole_pairs(n_p: Any) -> None:
 
 _MACHINE_KEYS: dict[str, type] = {"induction": ImParams, "pmsm": PmsmParams}
 
+IM_CIRCUITS: dict[str, tuple[str, ...]] = {
+    "T": ("R_s", "L_s", "R_r", "L_r", "L_m"),
+    "gamma": ("R_s", "R_R", "L_M", "L_l"),
+    "inverse-gamma": ("R_s", "R_R", "L_sgm", "L_M"),
+}
+"""The electrical keys of each induction-machine equivalent circuit (`[machine] model`)."""
+
+
+def im_from_circuit(model: str, v: dict[str, float]) -> dict[str, float]:
+    """The T-model values (R_s, L_s, R_r, L_r, L_m) of one equivalent circuit, rotor side scaled
+    by a = 1 (so the rotor flux stays that of the circuit given; see the module docstring).
+    The one place where the circuits are converted."""
+    if model == "T":
+        return {k: v[k] for k in IM_CIRCUITS["T"]}
+    if model == "gamma":  # no stator leakage: L_s = L_m = L_M, the leakage sits in the rotor
+        return {"R_s": v["R_s"], "L_s": v["L_M"], "R_r": v["R_R"], "L_r": v["L_M"] + v["L_l"], "L_m": v["L_M"]}
+    if model == "inverse-gamma":  # no rotor leakage: L_r = L_m = L_M, the leakage sits in the stator
+        return {"R_s": v["R_s"], "L_s": v["L_sgm"] + v["L_M"], "R_r": v["R_R"], "L_r": v["L_M"], "L_m": v["L_M"]}
+    raise ConfigError(f"machine.model must be one of {', '.join(IM_CIRCUITS)}, got {model!r}")
+
+
+def im_circuit(params: ImParams, model: str) -> dict[str, float]:
+    """The inverse of `im_from_circuit` for a T-model: `params` as the `model` circuit
+    (a = L_s / L_m for gamma, L_m / L_r for inverse-gamma); its rotor flux is a psi_r."""
+    p = params
+    if model == "T":
+        return {k: getattr(p, k) for k in IM_CIRCUITS["T"]}
+    if model == "gamma":
+        a = p.L_s / p.L_m
+        return {"R_s": p.R_s, "R_R": a * a * p.R_r, "L_M": p.L_s, "L_l": a * a * p.L_r - p.L_s}
+    if model == "inverse-gamma":
+        a = p.L_m / p.L_r
+        return {"R_s": p.R_s, "R_R": a * a * p.R_r, "L_sgm": p.L_s - a * p.L_m, "L_M": a * p.L_m}
+    raise ConfigError(f"machine.model must be one of {', '.join(IM_CIRCUITS)}, got {model!r}")
+
 
 def _init_field_names(cls: type) -> set[str]:
     return {f.name for f in fields(cls) if f.init and f.name != "rating"}
@@ -196,14 +259,23 @@ def machine_from_dict(data: dict[str, Any], where: str = "machine") -> MachinePa
         raise ConfigError(f"{where}.type must be 'induction' or 'pmsm', got {mtype!r}")
     cls = _MACHINE_KEYS[mtype]
     allowed = _init_field_names(cls)
+    required = {f.name for f in fields(cls) if f.init and f.default is MISSING}
     rating_data = data.pop("rating", None)
+    model = data.pop("model", "T") if mtype == "induction" else None
+    what = f"a {mtype} machine"
+    if model is not None:
+        if not isinstance(model, str) or model not in IM_CIRCUITS:
+            raise ConfigError(f"{where}.model must be one of {', '.join(IM_CIRCUITS)}, got {model!r}")
+        circuit = set(IM_CIRCUITS[model])
+        allowed = (allowed - set(IM_CIRCUITS["T"])) | circuit
+        required = (required - set(IM_CIRCUITS["T"])) | circuit
+        what = f"an induction machine, model {model!r}"
     unknown = sorted(set(data) - allowed)
     if unknown:
-        raise ConfigError(f"{where}: unknown key {unknown[0]!r} for a {mtype} machine")
-    required = {f.name for f in fields(cls) if f.init and f.default is MISSING}
+        raise ConfigError(f"{where}: unknown key {unknown[0]!r} for {what}")
     missing = sorted(required - set(data))
     if missing:
-        raise ConfigError(f"{where}: missing key {missing[0]!r} for a {mtype} machine")
+        raise ConfigError(f"{where}: missing key {missing[0]!r} for {what}")
     values: dict[str, Any] = {}
     for key, value in data.items():
         if key == "n_p":
@@ -215,6 +287,12 @@ def machine_from_dict(data: dict[str, Any], where: str = "machine") -> MachinePa
                 raise ConfigError(f"{where}.{key} must be a number, got {value!r}")
             values[key] = float(value)
     rating = rating_from_dict(rating_data) if rating_data is not None else None
+    if model is not None and model != "T":
+        circuit = {k: values.pop(k) for k in IM_CIRCUITS[model]}
+        for k, v in circuit.items():  # before the conversion, so the message names the file's key
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{where}.{k} must be a positive finite number, got {v!r}")
+        values.update(im_from_circuit(model, circuit))
     return cls(**values, rating=rating)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -104,3 +105,53 @@ def test_derived_rating_is_plausible():
     for d in (IM, PM):
         r = machine_from_dict(d).nominal()
         assert all(math.isfinite(v) and v > 0 for v in (r.i_n, r.u_n, r.w_M_n, r.tau_n))
+
+
+def test_t_model_with_one_leakage_zero_is_accepted_both_zero_is_not():
+    g = machine_from_dict({**IM, "L_s": IM["L_m"]})          # zero stator leakage
+    ig = machine_from_dict({**IM, "L_r": IM["L_m"]})         # zero rotor leakage
+    assert g.L_s == g.L_m and ig.L_r == ig.L_m and g.sigma > 0 and ig.sigma > 0
+    with pytest.raises(ConfigError, match=r"L_m \(0.1\) must not exceed L_s \(0.1\) or L_r \(0.0969\)"):
+        machine_from_dict({**IM, "L_m": 0.1, "L_s": 0.1, "L_r": 0.0969})
+    with pytest.raises(ConfigError, match="leaves no leakage"):
+        machine_from_dict({**IM, "L_m": 0.1, "L_s": 0.1, "L_r": 0.1})
+
+
+def test_gamma_and_inverse_gamma_convert_to_the_t_model_with_unit_rotor_scaling():
+    base = {"type": "induction", "n_p": 2, "J": 0.15}
+    g = machine_from_dict({**base, "model": "gamma", "R_s": 1.5, "R_R": 1.6, "L_M": 0.1, "L_l": 0.015})
+    assert (g.R_s, g.L_s, g.R_r, g.L_r, g.L_m) == (1.5, 0.1, 1.6, 0.1 + 0.015, 0.1)
+    ig = machine_from_dict({**base, "model": "inverse-gamma", "R_s": 1.5, "R_R": 1.2, "L_sgm": 0.014, "L_M": 0.086})
+    assert (ig.R_s, ig.L_s, ig.R_r, ig.L_r, ig.L_m) == (1.5, 0.014 + 0.086, 1.2, 0.086, 0.086)
+    assert ig.sigma * ig.L_s == pytest.approx(0.014)  # L_sgm is the total leakage sigma L_s
+    # a T-model and its two forms: the same circuit invariants, the same derived rating
+    t = machine_from_dict(IM)
+    for model in ("gamma", "inverse-gamma"):
+        from fluxtrack.core.machines import im_circuit
+
+        q = machine_from_dict({**base, "model": model, **im_circuit(t, model)})
+        assert q.sigma == pytest.approx(t.sigma, rel=1e-12) and q.T_r == pytest.approx(t.T_r, rel=1e-12)
+        for x, y in zip(dataclasses.astuple(q.nominal()), dataclasses.astuple(t.nominal())):
+            assert x == pytest.approx(y, rel=1e-12)
+    assert machine_from_dict({**IM, "model": "T"}) == t
+
+
+@pytest.mark.parametrize("change, fragment", [
+    ({"model": "pi"}, "machine.model must be one of T, gamma, inverse-gamma, got 'pi'"),
+    ({"model": "gamma"}, "unknown key 'L_m' for an induction machine, model 'gamma'"),
+    ({"model": "inverse-gamma", "L_sgm": 0.01, "L_M": 0.09, "R_R": 1.0, "L_s": None, "L_r": None, "L_m": None,
+      "R_r": None}, "machine.L_sgm must be a positive finite number"),
+])
+def test_bad_circuit_is_one_line_error(change, fragment):
+    d = {**IM, **change}
+    d = {k: v for k, v in d.items() if v is not None}
+    if change.get("L_sgm") is not None:
+        d["L_sgm"] = -0.01
+    with pytest.raises(ConfigError) as exc:
+        machine_from_dict(d)
+    assert fragment in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_pmsm_has_no_model_key():
+    with pytest.raises(ConfigError, match="unknown key 'model' for a pmsm machine"):
+        machine_from_dict({**PM, "model": "T"})
