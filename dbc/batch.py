@@ -7,8 +7,9 @@ tables it reads. Semantics are the per-frame path's, frame by frame in array ord
 - the CRC is CRC-8 SAE J1850 (0x1D) over data id (BOTH) and bytes 1..n-1 from a 256-entry table,
   effective init 0x00 and no final xor, which is E2E P01's chained Crc_CalculateCRC8 (tested bit
   for bit against autosar-e2e's `e2e_p01_protect` / `e2e_p01_check`, which remain the reference);
-- the counter supervision is `fluxtrack.dbc.e2e.CounterSupervisor.check` transcribed; the receiver copies
-  its supervisors' state in and back out, so per-frame and batch decoding interleave freely;
+- the counter supervision is `fluxtrack.dbc.e2e.counter_step` itself, compiled by numba (the function
+  `CounterSupervisor.check` calls); the receiver copies its supervisors' state in and back out, so
+  per-frame and batch decoding interleave freely;
 - values are cantools' `raw * scale + offset` in float64, in `codec.signal_names(name)` order
   (batch messages: the scalars, then the rows row-major; rows at or beyond N_SAMPLES are NaN).
 
@@ -22,13 +23,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from fluxtrack.dbc.e2e import E2EStatus, RejectKind
+from fluxtrack.dbc.e2e import (CODE_INITIAL, CODE_OK, CODE_OK_SOME_LOST, REJECT_CODE, STATUS_OF_CODE, E2EStatus,
+                               RejectKind, counter_step)
 
-CODE_OK, CODE_OK_SOME_LOST, CODE_INITIAL, NOT_BATCHED = 0, 1, 2, 3
-_REJECT = {k: -1 - i for i, k in enumerate(RejectKind)}
-KIND_OF_CODE: dict[int, E2EStatus | RejectKind | None] = {
-    CODE_OK: E2EStatus.OK, CODE_OK_SOME_LOST: E2EStatus.OK_SOME_LOST, CODE_INITIAL: E2EStatus.INITIAL,
-    NOT_BATCHED: None, **{v: k for k, v in _REJECT.items()}}
+NOT_BATCHED = 3
+_REJECT = REJECT_CODE
+KIND_OF_CODE: dict[int, E2EStatus | RejectKind | None] = {**STATUS_OF_CODE, NOT_BATCHED: None}
 """Result code -> E2EStatus (accepted), RejectKind (rejected) or None (NOT_BATCHED)."""
 
 R_BAD_CRC = _REJECT[RejectKind.BAD_CRC]
@@ -43,7 +43,7 @@ R_DECODE_ERROR = _REJECT[RejectKind.DECODE_ERROR]
 
 MAX_FIELD_BITS = 57  # a field is gathered from at most 8 bytes into one uint64
 
-# supervisor state columns (CounterSupervisor: next, _held, _cand (None = -1), _chain, lost, resyncs)
+# supervisor state columns (CounterSupervisor: next, held, cand, chain, lost, resyncs)
 S_NEXT, S_HELD, S_CAND, S_CHAIN, S_LOST, S_RESYNCS = range(6)
 
 
@@ -76,52 +76,8 @@ def crc_p01_rows(data: np.ndarray, lengths: np.ndarray, data_ids: np.ndarray, ta
     return out
 
 
-@njit(cache=True)
-def _supervise(st: np.ndarray, m: int, c: int, max_delta: int, resync_frames: int, modulo: int) -> tuple:
-    """CounterSupervisor.check on state row st[m]: (code, lost)."""
-    cand = st[m, S_CAND]
-    exp = st[m, S_NEXT] if cand < 0 else st[m, S_HELD]
-    if c < 0 or c >= modulo:
-        if cand >= 0:
-            st[m, S_CAND] = -1
-            st[m, S_CHAIN] = 0
-            st[m, S_NEXT] = exp
-            st[m, S_HELD] = -1
-        return R_WRONG_SEQUENCE, 0
-    if exp < 0:
-        st[m, S_NEXT] = (c + 1) % modulo
-        st[m, S_HELD] = -1
-        st[m, S_CAND] = -1
-        st[m, S_CHAIN] = 0
-        return CODE_INITIAL, 0
-    delta = (c - exp + 1) % modulo
-    if delta == 0:
-        return R_REPEATED, 0
-    if delta <= max_delta:
-        st[m, S_NEXT] = (c + 1) % modulo
-        st[m, S_HELD] = -1
-        st[m, S_CAND] = -1
-        st[m, S_CHAIN] = 0
-        if delta == 1:
-            return CODE_OK, 0
-        st[m, S_LOST] += delta - 1
-        return CODE_OK_SOME_LOST, delta - 1
-    if cand >= 0 and 1 <= (c - cand) % modulo <= max_delta:
-        st[m, S_CHAIN] += 1
-    else:
-        st[m, S_CHAIN] = 1
-    if cand < 0:
-        st[m, S_HELD] = st[m, S_NEXT]
-        st[m, S_NEXT] = -1
-    st[m, S_CAND] = c
-    if st[m, S_CHAIN] >= resync_frames:
-        st[m, S_NEXT] = (c + 1) % modulo
-        st[m, S_HELD] = -1
-        st[m, S_CAND] = -1
-        st[m, S_CHAIN] = 0
-        st[m, S_RESYNCS] += 1
-        return CODE_INITIAL, 0
-    return R_WRONG_SEQUENCE, 0
+# The counter rules: the reference function itself, compiled (one implementation).
+_counter_step = njit(cache=True)(counter_step)
 
 
 @njit(cache=True)
@@ -170,15 +126,15 @@ def decode_frames(frame_ids, data, lengths, is_fd, by_wire, by_base, msg_len, ms
                 continue
         c = np.int64(data[i, 1] & 15)
         counter[i] = c
-        if c == st[m, S_NEXT]:  # in sequence (next is -1 while initial or resynchronising)
-            st[m, S_NEXT] = (c + 1) % modulo
-            kind[i] = CODE_OK
-        else:
-            code, nl = _supervise(st, m, c, max_delta, resync_frames, modulo)
-            kind[i] = code
-            lost[i] = nl
-            if code < 0:
-                continue
+        nxt, held, cand, chain, code, nl, resynced = _counter_step(
+            st[m, S_NEXT], st[m, S_HELD], st[m, S_CAND], st[m, S_CHAIN], c, max_delta, resync_frames, modulo)
+        st[m, S_NEXT], st[m, S_HELD], st[m, S_CAND], st[m, S_CHAIN] = nxt, held, cand, chain
+        st[m, S_LOST] += nl
+        st[m, S_RESYNCS] += resynced
+        kind[i] = code
+        lost[i] = nl
+        if code < 0:
+            continue
         n_used = msg_nf[m]
         if n_rows_valid >= 0:
             n_used = msg_n_scalars[m] + n_rows_valid * msg_per_row[m]

@@ -77,7 +77,7 @@ from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
 from fluxtrack.core.errors import CodecError
 from fluxtrack.dbc import DBC_DIR
-from fluxtrack.dbc.e2e import (AUTOSAR_COUNTER_MODULO, COUNTER_MODULO, DEFAULT_MAX_DELTA,
+from fluxtrack.dbc.e2e import (AUTOSAR_COUNTER_MODULO, COUNTER_MODULI, COUNTER_MODULO, DEFAULT_MAX_DELTA,
                                DEFAULT_RESYNC_FRAMES, E2E_KINDS, CounterSupervisor, E2EStatus, RejectKind,
                                _data_id_state, protect_next)
 from fluxtrack.dbc.e2e import check as check_crc
@@ -212,8 +212,10 @@ class Codec:
                  resync_frames: int = DEFAULT_RESYNC_FRAMES, counter_modulo: int = COUNTER_MODULO) -> None:
         if not isinstance(drive_id, int) or not 0 <= drive_id < N_DRIVES:
             raise CodecError(f"drive id must be 0..{N_DRIVES - 1}, not {drive_id!r}")
+        if counter_modulo not in COUNTER_MODULI:  # the 4-bit E2E nibble: 0..15 or strict P01's 0..14
+            raise CodecError(f"counter modulo must be 16 (0..15) or 15 (AUTOSAR P01, 0..14), not {counter_modulo!r}")
         try:
-            CounterSupervisor(max_delta, resync_frames, counter_modulo)  # validates all three
+            CounterSupervisor(max_delta, resync_frames, counter_modulo)  # validates the other two
         except ValueError as exc:
             raise CodecError(str(exc)) from None
         self.counter_modulo = counter_modulo
@@ -779,8 +781,7 @@ class Receiver:
         if fd.shape != (n,):
             raise ValueError(f"decode_batch: is_fd must be {n} flags")
         sups = list(self._sup.values())
-        st = np.array([(s.next, s._held, -1 if s._cand is None else s._cand, s._chain, s.lost, s.resyncs)
-                       for s in sups], dtype=np.int64)
+        st = np.array([(*s.state, s.lost, s.resyncs) for s in sups], dtype=np.int64)
         # K: the widest message present (a DRIVE_SAMPLE log needs 4 columns, not the FD batch's 30)
         present = t["by_wire"][np.clip(fids, 0, MAX_STANDARD_ID)] if n else np.zeros(0, np.int16)
         present = present[(present >= 0) & (fids >= 0) & (fids <= MAX_STANDARD_ID)]
@@ -795,8 +796,7 @@ class Receiver:
                         t["f_scale"], t["f_offset"], t["msg_count_f"], t["msg_n_scalars"], t["msg_per_row"],
                         st, s0.max_delta, s0.resync_frames, s0.modulo, B.CRC8_TABLE, values, kind, counter, lost)
         for s, row in zip(sups, st.tolist()):
-            s.next, s._held, cand, s._chain, s.lost, s.resyncs = row
-            s._cand = None if cand < 0 else cand
+            s.next, s.held, s.cand, s.chain, s.lost, s.resyncs = row
         rejected = kind[kind < 0]
         if rejected.size:
             for code, cnt in enumerate(np.bincount(-rejected.astype(np.int64)).tolist()):

@@ -16,6 +16,15 @@ the same in both modes; only the counter sequence differs.
     check(data, data_id) -> bool     CRC right, any counter? (bytes or bytearray; False for < 2 bytes)
     crc_p01(data, data_id) -> int    the CRC itself (e2e_p01_check refuses counter 15: see there)
     CounterSupervisor(max_delta=3, resync_frames=3, modulo=16).check(counter) -> (status, lost)
+    counter_step(next, held, cand, chain, counter, max_delta, resync_frames, modulo)
+        -> (next, held, cand, chain, code, lost, resynced)   the rules below as one pure function
+
+`counter_step` is the one implementation of the rules: `CounterSupervisor.check` calls it, the
+batch decoder (dbc/batch.py) compiles this same function with numba, the codec's generated
+receive path inlines only its first branch (counter == next: OK), and the foreign-DBC input
+(runtime/inputs.py) supervises its sample counters with it. tests/dbc/test_counter_reference.py
+shows the compiled and generated paths equal to it over every (state, counter) pair and over
+long streams with gaps, repeats and wraps.
 
 Counter supervision (per message and sender), delta = (counter - last accepted) mod `modulo`:
     first frame, or first after reset()        INITIAL        (used)
@@ -23,7 +32,7 @@ Counter supervision (per message and sender), delta = (counter - last accepted) 
     delta 2..max_delta                         OK_SOME_LOST   (used; lost = delta - 1)
     delta 0                                    REPEATED       (rejected)
     delta > max_delta (incl. backwards)        WRONG_SEQUENCE (rejected)
-    counter >= modulo (15 with modulo 15)      WRONG_SEQUENCE (rejected)
+    counter outside 0..modulo-1                WRONG_SEQUENCE (rejected; 15 with modulo 15)
 After a WRONG_SEQUENCE the reference is kept (a stray old frame does not derail the stream);
 when `resync_frames` consecutive frames are in sequence with each other (each delta 1..max_delta
 from the previous one) but not with the reference, the receiver adopts them: the last of them is
@@ -71,6 +80,15 @@ class RejectKind(enum.Enum):
     NOT_CLASSIC = "not_classic"  # a classic message in an FD frame
     DECODE_ERROR = "decode_error"  # CRC right but content invalid (N_SAMPLES, mux page, ...)
 
+
+# Result codes (ints, so that numba shares them): accepted >= 0, rejected -1 - (index in RejectKind).
+CODE_OK, CODE_OK_SOME_LOST, CODE_INITIAL = 0, 1, 2
+REJECT_CODE: dict[RejectKind, int] = {k: -1 - i for i, k in enumerate(RejectKind)}
+CODE_REPEATED = REJECT_CODE[RejectKind.REPEATED]
+CODE_WRONG_SEQUENCE = REJECT_CODE[RejectKind.WRONG_SEQUENCE]
+STATUS_OF_CODE: dict[int, E2EStatus | RejectKind] = {
+    CODE_OK: E2EStatus.OK, CODE_OK_SOME_LOST: E2EStatus.OK_SOME_LOST, CODE_INITIAL: E2EStatus.INITIAL,
+    **{v: k for k, v in REJECT_CODE.items()}}
 
 # The E2E kinds: what EST_STATUS.E2E_ERRORS counts.
 E2E_KINDS = frozenset({RejectKind.BAD_CRC, RejectKind.REPEATED, RejectKind.WRONG_SEQUENCE,
@@ -128,21 +146,61 @@ def check(data: bytes | bytearray, data_id: int) -> bool:
     return e2e_p01_check(data, data_id) or (data[1] & 15 == 15 and crc_p01(data, data_id) == data[0])
 
 
+def counter_step(nxt: int, held: int, cand: int, chain: int, counter: int, max_delta: int, resync_frames: int,
+                 modulo: int) -> tuple[int, int, int, int, int, int, int]:
+    """One frame of counter supervision (the rules in the module docstring), as a pure function.
+
+    State: `nxt`, the counter that continues the sequence with delta 1 (-1 while initial or
+    while a resync candidate is open); `held`, the `nxt` kept while a candidate is open (else
+    -1); `cand`, the last out-of-sequence counter (-1: none); `chain`, how many candidates in a
+    row were in sequence with each other. Returns the new state, the result code (CODE_*), the
+    frames lost (OK_SOME_LOST) and 1 when this frame resynchronised. Plain ints only: numba
+    compiles this very function for the batch decoder.
+    """
+    if counter == nxt and counter >= 0:  # delta 1 (nxt >= 0 only while no candidate is open)
+        return (counter + 1) % modulo, -1, -1, 0, CODE_OK, 0, 0
+    exp = nxt if cand < 0 else held
+    if counter < 0 or counter >= modulo:
+        if cand >= 0:  # an invalid counter breaks any resync chain
+            return exp, -1, -1, 0, CODE_WRONG_SEQUENCE, 0, 0
+        return nxt, held, cand, chain, CODE_WRONG_SEQUENCE, 0, 0
+    if exp < 0:
+        return (counter + 1) % modulo, -1, -1, 0, CODE_INITIAL, 0, 0
+    delta = (counter - exp + 1) % modulo
+    if delta == 0:
+        return nxt, held, cand, chain, CODE_REPEATED, 0, 0
+    if delta <= max_delta:
+        if delta == 1:
+            return (counter + 1) % modulo, -1, -1, 0, CODE_OK, 0, 0
+        return (counter + 1) % modulo, -1, -1, 0, CODE_OK_SOME_LOST, delta - 1, 0
+    # Out of sequence with the reference: maybe the start of a new sequence.
+    if cand >= 0 and 1 <= (counter - cand) % modulo <= max_delta:
+        chain += 1
+    else:
+        chain = 1
+    if cand < 0:  # while a candidate is open, every frame comes here (nxt = -1)
+        held, nxt = nxt, -1
+    if chain >= resync_frames:
+        return (counter + 1) % modulo, -1, -1, 0, CODE_INITIAL, 0, 1
+    return nxt, held, counter, chain, CODE_WRONG_SEQUENCE, 0, 0
+
+
 class CounterSupervisor:
-    """Per-message counter supervision (see the module docstring).
+    """Per-message counter supervision: `counter_step` with its state (see the module docstring).
 
     `next` is the counter that continues the sequence with delta 1 (-1 while initial or
     resynchronising): the codec's compiled fast path accepts `counter == next` inline as OK and
-    sets `next = (counter + 1) % modulo`, which is exactly what `check` would do; every other
-    counter goes through `check`. `modulo`: 16 (0..15, the default) or 15 (strict AUTOSAR P01).
+    sets `next = (counter + 1) % modulo`, which is `counter_step`'s first branch; every other
+    counter goes through `check`. `modulo`: 16 (0..15, the E2E default) or 15 (strict AUTOSAR
+    P01); the foreign-DBC input uses other moduli for its sample counters (any >= 3).
     """
 
-    __slots__ = ("max_delta", "resync_frames", "modulo", "next", "resyncs", "lost", "_held", "_cand", "_chain")
+    __slots__ = ("max_delta", "resync_frames", "modulo", "next", "held", "cand", "chain", "resyncs", "lost")
 
     def __init__(self, max_delta: int = DEFAULT_MAX_DELTA, resync_frames: int = DEFAULT_RESYNC_FRAMES,
                  modulo: int = COUNTER_MODULO) -> None:
-        if modulo not in COUNTER_MODULI:
-            raise ValueError(f"counter modulo must be 16 (0..15) or 15 (AUTOSAR P01, 0..14), not {modulo!r}")
+        if isinstance(modulo, bool) or not isinstance(modulo, int) or modulo < 3:
+            raise ValueError(f"counter modulo must be an integer >= 3, not {modulo!r}")
         if not 1 <= max_delta <= modulo - 2:
             raise ValueError(f"max_delta must be 1..{modulo - 2}, not {max_delta}")
         if resync_frames < 1:
@@ -156,57 +214,28 @@ class CounterSupervisor:
 
     def reset(self) -> None:
         """Forget the reference: the next frame is INITIAL (call it after a timeout)."""
-        self.next = -1  # the state itself: the reference is next - 1 (the fast path keeps it)
-        self._held = -1  # `next` while a resync candidate is open (then next = -1)
-        self._cand: int | None = None
-        self._chain = 0
+        self.next = -1  # the reference is next - 1 (the codec's fast path advances it)
+        self.held = -1
+        self.cand = -1
+        self.chain = 0
 
-    def _expected(self) -> int:
-        return self.next if self._cand is None else self._held
+    @property
+    def state(self) -> tuple[int, int, int, int]:
+        """(next, held, cand, chain): `counter_step`'s state."""
+        return self.next, self.held, self.cand, self.chain
 
     @property
     def reference(self) -> int | None:
         """Counter of the last accepted frame (None while initial)."""
-        exp = self._expected()
+        exp = self.next if self.cand < 0 else self.held
         return None if exp < 0 else (exp - 1) % self.modulo
-
-    def _accept(self, counter: int) -> None:
-        self.next = (counter + 1) % self.modulo
-        self._held = -1
-        self._cand = None
-        self._chain = 0
 
     def check(self, counter: int) -> tuple[E2EStatus | RejectKind, int]:
         """Judge `counter` (of a frame whose CRC is right): (status or RejectKind, frames lost)."""
-        exp = self._expected()
-        m = self.modulo
-        if not 0 <= counter < m:
-            if self._cand is not None:  # an invalid counter breaks any resync chain
-                self._cand, self._chain = None, 0
-                self.next, self._held = exp, -1
-            return RejectKind.WRONG_SEQUENCE, 0
-        if exp < 0:
-            self._accept(counter)
-            return E2EStatus.INITIAL, 0
-        delta = (counter - exp + 1) % m
-        if delta == 0:
-            return RejectKind.REPEATED, 0
-        if delta <= self.max_delta:
-            self._accept(counter)
-            if delta == 1:
-                return E2EStatus.OK, 0
-            self.lost += delta - 1
-            return E2EStatus.OK_SOME_LOST, delta - 1
-        # Out of sequence with the reference: maybe the start of a new sequence.
-        if self._cand is not None and 1 <= (counter - self._cand) % m <= self.max_delta:
-            self._chain += 1
-        else:
-            self._chain = 1
-        if self._cand is None:
-            self._held, self.next = self.next, -1  # while a candidate is open, every frame comes here
-        self._cand = counter
-        if self._chain >= self.resync_frames:
-            self._accept(counter)
+        self.next, self.held, self.cand, self.chain, code, lost, resynced = counter_step(
+            self.next, self.held, self.cand, self.chain, counter, self.max_delta, self.resync_frames, self.modulo)
+        if lost:
+            self.lost += lost
+        if resynced:
             self.resyncs += 1
-            return E2EStatus.INITIAL, 0
-        return RejectKind.WRONG_SEQUENCE, 0
+        return STATUS_OF_CODE[code], lost

@@ -61,6 +61,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 from fluxtrack.core.errors import ConfigError
 from fluxtrack.dbc import DBC_DIR
+from fluxtrack.dbc.e2e import CounterSupervisor, E2EStatus, RejectKind
 
 DEFAULT_DBC = DBC_DIR / "fluxtrack.dbc"
 DEFAULT_DBCS = (DEFAULT_DBC, DEFAULT_DBC.with_name("fluxtrack_fd.dbc"))
@@ -226,8 +227,8 @@ def mapping_from_dict(table: Mapping[str, Any] | None, base_dir: Path, where: st
     if not isinstance(counter, dict) or not all(isinstance(v, str) for v in counter.values()):
         raise ConfigError(f"{where}.counter must be a table {{ MESSAGE = \"COUNTER_SIGNAL\" }}")
     modulo = table.get("counter_modulo")
-    if modulo is not None and (isinstance(modulo, bool) or not isinstance(modulo, int) or modulo < 2):
-        raise ConfigError(f"{where}.counter_modulo must be an integer >= 2, got {modulo!r}")
+    if modulo is not None and (isinstance(modulo, bool) or not isinstance(modulo, int) or modulo < 3):
+        raise ConfigError(f"{where}.counter_modulo must be an integer >= 3, got {modulo!r}")
     tol = table.get("timestamp_tolerance_s")
     if tol is not None:
         tol = _num(f"{where}.timestamp_tolerance_s", tol, positive=True)
@@ -321,6 +322,11 @@ def check_against_dbc(m: InputMapping, db: Any, where: str = "input") -> None:
         missing = [msg for msg in m.sample_messages() if msg not in m.counter]
         if missing:
             raise ConfigError(f"{where}.counter: align = 'counter' needs a counter signal for message {missing[0]!r}")
+        if m.counter_modulo is None:
+            short = [(msg, sig) for msg, sig in m.counter.items() if names[msg].get_signal_by_name(sig).length < 2]
+            if short:
+                raise ConfigError(f"{where}.counter: {short[0][0]}.{short[0][1]} is one bit; a sample counter "
+                                  "needs 2 bits or more (or set counter_modulo >= 3)")
     if m.builtin:
         extra = [n for n in m.sample_messages() if n != "DRIVE_SAMPLE"]
         if extra:
@@ -403,12 +409,6 @@ def build_converter(m: InputMapping, slot: Callable[[SignalRef], int]) -> Conver
 _E2E_MODE_IDS: dict[str, int] = {}
 
 
-def _counter_supervisor() -> Any:
-    from fluxtrack.dbc.e2e import CounterSupervisor  # the DBC's P01 counter rules, shared with the codec
-
-    return CounterSupervisor()
-
-
 def _e2e_mode_id(name: str) -> int:
     if not _E2E_MODE_IDS:
         from e2e import p01
@@ -430,7 +430,7 @@ class _MessagePart:
         self.counter_signal = counter_signal
         self.e2e_id = None if e2e is None else (msg.frame_id if e2e.data_id is None else e2e.data_id)
         self.e2e_mode = None if e2e is None else _e2e_mode_id(e2e.data_id_mode)
-        self.alive = _counter_supervisor() if e2e is not None else None
+        self.alive = CounterSupervisor() if e2e is not None else None  # the E2E alive counter
 
 
 class ForeignSource:
@@ -476,12 +476,13 @@ class ForeignSource:
         self._mask_full = (1 << len(self._sample_msgs)) - 1
         self._bit = {name: 1 << i for i, name in enumerate(self._sample_msgs)}
         self._trigger = m.trigger_message()
-        # counter alignment
-        self._modulo: dict[str, int] = {}
+        # counter alignment: one supervisor per message, the E2E counter rules (dbc/e2e.py)
+        self._sup: dict[str, Any] = {}
         for name in self._sample_msgs:
             if m.align == "counter":
                 sig = by_name[name].get_signal_by_name(m.counter[name])
-                self._modulo[name] = m.counter_modulo or (1 << sig.length)
+                mod = m.counter_modulo or (1 << sig.length)
+                self._sup[name] = CounterSupervisor(max_delta=mod // 2, modulo=mod)
         self._ref_c: int | None = None
         self._ref_seq = 0
         self._seq: dict[str, int] = {}
@@ -496,19 +497,31 @@ class ForeignSource:
 
     def _unwrap(self, name: str, c: int) -> int | None:
         """Counter value -> sample number, shared by all messages of a sample (the parts of
-        sample k carry the same counter value); None (rejected) for repeats and backwards steps."""
-        mod = self._modulo[name]
-        if self._ref_c is None:
-            self._ref_c, self._ref_seq = c, 0
-        d = (c - self._ref_c) % mod
-        seq = self._ref_seq + d if d <= mod // 2 else self._ref_seq - (mod - d)
-        last = self._seq.get(name)
-        if last is not None and seq == last:
+        sample k carry the same counter value); None (rejected) for repeats and backwards steps.
+
+        Each message's counter is supervised by the E2E counter rules (`counter_step`, through a
+        CounterSupervisor) with max_delta half the modulo: a step forward by d is sample + d
+        (d - 1 lost), a repeat is REPEATED, a step back WRONG_SEQUENCE. A message's first frame,
+        and its first after a resync, is placed at the nearest sample number with that counter
+        value, from the newest sample seen on any message.
+        """
+        sup = self._sup[name]
+        status, lost = sup.check(c)
+        if status is RejectKind.REPEATED:
             self.on_reject("REPEATED", f"{name} counter {c} repeated")
             return None
-        if last is not None and seq < last:
+        if status is RejectKind.WRONG_SEQUENCE:
             self.on_reject("WRONG_SEQUENCE", f"{name} counter {c} out of order")
             return None
+        last = self._seq.get(name)
+        if status is E2EStatus.INITIAL or last is None:
+            if self._ref_c is None:
+                self._ref_c, self._ref_seq = c, 0
+            mod = sup.modulo
+            d = (c - self._ref_c) % mod
+            seq = self._ref_seq + d if d <= mod // 2 else self._ref_seq - (mod - d)
+        else:
+            seq = last + 1 + lost
         self._seq[name] = seq
         if seq > self._ref_seq:
             self._ref_c, self._ref_seq = c, seq
@@ -528,7 +541,7 @@ class ForeignSource:
                 self.on_reject("BAD_CRC", f"{part.name}: E2E CRC mismatch")
                 return None
             status, _lost = part.alive.check(data[1] & 0x0F)
-            if status.__class__.__name__ == "RejectKind":
+            if isinstance(status, RejectKind):
                 self.on_reject(status.name, f"{part.name}: E2E counter {data[1] & 0x0F}")
                 return None
         try:

@@ -285,7 +285,7 @@ class _Stream:
             self.idx = anchor
         elif status is E2EStatus.INITIAL:
             # the receiver resynchronised after a counter jump: the gap is unknown from the
-            # counter (mod 15), take it from the timestamps
+            # counter (it wraps at the counter modulo), take it from the timestamps
             self.idx += max(1, int(round((ts - self.t_last) / T_s)))
         else:
             self.idx += 1 + int(lost)

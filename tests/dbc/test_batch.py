@@ -133,8 +133,7 @@ def test_batch_equals_per_frame_on_random_streams_with_faults(modulo: int, seed:
     assert rx_b.stats() == rx_f.stats()
     for name in codec.names:  # the supervision state came back out of the kernel
         a, b = rx_f.supervisor(name), rx_b.supervisor(name)
-        assert (a.next, a._held, a._cand, a._chain, a.lost, a.resyncs) == (b.next, b._held, b._cand, b._chain,
-                                                                          b.lost, b.resyncs)
+        assert (a.state, a.lost, a.resyncs) == (b.state, b.lost, b.resyncs)
 
 
 def test_batch_values_equal_cantools_for_random_payloads() -> None:
