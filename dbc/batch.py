@@ -8,7 +8,7 @@ tables it reads. Semantics are the per-frame path's, frame by frame in array ord
   effective init 0x00 and no final xor, which is E2E P01's chained Crc_CalculateCRC8 (tested bit
   for bit against autosar-e2e's `e2e_p01_protect` / `e2e_p01_check`, which remain the reference);
 - the counter supervision is `fluxtrack.dbc.e2e.counter_step` itself, compiled by numba (the function
-  `CounterSupervisor.check` calls); the receiver copies its supervisors' state in and back out, so
+  `CounterSupervisor.check` calls; its first branch, delta 1, inlined); the receiver copies its supervisors' state in and back out, so
   per-frame and batch decoding interleave freely;
 - values are cantools' `raw * scale + offset` in float64, in `codec.signal_names(name)` order
   (batch messages: the scalars, then the rows row-major; rows at or beyond N_SAMPLES are NaN).
@@ -126,15 +126,19 @@ def decode_frames(frame_ids, data, lengths, is_fd, by_wire, by_base, msg_len, ms
                 continue
         c = np.int64(data[i, 1] & 15)
         counter[i] = c
-        nxt, held, cand, chain, code, nl, resynced = _counter_step(
-            st[m, S_NEXT], st[m, S_HELD], st[m, S_CAND], st[m, S_CHAIN], c, max_delta, resync_frames, modulo)
-        st[m, S_NEXT], st[m, S_HELD], st[m, S_CAND], st[m, S_CHAIN] = nxt, held, cand, chain
-        st[m, S_LOST] += nl
-        st[m, S_RESYNCS] += resynced
-        kind[i] = code
-        lost[i] = nl
-        if code < 0:
-            continue
+        if c == st[m, S_NEXT]:  # counter_step's first branch (delta 1), inlined as in the codec
+            st[m, S_NEXT] = (c + 1) % modulo
+            kind[i] = CODE_OK
+        else:
+            nxt, held, cand, chain, code, nl, resynced = _counter_step(
+                st[m, S_NEXT], st[m, S_HELD], st[m, S_CAND], st[m, S_CHAIN], c, max_delta, resync_frames, modulo)
+            st[m, S_NEXT], st[m, S_HELD], st[m, S_CAND], st[m, S_CHAIN] = nxt, held, cand, chain
+            st[m, S_LOST] += nl
+            st[m, S_RESYNCS] += resynced
+            kind[i] = code
+            lost[i] = nl
+            if code < 0:
+                continue
         n_used = msg_nf[m]
         if n_rows_valid >= 0:
             n_used = msg_n_scalars[m] + n_rows_valid * msg_per_row[m]
