@@ -69,18 +69,32 @@ class Measurement:
 
 @njit(cache=True)
 def _actuate_im(x, p, work, u_in, s, g, i_a, i_b, w_fb, th_fb, psi_fb, w_ref, tau_ff, u_max,
-                torque_mode, tau_ref, u_dt, i_band, i_true_a, i_true_b, T_s, n_sub, imposed, out):
+                torque_mode, tau_ref, u_dt, i_band, i_true_a, i_true_b, T_s, n_sub, imposed, out, u_comp):
     _foc.im_foc_step(s, g, i_a, i_b, w_fb, th_fb, psi_fb, w_ref, tau_ff, u_max, torque_mode, tau_ref, out)
-    apply_into(out, u_in, u_max, i_true_a, i_true_b, u_dt, i_band)
+    apply_into(out, u_in, u_max, i_true_a, i_true_b, u_dt, i_band, u_comp, i_a, i_b)
     _im.step(x, u_in, p, T_s, n_sub, imposed, work)
 
 
 @njit(cache=True)
 def _actuate_pmsm(x, p, work, u_in, s, g, i_a, i_b, w_fb, th_fb, w_ref, tau_ff, u_max,
-                  torque_mode, tau_ref, u_dt, i_band, i_true_a, i_true_b, T_s, n_sub, imposed, out):
+                  torque_mode, tau_ref, u_dt, i_band, i_true_a, i_true_b, T_s, n_sub, imposed, out, u_comp):
     _foc.pmsm_foc_step(s, g, i_a, i_b, w_fb, th_fb, w_ref, tau_ff, u_max, torque_mode, tau_ref, out)
-    apply_into(out, u_in, u_max, i_true_a, i_true_b, u_dt, i_band)
+    apply_into(out, u_in, u_max, i_true_a, i_true_b, u_dt, i_band, u_comp, i_a, i_b)
     _pm.step(x, u_in, p, T_s, n_sub, imposed, work)
+
+
+def phase_sensors(i_alpha: float, i_beta: float, sen, n_a: float, n_b: float) -> tuple[float, float]:
+    """Measured (i_alpha, i_beta) (A) of the true current through the two phase sensors (a, b):
+    gain error, offset, gaussian noise (standard normals n_a, n_b), quantisation; phase c is
+    -a - b (amplitude-invariant Clarke)."""
+    i_pa = i_alpha
+    i_pb = -0.5 * i_alpha + 0.5 * SQRT3 * i_beta
+    m_a = (1.0 + sen.gain[0]) * i_pa + sen.offset[0] + sen.sigma * n_a
+    m_b = (1.0 + sen.gain[1]) * i_pb + sen.offset[1] + sen.sigma * n_b
+    if sen.lsb > 0.0:
+        m_a = round(m_a / sen.lsb) * sen.lsb
+        m_b = round(m_b / sen.lsb) * sen.lsb
+    return m_a, (m_a + 2.0 * m_b) / SQRT3
 
 
 class DriveSimulation:
@@ -98,15 +112,20 @@ class DriveSimulation:
         self.seed = scenario.seed if seed is None else int(seed)
         self._rng = np.random.default_rng(self.seed)
 
-        self._p_nom = self._mod.param_vector(self.params)
+        if self._is_im:
+            self._p_nom = _im.param_vector(self.params, scenario.saturation.a, scenario.saturation.b)
+        else:
+            self._p_nom = _pm.param_vector(self.params)
         self._p = self._p_nom.copy()
-        self._steps = list(scenario.parameter_steps)
-        self._next_step = 0
 
-        self.gains = derive_gains(self.params, self.T_s, scenario.controller_overrides)
-        self._g = gain_vector(self.params, self.T_s, self.gains)
+        # the controller has the drive's parameter file, not the plant (they differ by the
+        # scenario's [parameter_file] factors)
+        self.file_params: MachineParams = scenario.estimator_params
+        self.gains = derive_gains(self.file_params, self.T_s, scenario.controller_overrides)
+        self._g = gain_vector(self.file_params, self.T_s, self.gains)
         self._s = np.zeros(_foc.N_CTL_STATES)
-        self.inverter = Inverter(scenario.U_DC, scenario.noise.dead_time_voltage, scenario.noise.dead_time_band)
+        self.inverter = Inverter(scenario.U_DC, scenario.noise.dead_time_voltage, scenario.noise.dead_time_band,
+                                 scenario.noise.dead_time_compensation)
         self._u_max = self.inverter.u_max
 
         init = scenario.initial
@@ -116,7 +135,7 @@ class DriveSimulation:
                 self._x = _im.state_from_currents(self.params, (psi / self.params.L_m, 0.0), (psi, 0.0),
                                                   init.w_M, init.theta_M)
                 self._s[_foc.S_PSI_HAT] = psi
-                self._s[_foc.S_ID_REF] = psi / self.params.L_m
+                self._s[_foc.S_ID_REF] = psi / self.file_params.L_m
             else:
                 self._x = np.array([0.0, 0.0, 0.0, 0.0, init.w_M, init.theta_M])
         else:
@@ -129,13 +148,21 @@ class DriveSimulation:
 
         # references for every sample (held after the end)
         t = np.arange(self.n_samples + 1) * self.T_s
+        # true-parameter factors per sample (steps at or before t_k act from this period on)
+        self._p_prof = []
+        for name, idx in self._mod.PARAM_INDEX.items():
+            prof = scenario.parameter_profile(name)
+            if prof is not None:
+                self._p_prof.append((idx, (self._p_nom[idx] * prof.sample(t + 1e-12)).tolist()))
         self._w_ref = scenario.speed.sample(t).tolist()
         self._tau_prof = scenario.load.sample(t).tolist()
         self._k_w = scenario.load_k_w
         self._u_dt = scenario.noise.dead_time_voltage
         self._i_band = scenario.noise.dead_time_band
+        self._u_comp = scenario.noise.dead_time_compensation
         self._i_sigma = scenario.noise.i_sigma
         self._i_lsb = scenario.noise.i_lsb
+        self._sensors = scenario.sensors
         self._tau_sigma = scenario.noise.tau_L_sigma
         self._noise: list = []
         self._noise_k0 = -_NOISE_BLOCK
@@ -183,10 +210,13 @@ class DriveSimulation:
         self._mod.observe(self._x, self._p, self._obs)
         i_a, i_b, psi_a, psi_b, w_M, th_M, th_e, tau_M = self._obs.tolist()
         n_a, n_b, n_tau = self._noise_at(k)
-        sig, lsb = self._i_sigma, self._i_lsb
-        im_a, im_b = i_a + sig * n_a, i_b + sig * n_b
-        if lsb > 0.0:
-            im_a, im_b = round(im_a / lsb) * lsb, round(im_b / lsb) * lsb
+        if self._sensors is not None:
+            im_a, im_b = phase_sensors(i_a, i_b, self._sensors, n_a, n_b)
+        else:
+            sig, lsb = self._i_sigma, self._i_lsb
+            im_a, im_b = i_a + sig * n_a, i_b + sig * n_b
+            if lsb > 0.0:
+                im_a, im_b = round(im_a / lsb) * lsb, round(im_b / lsb) * lsb
         kr = self._ref_index()
         w_ref = self._w_ref[kr]
         tau_in = self._tau_prof[kr] + self._tau_sigma * n_tau
@@ -213,13 +243,10 @@ class DriveSimulation:
         """Control, inverter and plant over [t_k, t_k + T_s); advances k. Returns the reported
         (limited reference) voltage u_s_ab (V) of this period, i.e. sample k+1's u_s_ab."""
         v = self._measure_values()
-        # parameter steps that start at or before t_k act from this period on
-        while self._next_step < len(self._steps) and self._steps[self._next_step].t <= v[0] + 1e-12:
-            st = self._steps[self._next_step]
-            idx = self._mod.PARAM_INDEX[st.param]
-            self._p[idx] = self._p_nom[idx] * st.factor
-            self._next_step += 1
         kr = self._ref_index()
+        # parameter steps and ramps: the value at t_k holds over this period
+        for idx, vals in self._p_prof:
+            self._p[idx] = vals[kr]
         w_ref = self._w_ref[kr]
         if self._imposed:
             self._x[-2] = w_ref
@@ -241,11 +268,13 @@ class DriveSimulation:
         if self._is_im:
             _actuate_im(self._x, self._p, self._work, self._u_in, self._s, self._g, v[1], v[2], w_fb,
                         th_fb, psi_fb, w_ref, tau_ff, self._u_max, self._imposed, tau_ref, self._u_dt,
-                        self._i_band, v[7], v[8], self.T_s, self.scenario.n_sub, self._imposed, self._out)
+                        self._i_band, v[7], v[8], self.T_s, self.scenario.n_sub, self._imposed, self._out,
+                        self._u_comp)
         else:
             _actuate_pmsm(self._x, self._p, self._work, self._u_in, self._s, self._g, v[1], v[2], w_fb,
                           th_fb, w_ref, tau_ff, self._u_max, self._imposed, tau_ref, self._u_dt,
-                          self._i_band, v[7], v[8], self.T_s, self.scenario.n_sub, self._imposed, self._out)
+                          self._i_band, v[7], v[8], self.T_s, self.scenario.n_sub, self._imposed, self._out,
+                        self._u_comp)
         self._u_report = (float(self._out[0]), float(self._out[1]))
         self.k += 1
         return self._u_report

@@ -6,6 +6,13 @@
   voltage is pulled against the phase current; optionally a linear zone |i| < i_band (A)
   models the smooth zero crossing that parasitic capacitances give.
 
+Dead-time compensation (optional, u_comp V per phase): the modulator adds u_comp sign(i_x)
+back along the *measured* phase current (the same linear zone), as drives do with the nominal
+dead time and device drop. The residual is u_dt - u_comp away from the zero crossings and
+up to u_dt + u_comp where the measured sign (offset, noise) disagrees with the true one.
+Sampling is PWM-synchronous (at the carrier peak, where the current ripple crosses its mean):
+the averaged model's current is the sampled one, the ripple does not alias.
+
 What the drive *reports* (DRIVE_SAMPLE U_ALPHA/U_BETA, CSV u_alpha/u_beta) is the reference
 after limiting, which is all a real inverter knows; the plant gets that plus the dead-time
 error, so estimators see a realistic voltage error.
@@ -61,15 +68,17 @@ def dead_time_error(i_a, i_b, u_dt, i_band):
 
 
 @njit(cache=True, inline="always")
-def apply_into(out, u_in, u_max, i_a, i_b, u_dt, i_band):
+def apply_into(out, u_in, u_max, i_a, i_b, u_dt, i_band, u_comp=0.0, i_meas_a=0.0, i_meas_b=0.0):
     """Kernel form of `Inverter.apply`: the reference in out[0:2] is limited there (reported),
-    and that plus the dead-time error for the current (i_a, i_b) (A) goes into u_in[0:2] (V)."""
+    and that plus the dead-time error for the true current (i_a, i_b) (A) minus the
+    compensation's for the measured current (i_meas_a, i_meas_b) goes into u_in[0:2] (V)."""
     u_a, u_b, _ = limit_circular(out[0], out[1], u_max)
     e_a, e_b = dead_time_error(i_a, i_b, u_dt, i_band)
+    c_a, c_b = dead_time_error(i_meas_a, i_meas_b, u_comp, i_band)
     out[0] = u_a
     out[1] = u_b
-    u_in[0] = u_a + e_a
-    u_in[1] = u_b + e_b
+    u_in[0] = u_a + e_a - c_a
+    u_in[1] = u_b + e_b - c_b
 
 
 @dataclass(frozen=True)
@@ -80,6 +89,7 @@ class Inverter:
     U_DC: float
     u_dt: float = 0.0
     i_band: float = 0.0
+    u_comp: float = 0.0
 
     @property
     def u_max(self) -> float:
@@ -87,9 +97,14 @@ class Inverter:
         return self.U_DC / SQRT3
 
     def apply(
-        self, u_ref_ab: tuple[float, float], i_s_ab: tuple[float, float]
+        self, u_ref_ab: tuple[float, float], i_s_ab: tuple[float, float],
+        i_meas_ab: tuple[float, float] | None = None,
     ) -> tuple[tuple[float, float], tuple[float, float]]:
-        """(reported, applied): the limited reference, and that plus the dead-time error."""
+        """(reported, applied): the limited reference, and that plus the dead-time error of the
+        true current i_s_ab minus the compensation along the measured i_meas_ab (default: the
+        true current)."""
         u_a, u_b, _ = limit_circular(u_ref_ab[0], u_ref_ab[1], self.u_max)
         e_a, e_b = dead_time_error(i_s_ab[0], i_s_ab[1], self.u_dt, self.i_band)
-        return (u_a, u_b), (u_a + e_a, u_b + e_b)
+        im = i_s_ab if i_meas_ab is None else i_meas_ab
+        c_a, c_b = dead_time_error(im[0], im[1], self.u_comp, self.i_band)
+        return (u_a, u_b), (u_a + e_a - c_a, u_b + e_b - c_b)

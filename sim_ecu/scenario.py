@@ -31,13 +31,37 @@ Format (all speeds mechanical rad/s, torques N m, times s; every key is checked)
     [[parameter_steps]]         # the *true* plant parameter jumps by `factor` at t
     param = "R_s"               # induction: R_s R_r L_s L_r L_m J B; pmsm: R_s L_s psi_f J B
     t = 3.0
-    factor = 1.2
+    factor = 1.2                # x the plant's initial value
+
+    [[parameter_ramps]]         # ... or moves linearly to factor x initial over [t0, t1]
+    param = "R_s"               # (thermal drift); steps and ramps of one parameter must not overlap
+    t0 = 0.5
+    t1 = 10.5
+    factor = 1.3
+
+    [parameter_file]            # the drive's parameter file (estimators and FOC) against the plant:
+    R_s = 1.25                  # factor x the plant's value (default 1). IM: scaling L_m keeps the
+    L_m = 0.9                   # leakage inductances L_s - L_m and L_r - L_m (L_s, L_r move by dL_m)
+
+    [saturation]                # IM plant main-flux saturation L_m0 / (1 + (a |psi_m|)^b), see
+    a_pu = 0.873                # plants/im.py; a = a_pu / psi_n with the rated stator flux
+    b = 7.0                     # psi_n = u_n / (n_p w_M_n); defaults: motulator's / Qu 2012 curve
+
+    [sensors]                   # phase-current sensors on phases a and b (c = -a - b), per unit of
+    noise = 0.003               # the rated peak current i_n: gaussian sigma,
+    offset = [0.005, -0.005]    # offsets,
+    gain = [0.005, -0.005]      # gain errors (1 % mismatch between the phases),
+    bits = 12                   # ADC resolution over
+    full_scale = 2.0            # +- full_scale x i_n (LSB = 2 full_scale i_n / 2^bits)
 
     [noise]
     i_sigma = 0.0               # A, gaussian current-sensor noise (per phase-frame axis)
     i_lsb = 0.0                 # A, current quantisation step (0: none)
     dead_time_voltage = 0.0     # V per phase
     dead_time_band = 0.0        # A, linear zone of the dead-time sign
+    dead_time_compensation = 0.0  # V per phase the inverter adds back along the *measured*
+                                # current's sign (same linear zone): the residual is
+                                # dead_time_voltage - dead_time_compensation, larger at zero crossings
     tau_L_sigma = 0.0           # N m, white load-torque noise per sample (process noise)
 
     [controller]                # optional FOC overrides, names of fluxtrack.sim_ecu.foc.FocGains
@@ -62,6 +86,11 @@ from fluxtrack.sim_ecu.foc import OVERRIDABLE, derive_gains
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 MACHINE_DIR = builtin_machine_dir()
+
+# Qu et al. 2012 / motulator 2.2 kW machine: L_s(psi) = 0.34 / (1 + (0.84 psi)^7) at the rated
+# stator flux 400 V sqrt(2/3) / (2 pi 50 Hz) = 1.04 Wb: a_pu = 0.84 x 1.04
+SAT_A_PU_DEFAULT = 0.84 * 400.0 * math.sqrt(2.0 / 3.0) / (2.0 * math.pi * 50.0)
+SAT_B_DEFAULT = 7.0
 
 STEPPABLE = {
     "induction": ("R_s", "R_r", "L_s", "L_r", "L_m", "J", "B"),
@@ -113,14 +142,46 @@ class ParameterStep:
 
 
 @dataclass(frozen=True)
+class ParameterRamp:
+    """Over [t0, t1] (s) the true plant parameter `param` moves linearly to factor x its initial
+    value (from the value it has at t0)."""
+
+    param: str
+    t0: float
+    t1: float
+    factor: float
+
+
+@dataclass(frozen=True)
 class NoiseParams:
-    """i_sigma (A), i_lsb (A), dead_time_voltage (V), dead_time_band (A), tau_L_sigma (N m)."""
+    """i_sigma (A), i_lsb (A), dead_time_voltage (V), dead_time_band (A), tau_L_sigma (N m),
+    dead_time_compensation (V)."""
 
     i_sigma: float = 0.0
     i_lsb: float = 0.0
     dead_time_voltage: float = 0.0
     dead_time_band: float = 0.0
     tau_L_sigma: float = 0.0
+    dead_time_compensation: float = 0.0
+
+
+@dataclass(frozen=True)
+class SensorParams:
+    """Phase-current sensors on phases a and b, in A: noise sigma, offsets, gain errors
+    (per unit), quantisation step lsb (0: none)."""
+
+    sigma: float = 0.0
+    offset: tuple[float, float] = (0.0, 0.0)
+    gain: tuple[float, float] = (0.0, 0.0)
+    lsb: float = 0.0
+
+
+@dataclass(frozen=True)
+class Saturation:
+    """IM plant main-flux saturation L_m0 / (1 + (a |psi_m|)^b): a (1/Wb), b."""
+
+    a: float = 0.0
+    b: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -150,6 +211,10 @@ class Scenario:
     load: Profile = field(default_factory=Profile)
     load_k_w: float = 0.0
     parameter_steps: tuple[ParameterStep, ...] = ()
+    parameter_ramps: tuple[ParameterRamp, ...] = ()
+    parameter_file: tuple[tuple[str, float], ...] = ()
+    saturation: Saturation = field(default_factory=Saturation)
+    sensors: SensorParams | None = None
     noise: NoiseParams = field(default_factory=NoiseParams)
     initial: InitialState = field(default_factory=InitialState)
     feedback: str = "sensored"
@@ -165,6 +230,21 @@ class Scenario:
     @property
     def machine_type(self) -> str:
         return self.params.type
+
+    @property
+    def estimator_params(self) -> MachineParams:
+        """The drive's parameter file: what the estimators and the FOC are given (the plant's
+        parameters times the [parameter_file] factors; the unsaturated values)."""
+        return file_params(self.params, dict(self.parameter_file))
+
+    def parameter_profile(self, name: str) -> Profile | None:
+        """The true plant parameter `name` as factor x its initial value over time (steps and
+        ramps), or None when it stays constant."""
+        steps = tuple((s.t, s.factor) for s in self.parameter_steps if s.param == name)
+        ramps = tuple((r.t0, r.t1, r.factor) for r in self.parameter_ramps if r.param == name)
+        if not steps and not ramps:
+            return None
+        return Profile(1.0, tuple(sorted(steps)), tuple(sorted(ramps)))
 
     @property
     def n_samples(self) -> int:
@@ -212,7 +292,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
 
 
 _TOP = {"scenario", "machine", "rating", "initial", "speed", "load", "parameter_steps", "noise",
-        "controller", "segments"}
+        "controller", "segments", "parameter_ramps", "parameter_file", "saturation", "sensors"}
 _SCENARIO_KEYS = {"name", "description", "machine", "T_s", "duration", "U_DC", "seed", "feedback",
                   "mechanics", "n_sub"}
 
@@ -369,10 +449,82 @@ def scenario_from_dict(data: dict[str, Any], name: str = "scenario", base_dir: P
         except ConfigError as exc:
             raise ConfigError(f"parameter step {st.param} x{st.factor} at t = {st.t}: {exc}") from None
 
+    pramps = data.get("parameter_ramps", [])
+    if not isinstance(pramps, list):
+        raise ConfigError("parameter_ramps: expected an array of tables [[parameter_ramps]]")
+    ramps = []
+    for i, r in enumerate(pramps):
+        w = f"parameter_ramps[{i}]"
+        if not isinstance(r, dict):
+            raise ConfigError(f"{w}: expected a table")
+        _check_keys(r, {"param", "t0", "t1", "factor"}, w)
+        p = r.get("param")
+        if p not in STEPPABLE[params.type]:
+            raise ConfigError(f"{w}.param must be one of {', '.join(STEPPABLE[params.type])} for a "
+                              f"{params.type} machine, got {p!r}")
+        t0, t1 = _num(r, "t0", w, lo=0.0), _num(r, "t1", w, lo=0.0)
+        if not t1 > t0:
+            raise ConfigError(f"{w}: t1 ({t1}) must be after t0 ({t0})")
+        f = _num(r, "factor", w, positive=True)
+        try:
+            replace(params, **{p: getattr(params, p) * f})
+        except ConfigError as exc:
+            raise ConfigError(f"parameter ramp {p} to x{f}: {exc}") from None
+        ramps.append(ParameterRamp(p, t0, t1, f))
+    ramps.sort(key=lambda r: r.t0)
+    for pname in {r.param for r in ramps}:  # steps and ramps of one parameter must not overlap
+        _profile({"steps": [{"t": s.t, "value": s.factor} for s in steps if s.param == pname],
+                  "ramps": [{"t0": r.t0, "t1": r.t1, "value": r.factor} for r in ramps if r.param == pname]},
+                 f"parameter {pname}")
+
+    pf = _table(data, "parameter_file")
+    _check_keys(pf, STEPPABLE[params.type], "parameter_file")
+    file_factors = {k: _num(pf, k, "parameter_file", positive=True) for k in pf}
+    try:
+        file_params(params, file_factors)
+    except ConfigError as exc:
+        raise ConfigError(f"parameter_file: {exc}") from None
+
+    sat = Saturation()
+    if "saturation" in data:
+        if params.type != "induction":
+            raise ConfigError("[saturation] (main-flux saturation) only applies to an induction machine")
+        st_t = _table(data, "saturation")
+        _check_keys(st_t, {"a_pu", "b"}, "saturation")
+        a_pu = _num(st_t, "a_pu", "saturation", SAT_A_PU_DEFAULT, positive=True)
+        b = _num(st_t, "b", "saturation", SAT_B_DEFAULT, positive=True)
+        r = params.nominal()
+        psi_n = r.u_n / (params.n_p * r.w_M_n)  # rated stator flux (Wb)
+        sat = Saturation(a_pu / psi_n, b)
+
+    sensors = None
+    if "sensors" in data:
+        se = _table(data, "sensors")
+        _check_keys(se, {"noise", "offset", "gain", "bits", "full_scale"}, "sensors")
+        i_n = params.nominal().i_n
+        pair = {}
+        for key in ("offset", "gain"):
+            v = se.get(key, [0.0, 0.0])
+            if (not isinstance(v, list) or len(v) != 2
+                    or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) for x in v)):
+                raise ConfigError(f"sensors.{key} must be [phase a, phase b] numbers, got {v!r}")
+            pair[key] = (float(v[0]), float(v[1]))
+        if any(abs(g) >= 0.5 for g in pair["gain"]):
+            raise ConfigError(f"sensors.gain must be per-unit errors below 0.5, got {list(pair['gain'])}")
+        bits = se.get("bits", 0)
+        if not isinstance(bits, int) or isinstance(bits, bool) or not 0 <= bits <= 24:
+            raise ConfigError(f"sensors.bits must be an integer in 0..24 (0: no quantisation), got {bits!r}")
+        fs = _num(se, "full_scale", "sensors", 2.0, positive=True)
+        sensors = SensorParams(sigma=_num(se, "noise", "sensors", 0.0, lo=0.0) * i_n,
+                               offset=(pair["offset"][0] * i_n, pair["offset"][1] * i_n), gain=pair["gain"],
+                               lsb=2.0 * fs * i_n / 2 ** bits if bits else 0.0)
+
     nt = _table(data, "noise")
-    _check_keys(nt, {"i_sigma", "i_lsb", "dead_time_voltage", "dead_time_band", "tau_L_sigma"}, "noise")
-    noise = NoiseParams(*(_num(nt, k, "noise", 0.0, lo=0.0) for k in
-                            ("i_sigma", "i_lsb", "dead_time_voltage", "dead_time_band", "tau_L_sigma")))
+    nkeys = ("i_sigma", "i_lsb", "dead_time_voltage", "dead_time_band", "tau_L_sigma", "dead_time_compensation")
+    _check_keys(nt, set(nkeys), "noise")
+    noise = NoiseParams(*(_num(nt, k, "noise", 0.0, lo=0.0) for k in nkeys))
+    if sensors is not None and (noise.i_sigma > 0 or noise.i_lsb > 0):
+        raise ConfigError("give the current-sensor model either as [sensors] or as noise.i_sigma/i_lsb, not both")
 
     ct = _table(data, "controller")
     _check_keys(ct, set(OVERRIDABLE), "controller")
@@ -382,7 +534,7 @@ def scenario_from_dict(data: dict[str, Any], name: str = "scenario", base_dir: P
                 raise ConfigError(f"controller.anti_windup must be true or false, got {v!r}")
         else:
             _num(ct, k, "controller", lo=0.0)
-    derive_gains(params, T_s, ct)  # validates the combination
+    derive_gains(file_params(params, file_factors), T_s, ct)  # validates the combination
 
     segs = []
     for sname, rng in _table(data, "segments").items():
@@ -396,10 +548,25 @@ def scenario_from_dict(data: dict[str, Any], name: str = "scenario", base_dir: P
 
     return Scenario(
         name=name, params=params, T_s=T_s, duration=duration, U_DC=U_DC, speed=speed, load=load,
-        load_k_w=k_w, parameter_steps=tuple(steps), noise=noise, initial=initial, feedback=feedback,
+        load_k_w=k_w, parameter_steps=tuple(steps), parameter_ramps=tuple(ramps),
+        parameter_file=tuple(sorted(file_factors.items())), saturation=sat, sensors=sensors, noise=noise, initial=initial, feedback=feedback,
         mechanics=mechanics, n_sub=n_sub, seed=seed, controller=tuple(sorted(ct.items())),
         segments=tuple(segs), description=description, machine=machine_name, source=source,
     )
+
+
+def file_params(params: MachineParams, factors: dict[str, float]) -> MachineParams:
+    """`params` with each named parameter scaled by its factor; an induction machine's L_m
+    factor keeps the leakage inductances (L_s and L_r move by the same dL_m), as a parameter
+    file from a no-load test with the wrong magnetising inductance would."""
+    if not factors:
+        return params
+    changes = {k: getattr(params, k) * f for k, f in factors.items()}
+    if isinstance(params, ImParams) and "L_m" in factors:
+        dL = changes["L_m"] - params.L_m
+        changes["L_s"] = changes.get("L_s", params.L_s) + dL
+        changes["L_r"] = changes.get("L_r", params.L_r) + dL
+    return replace(params, **changes)
 
 
 def is_im(scenario: Scenario) -> bool:

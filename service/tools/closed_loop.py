@@ -160,7 +160,10 @@ def run_closed_loop(scenario, algorithm: str, variant: str = "sensored", seed: i
     n = scenario.n_samples
     sim = DriveSimulation(scenario, seed=seed)
     # realtime=False: offline, deterministic (stf-pso rounds inline, as replay does)
-    est = estimator if estimator is not None else est_base.create(algorithm, scenario.params, T_s, realtime=False)
+    # the estimator gets the drive's parameter file (the scenario's [parameter_file] errors against
+    # the plant; unsaturated values), as a real drive's does
+    est_params = getattr(scenario, "estimator_params", scenario.params)
+    est = estimator if estimator is not None else est_base.create(algorithm, est_params, T_s, realtime=False)
     t = np.empty(n)
     truth = {k: np.empty(n) for k in ("w_M", "w_m", "theta_e", "tau_L", "w_M_ref", "R_s", "L_s", "J")}
     truth["psi_r_ab"] = np.empty((n, 2))
@@ -174,6 +177,7 @@ def run_closed_loop(scenario, algorithm: str, variant: str = "sensored", seed: i
                    mininterval=0.5)
     # the true parameters change only at the scenario's parameter steps: refresh there
     step_times = sorted({float(ps.t) for ps in scenario.parameter_steps})
+    ramping = bool(getattr(scenario, "parameter_ramps", ()))  # thermal drift: refresh every sample
     pn = sim.params_now
     wall0 = time.perf_counter()
     try:
@@ -185,7 +189,9 @@ def run_closed_loop(scenario, algorithm: str, variant: str = "sensored", seed: i
                        w_M_meas=None if w_enc is None else float(w_enc))
             e = est.step(s)
             sim.actuate(feedback_of(e, mtype, variant))
-            if step_times and s.t >= step_times[0] - 1e-12:
+            if ramping:
+                pn = sim.params_now
+            elif step_times and s.t >= step_times[0] - 1e-12:
                 # steps at t <= t_k act from this period on (DriveSimulation.actuate)
                 while step_times and s.t >= step_times[0] - 1e-12:
                     step_times.pop(0)

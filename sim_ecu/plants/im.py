@@ -16,10 +16,27 @@ Equations (stator frame, rotor quantities referred to the stator)::
 
 The estimators use the current/rotor-flux form of the same physics, written separately, and
 discretise it by Euler/Heun; here it is integrated by RK4 with sub-steps, so the plant is the
-better model. `_currents` is the one place where inductances enter: a saturating L_m(|i_m|)
-goes there (solve i from psi with the flux-dependent matrix), nothing else changes.
+better model. `_currents` is the one place where inductances enter.
 
-Parameter vector layout (`param_vector`): [n_p, R_s, L_s, R_r, L_r, L_m, J, B].
+Main-flux saturation (optional, sat_a > 0): the magnetising inductance falls with the
+magnetising flux |psi_m| along
+
+    L_m(|psi_m|) = L_m0 / (1 + (sat_a |psi_m|)^sat_b)
+
+the form motulator uses for its saturated 2.2 kW machine (Gamma model, L_s(psi_s) =
+0.34 / (1 + (0.84 psi_s)^7), after Qu, Ranta, Hinkkanen, Luomi, "Loss-minimizing flux level
+control of induction motor drives", IEEE Trans. Ind. Appl. 48(3), 2012; Slemon 1989 for the
+Gamma model's saturation). Here it acts on the T model's L_m with the leakage inductances
+L_ls = L_s - L_m0 and L_lr = L_r - L_m0 constant. With psi_m = L_m(|psi_m|) (i_s + i_r),
+psi_s = L_ls i_s + psi_m and psi_r = L_lr i_r + psi_m, psi_m is parallel to
+v = psi_s / L_ls + psi_r / L_lr and its magnitude m solves the monotone scalar equation
+
+    m (1/L_m0 + 1/L_ls + 1/L_lr) + sat_a^sat_b m^(sat_b + 1) / L_m0 = |v|
+
+(Newton, from the unsaturated solution, which bounds it from above).
+
+Parameter vector layout (`param_vector`): [n_p, R_s, L_s, R_r, L_r, L_m, J, B, sat_a, sat_b]
+(sat_a in 1/Wb; sat_a = 0: linear magnetics, the closed-form currents).
 Input vector layout: [u_alpha (V), u_beta (V), tau_L (N m), k_w (N m s/rad)].
 """
 
@@ -35,8 +52,8 @@ from fluxtrack.core.machines import ImParams
 from fluxtrack.sim_ecu.plants.rk4 import make_rk4_step
 from fluxtrack.sim_ecu.plants.wrapper import PlantWrapper
 
-P_N_P, P_R_S, P_L_S, P_R_R, P_L_R, P_L_M, P_J, P_B = range(8)
-N_PARAMS = 8
+P_N_P, P_R_S, P_L_S, P_R_R, P_L_R, P_L_M, P_J, P_B, P_SAT_A, P_SAT_B = range(10)
+N_PARAMS = 10
 X_PSI_S_A, X_PSI_S_B, X_PSI_R_A, X_PSI_R_B, X_W_M, X_THETA_M = range(6)
 N_STATES = 6
 U_A, U_B, U_TAU_L, U_K_W = range(4)
@@ -48,12 +65,23 @@ N_OUTPUTS = 8
 PARAM_INDEX = {"R_s": P_R_S, "L_s": P_L_S, "R_r": P_R_R, "L_r": P_L_R, "L_m": P_L_M, "J": P_J, "B": P_B}
 
 
-def param_vector(params: ImParams) -> np.ndarray:
-    """The kernel parameter vector of a parameter set."""
+def param_vector(params: ImParams, sat_a: float = 0.0, sat_b: float = 0.0) -> np.ndarray:
+    """The kernel parameter vector of a parameter set; sat_a (1/Wb), sat_b: main-flux saturation
+    (module docstring; sat_a = 0: none)."""
     return np.array(
-        [params.n_p, params.R_s, params.L_s, params.R_r, params.L_r, params.L_m, params.J, params.B],
+        [params.n_p, params.R_s, params.L_s, params.R_r, params.L_r, params.L_m, params.J, params.B,
+         sat_a, sat_b],
         dtype=np.float64,
     )
+
+
+@njit(cache=True)
+def magnetising_inductance(psi_m, p):
+    """L_m (H) at the magnetising-flux magnitude psi_m (Wb): the saturation curve."""
+    a = p[P_SAT_A]
+    if a <= 0.0:
+        return p[P_L_M]
+    return p[P_L_M] / (1.0 + (a * psi_m) ** p[P_SAT_B])
 
 
 def state_from_currents(
@@ -68,8 +96,47 @@ def state_from_currents(
 
 
 @njit(cache=True)
+def magnetising_flux(x, p):
+    """|psi_m| (Wb) of the state (the saturated solution; module docstring)."""
+    L_m0 = p[P_L_M]
+    L_ls = p[P_L_S] - L_m0
+    L_lr = p[P_L_R] - L_m0
+    va = x[X_PSI_S_A] / L_ls + x[X_PSI_R_A] / L_lr
+    vb = x[X_PSI_S_B] / L_ls + x[X_PSI_R_B] / L_lr
+    v = math.sqrt(va * va + vb * vb)
+    c0 = 1.0 / L_m0 + 1.0 / L_ls + 1.0 / L_lr
+    m = v / c0
+    a = p[P_SAT_A]
+    if a <= 0.0 or v == 0.0:
+        return m
+    b = p[P_SAT_B]
+    k = a ** b / L_m0
+    for _ in range(50):
+        g = m * c0 + k * m ** (b + 1.0) - v
+        dg = c0 + (b + 1.0) * k * m ** b
+        dm = g / dg
+        m -= dm
+        if abs(dm) <= 1e-13 * m:
+            break
+    return m
+
+
+@njit(cache=True)
 def _currents(x, p):
-    """(i_s_alpha, i_s_beta, i_r_alpha, i_r_beta) from the fluxes. Saturation hook."""
+    """(i_s_alpha, i_s_beta, i_r_alpha, i_r_beta) from the fluxes (saturated when sat_a > 0)."""
+    if p[P_SAT_A] > 0.0:
+        L_m0 = p[P_L_M]
+        L_ls = p[P_L_S] - L_m0
+        L_lr = p[P_L_R] - L_m0
+        va = x[X_PSI_S_A] / L_ls + x[X_PSI_R_A] / L_lr
+        vb = x[X_PSI_S_B] / L_ls + x[X_PSI_R_B] / L_lr
+        v = math.sqrt(va * va + vb * vb)
+        m = magnetising_flux(x, p)
+        k = m / v if v > 0.0 else 0.0
+        pma = k * va
+        pmb = k * vb
+        return ((x[X_PSI_S_A] - pma) / L_ls, (x[X_PSI_S_B] - pmb) / L_ls,
+                (x[X_PSI_R_A] - pma) / L_lr, (x[X_PSI_R_B] - pmb) / L_lr)
     L_s = p[P_L_S]
     L_r = p[P_L_R]
     L_m = p[P_L_M]
