@@ -1,4 +1,8 @@
 """`fluxtrack replay FILE --params machine.toml [--algorithm NAME] --out est.csv`
+   `fluxtrack replay session.log --config my.toml [--params machine.toml] --out est.csv`
+
+With `--config` (a `fluxtrack serve` config) a CAN log is decoded through that config's
+`[input]` mapping, foreign DBC included, with its drive's machine, T_s and algorithm.
 
 Runs one estimator over recorded samples (a sample CSV or a python-can CAN log, see
 `fluxtrack.tools.samples_io`) as fast as it can (`run_batch`, which equals per-sample `step`),
@@ -22,6 +26,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -31,7 +36,7 @@ from fluxtrack.estimators import base as est_base
 from fluxtrack.core.signals import EstimateBatch, EstimatorState
 from fluxtrack.estimators.base import Estimator
 from fluxtrack.core.errors import ConfigError
-from fluxtrack.core.machines import MachineParams, load_machine
+from fluxtrack.core.machines import MachineParams, MachineSpec, load_machine
 
 CAN_LOG_SUFFIXES = {".asc", ".blf", ".log", ".trc", ".mf4", ".db"}
 PRINT_ONLY_SUFFIXES = {".txt"}  # python-can's can.Printer text: for reading by eye, no reader exists
@@ -39,7 +44,10 @@ PRINT_ONLY_SUFFIXES = {".txt"}  # python-can's can.Printer text: for reading by 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", metavar="FILE", help="sample CSV, or a CAN log (.asc, .blf, candump .log, python-can .csv)")
-    parser.add_argument("--params", required=True, metavar="TOML", help="machine TOML ([machine], [sample] T_s)")
+    parser.add_argument("--params", metavar="TOML", help="machine TOML ([machine], [sample] T_s); "
+                        "with --config it replaces the config's machine, as in serve")
+    parser.add_argument("--config", metavar="TOML", help="a serve config: CAN logs are decoded through its [input] "
+                        "mapping (foreign DBC), with its drive's machine, T_s and algorithm")
     parser.add_argument("--algorithm", default=None, metavar="NAME",
                         help="estimator name (ekf, stf, stf-pso, pmsm-ekf, pmsm-ekf-mech); default: the best for the machine type")
     parser.add_argument("--out", required=True, metavar="CSV", help="estimates CSV to write")
@@ -47,7 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="largest sample-period deviation from T_s, as a fraction of T_s (default 0.01 = 1 %%)")
     parser.add_argument("--scenario", default=None, metavar="NAME",
                         help="take the metrics segments (time windows) from this sim scenario")
-    parser.add_argument("--drive-id", type=int, default=0, help="CAN logs: the drive id of the DBC frames (default 0)")
+    parser.add_argument("--drive-id", type=int, default=None,
+                        help="CAN logs: the drive id of the DBC frames (default 0; with --config: its only drive)")
 
 
 def is_can_log(path: Path) -> bool:
@@ -116,16 +125,53 @@ def run_estimator(estimator: Estimator, rec: samples_io.Recording) -> EstimateBa
     return estimator.run_batch(rec.samples)
 
 
-def replay(path: str | Path, params_path: str | Path, algorithm: str | None, out: str | Path,
-           jitter_tol: float = samples_io.DEFAULT_JITTER_TOL, segments: dict[str, tuple[float, float]] | None = None,
-           drive_id: int = 0) -> tuple[EstimateBatch, samples_io.Recording, list[M.SegmentMetrics]]:
-    """The whole command as a function: read, estimate, write; returns (estimates, recording, metrics rows)."""
+def _drive_of(config: str | Path, params_path: str | Path | None, drive_id: int | None):
+    """The `[[drive]]` of a serve config that a replay stands in for (by id; the only one when
+    the config has one drive), with `--params` applied as serve applies it."""
+    from fluxtrack.runtime.config import load_config
+
+    cfg = load_config(config, params=params_path)
+    if drive_id is None:
+        if len(cfg.drives) > 1:
+            raise ConfigError(f"{config}: {len(cfg.drives)} drives configured; choose one with --drive-id")
+        return cfg.drives[0]
+    for d in cfg.drives:
+        if d.id == drive_id:
+            return d
+    raise ConfigError(f"--drive-id {drive_id}: not configured in {config} (drives {sorted(d.id for d in cfg.drives)})")
+
+
+def resolve(params_path: str | Path | None, algorithm: str | None, drive_id: int | None = None,
+            config: str | Path | None = None) -> tuple[MachineSpec, float, str, Any, int]:
+    """(machine spec, T_s, algorithm, foreign [input] mapping or None, drive id) of a replay."""
+    if config is not None:
+        d = _drive_of(config, params_path, drive_id)
+        name = algorithm or d.algorithm or est_base.default_name(d.spec.params.type)
+        return d.spec, d.T_s, name, None if d.input.builtin else d.input, d.id
+    if params_path is None:
+        raise ConfigError("replay needs --params (a machine TOML or a shipped name) or --config (a serve config)")
     spec = load_machine(params_path)
-    name = algorithm or est_base.default_name(spec.params.type)
+    return spec, spec.T_s, algorithm or est_base.default_name(spec.params.type), None, drive_id or 0
+
+
+def replay(path: str | Path, params_path: str | Path | None, algorithm: str | None, out: str | Path,
+           jitter_tol: float = samples_io.DEFAULT_JITTER_TOL, segments: dict[str, tuple[float, float]] | None = None,
+           drive_id: int | None = None, config: str | Path | None = None,
+           ) -> tuple[EstimateBatch, samples_io.Recording, list[M.SegmentMetrics]]:
+    """The whole command as a function: read, estimate, write; returns (estimates, recording, metrics rows).
+
+    With `config` (a serve config) the machine, T_s, algorithm and the CAN-log decoding come from
+    its drive, exactly as serve would run it: a foreign-DBC `[input]` decodes the log through
+    the same mapping (`samples_io.read_foreign_log`)."""
+    spec, T_s, name, mapping, drive_id = resolve(params_path, algorithm, drive_id, config)
     # ConfigError on unknown / wrong machine type; realtime=False: deterministic (stf-pso rounds inline)
-    estimator = est_base.create(name, spec.params, spec.T_s, realtime=False)
+    estimator = est_base.create(name, spec.params, T_s, realtime=False)
     try:
-        rec = read_recording(path, spec.params, spec.T_s, jitter_tol, drive_id)
+        p = Path(path)
+        if mapping is not None and p.exists() and p.suffix.lower() not in PRINT_ONLY_SUFFIXES and is_can_log(p):
+            rec = samples_io.read_foreign_log(p, mapping, T_s)
+        else:
+            rec = read_recording(path, spec.params, T_s, jitter_tol, drive_id)
         est = run_estimator(estimator, rec)
     finally:
         estimator.close()
@@ -149,11 +195,11 @@ def run(args: argparse.Namespace) -> int:
     if not args.jitter_tol > 0:
         raise ConfigError(f"--jitter-tol must be > 0, got {args.jitter_tol}")
     segments = _segments_of(args.scenario)
-    est, rec, rows = replay(args.file, args.params, args.algorithm, args.out, args.jitter_tol, segments, args.drive_id)
+    est, rec, rows = replay(args.file, args.params, args.algorithm, args.out, args.jitter_tol, segments, args.drive_id,
+                            args.config)
     for n in rec.notes:
         print(f"note: {n}", file=sys.stderr)
-    spec = load_machine(args.params)
-    name = args.algorithm or f"{est_base.default_name(spec.params.type)} (default)"
+    name = args.algorithm or f"{resolve(args.params, None, args.drive_id, args.config)[2]} (default)"
     n_valid = int(np.sum(est.state == int(EstimatorState.VALID)))
     print(f"{args.file}: {len(rec)} samples, {name} -> {args.out} ({n_valid} valid)")
     if rec.stats:

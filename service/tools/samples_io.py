@@ -21,7 +21,8 @@ Sample CSV (header row required; columns in any order):
   period off T_s by more than the jitter tolerance (default 1 % of T_s).
 
 CAN logs (python-can's .asc, .blf, candump .log, .csv via `can.LogReader`) are decoded with
-the project DBC through `fluxtrack.dbc.codec`; see `read_can_log`.
+the project DBC through `fluxtrack.dbc.codec` (`read_can_log`), or through a service config's
+foreign-DBC `[input]` mapping (`read_foreign_log`, `fluxtrack replay --config`).
 """
 
 from __future__ import annotations
@@ -437,6 +438,75 @@ def read_can_log(path: str | Path, T_s: float, n_p: int, drive_id: int = 0,
         notes.append(f"{src}: {stats['foreign']} frames of other ids or drives ignored")
     return Recording(SampleBatch(t=t, i_s_ab=i_s_ab, u_s_ab=u_s_ab, w_M_meas=w_M_meas), truth, notes, stats,
                      seq=ks - k0)
+
+
+def read_foreign_log(path: str | Path, mapping, T_s: float) -> Recording:
+    """Decode a python-can log recorded from a foreign inverter through a service `[input]`
+    mapping (`fluxtrack.runtime.config.DriveConfig.input`): the same `ForeignSource` as
+    `fluxtrack serve` (cantools decoding, scale and sign, phase/duty conversions, alignment,
+    E2E where the mapping says so), so the replay sees the samples serve saw. Time:
+    t_k = (k - k_0) T_s from the source's sample numbers; gaps (lost samples) are counted and
+    noted, rejected frames counted per kind and never used; frames of other ids are `foreign`."""
+    import can
+
+    from fluxtrack.runtime.inputs import ForeignSource, load_dbc
+
+    src = str(path)
+    rejected: dict[str, int] = {}
+
+    def on_reject(kind: str, detail: str) -> None:
+        rejected[kind.lower()] = rejected.get(kind.lower(), 0) + 1
+
+    source = ForeignSource(mapping, load_dbc(mapping.dbc), T_s, on_reject)
+    stats: dict[str, int] = {"frames": 0, "foreign": 0}
+    seqs: list[int] = []
+    rows: list[tuple[float, float, float, float, float]] = []
+    try:
+        reader = can.LogReader(src)
+    except (ValueError, OSError, NotImplementedError) as exc:
+        raise ConfigError(f"{src}: cannot read as a CAN log: {exc}") from None
+    n_frame = 0
+    try:
+        for msg in reader:
+            n_frame += 1
+            if msg.is_error_frame or msg.is_remote_frame:
+                stats["error/remote frames"] = stats.get("error/remote frames", 0) + 1
+                continue
+            stats["frames"] += 1
+            if msg.arbitration_id not in source.frame_ids:
+                stats["foreign"] += 1
+                continue
+            smp = source.feed(msg.arbitration_id, bytes(msg.data), float(msg.timestamp))
+            if smp is not None:
+                seqs.append(smp.seq)
+                w = smp.w_M_meas
+                rows.append((*smp.i_s_ab, *smp.u_s_ab, math.nan if w is None else w))
+    except Exception as exc:  # python-can readers raise assorted errors on malformed files
+        raise ConfigError(f"{src}: frame {n_frame + 1}: cannot parse the CAN log: {exc}") from None
+    if not rows:
+        raise ConfigError(f"{src}: no complete sample of the [input] mapping "
+                          f"({', '.join(mapping.sample_messages())}) in {stats['frames']} frames, "
+                          f"{sum(rejected.values())} rejected")
+    ks = np.asarray(seqs, dtype=np.int64)
+    vals = np.asarray(rows, dtype=float)
+    w_M_meas = vals[:, 4].copy() if mapping.w_M is not None else None
+    notes: list[str] = []
+    lost = int(ks[-1] - ks[0] + 1 - ks.size)
+    stats["samples"] = int(ks.size)
+    stats["samples lost"] = lost
+    for kind, n in sorted(rejected.items()):
+        stats[f"rejected {kind}"] = n
+    stats["rejected"] = sum(rejected.values())
+    if rejected:
+        notes.append(f"{src}: {stats['rejected']} frames rejected by the E2E/framing checks ("
+                     + ", ".join(f"{k} {n}" for k, n in sorted(rejected.items())) + "); not used")
+    if lost:
+        notes.append(f"{src}: {lost} samples lost (sample-number gaps); the estimator gets the rest in order")
+    if stats["foreign"]:
+        notes.append(f"{src}: {stats['foreign']} frames of ids outside the [input] mapping ignored")
+    return Recording(SampleBatch(t=(ks - ks[0]) * T_s, i_s_ab=np.ascontiguousarray(vals[:, 0:2]),
+                                 u_s_ab=np.ascontiguousarray(vals[:, 2:4]), w_M_meas=w_M_meas),
+                     {}, notes, stats, seq=ks - ks[0])
 
 
 def write_samples_csv(path: str | Path, t: np.ndarray, i_s_ab: np.ndarray, u_s_ab: np.ndarray,

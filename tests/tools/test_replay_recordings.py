@@ -25,3 +25,90 @@ def test_a_txt_recording_is_print_only_and_refused_by_replay(kit, serve_virtual,
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "print-only" in err and "cannot be replayed" in err
     assert not (tmp_path / "est.csv").exists()
+
+
+class _Estimates:
+    """A Publisher keeping every estimate serve produced (the zenoh publisher's view)."""
+
+    def __init__(self):
+        self.estimates = []
+
+    def publish_estimate(self, drive_id, estimate):
+        self.estimates.append(estimate)
+
+    def publish_params(self, drive_id, estimate):
+        pass
+
+    def publish_status(self, status):
+        pass
+
+    def close(self):
+        pass
+
+
+def _foreign_frames(tr, db, n, u_dc=560.0):
+    """The foreign inverter of tests/data/foreign_inverter.dbc: currents in mA with inverted sign,
+    duty cycles with U_DC, two messages per sample, E2E P01 (counter 0..14)."""
+    import math
+
+    from e2e.p01 import e2e_p01_protect
+
+    cur, pwm = db.get_message_by_name("INV_CURRENTS"), db.get_message_by_name("INV_PWM")
+    i_al, i_be = tr.i_s_ab[:, 0], tr.i_s_ab[:, 1]
+    i_b = 0.5 * (-i_al + math.sqrt(3) * i_be)
+    u_al, u_be = tr.u_s_ab[:, 0], tr.u_s_ab[:, 1]
+    u_b = -0.5 * u_al + math.sqrt(3) / 2 * u_be
+    out = []
+    for k in range(n):
+        c = k % 15
+        d1 = bytearray(cur.encode({"CRC": 0, "CNT": c, "IA_MA": round(-1000 * i_al[k]), "IB_MA": round(-1000 * i_b[k])}))
+        e2e_p01_protect(d1, cur.frame_id, increment_counter=False)
+        duty = [0.5 + u / u_dc for u in (u_al[k], u_b[k], -u_al[k] - u_b[k])]
+        d2 = bytearray(pwm.encode({"CRC": 0, "CNT": c, "DUTY_A": duty[0], "DUTY_B": duty[1], "DUTY_C": duty[2],
+                                   "UDC": u_dc}))
+        e2e_p01_protect(d2, pwm.frame_id, increment_counter=False)
+        out += [(cur.frame_id, bytes(d1)), (pwm.frame_id, bytes(d2))]
+    return out
+
+
+def test_a_recorded_foreign_session_replays_through_the_config_mapping(kit, serve_virtual, im_trajectory,
+                                                                       tmp_path, capsys):
+    """serve with tests/data/foreign.toml records a foreign inverter's frames; `replay --config`
+    decodes them through the same [input] mapping and gives serve's estimates."""
+    import numpy as np
+
+    from fluxtrack.runtime.config import load_config
+    from fluxtrack.runtime.inputs import load_dbc
+    from fluxtrack.tools import samples_io
+
+    from dataclasses import replace
+
+    cfg = load_config(DATA / "foreign.toml")
+    # a pause of this (loaded) test process is no silence on the bus: no wall-clock reset here
+    cfg = replace(cfg, supervision=replace(cfg.supervision, fault_cycles=10**9))
+    n = 1500
+    session = tmp_path / "session.log"
+    s = serve_virtual(cfg, record=str(session))
+    pub = _Estimates()
+    s.svc.publishers.append(pub)
+    frames = _foreign_frames(im_trajectory, load_dbc(cfg.drives[0].input.dbc), n)
+    s.send(frames)
+    assert kit.wait_for(lambda: s.drive(0).sup.samples == n)
+    s.close()
+    served = pub.estimates
+    c = s.drive(0).sup.counters()
+    assert len(served) == n and c["samples_lost"] == 0 and c["resets"] == 0, c
+
+    # without the mapping the log has no fluxtrack sample in it: one clear error
+    out = tmp_path / "est.csv"
+    assert main(["replay", str(session), "--params", "im-paper", "--out", str(out)]) == 2
+    assert "no DRIVE_SAMPLE or DRIVE_SAMPLE_FD frames" in capsys.readouterr().err
+    # with it: every sample, serve's estimates
+    assert main(["replay", str(session), "--config", str(DATA / "foreign.toml"), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert f"{n} samples, stf (default)" in printed
+    est = samples_io.read_estimates_csv(out)
+    assert len(est["t"]) == n
+    w_served = np.array([e.w_M for e in served])
+    assert np.max(np.abs(est["w_M_hat"] - w_served)) < 1e-6  # the CSV's print precision
+    assert np.mean(np.abs(w_served[-300:] - im_trajectory.w_M[n - 300:n])) < 2.0  # and they track the drive
