@@ -114,7 +114,7 @@ def discrete_step(x: np.ndarray, u_a: float, u_b: float, p: np.ndarray, nx: int,
                   xo: np.ndarray, F: np.ndarray, scr: np.ndarray, v: np.ndarray, want_F: bool) -> None:
     """One discrete step x -> xo (6-vectors); with want_F also F = d xo / d x into F (6x6).
 
-    scr: (>=3, 6, 6) scratch, v: (>=2, 6) scratch. disc 0 Euler, 1 Heun.
+    scr: (>=3, 6, 6) scratch, v: (>=2, 6) scratch. disc 0 Euler, 1 Heun, 2 exact (model.py).
     """
     _predict(x, u_a, u_b, p, nx, disc, xo, F, scr[0], scr[1], scr[2], v[0], want_F)
 
@@ -124,6 +124,9 @@ def _predict(x, u_a, u_b, p, nx, disc, xo, F, A1, A2, G, x1, want_F):
     T = p[P_TS]
     xi, etr, eta, lmtr, itr, isl, zeta, bj, npj = _coefs(p)
     tl = x[5] if nx == 6 else 0.0
+    if disc == 2:
+        _predict_exact(x, u_a, u_b, T, nx, tl, xo, F, want_F, xi, etr, eta, lmtr, itr, isl, zeta, bj, npj)
+        return
     k1 = _f(x[0], x[1], x[2], x[3], x[4], tl, u_a, u_b, xi, etr, eta, lmtr, itr, isl, zeta, bj, npj)
     if disc == 0:
         for i in range(5):
@@ -159,6 +162,77 @@ def _predict(x, u_a, u_b, p, nx, disc, xo, F, A1, A2, G, x1, want_F):
                     s += A2[i, m] * G[m, j]
                 F[i, j] = h * (A1[i, j] + s)
             F[i, i] += 1.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _complex_block(F, r, c, z):
+    """F[r:r+2, c:c+2] = the real 2x2 of multiplying by the complex z."""
+    F[r, c] = z.real
+    F[r, c + 1] = -z.imag
+    F[r + 1, c] = z.imag
+    F[r + 1, c + 1] = z.real
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _predict_exact(x, u_a, u_b, T, nx, tl, xo, F, want_F, xi, etr, eta, lmtr, itr, isl, zeta, bj, npj):
+    """The exact discretisation (model.py docstring): electrical state by ``model.transition`` at
+    the mid-period speed w_h = w + T/2 dw/dt (the speed drifts little, but holding its start
+    value would leave an O(T^2) local error), speed by the torque trapezoid; F by the chain
+    rule through w_h and the end-of-period torque."""
+    w = x[4]
+    ia0, ib0, pa0, pb0 = x[0], x[1], x[2], x[3]
+    tau0 = pa0 * ib0 - pb0 * ia0
+    h = 0.5 * T
+    w_h = w + h * (zeta * tau0 - bj * w - npj * tl)
+    p00, p01, p10, p11, g0, g1 = M.transition(w_h, T, xi, etr, eta, lmtr, itr, isl)
+    ia, ib, pa, pb = M.electrical_step(ia0, ib0, pa0, pb0, u_a, u_b, p00, p01, p10, p11, g0, g1)
+    tau1 = pa * ib - pb * ia
+    xo[0], xo[1], xo[2], xo[3] = ia, ib, pa, pb
+    xo[4] = w + T * (0.5 * zeta * (tau0 + tau1) - bj * w - npj * tl)
+    xo[5] = tl
+    if not want_F:
+        return
+    for i in range(nx):
+        for j in range(nx):
+            F[i, j] = 0.0
+    # electrical block at fixed w_h: Phi as a real 4x4
+    _complex_block(F, 0, 0, p00)
+    _complex_block(F, 0, 2, p01)
+    _complex_block(F, 2, 0, p10)
+    _complex_block(F, 2, 2, p11)
+    # d(electrical)/d w_h: central difference of the exact map (step 1e-5 / T rad/s)
+    dw = 1e-5 / T
+    q00, q01, q10, q11, h0, h1 = M.transition(w_h + dw, T, xi, etr, eta, lmtr, itr, isl)
+    a0, a1, a2, a3 = M.electrical_step(ia0, ib0, pa0, pb0, u_a, u_b, q00, q01, q10, q11, h0, h1)
+    q00, q01, q10, q11, h0, h1 = M.transition(w_h - dw, T, xi, etr, eta, lmtr, itr, isl)
+    b0, b1, b2, b3 = M.electrical_step(ia0, ib0, pa0, pb0, u_a, u_b, q00, q01, q10, q11, h0, h1)
+    inv = 0.5 / dw
+    c0, c1, c2, c3 = (a0 - b0) * inv, (a1 - b1) * inv, (a2 - b2) * inv, (a3 - b3) * inv
+    # chain rule through w_h(x): d w_h / dx = h (zeta d tau0/dx - bj e_w - npj e_tl) + e_w
+    hz = h * zeta
+    dwh0, dwh1, dwh2, dwh3 = -hz * pb0, hz * pa0, hz * ib0, -hz * ia0
+    dwh4 = 1.0 - h * bj
+    dwh5 = -h * npj
+    for (k, ck) in ((0, c0), (1, c1), (2, c2), (3, c3)):
+        F[k, 0] += ck * dwh0
+        F[k, 1] += ck * dwh1
+        F[k, 2] += ck * dwh2
+        F[k, 3] += ck * dwh3
+        F[k, 4] = ck * dwh4
+        if nx == 6:
+            F[k, 5] = ck * dwh5
+    # speed row: d/dx of T zeta/2 (tau(x) + tau(xo(x)))
+    for j in range(nx):
+        s = -pb * F[0, j] + pa * F[1, j] + ib * F[2, j] - ia * F[3, j]
+        F[4, j] = hz * s
+    F[4, 0] += -hz * pb0
+    F[4, 1] += hz * pa0
+    F[4, 2] += hz * ib0
+    F[4, 3] += -hz * ia0
+    F[4, 4] += 1.0 - T * bj
+    if nx == 6:
+        F[4, 5] += -T * npj
+        F[5, 5] = 1.0
 
 
 @njit(cache=True, nogil=True, inline="always")

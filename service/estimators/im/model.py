@@ -17,10 +17,30 @@ period), output ``y = [i_alpha, i_beta]``. The equations (shared/notes/models.md
 i.e. ``d w_m/dt = n_p/J (tau_M - tau_L - B w_M)``. In the paper's 5-state form the load torque is
 not a state and enters as process noise on the speed row.
 
-Discretisations (over T_s, the voltage held): ``"euler"`` (the paper's, x+ = x + T f(x)) and
-``"heun"`` (default; second order: x1 = x + T f(x), x+ = x + T/2 (f(x) + f(x1))). The Jacobian
-F is the exact derivative of the map used: Euler ``F = I + T A(x)``; Heun
-``F = I + T/2 (A(x) + A(x1) (I + T A(x)))`` (chain rule through the predictor stage).
+Discretisations (over T_s, the voltage held): ``"euler"`` (the paper's, x+ = x + T f(x)),
+``"heun"`` (second order: x1 = x + T f(x), x+ = x + T/2 (f(x) + f(x1))) and ``"exact"``
+(default). The Jacobian F is the exact derivative of the map used: Euler ``F = I + T A(x)``;
+Heun ``F = I + T/2 (A(x) + A(x1) (I + T A(x)))`` (chain rule through the predictor stage).
+
+``"exact"``: over one period the speed changes little (mechanical time constants >> T_s) while
+the electrical state turns by w_m T_s, which is up to ~0.3 rad at 1 kHz and rated speed, where
+Euler and Heun lose accuracy. With w_m held, the electrical model is linear; in complex space
+vectors (i = i_a + j i_b, psi = psi_a + j psi_b, u = u_a + j u_b)::
+
+    d/dt [i, psi] = M [i, psi] + [1/(sigma L_s), 0] u,
+    M = [[-xi, eta/T_r - j eta w_m], [L_m/T_r, -1/T_r + j w_m]]
+
+whose solution over T with u held is [i, psi]+ = Phi [i, psi] + Gamma u, Phi = exp(M T) in
+closed form (2x2: eigenvalues mu +- d, exp(M T) = e^{mu T} (cosh(d T) I + sinh(d T)/d (M - mu I))),
+Gamma = M^-1 (Phi - I) [1/(sigma L_s), 0] (M is regular: Re det M = R_s / (sigma L_s T_r) > 0).
+This is ``transition`` (Phi, Gamma for a speed) and ``electrical_step`` (apply them); the PSO
+fitness uses the same pair. The electrical step holds the mid-period speed
+w_h = w_m + T/2 dw_m/dt (holding the start value leaves an O(T^2) local error under
+acceleration); the speed advances by the trapezoid of the torque at the start and end of the
+period. F (``kernels._predict_exact``): the electrical block is Phi (as a real 4x4) plus the
+chain rule through w_h, whose column d/dw_h is the central difference of the exact map (step
+1e-5 / T_s rad/s: relative error ~1e-10); the speed row by the chain rule through the
+end-of-period torque.
 
 Runtime parameters R_s, L_s, J (tracked by the PSO) live in a small float64 vector (see
 ``pack_params``) that the compiled kernels read every step; R_r, L_r, L_m, n_p, B are fixed.
@@ -33,6 +53,8 @@ reference EKF) calls the same functions' Python originals (``.py_func``).
 
 from __future__ import annotations
 
+import cmath
+
 import numpy as np
 from numba import njit
 
@@ -44,7 +66,8 @@ N_P = 9
 
 EULER = 0
 HEUN = 1
-DISCRETISATIONS: dict[str, int] = {"euler": EULER, "heun": HEUN}
+EXACT = 2
+DISCRETISATIONS: dict[str, int] = {"euler": EULER, "heun": HEUN, "exact": EXACT}
 
 STATE_NAMES_5 = ("i_alpha", "i_beta", "psi_alpha", "psi_beta", "w_m")
 STATE_NAMES_6 = STATE_NAMES_5 + ("tau_L",)
@@ -92,6 +115,48 @@ def electrical(ia, ib, pa, pb, w, ua, ub, xi, etr, eta, lmtr, itr, isl):
     dpa = lmtr * ia - itr * pa - w * pb
     dpb = lmtr * ib - itr * pb + w * pa
     return dia, dib, dpa, dpb
+
+
+@_inline
+def transition(w, T, xi, etr, eta, lmtr, itr, isl):
+    """Exact discrete electrical model over T (s) at the speed w (electrical rad/s), the voltage
+    held: (Phi00, Phi01, Phi10, Phi11, Gamma0, Gamma1), complex, with
+    i+ = Phi00 i + Phi01 psi + Gamma0 u and psi+ = Phi10 i + Phi11 psi + Gamma1 u in complex
+    space vectors (module docstring). Coefficients as from ``coefficients``."""
+    m00 = complex(-xi, 0.0)
+    m01 = complex(etr, -eta * w)
+    m10 = complex(lmtr, 0.0)
+    m11 = complex(-itr, w)
+    mu = 0.5 * (m00 + m11)
+    det = m00 * m11 - m01 * m10
+    d = cmath.sqrt(mu * mu - det)
+    z = d * T
+    e = cmath.exp(mu * T)
+    ch = cmath.cosh(z)
+    if abs(z) < 1e-4:
+        sh = T * (1.0 + z * z / 6.0)  # sinh(z) / d without the 0/0
+    else:
+        sh = cmath.sinh(z) / d
+    p00 = e * (ch + sh * (m00 - mu))
+    p01 = e * sh * m01
+    p10 = e * sh * m10
+    p11 = e * (ch + sh * (m11 - mu))
+    a0 = isl * (p00 - 1.0)
+    a1 = isl * p10
+    g0 = (m11 * a0 - m01 * a1) / det
+    g1 = (m00 * a1 - m10 * a0) / det
+    return p00, p01, p10, p11, g0, g1
+
+
+@_inline
+def electrical_step(ia, ib, pa, pb, ua, ub, p00, p01, p10, p11, g0, g1):
+    """(i_a, i_b, psi_a, psi_b) after one period by a ``transition`` (Phi, Gamma)."""
+    i = complex(ia, ib)
+    psi = complex(pa, pb)
+    u = complex(ua, ub)
+    i1 = p00 * i + p01 * psi + g0 * u
+    psi1 = p10 * i + p11 * psi + g1 * u
+    return i1.real, i1.imag, psi1.real, psi1.imag
 
 
 @_inline

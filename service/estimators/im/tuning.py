@@ -56,7 +56,7 @@ class ImTuning:
     sym: str = "sqrt"
     lam_max: float = 100.0
     fading: str = "paper"
-    discretisation: str = "heun"
+    discretisation: str = "exact"
     tau_L_state: bool = True
     x0: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     nis_lo: float = 0.0
@@ -95,7 +95,7 @@ class ImTuning:
         if self.sym not in ("sqrt", "paper"):
             raise ConfigError(f"tuning.sym must be 'sqrt' or 'paper', got {self.sym!r}")
         if self.discretisation not in DISCRETISATIONS:
-            raise ConfigError(f"tuning.discretisation must be 'euler' or 'heun', got {self.discretisation!r}")
+            raise ConfigError(f"tuning.discretisation must be 'euler', 'heun' or 'exact', got {self.discretisation!r}")
         if self.fading not in ("paper", "prediction"):
             raise ConfigError(f"tuning.fading must be 'paper' or 'prediction', got {self.fading!r}")
         if not self.lam_max >= 1.0:
@@ -111,7 +111,7 @@ class ImTuning:
 
 
 def default_im_tuning(params: ImParams, T_s: float, tau_L_state: bool = True,
-                      discretisation: str = "heun") -> ImTuning:
+                      discretisation: str = "exact") -> ImTuning:
     """Derive the filter tuning from the machine, its rating and T_s (s).
 
     With i_n, u_n, w_M_n, tau_n the rating, w_m_n = n_p w_M_n, psi_n the rated rotor flux

@@ -51,7 +51,7 @@ class ImModel:
 PR = ImParams(n_p=2, R_s=1.54, L_s=0.1004, R_r=1.294, L_r=0.0969, L_m=0.0915, J=0.15, B=0.01)
 
 
-@pytest.mark.parametrize("disc", ["euler", "heun"])
+@pytest.mark.parametrize("disc", ["euler", "heun", "exact"])
 @pytest.mark.parametrize("tau_L_state", [False, True])
 def test_jacobian_matches_central_differences(disc, tau_L_state):
     rng = np.random.default_rng(3)
@@ -69,8 +69,8 @@ def test_jacobian_matches_central_differences(disc, tau_L_state):
             xm[j] -= h
             Fn[:, j] = (m.discrete(xp, u) - m.discrete(xm, u)) / (2 * h)
         np.testing.assert_allclose(F, Fn, rtol=1e-6, atol=1e-8)
-        # the Heun map is not I + T A: the chain-rule term must be there
-        if disc == "heun":
+        # the Heun and exact maps are not I + T A: the chain-rule terms must be there
+        if disc in ("heun", "exact"):
             Fe = ImModel(PR, 2e-4, "euler", tau_L_state).jacobian(x, u)
             assert np.abs(F - Fe).max() > 1e-5
 
@@ -103,3 +103,33 @@ def test_continuous_model_torque_balance():
     assert d[4] == pytest.approx(PR.n_p / PR.J * (tau_M - x[5] - PR.B * x[4] / PR.n_p), rel=1e-12)
     # rotor flux at standstill relaxes towards L_m i with T_r
     assert d[2] == pytest.approx((PR.L_m * x[0] - x[2]) / PR.T_r - x[4] * x[3], rel=1e-12)
+
+
+def test_exact_electrical_step_is_the_solution_at_held_speed():
+    """With the speed held (J huge), the exact map equals a very fine RK reference of the
+    electrical ODE to ~1e-9 at w_m T = 0.3 rad, where Heun is off by orders of magnitude more."""
+    pr = ImParams(n_p=2, R_s=1.54, L_s=0.1004, R_r=1.294, L_r=0.0969, L_m=0.0915, J=1e12, B=0.0)
+    T = 1e-3
+    x = np.array([5.0, -3.0, 0.6, 0.5, 300.0])  # w_m T = 0.3 rad
+    u = np.array([250.0, -100.0])
+    ref = x.copy()
+    fine = ImModel(pr, T / 2000, "heun")
+    for _ in range(2000):
+        ref = fine.discrete(ref, u)
+    err = {d: np.abs(ImModel(pr, T, d).discrete(x, u)[:4] - ref[:4]).max() for d in ("heun", "exact")}
+    assert err["exact"] < 1e-6
+    assert err["heun"] > 100 * err["exact"]
+
+
+def test_exact_speed_row_is_second_order():
+    """The torque trapezoid: with a finite inertia the exact map's speed is within O(T^3)."""
+    x = np.array([5.0, -3.0, 0.6, 0.5, 300.0, 10.0])
+    u = np.array([250.0, -100.0])
+    e = []
+    for T in (4e-4, 2e-4):
+        ref = x.copy()
+        fine = ImModel(PR, T / 200, "heun", True)
+        for _ in range(200):
+            ref = fine.discrete(ref, u)
+        e.append(np.abs(ImModel(PR, T, "exact", True).discrete(x, u) - ref).max())
+    assert e[0] / e[1] > 6.0
