@@ -13,7 +13,8 @@ subscribes to `<prefix>/<drive>/{estimate,params,status}` and to the liveliness 
 --once: stop when the drive (or, without DRIVE, some drive) has sent an estimate, params and a
 status, or after --timeout; --duration: stop after S seconds. Either prints what was received
 (a table, or one JSON object with --json) and exits 0 if any estimate arrived, 1 otherwise.
-Live with --json: one JSON object per refresh (JSON lines).
+Live with --json: one JSON object per refresh (JSON lines). --mcap FILE records what arrives, as
+the Foxglove bridge logs it (`fluxtrack.tools.foxglove_bridge`: same topics, schemas, log times).
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ import time
 from typing import Any, TextIO
 
 from fluxtrack.core.errors import ConfigError
-from fluxtrack.runtime.zenoh_config import DEFAULT_ENDPOINT, to_zenoh_config, zenoh_config_from_dict
+from fluxtrack.runtime.zenoh_config import DEFAULT_ENDPOINT, zenoh_config_from_dict
+from fluxtrack.tools.zenoh_view import close_session, open_session, parse_key, subscribe
 
 RATE_WINDOW_S = 2.0
 
@@ -47,6 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, metavar="S", help="collect for S seconds, print, exit")
     parser.add_argument("--timeout", type=float, default=5.0, help="--once gives up after this many s (default 5)")
     parser.add_argument("--json", action="store_true", help="JSON output instead of the table")
+    parser.add_argument("--mcap", metavar="FILE",
+                        help="also record what arrives into an MCAP file (the Foxglove bridge's topics and schemas)")
 
 
 class MonitorState:
@@ -70,14 +74,7 @@ class MonitorState:
         return e
 
     def _drive_of(self, key: str) -> tuple[int, str] | None:
-        rest = key[len(self.prefix) + 1:] if key.startswith(self.prefix + "/") else None
-        parts = rest.split("/") if rest else []
-        if len(parts) != 2 or not parts[0].isdigit():
-            return None
-        d = int(parts[0])
-        if self.drive is not None and d != self.drive:
-            return None
-        return d, parts[1]
+        return parse_key(self.prefix, key, self.drive)
 
     def on_sample(self, sample: Any) -> None:
         where = self._drive_of(str(sample.key_expr))
@@ -197,18 +194,7 @@ def render(snap: dict[str, Any], endpoints: list[str]) -> str:
 
 
 def _open_session(args: argparse.Namespace) -> Any:
-    import zenoh
-
-    endpoints = args.connect or [DEFAULT_ENDPOINT]
-    table: dict[str, Any] = {"mode": args.mode, "connect": endpoints, "listen": [], "multicast_scouting": False}
-    if args.zenoh_config:
-        table["config_file"] = args.zenoh_config
-    cfg = to_zenoh_config(zenoh_config_from_dict(table))
-    try:
-        return zenoh.open(cfg)
-    except Exception as exc:
-        first = (str(exc).splitlines() or [type(exc).__name__])[0].split(" at /")[0].strip()
-        raise ConfigError(f"cannot open a zenoh session to {', '.join(endpoints)}: {first}") from None
+    return open_session(args.connect, args.mode, args.zenoh_config)
 
 
 def run(args: argparse.Namespace, out: TextIO | None = None) -> int:
@@ -219,13 +205,17 @@ def run(args: argparse.Namespace, out: TextIO | None = None) -> int:
         raise ConfigError("--interval and --timeout must be > 0, --duration >= 0")
     prefix = zenoh_config_from_dict({"key_prefix": args.key_prefix}).key_prefix
     state = MonitorState(prefix, args.drive)
-    d = "*" if args.drive is None else str(args.drive)
-    session = _open_session(args)
     endpoints = args.connect or [DEFAULT_ENDPOINT]
-    subs = []
+    on_sample, on_liveliness, recorder = state.on_sample, state.on_liveliness, None
+    if args.mcap:
+        from fluxtrack.tools.foxglove_bridge import Relay
+
+        recorder = Relay.to_mcap(prefix, args.mcap, args.drive)
+        on_sample, on_liveliness = _both(state.on_sample, recorder.on_sample), _both(state.on_liveliness, recorder.on_liveliness)
+    session = _open_session(args)
+    subs: list[Any] = []
     try:
-        subs.append(session.declare_subscriber(f"{prefix}/{d}/*", state.on_sample))
-        subs.append(session.liveliness().declare_subscriber(f"{prefix}/{d}/alive", state.on_liveliness, history=True))
+        subs = subscribe(session, prefix, args.drive, on_sample, on_liveliness)
         finite = args.once or args.duration is not None
         deadline = time.monotonic() + (args.duration if args.duration is not None else args.timeout)
         live_view = not finite and not args.json and out.isatty()
@@ -246,9 +236,14 @@ def run(args: argparse.Namespace, out: TextIO | None = None) -> int:
         out.flush()
         return 0 if state.any_estimate() else 1
     finally:
-        for s in subs:
-            try:
-                s.undeclare()
-            except Exception:
-                pass
-        session.close()
+        close_session(session, subs)
+        if recorder is not None:
+            recorder.close()
+
+
+def _both(a: Any, b: Any) -> Any:
+    def call(sample: Any) -> None:
+        a(sample)
+        b(sample)
+
+    return call
