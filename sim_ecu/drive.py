@@ -25,9 +25,10 @@ import numpy as np
 from numba import njit
 
 from fluxtrack.core.machines import ImParams, MachineParams
+from fluxtrack.core.transforms import inverse_clarke, wrap_angle
 from fluxtrack.sim_ecu import foc as _foc
 from fluxtrack.sim_ecu.foc import Feedback, derive_gains, gain_vector
-from fluxtrack.sim_ecu.inverter import SQRT3, Inverter, apply_into
+from fluxtrack.sim_ecu.inverter import Inverter, apply_into
 from fluxtrack.sim_ecu.plants import im as _im
 from fluxtrack.sim_ecu.plants import pmsm as _pm
 from fluxtrack.sim_ecu.scenario import Scenario, load_scenario
@@ -140,7 +141,7 @@ class DriveSimulation:
                 self._x = np.array([0.0, 0.0, 0.0, 0.0, init.w_M, init.theta_M])
         else:
             self._x = np.array([0.0, 0.0, init.w_M, init.theta_M])
-        self._x[-1] = _im.wrap_angle(self._x[-1])
+        self._x[-1] = wrap_angle(self._x[-1])
         self._work = np.zeros((5, self._x.shape[0]))
         self._u_in = np.zeros(4)
         self._out = np.zeros(2)
@@ -332,7 +333,7 @@ class Trajectory:
     def phase_currents(self) -> tuple[np.ndarray, np.ndarray]:
         """(i_a, i_b) of the measured current, by inverse amplitude-invariant Clarke."""
         i_al, i_be = self.i_s_ab[:, 0], self.i_s_ab[:, 1]
-        return i_al, 0.5 * (-i_al + SQRT3 * i_be)
+        return inverse_clarke(i_al, i_be)
 
     def to_csv(self, path: str | Path) -> None:
         """The replay CSV: t, i_a, i_b, u_alpha, u_beta, then w_M_enc, w_M_ref and truth w_m, w_M,

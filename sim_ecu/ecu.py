@@ -61,6 +61,7 @@ import can
 import numpy as np
 
 from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.transforms import inverse_clarke
 from fluxtrack.sim_ecu.drive import MEAS_FIELDS, N_MEAS, DriveSimulation
 from fluxtrack.sim_ecu.foc import Feedback
 from fluxtrack.sim_ecu.scenario import Scenario
@@ -71,7 +72,6 @@ MODE_IDS = {"sensored": 2, "sensorless": 3, "lockstep": 4}  # DRIVE_STATUS.MODE 
 MACHINE_IDS = {"induction": 0, "pmsm": 1}
 FAULT_NONE, FAULT_ESTIMATE_LOST = 0, 7
 _LOAD_USABLE = (1, 2)  # EST_LOAD.STATE converging, valid
-_SQRT3 = math.sqrt(3.0)
 _M = {name: i for i, name in enumerate(MEAS_FIELDS)}
 
 
@@ -476,8 +476,7 @@ class SimEcu:
                         self._fault = FAULT_NONE
                     self._send_status()
                 v = sim._measure_values()  # the tuple behind measure(): no per-sample objects
-                i_al, i_be = v[i_a_i], v[i_b_i]
-                i_b = 0.5 * (_SQRT3 * i_be - i_al)  # inverse amplitude-invariant Clarke
+                i_al, i_b = inverse_clarke(v[i_a_i], v[i_b_i])
                 last_of_frame = not fd or len(rows) + 1 == batch or k == n - 1
                 if fd:
                     rows.append((i_al, i_b, v[u_a_i], v[u_b_i]))

@@ -39,6 +39,7 @@ from numba import njit
 
 from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.machines import ImParams, MachineParams, PmsmParams
+from fluxtrack.core.transforms import inverse_park_jit, park_jit
 from fluxtrack.sim_ecu.inverter import limit_circular
 
 
@@ -228,23 +229,6 @@ def _speed_loop(s, g, w_M, w_ref, tau_ff, K_t, i_q_max, torque_mode, tau_ref):
     return i_q_ref
 
 
-@njit(cache=True, inline="always")
-def _park(i_a, i_b, theta):
-    """(i_d, i_q): stationary-frame current turned into the frame at angle theta (rad)."""
-    c = math.cos(theta)
-    sn = math.sin(theta)
-    return c * i_a + sn * i_b, -sn * i_a + c * i_b
-
-
-@njit(cache=True, inline="always")
-def _inverse_park_into(u_d, u_q, theta, out):
-    """(u_alpha, u_beta) of the dq voltage at angle theta (rad) into out[0:2]."""
-    c = math.cos(theta)
-    sn = math.sin(theta)
-    out[0] = c * u_d - sn * u_q
-    out[1] = sn * u_d + c * u_q
-
-
 @njit(cache=True)
 def im_foc_step(s, g, i_a, i_b, w_M, theta, psi_fb, w_ref, tau_ff, u_max, torque_mode, tau_ref, out):
     """One IM control step. psi_fb < 0: no flux feedback (the internal current-model flux is
@@ -259,7 +243,7 @@ def im_foc_step(s, g, i_a, i_b, w_M, theta, psi_fb, w_ref, tau_ff, u_max, torque
     psi_ref = g[G_PSI_REF]
     i_max = g[G_I_MAX]
     aw = g[G_AW] > 0.0
-    i_d, i_q = _park(i_a, i_b, theta)
+    i_d, i_q = park_jit(i_a, i_b, theta)
     # current-model flux magnitude in the flux frame (used without flux feedback)
     s[S_PSI_HAT] += T_s / T_r * (L_m * i_d - s[S_PSI_HAT])
     psi = psi_fb if psi_fb >= 0.0 else s[S_PSI_HAT]
@@ -281,7 +265,7 @@ def im_foc_step(s, g, i_a, i_b, w_M, theta, psi_fb, w_ref, tau_ff, u_max, torque
     ff_d = -w_s * L_i * i_q - L_m / (L_r * T_r) * psi
     ff_q = w_s * L_i * i_d + w_m * L_m / L_r * psi
     u_d, u_q = _current_loops(s, g, i_d, i_q, i_d_ref, i_q_ref, ff_d, ff_q, u_max)
-    _inverse_park_into(u_d, u_q, theta + 0.5 * w_s * T_s, out)
+    out[0], out[1] = inverse_park_jit(u_d, u_q, theta + 0.5 * w_s * T_s)
 
 
 @njit(cache=True)
@@ -292,14 +276,14 @@ def pmsm_foc_step(s, g, i_a, i_b, w_M, theta, w_ref, tau_ff, u_max, torque_mode,
     L_s = g[G_L_I]
     psi_f = g[G_PSI_F]
     i_max = g[G_I_MAX]
-    i_d, i_q = _park(i_a, i_b, theta)
+    i_d, i_q = park_jit(i_a, i_b, theta)
     K_t = 1.5 * n_p * psi_f
     i_q_ref = _speed_loop(s, g, w_M, w_ref, tau_ff, K_t, i_max, torque_mode, tau_ref)
     w_e = n_p * w_M
     ff_d = -w_e * L_s * i_q
     ff_q = w_e * (L_s * i_d + psi_f)
     u_d, u_q = _current_loops(s, g, i_d, i_q, 0.0, i_q_ref, ff_d, ff_q, u_max)
-    _inverse_park_into(u_d, u_q, theta + 0.5 * w_e * T_s, out)
+    out[0], out[1] = inverse_park_jit(u_d, u_q, theta + 0.5 * w_e * T_s)
 
 
 class FocController:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 from numba import njit
 
-SQRT3 = math.sqrt(3.0)
+from fluxtrack.core.transforms import SQRT3, clarke3_jit, inverse_clarke3_jit
 
 
 @njit(cache=True)
@@ -58,13 +58,8 @@ def dead_time_error(i_a, i_b, u_dt, i_band):
     """
     if u_dt == 0.0:
         return 0.0, 0.0
-    i_pa = i_a
-    i_pb = -0.5 * i_a + 0.5 * SQRT3 * i_b
-    i_pc = -0.5 * i_a - 0.5 * SQRT3 * i_b
-    e_a = -u_dt * _sgn(i_pa, i_band)
-    e_b = -u_dt * _sgn(i_pb, i_band)
-    e_c = -u_dt * _sgn(i_pc, i_band)
-    return (2.0 / 3.0) * (e_a - 0.5 * e_b - 0.5 * e_c), (e_b - e_c) / SQRT3
+    i_pa, i_pb, i_pc = inverse_clarke3_jit(i_a, i_b)
+    return clarke3_jit(-u_dt * _sgn(i_pa, i_band), -u_dt * _sgn(i_pb, i_band), -u_dt * _sgn(i_pc, i_band))
 
 
 @njit(cache=True, inline="always")

@@ -31,7 +31,7 @@ The `[input]` table of the service configuration (documented key by key in servi
 Every signal reference may carry `scale` and `sign`: SI value = DBC physical value * scale * sign
 (e.g. a current in mA with inverted sign: scale = 0.001, sign = -1).
 
-Conversions (amplitude-invariant, the project's convention):
+Conversions (amplitude-invariant Clarke, `fluxtrack.core.transforms`):
   phase currents:  i_alpha = i_a, i_beta = (i_a + 2 i_b)/sqrt(3); with c given, i_a, i_b are first
                    made zero-sequence free: i_x - (i_a + i_b + i_c)/3.
   phase voltages:  u_alpha = (2 u_a - u_b - u_c)/3, u_beta = (u_b - u_c)/sqrt(3).
@@ -60,6 +60,7 @@ from types import MappingProxyType
 from typing import Any, Callable, Mapping, Sequence
 
 from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.transforms import clarke, clarke3
 from fluxtrack.dbc import DBC_DIR
 from fluxtrack.dbc.e2e import CounterSupervisor, E2EStatus, RejectKind
 
@@ -68,8 +69,6 @@ DEFAULT_DBCS = (DEFAULT_DBC, DEFAULT_DBC.with_name("fluxtrack_fd.dbc"))
 ALIGN_MODES = ("counter", "timestamp", "arrival")
 CURRENT_KINDS = {"phase": ("a", "b", "c"), "alphabeta": ("alpha", "beta")}
 VOLTAGE_KINDS = {"alphabeta": ("alpha", "beta"), "phase": ("a", "b", "c"), "duty": ("a", "b", "c")}
-_SQRT3 = math.sqrt(3.0)
-_INV_SQRT3 = 1.0 / _SQRT3
 
 
 @dataclass(frozen=True)
@@ -359,16 +358,12 @@ def build_converter(m: InputMapping, slot: Callable[[SignalRef], int]) -> Conver
         c_i, c_g = slot(c["c"]), c["c"].gain
 
         def cur(v: Sequence[float]) -> tuple[float, float]:
-            i_a, i_b, i_c = v[a_i] * a_g, v[b_i] * b_g, v[c_i] * c_g
-            i_0 = (i_a + i_b + i_c) / 3.0
-            i_a -= i_0
-            return (i_a, (i_a + 2.0 * (i_b - i_0)) * _INV_SQRT3)
+            return clarke3(v[a_i] * a_g, v[b_i] * b_g, v[c_i] * c_g)
     else:
         a_i, a_g, b_i, b_g = slot(c["a"]), c["a"].gain, slot(c["b"]), c["b"].gain
 
         def cur(v: Sequence[float]) -> tuple[float, float]:
-            i_a = v[a_i] * a_g
-            return (i_a, (i_a + 2.0 * v[b_i] * b_g) * _INV_SQRT3)
+            return clarke(v[a_i] * a_g, v[b_i] * b_g)
 
     u = m.voltage
     if m.voltage_kind == "alphabeta":
@@ -383,8 +378,7 @@ def build_converter(m: InputMapping, slot: Callable[[SignalRef], int]) -> Conver
         pc_i, pc_g = slot(u["c"]), u["c"].gain
         if m.voltage_kind == "phase":
             def volt(v: Sequence[float]) -> tuple[float, float]:
-                u_a, u_b, u_c = v[pa_i] * pa_g, v[pb_i] * pb_g, v[pc_i] * pc_g
-                return ((2.0 * u_a - u_b - u_c) / 3.0, (u_b - u_c) * _INV_SQRT3)
+                return clarke3(v[pa_i] * pa_g, v[pb_i] * pb_g, v[pc_i] * pc_g)
         else:
             if isinstance(m.u_dc, SignalRef):
                 dc_i, dc_g = slot(m.u_dc), m.u_dc.gain
@@ -392,11 +386,11 @@ def build_converter(m: InputMapping, slot: Callable[[SignalRef], int]) -> Conver
                 dc_i, dc_g = -1, float(m.u_dc)  # type: ignore[arg-type]
 
             def volt(v: Sequence[float]) -> tuple[float, float]:
-                d_a, d_b, d_c = v[pa_i] * pa_g, v[pb_i] * pb_g, v[pc_i] * pc_g
                 u_dc = v[dc_i] * dc_g if dc_i >= 0 else dc_g
-                # (d_x - mean d) * U_DC, then amplitude-invariant Clarke of phase voltages;
-                # the mean cancels in both rows, so it need not be formed.
-                return ((2.0 * d_a - d_b - d_c) / 3.0 * u_dc, (d_b - d_c) * _INV_SQRT3 * u_dc)
+                # (d_x - mean d) * U_DC, then Clarke of the phase voltages: the mean is the
+                # common mode clarke3 drops, so it need not be formed.
+                d_al, d_be = clarke3(v[pa_i] * pa_g, v[pb_i] * pb_g, v[pc_i] * pc_g)
+                return (d_al * u_dc, d_be * u_dc)
 
     def convert(v: Sequence[float]) -> tuple[tuple[float, float], tuple[float, float]]:
         return cur(v), volt(v)

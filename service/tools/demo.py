@@ -51,12 +51,12 @@ from typing import Any
 import numpy as np
 
 from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.transforms import inverse_clarke
 
 DEFAULT_SCENARIO = "im-load-step"
 DEFAULT_DURATION = 2.0
 UDP_CHANNEL = "239.74.163.7"  # IPv4 group, routed on lo inside the namespace only
 TRANSPORTS = ("auto", "netns", "vcan", "virtual")
-_SQRT3 = math.sqrt(3.0)
 
 
 # ------------------------------------------------------------------------------ the CAN path, offline
@@ -109,8 +109,7 @@ class CanPathEstimator:
                 self.published += 1
             w_M, th, psi = self._held
             return replace(e, w_M=w_M, theta_e=th, psi_r_ab=(psi, 0.0))
-        i_a, i_be = s.i_s_ab
-        i_b = 0.5 * (_SQRT3 * i_be - i_a)
+        i_a, i_b = inverse_clarke(*s.i_s_ab)
         if self.fd:
             r = self._through("DRIVE_SAMPLE_FD", self._e_sample.encode_batch(s.seq, [(i_a, i_b, *s.u_s_ab)]), True)
             vals = r.rows[0]

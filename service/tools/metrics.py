@@ -32,6 +32,8 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from fluxtrack.core.transforms import wrap_angle
+
 PARAM_NAMES = ("R_s", "L_s", "J")
 
 
@@ -58,13 +60,6 @@ class MetricConfig:
 # ---------------------------------------------------------------------------------------
 # Elementary metrics
 # ---------------------------------------------------------------------------------------
-
-def wrap_angle(x: np.ndarray | float) -> np.ndarray:
-    """Wrap to (-pi, pi]."""
-    y = np.mod(np.asarray(x, dtype=float) + np.pi, 2.0 * np.pi) - np.pi
-    # mod maps +pi to -pi; the convention is (-pi, pi]
-    return np.where(y <= -np.pi, y + 2.0 * np.pi, y)
-
 
 def rms(e: np.ndarray) -> float:
     """Root mean square over the finite entries (NaN when there are none)."""

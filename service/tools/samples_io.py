@@ -11,7 +11,7 @@ Sample CSV (header row required; columns in any order):
             truth: w_M (rad/s mechanical), w_m (rad/s electrical), theta_e (rad),
             psi_r_alpha, psi_r_beta (Wb), tau_L (N m), R_s (ohm), L_s (H), J (kg m^2)
   Unknown columns are ignored (one note on stderr). Phase currents are turned into
-  alpha/beta with the amplitude-invariant Clarke transform. With i_c given, the
+  alpha/beta with the amplitude-invariant Clarke transform (`fluxtrack.core.transforms`). With i_c given, the
   zero-sequence part (i_a + i_b + i_c) / 3 is removed first (i_alpha = (2 i_a - i_b - i_c)/3,
   i_beta = (i_b - i_c)/sqrt(3), which equals the two-phase formula when the sum is zero);
   a sum larger than 5 % of the peak phase current is reported as a note naming the first
@@ -37,8 +37,8 @@ import numpy as np
 
 from fluxtrack.core.signals import EstimateBatch, EstimatorState, SampleBatch
 from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.transforms import clarke, clarke3
 
-SQRT3 = math.sqrt(3.0)
 DEFAULT_JITTER_TOL = 0.01  # fraction of T_s
 I_SUM_NOTE = 0.05  # fraction of the peak phase current
 
@@ -64,20 +64,6 @@ class Recording:
 
     def __len__(self) -> int:
         return len(self.samples)
-
-
-def clarke(i_a: np.ndarray, i_b: np.ndarray, i_c: np.ndarray | None = None) -> np.ndarray:
-    """Amplitude-invariant Clarke transform -> i_s_ab [N, 2] (A).
-
-    Two phases: i_alpha = i_a, i_beta = (i_a + 2 i_b)/sqrt(3). Three phases: the zero-sequence
-    part is removed first, i_alpha = (2 i_a - i_b - i_c)/3, i_beta = (i_b - i_c)/sqrt(3).
-    """
-    i_a = np.asarray(i_a, dtype=float)
-    i_b = np.asarray(i_b, dtype=float)
-    if i_c is None:
-        return np.column_stack((i_a, (i_a + 2.0 * i_b) / SQRT3))
-    i_c = np.asarray(i_c, dtype=float)
-    return np.column_stack(((2.0 * i_a - i_b - i_c) / 3.0, (i_b - i_c) / SQRT3))
 
 
 def check_timing(t: np.ndarray, T_s: float, jitter_tol: float = DEFAULT_JITTER_TOL,
@@ -175,7 +161,7 @@ def read_csv(path: str | Path, T_s: float, n_p: int, jitter_tol: float = DEFAULT
             note(f"{src}: both i_a/i_b and i_alpha/i_beta given; using i_alpha/i_beta")
     else:
         i_c = c("i_c") if "i_c" in col else None
-        i_s_ab = clarke(c("i_a"), c("i_b"), i_c)
+        i_s_ab = np.column_stack(clarke(c("i_a"), c("i_b")) if i_c is None else clarke3(c("i_a"), c("i_b"), i_c))
         if i_c is not None:
             s = np.abs(c("i_a") + c("i_b") + i_c)
             peak = max(float(np.max(np.abs(np.c_[c("i_a"), c("i_b"), i_c]))), 1e-9)
@@ -397,7 +383,7 @@ def read_can_log(path: str | Path, T_s: float, n_p: int, drive_id: int = 0,
     k0 = int(ks[0])
     vals = np.array([samples[int(k)] for k in ks], dtype=float)
     t = (ks - k0) * T_s
-    i_s_ab = clarke(vals[:, 0], vals[:, 1])
+    i_s_ab = np.column_stack(clarke(vals[:, 0], vals[:, 1]))
     u_s_ab = np.ascontiguousarray(vals[:, 2:4])
     pos = {int(k): j for j, k in enumerate(ks)}
 

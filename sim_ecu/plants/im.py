@@ -49,6 +49,7 @@ import numpy as np
 from numba import njit
 
 from fluxtrack.core.machines import ImParams
+from fluxtrack.core.transforms import wrap_angle_jit
 from fluxtrack.sim_ecu.plants.rk4 import make_rk4_step
 from fluxtrack.sim_ecu.plants.wrapper import PlantWrapper
 
@@ -172,14 +173,6 @@ def derivative(x, u, p, imposed, dx):
     dx[X_THETA_M] = x[X_W_M]
 
 
-@njit(cache=True)
-def wrap_angle(a):
-    """Wrap to (-pi, pi]."""
-    if -math.pi < a <= math.pi:
-        return a
-    return a - 2.0 * math.pi * math.ceil((a - math.pi) / (2.0 * math.pi))
-
-
 _rk4 = make_rk4_step(derivative)
 
 
@@ -190,7 +183,7 @@ def step(x, u, p, T_s, n_sub, imposed, work):
     work: preallocated (5, N_STATES) scratch array (no allocation here).
     """
     _rk4(x, u, p, T_s, n_sub, imposed, work)
-    x[X_THETA_M] = wrap_angle(x[X_THETA_M])
+    x[X_THETA_M] = wrap_angle_jit(x[X_THETA_M])
 
 
 @njit(cache=True)

@@ -24,7 +24,7 @@ import numpy as np
 from numba import njit
 
 from fluxtrack.core.machines import PmsmParams
-from fluxtrack.sim_ecu.plants.im import wrap_angle
+from fluxtrack.core.transforms import wrap_angle_jit
 from fluxtrack.sim_ecu.plants.rk4 import make_rk4_step
 from fluxtrack.sim_ecu.plants.wrapper import PlantWrapper
 
@@ -78,14 +78,14 @@ _rk4 = make_rk4_step(derivative)
 def step(x, u, p, T_s, n_sub, imposed, work):
     """Advance x in place over T_s with u held: RK4 (plants.rk4), n_sub sub-steps; work is (5, N_STATES)."""
     _rk4(x, u, p, T_s, n_sub, imposed, work)
-    x[X_THETA_M] = wrap_angle(x[X_THETA_M])
+    x[X_THETA_M] = wrap_angle_jit(x[X_THETA_M])
 
 
 @njit(cache=True)
 def observe(x, p, out):
     """Outputs: [i_alpha, i_beta, psi_alpha, psi_beta (magnet flux psi_f on the rotor axis),
     w_M, theta_M, theta_e, tau_M]."""
-    th = wrap_angle(p[P_N_P] * x[X_THETA_M])
+    th = wrap_angle_jit(p[P_N_P] * x[X_THETA_M])
     s = math.sin(th)
     c = math.cos(th)
     out[O_I_A] = x[X_I_A]

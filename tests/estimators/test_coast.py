@@ -11,7 +11,7 @@ from fluxtrack.core.signals import EstimatorState, Sample, SampleBatch
 from fluxtrack.estimators.im.filters import ImEkf, ImStf, ImStfPso
 from fluxtrack.estimators.im.tuning import default_im_tuning, with_changes
 from fluxtrack.estimators.pmsm.ekf import PmsmEkf, PmsmEkfMech
-from fluxtrack.estimators.pmsm.model import wrap_angle
+from fluxtrack.core.transforms import wrap_angle
 from fluxtrack.sim_ecu.drive import run
 from fluxtrack.sim_ecu.scenario import load_scenario
 

@@ -7,6 +7,7 @@ import can
 import numpy as np
 import pytest
 
+from fluxtrack.core.transforms import inverse_clarke
 from fluxtrack.tools import replay, samples_io
 from fluxtrack.cli import main
 from fluxtrack.tools.closed_loop import run_closed_loop
@@ -74,10 +75,8 @@ def test_trajectory_to_csv_replays_within_its_print_precision(im_case, tmp_path)
 
 def _can_frames(codec, r, fd: bool):
     """Frames of a sim run as the sim ECU sends them: DRIVE_SAMPLE(_FD), DRIVE_ENCODER, SIM_TRUTH."""
-    from fluxtrack.tools.samples_io import SQRT3
-
     i_al, i_be = r.meas["i_s_ab"][:, 0], r.meas["i_s_ab"][:, 1]
-    i_a, i_b = i_al, 0.5 * (-i_al + SQRT3 * i_be)
+    i_a, i_b = inverse_clarke(i_al, i_be)
     enc_s = codec.encoder("DRIVE_SAMPLE_FD" if fd else "DRIVE_SAMPLE")
     enc_e = codec.encoder("DRIVE_ENCODER")
     enc_t = codec.encoder("SIM_TRUTH")
@@ -221,10 +220,8 @@ def test_cli_writes_estimates_and_notes_unknown_columns(im_case, tmp_path, capsy
 def test_cli_i_a_i_b_and_alpha_beta_inputs_give_the_same_estimates(pmsm_case, tmp_path):
     sc, machine = pmsm_case
     r = run_closed_loop(sc, "pmsm-ekf", "sensored", duration=0.05)
-    from fluxtrack.tools.samples_io import SQRT3
-
     i_al, i_be = r.meas["i_s_ab"][:, 0], r.meas["i_s_ab"][:, 1]
-    i_b = 0.5 * (-i_al + SQRT3 * i_be)
+    i_b = inverse_clarke(i_al, i_be)[1]
     for name, cols in (("ab.csv", (i_al, i_be)), ("ph.csv", (i_al, i_b))):
         hdr = "t,i_alpha,i_beta" if name == "ab.csv" else "t,i_a,i_b"
         np.savetxt(tmp_path / name, np.column_stack([r.t, *cols, r.meas["u_s_ab"]]), delimiter=",",

@@ -24,7 +24,8 @@ from numba import njit
 
 from fluxtrack.estimators.pmsm.disturbance import (DOB_DELTA, DOB_SIZE, MECH_SIZE, MECH_TAU, dob_reset,
                                                    dob_step, mech_reset, mech_step)
-from fluxtrack.estimators.pmsm.model import N_X, transition, wrap_angle
+from fluxtrack.core.transforms import wrap_angle_jit as wrap_angle
+from fluxtrack.estimators.pmsm.model import N_X, transition
 
 # --- config ---------------------------------------------------------------------------------
 C_R_S, C_L_S, C_PSI_F, C_N_P, C_J, C_B, C_T_S, C_METHOD = 0, 1, 2, 3, 4, 5, 6, 7

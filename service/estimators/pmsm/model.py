@@ -39,20 +39,14 @@ import math
 import numpy as np
 from numba import njit
 
+from fluxtrack.core.transforms import wrap_angle_jit
+
 EULER = 0
 EXACT = 1
 METHODS: dict[str, int] = {"euler": EULER, "exact": EXACT}
 
 N_X = 5  # state size
 I_A, I_B, W_E, TH_E, D_R = 0, 1, 2, 3, 4
-
-
-@njit(cache=True, nogil=True, inline="always")
-def wrap_angle(theta: float) -> float:
-    """Wrap an angle (rad) to (-pi, pi]."""
-    if -math.pi < theta <= math.pi:
-        return theta
-    return theta - 2.0 * math.pi * math.ceil((theta - math.pi) / (2.0 * math.pi))
 
 
 @njit(cache=True, nogil=True)
@@ -114,7 +108,7 @@ def transition(x: np.ndarray, u_a: float, u_b: float, R_s: float, L_s: float, ps
     F[3, 3] = 1.0
     F[4, 4] = 1.0
     x_out[W_E] = w
-    x_out[TH_E] = wrap_angle(th + w * T_s)
+    x_out[TH_E] = wrap_angle_jit(th + w * T_s)
     x_out[D_R] = x[D_R]
     if method == EULER:
         c = psi_f / L_s

@@ -57,7 +57,8 @@ def bench_guard(n: int = 20000, repeats: int = 7, encoder: bool = True, chunk: i
     from fluxtrack.runtime.loop import Service
     from fluxtrack.runtime.bus_guard import BusGuard
     from fluxtrack.runtime.config import apply_overrides, load_config
-    from fluxtrack.tools.faults.harness import SQRT3, trajectory
+    from fluxtrack.core.transforms import inverse_clarke
+    from fluxtrack.tools.faults.harness import trajectory
 
     warm = 2000  # samples before the first one fed: the filter is converged by then
     total = 3 * n * repeats + n
@@ -82,8 +83,7 @@ def bench_guard(n: int = 20000, repeats: int = 7, encoder: bool = True, chunk: i
                 data = enc_w.encode(tr.w_M_enc[j], tr.theta_M_enc[j])
                 m = can.Message(arbitration_id=fid_w, data=data, is_extended_id=False, timestamp=0.0)
                 items.append((fid_w, data, False, 0.0, m, False))
-            ia, ib_ = tr.i_s_ab[j]
-            data = enc.encode(ia, 0.5 * (-ia + SQRT3 * ib_), tr.u_s_ab[j, 0], tr.u_s_ab[j, 1])
+            data = enc.encode(*inverse_clarke(*tr.i_s_ab[j]), tr.u_s_ab[j, 0], tr.u_s_ab[j, 1])
             m = can.Message(arbitration_id=fid, data=data, is_extended_id=False, timestamp=0.0)
             items.append((fid, data, False, 0.0, m, False))
         per = 2 if encoder else 1  # frames per sample

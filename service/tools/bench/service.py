@@ -112,6 +112,7 @@ def _frames(n: int, fd: bool) -> list[tuple[int, bytes, bool]]:
     """n samples of a running IM as DRIVE_SAMPLE(_FD) frames: one continuous sim ECU trajectory
     (im-load-step, up to its 4 s = 40000 samples; repeated beyond, which the estimator sees as a
     jump)."""
+    from fluxtrack.core.transforms import inverse_clarke
     from fluxtrack.dbc.codec import Codec
     from fluxtrack.sim_ecu.drive import run
     from fluxtrack.sim_ecu.scenario import load_scenario
@@ -119,7 +120,7 @@ def _frames(n: int, fd: bool) -> list[tuple[int, bytes, bool]]:
     sc = load_scenario("im-load-step")
     tr = run(sc.shortened(min(sc.duration, max(1.0, (n + 10) * sc.T_s))))
     i_al, i_be, u = tr.i_s_ab[:, 0], tr.i_s_ab[:, 1], tr.u_s_ab
-    i_b = 0.5 * (-i_al + math.sqrt(3) * i_be)
+    i_b = inverse_clarke(i_al, i_be)[1]
     codec = Codec.load(0)
     rows = [(i_al[k % len(tr)], i_b[k % len(tr)], u[k % len(tr), 0], u[k % len(tr), 1]) for k in range(n)]
     if not fd:

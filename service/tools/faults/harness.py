@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import functools
 import itertools
-import math
 import sys
 import threading
 import time
@@ -19,9 +18,9 @@ from typing import Any, Callable, Iterable
 
 import can
 
+from fluxtrack.core.transforms import inverse_clarke
 from fluxtrack.runtime.publish.base import Publisher, StatusSnapshot
 
-SQRT3 = math.sqrt(3.0)
 _ids = itertools.count()
 
 
@@ -42,8 +41,7 @@ def sample_payloads(tr, indices: Iterable[int], drive_id: int = 0) -> list[tuple
     i_al, i_be, u = tr.i_s_ab[:, 0], tr.i_s_ab[:, 1], tr.u_s_ab
     out = []
     for k in indices:
-        i_b = 0.5 * (-i_al[k] + SQRT3 * i_be[k])
-        out.append((k, enc.frame_id, enc.encode(i_al[k], i_b, u[k, 0], u[k, 1])))
+        out.append((k, enc.frame_id, enc.encode(*inverse_clarke(i_al[k], i_be[k]), u[k, 0], u[k, 1])))
     return out
 
 

@@ -28,8 +28,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-SQRT3 = 3.0 ** 0.5
-
+from fluxtrack.core.transforms import clarke, inverse_clarke
 from fluxtrack.runtime.health import HealthGuard, HealthConfig
 
 
@@ -160,13 +159,13 @@ def bench_health(n: int = 20000, repeats: int = 5, algorithm: str = "stf") -> di
     codec = Codec.load(0)
     enc_in = codec.encoder("DRIVE_SAMPLE")
     fid = enc_in.frame_id
-    frames = [enc_in.encode(s.i_s_ab[0], (SQRT3 * s.i_s_ab[1] - s.i_s_ab[0]) / 2, *s.u_s_ab) for s in samples]
+    frames = [enc_in.encode(*inverse_clarke(*s.i_s_ab), *s.u_s_ab) for s in samples]
     enc_out = codec.encoder("EST_STATE").encode
 
     def pipeline(step, decode, lo, hi):
         for k in range(lo, hi):
             v = decode(fid, frames[k], False)[1]
-            e = step(Sample(k * T_s, k, (v[0], (v[0] + 2.0 * v[1]) / SQRT3), (v[2], v[3]), samples[k].w_M_meas))
+            e = step(Sample(k * T_s, k, clarke(v[0], v[1]), (v[2], v[3]), samples[k].w_M_meas))
             enc_out(e.w_M, e.theta_e, e.psi_r)
 
     def direct(step, decode, lo, hi):

@@ -34,7 +34,8 @@ import can
 from can.interfaces.virtual import VirtualBus
 import numpy as np
 
-from fluxtrack.tools.faults.harness import SQRT3, trajectory
+from fluxtrack.core.transforms import inverse_clarke
+from fluxtrack.tools.faults.harness import trajectory
 
 _PAGE = os.sysconf("SC_PAGE_SIZE")
 
@@ -99,7 +100,7 @@ def soak(n: int = 10_000_000, check_every: int = 10_000, rss_points: int = 10, w
     fid = enc.frame_id
     encode = enc.encode
     i_al = tr.i_s_ab[:, 0].tolist()
-    i_b = (0.5 * (-tr.i_s_ab[:, 0] + SQRT3 * tr.i_s_ab[:, 1])).tolist()
+    i_b = inverse_clarke(tr.i_s_ab[:, 0], tr.i_s_ab[:, 1])[1].tolist()
     u_a, u_b = tr.u_s_ab[:, 0].tolist(), tr.u_s_ab[:, 1].tolist()
     L = len(i_al)
     handler = svc._handlers[fid]

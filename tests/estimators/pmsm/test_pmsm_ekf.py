@@ -7,7 +7,7 @@ import pytest
 
 from fluxtrack.core.signals import EstimatorState, Sample, SampleBatch
 from fluxtrack.estimators.pmsm.ekf import PmsmEkf, PmsmEkfMech
-from fluxtrack.estimators.pmsm.model import wrap_angle
+from fluxtrack.core.transforms import wrap_angle
 from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.machines import ImParams, PmsmParams, Rating
 from fluxtrack.sim_ecu.foc import Feedback, FocController

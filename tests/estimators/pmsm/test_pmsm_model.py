@@ -8,7 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
-from fluxtrack.estimators.pmsm.model import f_continuous, jacobian_continuous, transition_py, wrap_angle
+from fluxtrack.core.transforms import wrap_angle
+from fluxtrack.estimators.pmsm.model import f_continuous, jacobian_continuous, transition_py
 from fluxtrack.core.machines import PmsmParams
 
 P = PmsmParams(n_p=2, R_s=2.875, L_s=0.0085, psi_f=0.175, J=0.003)
@@ -110,20 +111,7 @@ def test_exact_step_matches_the_ode_and_euler_does_not(x0):
         assert np.abs(eu[:2] - ref[:2]).max() > 1e3 * np.abs(ex[:2] - ref[:2]).max()
 
 
-@settings(max_examples=200, deadline=None)
-@given(st.floats(-1e4, 1e4))
-def test_wrap_angle_range_and_equivalence(a):
-    w = wrap_angle(a)
-    assert -math.pi < w <= math.pi
-    assert math.cos(w) == pytest.approx(math.cos(a), abs=1e-9)
-    assert math.sin(w) == pytest.approx(math.sin(a), abs=1e-9)
-
-
-def test_wrap_angle_boundaries():
-    assert wrap_angle(math.pi) == math.pi
-    assert wrap_angle(-math.pi) == pytest.approx(math.pi)
-    assert wrap_angle(3 * math.pi) == pytest.approx(math.pi)
-    assert wrap_angle(-0.5) == -0.5
+def test_a_step_across_pi_wraps():
     # a step across +pi lands just above -pi
     x1, _ = transition_py(np.array([0.0, 0.0, 1000.0, math.pi - 0.05]), (0.0, 0.0), P, T_S, "exact")
     assert x1[3] == pytest.approx(math.pi - 0.05 + 0.1 - 2 * math.pi)
