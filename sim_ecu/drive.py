@@ -25,7 +25,7 @@ import numpy as np
 from numba import njit
 
 from fluxtrack.core.machines import ImParams, MachineParams
-from fluxtrack.core.transforms import inverse_clarke, wrap_angle
+from fluxtrack.core.transforms import clarke, inverse_clarke, wrap_angle
 from fluxtrack.sim_ecu import foc as _foc
 from fluxtrack.sim_ecu.foc import Feedback, derive_gains, gain_vector
 from fluxtrack.sim_ecu.inverter import Inverter, apply_into
@@ -88,14 +88,13 @@ def phase_sensors(i_alpha: float, i_beta: float, sen, n_a: float, n_b: float) ->
     """Measured (i_alpha, i_beta) (A) of the true current through the two phase sensors (a, b):
     gain error, offset, gaussian noise (standard normals n_a, n_b), quantisation; phase c is
     -a - b (amplitude-invariant Clarke)."""
-    i_pa = i_alpha
-    i_pb = -0.5 * i_alpha + 0.5 * SQRT3 * i_beta
+    i_pa, i_pb = inverse_clarke(i_alpha, i_beta)
     m_a = (1.0 + sen.gain[0]) * i_pa + sen.offset[0] + sen.sigma * n_a
     m_b = (1.0 + sen.gain[1]) * i_pb + sen.offset[1] + sen.sigma * n_b
     if sen.lsb > 0.0:
         m_a = round(m_a / sen.lsb) * sen.lsb
         m_b = round(m_b / sen.lsb) * sen.lsb
-    return m_a, (m_a + 2.0 * m_b) / SQRT3
+    return clarke(m_a, m_b)
 
 
 class DriveSimulation:
