@@ -32,8 +32,6 @@ KIND_OF_CODE: dict[int, E2EStatus | RejectKind | None] = {**STATUS_OF_CODE, NOT_
 """Result code -> E2EStatus (accepted), RejectKind (rejected) or None (NOT_BATCHED)."""
 
 R_BAD_CRC = _REJECT[RejectKind.BAD_CRC]
-R_REPEATED = _REJECT[RejectKind.REPEATED]
-R_WRONG_SEQUENCE = _REJECT[RejectKind.WRONG_SEQUENCE]
 R_BAD_LENGTH = _REJECT[RejectKind.BAD_LENGTH]
 R_UNKNOWN_ID = _REJECT[RejectKind.UNKNOWN_ID]
 R_FOREIGN_DRIVE = _REJECT[RejectKind.FOREIGN_DRIVE]
@@ -61,19 +59,14 @@ def crc8_table() -> np.ndarray:
 CRC8_TABLE = crc8_table()
 
 
-@njit(cache=True)
-def crc_p01_rows(data: np.ndarray, lengths: np.ndarray, data_ids: np.ndarray, table: np.ndarray) -> np.ndarray:
-    """P01 CRC of each row of data[N, W] (bytes 1..lengths[i]-1) for data_ids[i] (uint8[N])."""
-    n = data.shape[0]
-    out = np.empty(n, np.uint8)
-    for i in range(n):
-        d = data_ids[i]
-        c = table[d & 0xFF]
-        c = table[c ^ ((d >> 8) & 0xFF)]
-        for j in range(1, lengths[i]):
-            c = table[c ^ data[i, j]]
-        out[i] = c
-    return out
+@njit(cache=True, inline="always")
+def crc_p01(row: np.ndarray, length: int, data_id: int, table: np.ndarray) -> int:
+    """P01 CRC of row[1:length] for `data_id` (what decode_frames compares with row[0])."""
+    c = table[data_id & 0xFF]
+    c = table[c ^ ((data_id >> 8) & 0xFF)]
+    for j in range(1, length):
+        c = table[c ^ row[j]]
+    return c
 
 
 # The counter rules: the reference function itself, compiled (one implementation).
@@ -107,12 +100,7 @@ def decode_frames(frame_ids, data, lengths, is_fd, by_wire, by_base, msg_len, ms
         if lengths[i] != length:
             kind[i] = R_BAD_LENGTH
             continue
-        d = msg_data_id[m]
-        crc = table[d & 0xFF]
-        crc = table[crc ^ ((d >> 8) & 0xFF)]
-        for j in range(1, length):
-            crc = table[crc ^ data[i, j]]
-        if crc != data[i, 0]:
+        if crc_p01(data[i], length, msg_data_id[m], table) != data[i, 0]:
             kind[i] = R_BAD_CRC
             continue
         n_rows_valid = -1

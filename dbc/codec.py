@@ -548,7 +548,6 @@ if status.__class__ is _RejectKind:
 return _new(_D, ({name!r}, {values}, c, lost, status, {rows}))
 """
 _SHARED = ("_check", "_crc8", "_from_bytes", "_new", "_D", "_bytearray", "_len", "OK", "_RejectKind")
-_PER_MESSAGE = ("sup", "reject", "reject_format", "reject_count", "reject_seq", "_unpack")
 
 
 def _indent(src: str, n: int) -> str:

@@ -543,28 +543,3 @@ class SimEcu:
             a = np.asarray(self._lat)
             sm.latency_p50_s = float(np.percentile(a, 50))
             sm.latency_p99_s = float(np.percentile(a, 99))
-
-
-def bench_ecu_loop(n: int = 20000, batch: int = 5, repeats: int = 3) -> dict[str, float]:
-    """Median microseconds per sample of the ECU loop (clock fast, sensored) over a `virtual` bus
-    with nobody listening: classic (`classic_sample_us`) and FD batches of `batch`
-    (`fd_sample_us`). The 10 kHz real-time budget is 100 us per sample."""
-    import statistics
-
-    from fluxtrack.sim_ecu.scenario import load_scenario
-
-    sc = load_scenario("im-load-step")
-    sc = sc.shortened(n * sc.T_s)
-    out: dict[str, float] = {}
-    for label, fd, b in (("classic", False, 1), ("fd", True, batch)):
-        times = []
-        for _ in range(repeats):
-            bus = can.Bus(interface="virtual", channel=f"bench-ecu-{label}", receive_own_messages=False, fd=fd)
-            try:
-                ecu = SimEcu(sc, bus, EcuConfig(fd=fd, batch=b))
-                summ = ecu.run()
-                times.append(summ.wall_s / summ.samples * 1e6)
-            finally:
-                bus.shutdown()
-        out[f"{label}_sample_us"] = statistics.median(times)
-    return out

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import logging
 import sys
-import time
 from typing import Any
 
 LOGGER_NAME = "fluxtrack.serve"
@@ -72,5 +71,3 @@ def flush(log: logging.Logger) -> None:
         h.flush()
 
 
-def monotonic_s() -> float:
-    return time.monotonic()

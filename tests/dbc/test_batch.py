@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
-from fluxtrack.dbc.batch import CRC8_TABLE, KIND_OF_CODE, NOT_BATCHED, crc_p01_rows
+from fluxtrack.dbc.batch import CRC8_TABLE, KIND_OF_CODE, NOT_BATCHED, crc_p01
 from fluxtrack.dbc.codec import Codec, Decoded, RejectKind
 
 CODE_OF = {v: k for k, v in KIND_OF_CODE.items()}
@@ -23,7 +23,7 @@ def test_crc_table_kernel_is_autosar_e2e_bit_for_bit() -> None:
         buf = bytearray(data[i, :lengths[i]].tobytes())
         e2e_p01_protect(buf, int(ids[i]), increment_counter=False)
         ref[i] = buf[0]
-    got = crc_p01_rows(data, lengths, ids, CRC8_TABLE)
+    got = np.array([crc_p01(data[i], lengths[i], ids[i], CRC8_TABLE) for i in range(n)], np.uint8)  # the kernel's CRC
     assert np.array_equal(got, ref)
     # and the check: random byte 0 (mostly wrong) and the right one, counters other than 15
     for i in range(n):

@@ -69,8 +69,6 @@ HEUN = 1
 EXACT = 2
 DISCRETISATIONS: dict[str, int] = {"euler": EULER, "heun": HEUN, "exact": EXACT}
 
-STATE_NAMES_5 = ("i_alpha", "i_beta", "psi_alpha", "psi_beta", "w_m")
-STATE_NAMES_6 = STATE_NAMES_5 + ("tau_L",)
 
 
 def pack_params(params: ImParams, T_s: float) -> np.ndarray:

@@ -50,40 +50,6 @@ I_A, I_B, W_E, TH_E, D_R = 0, 1, 2, 3, 4
 
 
 @njit(cache=True, nogil=True)
-def f_continuous(x: np.ndarray, u_a: float, u_b: float, R_s: float, L_s: float, psi_f: float,
-                 out: np.ndarray) -> None:
-    """dx/dt of the continuous model into `out` (A/s, A/s, rad/s^2, rad/s, ohm/s)."""
-    w, th = x[W_E], x[TH_E]
-    R_s = R_s + x[D_R]
-    out[0] = (-R_s * x[I_A] + w * psi_f * math.sin(th) + u_a) / L_s
-    out[1] = (-R_s * x[I_B] - w * psi_f * math.cos(th) + u_b) / L_s
-    out[2] = 0.0
-    out[3] = w
-    out[4] = 0.0
-
-
-@njit(cache=True, nogil=True)
-def jacobian_continuous(x: np.ndarray, R_s: float, L_s: float, psi_f: float, A: np.ndarray) -> None:
-    """The continuous Jacobian A = df/dx (5x5) into `A`."""
-    w, th = x[W_E], x[TH_E]
-    a = (R_s + x[D_R]) / L_s
-    c = psi_f / L_s
-    s, co = math.sin(th), math.cos(th)
-    for i in range(N_X):
-        for j in range(N_X):
-            A[i, j] = 0.0
-    A[0, 0] = -a
-    A[0, 2] = c * s
-    A[0, 3] = c * w * co
-    A[1, 1] = -a
-    A[1, 2] = -c * co
-    A[1, 3] = c * w * s
-    A[3, 2] = 1.0
-    A[0, 4] = -x[I_A] / L_s
-    A[1, 4] = -x[I_B] / L_s
-
-
-@njit(cache=True, nogil=True)
 def transition(x: np.ndarray, u_a: float, u_b: float, R_s: float, L_s: float, psi_f: float,
                T_s: float, method: int, R_min: float, R_max: float, x_out: np.ndarray,
                F: np.ndarray) -> None:
@@ -154,22 +120,3 @@ def transition(x: np.ndarray, u_a: float, u_b: float, R_s: float, L_s: float, ps
     if not limited:
         F[0, 4] = d_R_a
         F[1, 4] = d_R_b
-
-
-def transition_py(x_in_, u_ab, params, T_s: float, method: str = "exact", R_min: float = 0.0,
-                  R_max: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
-    """Convenience wrapper (allocates): (x_next, F) for a `PmsmParams`; x of 4 (dR_s = 0) or 5."""
-    x_in = np.asarray(x_in_, dtype=np.float64)
-    x = np.zeros(N_X)
-    x[: x_in.shape[0]] = x_in
-    x_out = np.empty(N_X)
-    F = np.empty((N_X, N_X))
-    transition(x, float(u_ab[0]), float(u_ab[1]), params.R_s, params.L_s, params.psi_f, T_s,
-               METHODS[method], R_min, R_max, x_out, F)
-    return x_out, F
-
-
-def electrical_torque(i_s_ab, theta_e: float, n_p: int, psi_f: float) -> float:
-    """tau_M = 1.5 n_p psi_f i_q (N m), i_q = -i_alpha sin theta_e + i_beta cos theta_e."""
-    i_q = -i_s_ab[0] * math.sin(theta_e) + i_s_ab[1] * math.cos(theta_e)
-    return 1.5 * n_p * psi_f * i_q

@@ -26,7 +26,6 @@ that only the supervision's reaction is measured.
 from __future__ import annotations
 
 import itertools
-import math
 import random
 from dataclasses import dataclass
 from typing import Callable, Iterable, Sequence
@@ -472,5 +471,3 @@ def fmt_rate(k: int, n: int) -> str:
     return f"{100.0 * k / n:.4f} % [{100.0 * lo:.4f}, {100.0 * hi:.4f}]" if n else "-"
 
 
-def log2_or_none(p: float) -> float | None:
-    return math.log2(p) if p > 0 else None
