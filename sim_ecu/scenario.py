@@ -80,6 +80,7 @@ from typing import Any
 import numpy as np
 
 from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.schema import REQUIRED, Key, Table
 from fluxtrack.core.machines import (ImParams, MachineParams, builtin_machine_dir, load_machine,
                                      machine_from_dict, read_toml)
 from fluxtrack.sim_ecu.foc import OVERRIDABLE, derive_gains
@@ -291,155 +292,167 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         raise ConfigError(f"{path}: invalid scenario ({type(exc).__name__}: {exc})") from None
 
 
-_TOP = {"scenario", "machine", "rating", "initial", "speed", "load", "parameter_steps", "noise",
-        "controller", "segments", "parameter_ramps", "parameter_file", "saturation", "sensors"}
-_SCENARIO_KEYS = {"name", "description", "machine", "T_s", "duration", "U_DC", "seed", "feedback",
-                  "mechanics", "n_sub"}
+SCENARIO_FILE = Table("scenario file", (
+    Key("scenario", "table", {}, "the run"),
+    Key("machine", "table", None, "an inline machine (instead of scenario.machine)"),
+    Key("rating", "table", None, "the inline machine's rating"),
+    Key("initial", "table", {}, "initial state"),
+    Key("speed", "table", REQUIRED, "w_M reference profile"),
+    Key("load", "table", {}, "load torque profile"),
+    Key("parameter_steps", "list", [], "true plant parameter jumps", expect="an array of tables [[parameter_steps]]"),
+    Key("parameter_ramps", "list", [], "true plant parameter drifts", expect="an array of tables [[parameter_ramps]]"),
+    Key("parameter_file", "table", {}, "the drive's parameter file against the plant (factors)"),
+    Key("saturation", "table", None, "IM plant main-flux saturation"),
+    Key("sensors", "table", None, "phase-current sensor model"),
+    Key("noise", "table", {}, "sensor noise and inverter error"),
+    Key("controller", "table", {}, "FOC gain overrides"),
+    Key("segments", "table", {}, "named metric windows [t0, t1]"),
+), doc_keys=False, document=True)
+SCENARIO = Table("scenario", (
+    Key("name", "str", None, "name (default: the file name)"),
+    Key("description", "str", "", "one line"),
+    Key("machine", "str", None, "shipped machine name or machine TOML path", expect="a name or path"),
+    Key("T_s", "float", None, "sample period (overrides the machine file's)", unit="s", gt=0, lt=1),
+    Key("duration", "float", REQUIRED, "simulated time", unit="s", gt=0),
+    Key("U_DC", "float", REQUIRED, "DC-link voltage", unit="V", gt=0),
+    Key("seed", "int", 0, "noise seed", ge=0),
+    Key("feedback", "str", "sensored", "default control feedback", choices=("sensored", "estimator")),
+    Key("mechanics", "str", "dynamic", "imposed: a dynamometer holds w_M", choices=("dynamic", "imposed")),
+    Key("n_sub", "int", 4, "RK4 sub-steps per sample", ge=1, le=100),
+), doc_keys=False)
+INITIAL = Table("initial", (
+    Key("w_M", "float", 0.0, "initial speed", unit="rad/s"),
+    Key("theta_M", "float", 0.0, "initial angle", unit="rad"),
+    Key("premagnetise", "bool", False, "IM: start at rotor flux psi_ref"),
+), doc_keys=False)
+_PROFILE = (
+    Key("initial", "float", 0.0, "value from t = 0"),
+    Key("steps", "list", [], "[{ t, value }]", expect="an array of tables"),
+    Key("ramps", "list", [], "[{ t0, t1, value }], linear from the value held at t0", expect="an array of tables"),
+)
+SPEED = Table("speed", _PROFILE, doc_keys=False)
+LOAD = Table("load", (*_PROFILE, Key("k_w", "float", 0.0, "speed-proportional load", unit="N m s/rad", ge=0)),
+             doc_keys=False)
+STEP = Table("step", (Key("t", "float", REQUIRED, unit="s", ge=0), Key("value", "float", REQUIRED)), doc_keys=False)
+RAMP = Table("ramp", (Key("t0", "float", REQUIRED, unit="s", ge=0), Key("t1", "float", REQUIRED, unit="s", ge=0),
+                      Key("value", "float", REQUIRED)), doc_keys=False)
+PARAMETER_STEP = Table("parameter step", (
+    Key("param", "str", REQUIRED, "the plant parameter"),
+    Key("t", "float", REQUIRED, "when", unit="s", ge=0),
+    Key("factor", "float", REQUIRED, "x its initial value", gt=0),
+), doc_keys=False)
+PARAMETER_RAMP = Table("parameter ramp", (
+    Key("param", "str", REQUIRED, "the plant parameter"),
+    Key("t0", "float", REQUIRED, "start", unit="s", ge=0),
+    Key("t1", "float", REQUIRED, "end", unit="s", ge=0),
+    Key("factor", "float", REQUIRED, "x its initial value at t1", gt=0),
+), doc_keys=False)
+SATURATION = Table("saturation", (
+    Key("a_pu", "float", SAT_A_PU_DEFAULT, "a x the rated stator flux", gt=0),
+    Key("b", "float", SAT_B_DEFAULT, "exponent", gt=0),
+), doc_keys=False)
+SENSORS = Table("sensors", (
+    Key("noise", "float", 0.0, "gaussian sigma, per unit of i_n", ge=0),
+    Key("offset", "list", [0.0, 0.0], "offsets of phases a, b, per unit of i_n", expect="[phase a, phase b] numbers"),
+    Key("gain", "list", [0.0, 0.0], "gain errors of phases a, b, per unit", expect="[phase a, phase b] numbers"),
+    Key("bits", "int", 0, "ADC resolution (0: no quantisation)", ge=0, le=24),
+    Key("full_scale", "float", 2.0, "ADC range +- full_scale x i_n", gt=0),
+), doc_keys=False)
+NOISE = Table("noise", (
+    Key("i_sigma", "float", 0.0, "gaussian current-sensor noise", unit="A", ge=0),
+    Key("i_lsb", "float", 0.0, "current quantisation step (0: none)", unit="A", ge=0),
+    Key("dead_time_voltage", "float", 0.0, "dead-time voltage error per phase", unit="V", ge=0),
+    Key("dead_time_band", "float", 0.0, "linear zone of the dead-time sign", unit="A", ge=0),
+    Key("tau_L_sigma", "float", 0.0, "white load-torque noise per sample", unit="N m", ge=0),
+    Key("dead_time_compensation", "float", 0.0, "dead-time voltage the inverter adds back", unit="V", ge=0),
+), doc_keys=False)
+CONTROLLER = Table("controller", tuple(
+    Key(name, "bool", None) if name == "anti_windup" else Key(name, "float", None, ge=0) for name in OVERRIDABLE
+), doc="FOC overrides (fluxtrack.sim_ecu.foc.FocGains)", doc_keys=False)
 
 
-def _table(data: dict, key: str, where: str = "") -> dict:
-    v = data.get(key, {})
-    if not isinstance(v, dict):
-        raise ConfigError(f"{where}{key}: expected a table")
-    return v
-
-
-def _check_keys(table: dict, allowed: set[str] | tuple[str, ...], where: str) -> None:
-    unknown = sorted(set(table) - set(allowed))
-    if unknown:
-        raise ConfigError(f"unknown key {unknown[0]!r} in [{where}] (allowed: {', '.join(sorted(allowed))})")
-
-
-def _num(table: dict, key: str, where: str, default: float | None = None, *, lo: float | None = None,
-         positive: bool = False) -> float:
-    if key not in table:
-        if default is None:
-            raise ConfigError(f"[{where}] missing key {key!r}")
-        return float(default)
-    v = table[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ConfigError(f"{where}.{key} must be a finite number, got {v!r}")
-    if positive and not v > 0:
-        raise ConfigError(f"{where}.{key} must be > 0, got {v!r}")
-    if lo is not None and v < lo:
-        raise ConfigError(f"{where}.{key} must be >= {lo}, got {v!r}")
-    return float(v)
-
-
-def _profile(table: dict, where: str, extra: set[str] = frozenset()) -> Profile:
-    _check_keys(table, {"initial", "steps", "ramps"} | set(extra), where)
-    initial = _num(table, "initial", where, 0.0)
+def _profile(table: dict, where: str, schema: Table = SPEED) -> tuple[Profile, dict]:
+    v = schema.check(table, where)
     steps, ramps = [], []
-    for key in ("steps", "ramps"):
-        if not isinstance(table.get(key, []), list):
-            raise ConfigError(f"{where}.{key} must be an array of tables, got {table[key]!r}")
-    for i, st in enumerate(table.get("steps", [])):
+    for i, st in enumerate(v["steps"]):
         w = f"{where}.steps[{i}]"
         if not isinstance(st, dict):
             raise ConfigError(f"{w}: expected a table {{ t = ..., value = ... }}")
-        _check_keys(st, {"t", "value"}, w)
-        steps.append((_num(st, "t", w, lo=0.0), _num(st, "value", w)))
-    for i, r in enumerate(table.get("ramps", [])):
+        st = STEP.check(st, w)
+        steps.append((st["t"], st["value"]))
+    for i, r in enumerate(v["ramps"]):
         w = f"{where}.ramps[{i}]"
         if not isinstance(r, dict):
             raise ConfigError(f"{w}: expected a table {{ t0 = ..., t1 = ..., value = ... }}")
-        _check_keys(r, {"t0", "t1", "value"}, w)
-        t0, t1 = _num(r, "t0", w, lo=0.0), _num(r, "t1", w, lo=0.0)
-        if not t1 > t0:
-            raise ConfigError(f"{w}: t1 ({t1}) must be after t0 ({t0})")
-        ramps.append((t0, t1, _num(r, "value", w)))
+        r = RAMP.check(r, w)
+        if not r["t1"] > r["t0"]:
+            raise ConfigError(f"{w}: t1 ({r['t1']}) must be after t0 ({r['t0']})")
+        ramps.append((r["t0"], r["t1"], r["value"]))
     events = sorted([(t, t) for t, _ in steps] + [(a, b) for a, b, _ in ramps])
     for (a0, a1), (b0, _) in zip(events, events[1:]):
         if b0 < a1 or (a0 == a1 == b0):
             raise ConfigError(f"{where}: steps/ramps overlap at t = {b0}")
-    return Profile(initial, tuple(sorted(steps)), tuple(sorted(ramps)))
+    return Profile(v["initial"], tuple(sorted(steps)), tuple(sorted(ramps))), v
+
+
+def _param_name(p: str, params: MachineParams, where: str) -> str:
+    if p not in STEPPABLE[params.type]:
+        raise ConfigError(f"{where}.param must be one of {', '.join(STEPPABLE[params.type])} for a "
+                          f"{params.type} machine, got {p!r}")
+    return p
 
 
 def scenario_from_dict(data: dict[str, Any], name: str = "scenario", base_dir: Path | None = None,
                        source: str = "<dict>") -> Scenario:
     """Validate and build a Scenario from parsed TOML."""
-    _check_keys(data, _TOP, "top level")
-    sc = _table(data, "scenario")
-    _check_keys(sc, _SCENARIO_KEYS, "scenario")
-    name = str(sc.get("name", name))
+    doc = SCENARIO_FILE.check(data, "scenario file")
+    sc = SCENARIO.check(doc["scenario"], "scenario")
+    name = sc["name"] if sc["name"] is not None else name
 
     # machine: by name/path, or inline
-    if "machine" in sc and "machine" in data:
+    if sc["machine"] is not None and doc["machine"] is not None:
         raise ConfigError("give either scenario.machine or an inline [machine] table, not both")
     T_s_machine = None
-    if "machine" in data:
-        m = dict(_table(data, "machine"))
-        if "rating" in data:
-            m["rating"] = _table(data, "rating")
+    if doc["machine"] is not None:
+        m = dict(doc["machine"])
+        if doc["rating"] is not None:
+            m["rating"] = doc["rating"]
         params = machine_from_dict(m)
         machine_name = "inline"
-    elif "machine" in sc:
+    elif sc["machine"] is not None:
         ref = sc["machine"]
-        if not isinstance(ref, str):
-            raise ConfigError(f"scenario.machine must be a name or path, got {ref!r}")
-        if "rating" in data:
+        if doc["rating"] is not None:
             raise ConfigError("[rating] only goes with an inline [machine] table")
         spec = load_machine(ref, base_dir)  # a shipped machine by name, or a path
         params, T_s_machine, machine_name = spec.params, spec.T_s, ref
     else:
         raise ConfigError("no machine: set scenario.machine or give an inline [machine] table")
 
-    if "T_s" in sc:
-        T_s = _num(sc, "T_s", "scenario", positive=True)
-        if not T_s < 1:
-            raise ConfigError(f"scenario.T_s must be a period in seconds (0 < T_s < 1), got {T_s}")
+    if sc["T_s"] is not None:
+        T_s = sc["T_s"]
     elif T_s_machine is not None:
         T_s = T_s_machine
     else:
-        raise ConfigError("[scenario] missing key 'T_s' (needed with an inline machine)")
-    duration = _num(sc, "duration", "scenario", positive=True)
-    U_DC = _num(sc, "U_DC", "scenario", positive=True)
-    seed = sc.get("seed", 0)
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise ConfigError(f"scenario.seed must be a non-negative integer, got {seed!r}")
-    feedback = sc.get("feedback", "sensored")
-    if feedback not in ("sensored", "estimator"):
-        raise ConfigError(f"scenario.feedback must be 'sensored' or 'estimator', got {feedback!r}")
-    mechanics = sc.get("mechanics", "dynamic")
-    if mechanics not in ("dynamic", "imposed"):
-        raise ConfigError(f"scenario.mechanics must be 'dynamic' or 'imposed', got {mechanics!r}")
-    n_sub = sc.get("n_sub", 4)
-    if not isinstance(n_sub, int) or isinstance(n_sub, bool) or not 1 <= n_sub <= 100:
-        raise ConfigError(f"scenario.n_sub must be an integer in 1..100, got {n_sub!r}")
-    description = sc.get("description", "")
-    if not isinstance(description, str):
-        raise ConfigError("scenario.description must be a string")
+        raise ConfigError("scenario: missing key 'T_s' (needed with an inline machine)")
+    duration, U_DC, seed = sc["duration"], sc["U_DC"], sc["seed"]
+    feedback, mechanics, n_sub, description = sc["feedback"], sc["mechanics"], sc["n_sub"], sc["description"]
 
-    it = _table(data, "initial")
-    _check_keys(it, {"w_M", "theta_M", "premagnetise"}, "initial")
-    pre = it.get("premagnetise", False)
-    if not isinstance(pre, bool):
-        raise ConfigError(f"initial.premagnetise must be true or false, got {pre!r}")
-    if pre and params.type != "induction":
+    it = INITIAL.check(doc["initial"], "initial")
+    if it["premagnetise"] and params.type != "induction":
         raise ConfigError("initial.premagnetise only applies to an induction machine")
-    initial = InitialState(_num(it, "w_M", "initial", 0.0), _num(it, "theta_M", "initial", 0.0), pre)
+    initial = InitialState(it["w_M"], it["theta_M"], it["premagnetise"])
 
-    if "speed" not in data:
-        raise ConfigError("missing [speed] table")
-    speed = _profile(_table(data, "speed"), "speed")
-    lt = _table(data, "load")
-    load = _profile(lt, "load", {"k_w"})
-    k_w = _num(lt, "k_w", "load", 0.0, lo=0.0)
+    speed, _ = _profile(doc["speed"], "speed")
+    load, lt = _profile(doc["load"], "load", LOAD)
+    k_w = lt["k_w"]
 
-    psteps = data.get("parameter_steps", [])
-    if not isinstance(psteps, list):
-        raise ConfigError("parameter_steps: expected an array of tables [[parameter_steps]]")
     steps = []
-    for i, st in enumerate(psteps):
+    for i, st in enumerate(doc["parameter_steps"]):
         w = f"parameter_steps[{i}]"
         if not isinstance(st, dict):
             raise ConfigError(f"{w}: expected a table")
-        _check_keys(st, {"param", "t", "factor"}, w)
-        p = st.get("param")
-        if p not in STEPPABLE[params.type]:
-            raise ConfigError(f"{w}.param must be one of {', '.join(STEPPABLE[params.type])} for a "
-                              f"{params.type} machine, got {p!r}")
-        steps.append(ParameterStep(p, _num(st, "t", w, lo=0.0), _num(st, "factor", w, positive=True)))
+        st = PARAMETER_STEP.check(st, w)
+        steps.append(ParameterStep(_param_name(st["param"], params, w), st["t"], st["factor"]))
     steps.sort(key=lambda s: s.t)
     # every intermediate parameter set must be a valid machine
     current = params
@@ -449,23 +462,16 @@ def scenario_from_dict(data: dict[str, Any], name: str = "scenario", base_dir: P
         except ConfigError as exc:
             raise ConfigError(f"parameter step {st.param} x{st.factor} at t = {st.t}: {exc}") from None
 
-    pramps = data.get("parameter_ramps", [])
-    if not isinstance(pramps, list):
-        raise ConfigError("parameter_ramps: expected an array of tables [[parameter_ramps]]")
     ramps = []
-    for i, r in enumerate(pramps):
+    for i, r in enumerate(doc["parameter_ramps"]):
         w = f"parameter_ramps[{i}]"
         if not isinstance(r, dict):
             raise ConfigError(f"{w}: expected a table")
-        _check_keys(r, {"param", "t0", "t1", "factor"}, w)
-        p = r.get("param")
-        if p not in STEPPABLE[params.type]:
-            raise ConfigError(f"{w}.param must be one of {', '.join(STEPPABLE[params.type])} for a "
-                              f"{params.type} machine, got {p!r}")
-        t0, t1 = _num(r, "t0", w, lo=0.0), _num(r, "t1", w, lo=0.0)
+        r = PARAMETER_RAMP.check(r, w)
+        p = _param_name(r["param"], params, w)
+        t0, t1, f = r["t0"], r["t1"], r["factor"]
         if not t1 > t0:
             raise ConfigError(f"{w}: t1 ({t1}) must be after t0 ({t0})")
-        f = _num(r, "factor", w, positive=True)
         try:
             replace(params, **{p: getattr(params, p) * f})
         except ConfigError as exc:
@@ -477,67 +483,50 @@ def scenario_from_dict(data: dict[str, Any], name: str = "scenario", base_dir: P
                   "ramps": [{"t0": r.t0, "t1": r.t1, "value": r.factor} for r in ramps if r.param == pname]},
                  f"parameter {pname}")
 
-    pf = _table(data, "parameter_file")
-    _check_keys(pf, STEPPABLE[params.type], "parameter_file")
-    file_factors = {k: _num(pf, k, "parameter_file", positive=True) for k in pf}
+    file_table = Table("parameter_file", tuple(Key(k, "float", None, "factor x the plant's value", gt=0)
+                                               for k in STEPPABLE[params.type]))
+    file_factors = {k: v for k, v in file_table.check(doc["parameter_file"]).items() if v is not None}
     try:
         file_params(params, file_factors)
     except ConfigError as exc:
         raise ConfigError(f"parameter_file: {exc}") from None
 
     sat = Saturation()
-    if "saturation" in data:
+    if doc["saturation"] is not None:
         if params.type != "induction":
             raise ConfigError("[saturation] (main-flux saturation) only applies to an induction machine")
-        st_t = _table(data, "saturation")
-        _check_keys(st_t, {"a_pu", "b"}, "saturation")
-        a_pu = _num(st_t, "a_pu", "saturation", SAT_A_PU_DEFAULT, positive=True)
-        b = _num(st_t, "b", "saturation", SAT_B_DEFAULT, positive=True)
+        st_t = SATURATION.check(doc["saturation"])
         r = params.nominal()
         psi_n = r.u_n / (params.n_p * r.w_M_n)  # rated stator flux (Wb)
-        sat = Saturation(a_pu / psi_n, b)
+        sat = Saturation(st_t["a_pu"] / psi_n, st_t["b"])
 
     sensors = None
-    if "sensors" in data:
-        se = _table(data, "sensors")
-        _check_keys(se, {"noise", "offset", "gain", "bits", "full_scale"}, "sensors")
+    if doc["sensors"] is not None:
+        se = SENSORS.check(doc["sensors"])
         i_n = params.nominal().i_n
         pair = {}
         for key in ("offset", "gain"):
-            v = se.get(key, [0.0, 0.0])
-            if (not isinstance(v, list) or len(v) != 2
+            v = se[key]
+            if (len(v) != 2
                     or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) for x in v)):
                 raise ConfigError(f"sensors.{key} must be [phase a, phase b] numbers, got {v!r}")
             pair[key] = (float(v[0]), float(v[1]))
         if any(abs(g) >= 0.5 for g in pair["gain"]):
             raise ConfigError(f"sensors.gain must be per-unit errors below 0.5, got {list(pair['gain'])}")
-        bits = se.get("bits", 0)
-        if not isinstance(bits, int) or isinstance(bits, bool) or not 0 <= bits <= 24:
-            raise ConfigError(f"sensors.bits must be an integer in 0..24 (0: no quantisation), got {bits!r}")
-        fs = _num(se, "full_scale", "sensors", 2.0, positive=True)
-        sensors = SensorParams(sigma=_num(se, "noise", "sensors", 0.0, lo=0.0) * i_n,
+        bits, fs = se["bits"], se["full_scale"]
+        sensors = SensorParams(sigma=se["noise"] * i_n,
                                offset=(pair["offset"][0] * i_n, pair["offset"][1] * i_n), gain=pair["gain"],
                                lsb=2.0 * fs * i_n / 2 ** bits if bits else 0.0)
 
-    nt = _table(data, "noise")
-    nkeys = ("i_sigma", "i_lsb", "dead_time_voltage", "dead_time_band", "tau_L_sigma", "dead_time_compensation")
-    _check_keys(nt, set(nkeys), "noise")
-    noise = NoiseParams(*(_num(nt, k, "noise", 0.0, lo=0.0) for k in nkeys))
+    noise = NoiseParams(**NOISE.check(doc["noise"]))
     if sensors is not None and (noise.i_sigma > 0 or noise.i_lsb > 0):
         raise ConfigError("give the current-sensor model either as [sensors] or as noise.i_sigma/i_lsb, not both")
 
-    ct = _table(data, "controller")
-    _check_keys(ct, set(OVERRIDABLE), "controller")
-    for k, v in ct.items():
-        if k == "anti_windup":
-            if not isinstance(v, bool):
-                raise ConfigError(f"controller.anti_windup must be true or false, got {v!r}")
-        else:
-            _num(ct, k, "controller", lo=0.0)
+    ct = {k: v for k, v in CONTROLLER.check(doc["controller"]).items() if v is not None}
     derive_gains(file_params(params, file_factors), T_s, ct)  # validates the combination
 
     segs = []
-    for sname, rng in _table(data, "segments").items():
+    for sname, rng in doc["segments"].items():
         if (not isinstance(rng, list) or len(rng) != 2
                 or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in rng)):
             raise ConfigError(f"segments.{sname!r} must be [t0, t1], got {rng!r}")

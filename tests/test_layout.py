@@ -167,11 +167,12 @@ def test_no_import_cycles():
 
 
 def test_a_cycle_would_be_found():
-    GRAPH["fluxtrack.core.errors"].add("fluxtrack.core.machines")
+    # schema imports errors and nothing else of ours: the one added arrow back closes a cycle of two
+    GRAPH["fluxtrack.core.errors"].add("fluxtrack.core.schema")
     try:
-        assert ["fluxtrack.core.errors", "fluxtrack.core.machines"] in _cycles()
+        assert ["fluxtrack.core.errors", "fluxtrack.core.schema"] in _cycles()
     finally:
-        GRAPH["fluxtrack.core.errors"].discard("fluxtrack.core.machines")
+        GRAPH["fluxtrack.core.errors"].discard("fluxtrack.core.schema")
 
 
 # ------------------------------------------------------------------------------ the wheel

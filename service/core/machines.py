@@ -58,6 +58,7 @@ from pathlib import Path
 from typing import Any, Literal, Union
 
 from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.schema import REQUIRED, Key, Table
 
 MachineType = Literal["induction", "pmsm"]
 
@@ -249,95 +250,97 @@ def _init_field_names(cls: type) -> set[str]:
     return {f.name for f in fields(cls) if f.init and f.name != "rating"}
 
 
+def _ohm(name: str, doc: str) -> Key:
+    return Key(name, "float", REQUIRED, doc, unit="ohm", gt=0)
+
+
+def _henry(name: str, doc: str) -> Key:
+    return Key(name, "float", REQUIRED, doc, unit="H", gt=0)
+
+
+_COMMON = (
+    Key("type", "str", REQUIRED, "machine type", choices=("induction", "pmsm")),
+    Key("n_p", "int", REQUIRED, "pole pairs", ge=1),
+)
+_MECH = (
+    Key("J", "float", REQUIRED, "inertia", unit="kg m^2", gt=0),
+    Key("B", "float", 0.0, "viscous friction", unit="N m s/rad", ge=0),
+)
+_MODEL = Key("model", "str", "T", "induction machine equivalent circuit", choices=tuple(IM_CIRCUITS))
+_IM_KEYS = {
+    "R_s": _ohm("R_s", "stator resistance"),
+    "R_r": _ohm("R_r", "rotor resistance (T-model)"),
+    "R_R": _ohm("R_R", "rotor resistance (gamma / inverse-gamma)"),
+    "L_s": _henry("L_s", "stator self inductance (T-model)"),
+    "L_r": _henry("L_r", "rotor self inductance (T-model)"),
+    "L_m": _henry("L_m", "magnetising inductance (T-model)"),
+    "L_M": _henry("L_M", "magnetising inductance (gamma: = stator inductance)"),
+    "L_l": _henry("L_l", "rotor leakage inductance (gamma)"),
+    "L_sgm": _henry("L_sgm", "stator (total) leakage inductance (inverse-gamma)"),
+}
+MACHINE_TABLES: dict[tuple[str, str | None], Table] = {
+    **{("induction", model): Table("machine", (*_COMMON, _MODEL, *(_IM_KEYS[k] for k in keys), *_MECH),
+                                   doc=f"induction machine, {model} circuit")
+       for model, keys in IM_CIRCUITS.items()},
+    ("pmsm", None): Table("machine", (*_COMMON, _ohm("R_s", "stator resistance"),
+                                      _henry("L_s", "stator inductance (L_d = L_q)"),
+                                      Key("psi_f", "float", REQUIRED, "magnet flux linkage", unit="Wb", gt=0),
+                                      *_MECH), doc="surface PMSM"),
+}
+"""`[machine]` per (type, model): the keys a machine TOML may hold."""
+
+RATING = Table("rating", (
+    Key("i_n", "float", REQUIRED, "peak phase current", unit="A", gt=0),
+    Key("u_n", "float", REQUIRED, "peak phase voltage", unit="V", gt=0),
+    Key("w_M_n", "float", REQUIRED, "nominal mechanical speed", unit="rad/s", gt=0),
+    Key("tau_n", "float", REQUIRED, "nominal torque", unit="N m", gt=0),
+))
+SAMPLE = Table("sample", (Key("T_s", "float", REQUIRED, "sample period", unit="s", gt=0, lt=1),))
+MACHINE_FILE = Table("machine file", (
+    Key("machine", "table", REQUIRED, "the machine parameters"),
+    Key("rating", "table", None, "nominal operating point (derived when absent)"),
+    Key("sample", "table", REQUIRED, "the sample period"),
+), doc_keys=False, document=True)
+
+
 def machine_from_dict(data: dict[str, Any], where: str = "machine") -> MachineParams:
     """Build parameters from the `[machine]` table (plus an optional `rating` table)."""
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a table")
     data = dict(data)
-    mtype = data.pop("type", None)
-    if not isinstance(mtype, str) or mtype not in _MACHINE_KEYS:
-        raise ConfigError(f"{where}.type must be 'induction' or 'pmsm', got {mtype!r}")
-    cls = _MACHINE_KEYS[mtype]
-    allowed = _init_field_names(cls)
-    required = {f.name for f in fields(cls) if f.init and f.default is MISSING}
     rating_data = data.pop("rating", None)
-    model = data.pop("model", "T") if mtype == "induction" else None
-    what = f"a {mtype} machine"
-    if model is not None:
-        if not isinstance(model, str) or model not in IM_CIRCUITS:
-            raise ConfigError(f"{where}.model must be one of {', '.join(IM_CIRCUITS)}, got {model!r}")
-        circuit = set(IM_CIRCUITS[model])
-        allowed = (allowed - set(IM_CIRCUITS["T"])) | circuit
-        required = (required - set(IM_CIRCUITS["T"])) | circuit
-        what = f"an induction machine, model {model!r}"
-    unknown = sorted(set(data) - allowed)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key {unknown[0]!r} for {what}")
-    missing = sorted(required - set(data))
-    if missing:
-        raise ConfigError(f"{where}: missing key {missing[0]!r} for {what}")
-    values: dict[str, Any] = {}
-    for key, value in data.items():
-        if key == "n_p":
-            if not isinstance(value, int) or isinstance(value, bool):
-                raise ConfigError(f"{where}.n_p must be an integer, got {value!r}")
-            values[key] = value
-        else:
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ConfigError(f"{where}.{key} must be a number, got {value!r}")
-            values[key] = float(value)
+    if "type" not in data:
+        raise ConfigError(f"{where}: missing key 'type' (induction or pmsm)")
+    mtype = _COMMON[0].value(data["type"], where)
+    model = _MODEL.value(data.get("model", "T"), where) if mtype == "induction" else None
+    what = f"a {mtype} machine" if model is None else f"an induction machine, model {model!r}"
+    values = MACHINE_TABLES[(mtype, model)].check(data, where, what=what)
+    del values["type"]
+    values.pop("model", None)
     rating = rating_from_dict(rating_data) if rating_data is not None else None
-    if model is not None and model != "T":
-        circuit = {k: values.pop(k) for k in IM_CIRCUITS[model]}
-        for k, v in circuit.items():  # before the conversion, so the message names the file's key
-            if not (math.isfinite(v) and v > 0):
-                raise ConfigError(f"{where}.{k} must be a positive finite number, got {v!r}")
-        values.update(im_from_circuit(model, circuit))
-    return cls(**values, rating=rating)
+    if model is not None and model != "T":  # the circuit's keys, checked above under their own names
+        values.update(im_from_circuit(model, {k: values.pop(k) for k in IM_CIRCUITS[model]}))
+    return _MACHINE_KEYS[mtype](**values, rating=rating)
 
 
 def rating_from_dict(data: Any) -> Rating:
     if not isinstance(data, dict):
         raise ConfigError("rating: expected a table")
-    names = {f.name for f in fields(Rating)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ConfigError(f"rating: unknown key {unknown[0]!r}")
-    missing = sorted(names - set(data))
-    if missing:
-        raise ConfigError(f"rating: missing key {missing[0]!r}")
-    for k, v in data.items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
-            raise ConfigError(f"rating.{k} must be a positive number, got {v!r}")
-    return Rating(**{k: float(v) for k, v in data.items()})
+    return Rating(**RATING.check(data, "rating"))
 
 
 def spec_from_dict(data: dict[str, Any], source: str = "<dict>") -> MachineSpec:
     """Parse a whole machine document: `[machine]`, optional `[rating]`, `[sample]`."""
-    unknown = sorted(set(data) - {"machine", "rating", "sample"})
-    if unknown:
-        raise ConfigError(f"{source}: unknown table {unknown[0]!r} (expected machine, rating, sample)")
-    if "machine" not in data:
-        raise ConfigError(f"{source}: missing [machine] table")
-    if not isinstance(data["machine"], dict):
-        raise ConfigError(f"{source}: [machine] must be a table, got {data['machine']!r}")
-    machine = dict(data["machine"])
-    if "rating" in data:
-        machine["rating"] = data["rating"]
     try:
+        doc = MACHINE_FILE.check(data, "machine file")
+        machine = dict(doc["machine"])
+        if doc["rating"] is not None:
+            machine["rating"] = doc["rating"]
         params = machine_from_dict(machine)
+        T_s = SAMPLE.check(doc["sample"], "sample")["T_s"]
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
-    sample = data.get("sample")
-    if not isinstance(sample, dict) or "T_s" not in sample:
-        raise ConfigError(f"{source}: missing [sample] table with T_s")
-    extra = sorted(set(sample) - {"T_s"})
-    if extra:
-        raise ConfigError(f"{source}: sample: unknown key {extra[0]!r}")
-    T_s = sample["T_s"]
-    if isinstance(T_s, bool) or not isinstance(T_s, (int, float)) or not (0 < T_s < 1):
-        raise ConfigError(f"{source}: sample.T_s must be a period in seconds (0 < T_s < 1), got {T_s!r}")
-    return MachineSpec(params=params, T_s=float(T_s))
+    return MachineSpec(params=params, T_s=T_s)
 
 
 def read_toml(path: Path, kind: str) -> dict[str, Any]:

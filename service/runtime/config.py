@@ -24,6 +24,8 @@ from typing import Any, Mapping
 from fluxtrack.runtime.health import HealthConfig
 from fluxtrack.runtime.inputs import InputMapping, check_against_dbc, load_dbc, mapping_from_dict
 from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.schema import Key, Table
+from fluxtrack.core.signals import ALGORITHM_IDS
 from fluxtrack.core.machines import MachineSpec, load_machine, read_toml, spec_from_dict
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "fluxtrack.toml"  # the package root (service/)
@@ -132,39 +134,69 @@ def fit_algorithm(algorithm: str | None, spec: MachineSpec, where: str, from_par
                      f"the {mtype} default (--algorithm chooses another)")
 
 
-_TOP_KEYS = {"bus", "drive", "input", "publish", "zenoh", "log", "supervision"}
-_DRIVE_KEYS = {"id", "machine", "algorithm", "tuning", "decimation", "input"}
+_H0 = HealthConfig()
 
-
-def _unknown(where: str, table: Mapping[str, Any], allowed: set[str]) -> None:
-    extra = sorted(set(table) - allowed)
-    if extra:
-        raise ConfigError(f"{where}: unknown key {extra[0]!r} (expected one of {', '.join(sorted(allowed))})")
-
-
-def _int(where: str, v: Any, lo: int, hi: int | None = None) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo or (hi is not None and v > hi):
-        rng = f"{lo}..{hi}" if hi is not None else f">= {lo}"
-        raise ConfigError(f"{where} must be an integer {rng}, got {v!r}")
-    return v
-
-
-def _pos(where: str, v: Any, allow_zero: bool = False) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-        raise ConfigError(f"{where} must be a {'non-negative' if allow_zero else 'positive'} number, got {v!r}")
-    return float(v)
-
-
-def _choice(where: str, v: Any, choices: tuple[str, ...]) -> str:
-    if v not in choices:
-        raise ConfigError(f"{where} must be one of {', '.join(choices)}, got {v!r}")
-    return v
-
-
-def _table(where: str, v: Any) -> dict[str, Any]:
-    if not isinstance(v, dict):
-        raise ConfigError(f"[{where}] must be a table")
-    return v
+CONFIG = Table("config", (
+    Key("bus", "table", {}, "python-can keyword arguments"),
+    Key("drive", "list", [{"id": 0}], "one table per served drive", expect="one or more tables"),
+    Key("input", "table", None, "where the samples come from"),
+    Key("publish", "table", {}, "CAN outputs and commands"),
+    Key("zenoh", "table", None, "zenoh session and publishing"),
+    Key("log", "table", {}, "logs and CAN recording"),
+    Key("supervision", "table", {}, "gap and timeout limits"),
+), doc_keys=False, document=True)
+DRIVE = Table("drive", (
+    Key("id", "int", None, "drive id, added to every frame id", ge=0, le=MAX_DRIVES - 1, doc_default="position"),
+    Key("machine", ("str", "table"), None, "machine TOML path, shipped name or inline machine document",
+        doc_default="required", expect="a machine TOML path or an inline machine document"),
+    Key("algorithm", "str", None, "estimator", choices=tuple(ALGORITHM_IDS), doc_default="by machine type"),
+    Key("tuning", "table", {}, "estimator tuning overrides (ImTuning / PmsmTuning fields)"),
+    Key("decimation", "int", 1, "EST_STATE every k-th sample", ge=1),
+    Key("input", "table", None, "a per-drive input mapping", doc_default="`[input]`"),
+))
+PUBLISH = Table("publish", (
+    Key("can", "bool", True, "publish EST_STATE, EST_PARAMS, EST_STATUS"),
+    Key("fd", "str", "auto", "EST_STATE_FD per FD batch", choices=FD_MODES),
+    Key("commands", "bool", True, "accept EST_COMMAND"),
+    Key("load", "bool", True, "EST_LOAD for every processed sample"),
+    Key("status_period_s", "float", None, "EST_STATUS period", unit="s", gt=0, doc_default="DBC (0.1)"),
+    Key("params_period_s", "float", None, "EST_PARAMS period", unit="s", gt=0, doc_default="DBC (0.1)"),
+))
+LOG = Table("log", (
+    Key("level", "str", "info", "log level", choices=LOG_LEVELS),
+    Key("format", "str", "kv", "kv or json lines", choices=LOG_FORMATS),
+    Key("file", "str", "", "log file; '' = stderr", expect="a path string"),
+    Key("record", "str", "", "recording of every received frame, format by suffix", expect="a path string"),
+    Key("report_interval_s", "float", 5.0, "status line period (0: only at exit)", unit="s", ge=0),
+))
+SUPERVISION = Table("supervision", (
+    Key("coast_cycles", "int", 10, "gaps up to this long are bridged by prediction", unit="T_s", ge=0),
+    Key("fault_cycles", "int", 1000, "no good sample this long: fault", unit="T_s", ge=1),
+    Key("recover_samples", "int", 20, "degraded for this many samples after a longer gap", unit="T_s", ge=0),
+    Key("late_cycles", "int", 10, "processed later than this after reception: late", unit="T_s", ge=1),
+    Key("latency_window", "int", 4096, "latency percentiles over the last N samples", ge=16, le=1 << 20),
+    Key("converge_cycles", "int", 5000, "CONVERGING longer than this: degraded; twice: reset", unit="T_s", ge=1),
+    Key("health", "table", {}, "the estimator health monitor ([supervision.health])"),
+))
+HEALTH = Table("supervision.health", (
+    Key("enabled", "bool", True, "false: no health monitor"),
+    Key("check_every", "int", _H0.check_every, "samples between checks", ge=1),
+    Key("window", "int", _H0.window, "samples in the NIS and encoder means", ge=1),
+    Key("cov_every", "int", _H0.cov_every, "the covariance is checked every n-th check", ge=1),
+    Key("nis_alpha", "float", _H0.nis_alpha, "two-sided tail probability of the NIS band", gt=0),
+    Key("sym_tol", "float", _H0.sym_tol, "largest relative asymmetry of P", gt=0),
+    Key("cond_max", "float", _H0.cond_max, "largest condition number of P", gt=0),
+    Key("speed_tol_frac", "float", _H0.speed_tol_frac, "encoder check limit, fraction of w_M_n", gt=0),
+    Key("speed_tol_abs", "float", _H0.speed_tol_abs, "encoder check limit, at least", unit="rad/s", gt=0),
+    Key("t_detect", "float", _H0.t_detect, "a check failing this long is an alarm", unit="s", gt=0),
+    Key("t_clear", "float", _H0.t_clear, "alarm-free this long after an action: ok", unit="s", gt=0),
+    Key("t_retry", "float", _H0.t_retry, "not valid within this after an action: alarm", unit="s", gt=0),
+    Key("t_fault_retry", "float", _H0.t_fault_retry, "in fault: a reset this often", unit="s", gt=0),
+    Key("fallback", "table", dict(_H0.fallback), "algorithm -> the algorithm switched to on a second alarm",
+        expect="a table of algorithm = algorithm"),
+))
+TABLES = (CONFIG, DRIVE, PUBLISH, LOG, SUPERVISION, HEALTH)
+"""The service config's own tables ([input] and [zenoh]: fluxtrack.runtime.inputs / zenoh_config)."""
 
 
 def _machine(where: str, v: Any, base_dir: Path) -> MachineSpec:
@@ -175,29 +207,16 @@ def _machine(where: str, v: Any, base_dir: Path) -> MachineSpec:
     raise ConfigError(f"{where} must be a machine TOML path or an inline machine document, got {v!r}")
 
 
-_HEALTH_INTS = {"check_every": 1, "window": 1, "cov_every": 1}
-_HEALTH_FLOATS = ("nis_alpha", "sym_tol", "cond_max", "speed_tol_frac", "speed_tol_abs", "t_detect", "t_clear",
-                  "t_retry", "t_fault_retry")
-
-
 def _health(v: Any, drives: list[DriveConfig]) -> HealthConfig | None:
     """`[supervision.health]` -> HealthConfig (None: enabled = false). The fallback table maps an
     algorithm to the one to switch to; every drive's chain must stay within its machine type."""
-    from fluxtrack.core.signals import ALGORITHM_IDS
     from fluxtrack.estimators.base import names
 
     where = "supervision.health"
-    h = _table(where, v)
-    _unknown(where, h, {"enabled", "fallback", *_HEALTH_INTS, *_HEALTH_FLOATS})
-    enabled = h.get("enabled", True)
-    if not isinstance(enabled, bool):
-        raise ConfigError(f"{where}.enabled must be true or false, got {enabled!r}")
-    d0 = HealthConfig()
-    kw: dict[str, Any] = {k: _int(f"{where}.{k}", h.get(k, getattr(d0, k)), lo) for k, lo in _HEALTH_INTS.items()}
-    kw.update({k: _pos(f"{where}.{k}", h.get(k, getattr(d0, k))) for k in _HEALTH_FLOATS})
-    fb = h.get("fallback", dict(d0.fallback))
-    if not isinstance(fb, dict):
-        raise ConfigError(f"{where}.fallback must be a table of algorithm = algorithm, got {fb!r}")
+    h = HEALTH.check(v, where)
+    enabled = h.pop("enabled")
+    fb = h.pop("fallback")
+    kw = h
     for a, b in fb.items():
         for x in (a, b):
             if not isinstance(x, str) or x not in ALGORITHM_IDS:
@@ -221,49 +240,41 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
                      params_override: MachineSpec | None = None) -> ServiceConfig:
     """Validate a parsed config document. Paths are relative to `base_dir` (the file's folder).
     `params_override` (the `--params` file) replaces every drive's machine."""
-    from fluxtrack.core.signals import ALGORITHM_IDS
     from fluxtrack.runtime.zenoh_config import zenoh_config_from_dict
 
     base_dir = base_dir or Path.cwd()
     try:
-        _unknown("config", data, _TOP_KEYS)
-        bus = _table("bus", data.get("bus", {}))
-        global_input = data.get("input")
-        drives_raw = data.get("drive", [{"id": 0}])
-        if not isinstance(drives_raw, list) or not drives_raw:
+        top = CONFIG.check(data, "config")
+        bus = top["bus"]
+        global_input = top["input"]
+        drives_raw = top["drive"]
+        if not drives_raw:
             raise ConfigError("[[drive]] must be one or more tables")
         dbcs: dict[tuple[Path, ...], Any] = {}
         drives: list[DriveConfig] = []
         warnings: list[str] = []
         for n, d in enumerate(drives_raw):
             where = f"drive[{n}]"
-            d = _table(where, d)
-            _unknown(where, d, _DRIVE_KEYS)
-            did = _int(f"{where}.id", d.get("id", n), 0, MAX_DRIVES - 1)
+            d = DRIVE.check(d, where)
+            did = d["id"] if d["id"] is not None else DRIVE["id"].value(n, where)
             if any(x.id == did for x in drives):
                 raise ConfigError(f"{where}.id {did} is served twice")
             if params_override is not None:
                 spec = params_override
-            elif "machine" in d:
+            elif d["machine"] is not None:
                 spec = _machine(f"{where}.machine", d["machine"], base_dir)
             else:
                 raise ConfigError(f"{where}: missing 'machine' (a machine TOML path or an inline table)")
-            algo = d.get("algorithm")
-            if algo is not None and (not isinstance(algo, str) or algo not in ALGORITHM_IDS):
-                raise ConfigError(f"{where}.algorithm must be one of {', '.join(ALGORITHM_IDS)}, got {algo!r}")
-            algo, warning = fit_algorithm(algo, spec, f"{where}.algorithm", params_override is not None)
+            algo, warning = fit_algorithm(d["algorithm"], spec, f"{where}.algorithm", params_override is not None)
             if warning:
                 warnings.append(f"{source}: {warning}")
-            tuning = d.get("tuning", {})
-            if not isinstance(tuning, dict):
-                raise ConfigError(f"{where}.tuning must be a table")
-            dec = _int(f"{where}.decimation", d.get("decimation", 1), 1)
-            mapping = mapping_from_dict(d.get("input", global_input), base_dir,
-                                        where=f"{where}.input" if "input" in d else "input")
+            own_input = d["input"] is not None
+            mapping = mapping_from_dict(d["input"] if own_input else global_input, base_dir,
+                                        where=f"{where}.input" if own_input else "input")
             if mapping.dbc not in dbcs:
                 dbcs[mapping.dbc] = load_dbc(mapping.dbc, where="input.dbc")
-            check_against_dbc(mapping, dbcs[mapping.dbc], where=f"{where}.input" if "input" in d else "input")
-            drives.append(DriveConfig(did, spec, algo, MappingProxyType(dict(tuning)), dec, mapping))
+            check_against_dbc(mapping, dbcs[mapping.dbc], where=f"{where}.input" if own_input else "input")
+            drives.append(DriveConfig(did, spec, algo, MappingProxyType(dict(d["tuning"])), d["decimation"], mapping))
         foreign = [x for x in drives if not x.input.builtin]
         used: set[tuple[tuple[Path, ...], tuple[str, ...]]] = set()
         for x in foreign:
@@ -272,49 +283,22 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
                 raise ConfigError("two drives share one foreign-DBC input mapping; give each [[drive]] its own input table")
             used.add(key)
 
-        pub = _table("publish", data.get("publish", {}))
-        _unknown("publish", pub, {"can", "fd", "commands", "load", "status_period_s", "params_period_s"})
-        for k in ("can", "commands", "load"):
-            if k in pub and not isinstance(pub[k], bool):
-                raise ConfigError(f"publish.{k} must be true or false, got {pub[k]!r}")
-        publish = PublishConfig(
-            can=pub.get("can", True), fd=_choice("publish.fd", pub.get("fd", "auto"), FD_MODES),
-            commands=pub.get("commands", True), load=pub.get("load", True),
-            status_period_s=_pos("publish.status_period_s", pub["status_period_s"]) if "status_period_s" in pub else None,
-            params_period_s=_pos("publish.params_period_s", pub["params_period_s"]) if "params_period_s" in pub else None)
+        publish = PublishConfig(**PUBLISH.check(top["publish"], "publish"))
 
-        lg = _table("log", data.get("log", {}))
-        _unknown("log", lg, {"level", "format", "file", "record", "report_interval_s"})
-        record = lg.get("record", "")
-        if not isinstance(record, str):
-            raise ConfigError(f"log.record must be a path string, got {record!r}")
+        lg = LOG.check(top["log"], "log")
+        record = lg["record"]
         if record and Path(record).suffix.lower() not in RECORD_SUFFIXES:
             raise ConfigError(f"log.record {record!r}: unknown format; use one of {', '.join(RECORD_SUFFIXES)}")
         if record and not Path(record).is_absolute():
-            record = str(base_dir / record)
-        logfile = lg.get("file", "")
-        if not isinstance(logfile, str):
-            raise ConfigError(f"log.file must be a path string, got {logfile!r}")
-        log = LogConfig(level=_choice("log.level", lg.get("level", "info"), LOG_LEVELS),
-                          format=_choice("log.format", lg.get("format", "kv"), LOG_FORMATS),
-                          file=logfile, record=record,
-                          report_interval_s=_pos("log.report_interval_s", lg.get("report_interval_s", 5.0), True))
+            lg["record"] = str(base_dir / record)
+        log = LogConfig(**lg)
 
-        sv = _table("supervision", data.get("supervision", {}))
-        _unknown("supervision", sv, {"coast_cycles", "fault_cycles", "recover_samples", "late_cycles", "latency_window",
-                                     "converge_cycles", "health"})
-        d0 = SupervisionConfig()
-        sup = SupervisionConfig(
-            coast_cycles=_int("supervision.coast_cycles", sv.get("coast_cycles", d0.coast_cycles), 0),
-            fault_cycles=_int("supervision.fault_cycles", sv.get("fault_cycles", d0.fault_cycles), 1),
-            recover_samples=_int("supervision.recover_samples", sv.get("recover_samples", d0.recover_samples), 0),
-            late_cycles=_int("supervision.late_cycles", sv.get("late_cycles", d0.late_cycles), 1),
-            latency_window=_int("supervision.latency_window", sv.get("latency_window", d0.latency_window), 16, 1 << 20),
-            converge_cycles=_int("supervision.converge_cycles", sv.get("converge_cycles", d0.converge_cycles), 1),
-            health=_health(sv.get("health", {}), drives))
+        sv = SUPERVISION.check(top["supervision"], "supervision")
+        sv["health"] = _health(sv["health"], drives)
+        sup = SupervisionConfig(**sv)
         if sup.fault_cycles <= sup.coast_cycles:
             raise ConfigError(f"supervision.fault_cycles ({sup.fault_cycles}) must be larger than coast_cycles ({sup.coast_cycles})")
-        zenoh = zenoh_config_from_dict(data.get("zenoh"))
+        zenoh = zenoh_config_from_dict(top["zenoh"])
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
     return ServiceConfig(source=source, bus=MappingProxyType(dict(bus)), drives=tuple(drives),
@@ -340,8 +324,6 @@ def apply_overrides(cfg: ServiceConfig, bus: Mapping[str, Any] | None = None,
                     algorithm: str | None = None) -> ServiceConfig:
     """Command-line overrides: bus kwargs (over the file's [bus]), a subset of drive ids (or, for a
     single configured drive, a new id), the CAN recording path, the algorithm of every drive."""
-    from fluxtrack.core.signals import ALGORITHM_IDS
-
     out = cfg
     if bus:
         merged = dict(cfg.bus)
@@ -352,7 +334,10 @@ def apply_overrides(cfg: ServiceConfig, bus: Mapping[str, Any] | None = None,
         if len(out.drives) == 1 and len(drives) >= 1 and not set(drives) <= ids:
             # one configured drive used as a template for the drives asked for
             tmpl = out.drives[0]
-            out = replace(out, drives=tuple(replace(tmpl, id=_int("--drive", i, 0, MAX_DRIVES - 1)) for i in drives))
+            for i in drives:
+                if not 0 <= i < MAX_DRIVES:
+                    raise ConfigError(f"--drive must be an integer 0..{MAX_DRIVES - 1}, got {i!r}")
+            out = replace(out, drives=tuple(replace(tmpl, id=i) for i in drives))
         else:
             missing = sorted(set(drives) - ids)
             if missing:

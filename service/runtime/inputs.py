@@ -60,6 +60,7 @@ from types import MappingProxyType
 from typing import Any, Callable, Mapping, Sequence
 
 from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.schema import REQUIRED, Key, Table
 from fluxtrack.core.transforms import clarke, clarke3
 from fluxtrack.dbc import DBC_DIR
 from fluxtrack.dbc.e2e import CounterSupervisor, E2EStatus, RejectKind
@@ -146,34 +147,51 @@ class InputMapping:
 
 # ----------------------------------------------------------------------------- parsing
 
-_INPUT_KEYS = {"dbc", "T_s", "align", "counter", "counter_modulo", "timestamp_tolerance_s",
-               "current", "voltage", "speed", "e2e"}
+INPUT = Table("input", (
+    Key("dbc", ("str", "list"), [], "DBC file(s); [] the built-in fluxtrack DBCs", expect="a path or a list of paths"),
+    Key("T_s", "float", None, "sample period", unit="s", gt=0, lt=1, doc_default="machine"),
+    Key("align", "str", "counter", "how the parts of one sample are joined", choices=ALIGN_MODES),
+    Key("counter", "table", None, "the counter signal of each sample message",
+        doc_default='{DRIVE_SAMPLE = "COUNTER"}', expect='a table { MESSAGE = "COUNTER_SIGNAL" }'),
+    Key("counter_modulo", "int", None, "the counter wraps to 0 at this value", ge=3, doc_default="2^bits"),
+    Key("timestamp_tolerance_s", "float", None, "align = timestamp: parts within this form one sample",
+        unit="s", gt=0, doc_default="T_s/2"),
+    Key("current", "table", None, "the current signals", doc_default="DRIVE_SAMPLE I_A, I_B"),
+    Key("voltage", "table", None, "the voltage signals", doc_default="DRIVE_SAMPLE U_ALPHA, U_BETA"),
+    Key("speed", "table", None, "the encoder speed"),
+    Key("e2e", "table", {}, "foreign DBC: the E2E-protected messages",
+        expect="a table { MESSAGE = { data_id = ... } }"),
+))
+"""`[input]` (service/CONFIG.md); `current` and `voltage` have a key set per `kind` (`_refs_table`)."""
 
-
-def _num(where: str, value: Any, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"{where} must be a finite number, got {value!r}")
-    if positive and value <= 0:
-        raise ConfigError(f"{where} must be > 0, got {value!r}")
-    return float(value)
+INPUT_SPEED = Table("input.speed", (
+    Key("w_M", "table", None, "encoder speed (mechanical) for the PSO speed reference", unit="rad/s",
+        doc_default="DRIVE_ENCODER W_M"),
+))
+SIGNAL_REF = Table("signal reference", (
+    Key("message", "str", REQUIRED, "DBC message name"),
+    Key("signal", "str", REQUIRED, "DBC signal name"),
+    Key("scale", "float", 1.0, "SI value = DBC physical value x scale x sign"),
+    Key("sign", "int", 1, "1 or -1", expect="1 or -1"),
+), doc_keys=False)
+E2E_ENTRY = Table("e2e message", (
+    Key("data_id", "int", None, "E2E data id (default: the frame id)", ge=0, le=0xFFFF),
+    Key("data_id_mode", "str", "both", "E2E P01 data id mode", choices=("both", "alt", "low", "nibble")),
+), doc_keys=False)
 
 
 def _signal_ref(where: str, value: Any) -> SignalRef:
     if not isinstance(value, dict):
         raise ConfigError(f"{where} must be a table {{ message = ..., signal = ... }}, got {value!r}")
-    unknown = sorted(set(value) - {"message", "signal", "scale", "sign"})
-    if unknown:
-        raise ConfigError(f"{where}: unknown key {unknown[0]!r} (expected message, signal, scale, sign)")
+    v = SIGNAL_REF.check(value, where)
     for k in ("message", "signal"):
-        if not isinstance(value.get(k), str) or not value[k]:
+        if not v[k]:
             raise ConfigError(f"{where}.{k} must be a non-empty string")
-    sign = value.get("sign", 1)
-    if sign not in (1, -1) or isinstance(sign, bool):
-        raise ConfigError(f"{where}.sign must be 1 or -1, got {sign!r}")
-    scale = _num(f"{where}.scale", value.get("scale", 1.0))
-    if scale == 0:
+    if v["sign"] not in (1, -1):
+        raise ConfigError(f"{where}.sign must be 1 or -1, got {v['sign']!r}")
+    if v["scale"] == 0:
         raise ConfigError(f"{where}.scale must not be 0")
-    return SignalRef(value["message"], value["signal"], scale, float(sign))
+    return SignalRef(v["message"], v["signal"], v["scale"], float(v["sign"]))
 
 
 def _refs_table(where: str, table: Any, kinds: dict[str, tuple[str, ...]], default_kind: str,
@@ -204,33 +222,17 @@ def mapping_from_dict(table: Mapping[str, Any] | None, base_dir: Path, where: st
         return InputMapping()
     if not isinstance(table, dict):
         raise ConfigError(f"{where} must be a table")
-    unknown = sorted(set(table) - _INPUT_KEYS)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key {unknown[0]!r}")
+    v = INPUT.check(table, where)
     default = InputMapping()
-    dbc_val = table.get("dbc", [])
-    if isinstance(dbc_val, str):
-        dbc_val = [dbc_val]
-    if not isinstance(dbc_val, list) or not all(isinstance(p, str) for p in dbc_val):
+    dbc_val = [v["dbc"]] if isinstance(v["dbc"], str) else v["dbc"]
+    if not all(isinstance(p, str) for p in dbc_val):
         raise ConfigError(f"{where}.dbc must be a path or a list of paths")
     dbc = tuple((base_dir / p).resolve() if not Path(p).is_absolute() else Path(p) for p in dbc_val)
-    T_s = table.get("T_s")
-    if T_s is not None:
-        T_s = _num(f"{where}.T_s", T_s, positive=True)
-        if T_s >= 1:
-            raise ConfigError(f"{where}.T_s must be a period in seconds below 1, got {T_s!r}")
-    align = table.get("align", "counter")
-    if align not in ALIGN_MODES:
-        raise ConfigError(f"{where}.align must be one of {', '.join(ALIGN_MODES)}, got {align!r}")
-    counter = table.get("counter", dict(default.counter) if not dbc else {})
-    if not isinstance(counter, dict) or not all(isinstance(v, str) for v in counter.values()):
-        raise ConfigError(f"{where}.counter must be a table {{ MESSAGE = \"COUNTER_SIGNAL\" }}")
-    modulo = table.get("counter_modulo")
-    if modulo is not None and (isinstance(modulo, bool) or not isinstance(modulo, int) or modulo < 3):
-        raise ConfigError(f"{where}.counter_modulo must be an integer >= 3, got {modulo!r}")
-    tol = table.get("timestamp_tolerance_s")
-    if tol is not None:
-        tol = _num(f"{where}.timestamp_tolerance_s", tol, positive=True)
+    T_s, align, modulo, tol = v["T_s"], v["align"], v["counter_modulo"], v["timestamp_tolerance_s"]
+    counter = v["counter"] if v["counter"] is not None else (dict(default.counter) if not dbc else {})
+    for msg, sig in counter.items():
+        if not isinstance(sig, str):
+            raise ConfigError(f"{where}.counter.{msg} must be the name of its counter signal, got {sig!r}")
 
     if "current" in table:
         current_kind, current = _refs_table(f"{where}.current", table["current"], CURRENT_KINDS, "phase",
@@ -249,34 +251,22 @@ def mapping_from_dict(table: Mapping[str, Any] | None, base_dir: Path, where: st
                 raise ConfigError(f"{where}.voltage: kind 'duty' needs u_dc (a signal table or a constant in V)")
             raw = vt["u_dc"]
             u_dc = _signal_ref(f"{where}.voltage.u_dc", raw) if isinstance(raw, dict) else \
-                _num(f"{where}.voltage.u_dc", raw, positive=True)
+                _U_DC.value(raw, f"{where}.voltage")
     elif dbc:
         raise ConfigError(f"{where}: a foreign DBC needs an [input.voltage] table")
     else:
         voltage_kind, voltage = default.voltage_kind, dict(default.voltage)
     w_M = None
-    if "speed" in table:
-        st = table["speed"]
-        if not isinstance(st, dict) or set(st) - {"w_M"}:
-            raise ConfigError(f"{where}.speed must be a table with only w_M = {{ message, signal }}")
-        if "w_M" in st:
+    if v["speed"] is not None:
+        st = INPUT_SPEED.check(v["speed"], f"{where}.speed")
+        if st["w_M"] is not None:
             w_M = _signal_ref(f"{where}.speed.w_M", st["w_M"])
     e2e: dict[str, E2ECheck] = {}
-    e2e_t = table.get("e2e", {})
-    if not isinstance(e2e_t, dict):
-        raise ConfigError(f"{where}.e2e must be a table {{ MESSAGE = {{ data_id = ... }} }}")
-    if e2e_t and not dbc:
+    if v["e2e"] and not dbc:
         raise ConfigError(f"{where}.e2e is for foreign DBCs; the built-in DBC is always E2E-checked")
-    for msg, spec in e2e_t.items():
-        if not isinstance(spec, dict) or set(spec) - {"data_id", "data_id_mode"}:
-            raise ConfigError(f"{where}.e2e.{msg} must be a table with optional data_id, data_id_mode")
-        did = spec.get("data_id")
-        if did is not None and (isinstance(did, bool) or not isinstance(did, int) or not 0 <= did <= 0xFFFF):
-            raise ConfigError(f"{where}.e2e.{msg}.data_id must be an integer 0..65535, got {did!r}")
-        mode = spec.get("data_id_mode", "both")
-        if mode not in _E2E_MODES:
-            raise ConfigError(f"{where}.e2e.{msg}.data_id_mode must be one of {', '.join(_E2E_MODES)}")
-        e2e[msg] = E2ECheck(did, mode)
+    for msg, spec in v["e2e"].items():
+        e = E2E_ENTRY.check(spec, f"{where}.e2e.{msg}")
+        e2e[msg] = E2ECheck(e["data_id"], e["data_id_mode"])
     m = InputMapping(
         dbc=dbc, T_s=T_s, align=align, counter=MappingProxyType(dict(counter)), counter_modulo=modulo,
         timestamp_tolerance_s=tol, current_kind=current_kind, current=MappingProxyType(current),
@@ -285,7 +275,8 @@ def mapping_from_dict(table: Mapping[str, Any] | None, base_dir: Path, where: st
     return m
 
 
-_E2E_MODES = ("both", "alt", "low", "nibble")
+_E2E_MODES = E2E_ENTRY["data_id_mode"].choices
+_U_DC = Key("u_dc", "float", gt=0, expect="a signal table or a positive constant in V")
 
 
 def load_dbc(paths: Sequence[Path], where: str = "input.dbc") -> Any:

@@ -66,15 +66,10 @@ def make_tuning(params: Any, T_s: float, overrides: dict[str, Any]) -> Any:
     if not overrides:
         return None
     if params.type == "pmsm":
-        return dict(overrides)  # resolve_tuning takes a table of overrides
-    from dataclasses import fields
+        return dict(overrides)  # resolve_tuning takes a table of overrides (checked by PMSM_TUNING)
+    from fluxtrack.estimators.im.tuning import IM_TUNING, default_im_tuning, with_changes
 
-    from fluxtrack.estimators.im.tuning import ImTuning, default_im_tuning, with_changes
-
-    known = {f.name for f in fields(ImTuning)}
-    bad = sorted(set(overrides) - known)
-    if bad:
-        raise ConfigError(f"tuning: unknown key {bad[0]!r} for the induction-machine filters")
+    IM_TUNING.check(overrides, "tuning", what="the induction-machine filters", only=())  # values: with_changes
     conv = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     return with_changes(default_im_tuning(params, T_s), **conv)
 

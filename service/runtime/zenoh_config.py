@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.schema import Key, Table
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 MODES = ("peer", "client", "router")
@@ -77,52 +78,26 @@ class ZenohConfig:
         return out
 
 
-_TYPES: dict[str, str] = {
-    "enabled": "bool",
-    "mode": "str",
-    "listen": "list",
-    "connect": "list",
-    "multicast_scouting": "bool",
-    "config_file": "str",
-    "access_control": "table",
-    "config_overrides": "table",
-    "key_prefix": "str",
-    "decimation": "int",
-    "max_rate_hz": "float",
-    "batch_interval_s": "float",
-    "queue_size": "int",
-    "commands": "bool",
-}
-
-
-def _check_type(key: str, value: Any, kind: str) -> Any:
-    phrase = {"bool": "true or false", "str": "a string", "int": "an integer"}.get(kind, kind)
-    bad = ConfigError(f"zenoh: {key!r} must be {phrase}, got {value!r}")
-    if kind == "bool":
-        if not isinstance(value, bool):
-            raise bad
-        return value
-    if kind == "str":
-        if not isinstance(value, str):
-            raise bad
-        return value
-    if kind == "int":
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise bad
-        return value
-    if kind == "float":
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ConfigError(f"zenoh: {key!r} must be a finite number, got {value!r}")
-        return float(value)
-    if kind == "list":
-        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
-            raise ConfigError(f"zenoh: {key!r} must be a list of endpoint strings, got {value!r}")
-        return tuple(value)
-    if kind == "table":
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"zenoh: {key!r} must be a table, got {value!r}")
-        return dict(value)
-    raise AssertionError(kind)
+ZENOH = Table("zenoh", (
+    Key("enabled", "bool", True, "false: no zenoh session at all"),
+    Key("mode", "str", None, "zenoh session mode", choices=MODES, doc_default='"peer"'),
+    Key("listen", "list", None, "endpoints to listen on ([] for none)", expect="a list of endpoint strings",
+        doc_default=f'["{DEFAULT_ENDPOINT}"]'),
+    Key("connect", "list", None, "endpoints to connect to (routers/peers)", expect="a list of endpoint strings",
+        doc_default="[]"),
+    Key("multicast_scouting", "bool", None, "UDP multicast discovery", doc_default="false"),
+    Key("config_file", "str", None, "a zenoh JSON5 config merged underneath", doc_default='""'),
+    Key("access_control", "table", None, "inline zenoh access_control object", doc_default="{}"),
+    Key("config_overrides", "table", {}, '{"zenoh/config/path" = value}, applied last'),
+    Key("key_prefix", "str", "fluxtrack", "keys: <key_prefix>/<drive>/estimate ..."),
+    Key("decimation", "int", 1, "publish every N-th estimate", ge=1),
+    Key("max_rate_hz", "float", 100.0, "at most this many per second per drive (0: no limit)", unit="Hz", ge=0),
+    Key("batch_interval_s", "float", 0.02, "worker flush period", unit="s", ge=0.001, le=1.0),
+    Key("queue_size", "int", 4096, "estimates waiting for the worker; oldest dropped beyond", ge=1, le=1_000_000),
+    Key("commands", "bool", False, "declare <key_prefix>/<drive>/command"),
+))
+"""`[zenoh]`: defaults None (mode, listen, connect, multicast_scouting) are decided by the
+config file or the closed defaults (`to_zenoh_config`); their doc_default is that closed default."""
 
 
 def _check_endpoint(key: str, ep: str) -> None:
@@ -137,14 +112,15 @@ def zenoh_config_from_dict(table: Mapping[str, Any] | None) -> ZenohConfig:
         return ZenohConfig()
     if not isinstance(table, Mapping):
         raise ConfigError(f"zenoh: the [zenoh] section must be a table, got {type(table).__name__}")
-    values: dict[str, Any] = {}
-    for key, value in table.items():
-        kind = _TYPES.get(key)
-        if kind is None:
-            raise ConfigError(f"zenoh: unknown key {key!r} (expected one of {', '.join(_TYPES)})")
-        values[key] = _check_type(key, value, kind)
-    if "mode" in values and values["mode"] not in MODES:
-        raise ConfigError(f"zenoh: 'mode' must be one of {', '.join(MODES)}, got {values['mode']!r}")
+    values = {k: v for k, v in ZENOH.check(table, "zenoh").items() if k in table}  # absent: the dataclass default
+    for key in ("listen", "connect"):
+        if key in values:
+            if not all(isinstance(v, str) for v in values[key]):
+                raise ConfigError(f"zenoh.{key} must be a list of endpoint strings, got {values[key]!r}")
+            values[key] = tuple(values[key])
+    for key in ("access_control", "config_overrides"):
+        if key in values:
+            values[key] = dict(values[key])
     for key in ("listen", "connect"):
         for ep in values.get(key, ()):
             _check_endpoint(key, ep)
@@ -158,14 +134,6 @@ def zenoh_config_from_dict(table: Mapping[str, Any] | None) -> ZenohConfig:
             f"zenoh: 'key_prefix' {prefix!r} must be plain key chunks separated by '/' "
             "(no wildcards, no leading or trailing '/')"
         )
-    if values.get("decimation", 1) < 1:
-        raise ConfigError(f"zenoh: 'decimation' must be >= 1, got {values['decimation']}")
-    if values.get("max_rate_hz", 0.0) < 0.0:
-        raise ConfigError(f"zenoh: 'max_rate_hz' must be >= 0 (0: no limit), got {values['max_rate_hz']}")
-    if not 0.001 <= values.get("batch_interval_s", 0.02) <= 1.0:
-        raise ConfigError(f"zenoh: 'batch_interval_s' must be within [0.001, 1] s, got {values['batch_interval_s']}")
-    if not 1 <= values.get("queue_size", 4096) <= 1_000_000:
-        raise ConfigError(f"zenoh: 'queue_size' must be within [1, 1000000], got {values['queue_size']}")
     return ZenohConfig(**values)
 
 

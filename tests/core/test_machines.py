@@ -140,7 +140,7 @@ def test_gamma_and_inverse_gamma_convert_to_the_t_model_with_unit_rotor_scaling(
     ({"model": "pi"}, "machine.model must be one of T, gamma, inverse-gamma, got 'pi'"),
     ({"model": "gamma"}, "unknown key 'L_m' for an induction machine, model 'gamma'"),
     ({"model": "inverse-gamma", "L_sgm": 0.01, "L_M": 0.09, "R_R": 1.0, "L_s": None, "L_r": None, "L_m": None,
-      "R_r": None}, "machine.L_sgm must be a positive finite number"),
+      "R_r": None}, "machine.L_sgm must be a positive number, got -0.01"),
 ])
 def test_bad_circuit_is_one_line_error(change, fragment):
     d = {**IM, **change}

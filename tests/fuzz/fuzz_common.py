@@ -72,6 +72,29 @@ def mutated(draw, base: dict) -> dict:
     return d
 
 
+@st.composite
+def mutated_once(draw, base: dict) -> tuple[dict, set[str]]:
+    """(`base` with one mutation, the names an error about it must mention): a value replaced
+    (the names on its path), a key deleted (that key) or a key added (that key)."""
+    d = copy.deepcopy(base)
+    p = draw(st.sampled_from([p for p in _paths(d) if p]))
+    parent = d
+    for k in p[:-1]:
+        parent = parent[k]
+    op = draw(st.sampled_from(["replace", "delete", "add"] if isinstance(parent, dict) else ["replace", "delete"]))
+    if op == "replace":
+        parent[p[-1]] = draw(VALUES)
+        names = {str(k) for k in p if isinstance(k, str)}
+    elif op == "delete":
+        del parent[p[-1]]
+        names = {str(k) for k in p if isinstance(k, str)} if isinstance(p[-1], int) else {str(p[-1])}
+    else:
+        key = draw(KEYS.filter(lambda k: k not in parent))
+        parent[key] = draw(VALUES)
+        names = {key}
+    return d, names
+
+
 def _toml_value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"

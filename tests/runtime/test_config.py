@@ -46,7 +46,7 @@ def test_unknown_key_is_one_config_error_naming_it(path, key):
         assert _cfg(data).bus["receive_own_messages"] is True
         return
     t[key] = 1
-    with pytest.raises(ConfigError, match=rf"t\.toml: .*unknown key '{key}'"):
+    with pytest.raises(ConfigError, match=rf"t\.toml: .*unknown (key|table) '{key}'"):
         _cfg(data)
 
 

@@ -90,18 +90,19 @@ def test_unknown_key_is_named_with_its_table(tmp_path, extra, key, table):
     with pytest.raises(ConfigError) as e:
         load_scenario(write(tmp_path, BASE + extra))
     msg = str(e.value)
-    assert repr(key) in msg and f"[{table}]" in msg and "\n" not in msg
+    where = f"unknown table {key!r}" if table == "top level" else f"{table}: unknown key {key!r}"
+    assert where in msg and "\n" not in msg
 
 
 def test_unknown_key_in_scenario_table(tmp_path):
-    with pytest.raises(ConfigError, match=r"unknown key 'durtion' in \[scenario\]"):
+    with pytest.raises(ConfigError, match=r"scenario: unknown key 'durtion' \(expected one of"):
         load_scenario(write(tmp_path, BASE.replace("duration", "durtion")))
 
 
 @pytest.mark.parametrize("edit, match", [
     (('machine = "pmsm-paper"', 'machine = "nope"'), "unknown machine 'nope'"),
     (("initial = 10.0", "initial = 10.0\nsteps = [{ t = 0.05, value = 1 }, { t = 0.05, value = 2 }]"), "overlap"),
-    (("U_DC = 310.0", "U_DC = -1"), "U_DC must be > 0"),
+    (("U_DC = 310.0", "U_DC = -1"), "scenario.U_DC must be a positive number, got -1"),
     (("U_DC = 310.0", 'U_DC = 310.0\nfeedback = "magic"'), "feedback"),
 ])
 def test_invalid_values(tmp_path, edit, match):

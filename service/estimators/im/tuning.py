@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, fields, replace
 from fluxtrack.estimators.im.model import DISCRETISATIONS, rated_flux
 from fluxtrack.estimators.im.pso import PsoTuning, default_pso_tuning
 from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.schema import Table
 from fluxtrack.core.machines import ImParams
 
 # Assumptions of the derivation (documented constants, not scenario fits).
@@ -192,13 +193,16 @@ def with_changes(tuning: ImTuning, **changes) -> ImTuning:
     (a ``[drive.tuning.pso]`` table): they replace those of the current ``tuning.pso``."""
     pso = changes.get("pso")
     if isinstance(pso, dict):
-        known = {f.name for f in fields(PsoTuning)}
-        bad = sorted(set(pso) - known)
-        if bad:
-            raise ConfigError(f"tuning.pso: unknown key {bad[0]!r}")
+        PSO_TUNING.check(pso, "tuning.pso", what="the PSO tracker", only=())  # the key set; values: validate()
         conv = {k: tuple(v) if isinstance(v, list) else v for k, v in pso.items()}
         changes["pso"] = replace(tuning.pso, **conv)
         changes["pso"].validate()
     t = replace(tuning, **changes)
     t.validate()
     return t
+
+
+IM_TUNING = Table.from_dataclass("tuning", ImTuning, doc="[drive.tuning] of ekf / stf / stf-pso")
+PSO_TUNING = Table.from_dataclass("tuning.pso", PsoTuning, doc="[drive.tuning.pso] of stf-pso")
+"""The tuning override tables: their keys are the dataclass fields, their values checked by the
+dataclasses' own `validate` (ranges and relations between fields)."""

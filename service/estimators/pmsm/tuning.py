@@ -46,6 +46,7 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.schema import Table
 from fluxtrack.core.machines import PmsmParams
 
 CHI2_2DOF_99 = 9.21
@@ -116,12 +117,13 @@ class PmsmTuning:
 
     def with_(self, **overrides: Any) -> "PmsmTuning":
         """A copy with some fields replaced (unknown names: ConfigError)."""
-        known = {f.name for f in fields(self)}
-        for k in overrides:
-            if k not in known:
-                raise ConfigError(f"tuning: unknown key {k!r} for the PMSM EKF")
+        PMSM_TUNING.check(overrides, "tuning", what="the PMSM EKF", only=())  # values: __post_init__
         conv = {k: tuple(float(e) for e in v) if k in ("P0", "x0") else v for k, v in overrides.items()}
         return replace(self, **conv)
+
+
+PMSM_TUNING = Table.from_dataclass("tuning", PmsmTuning, doc="[drive.tuning] of pmsm-ekf / pmsm-ekf-mech")
+"""The override table: keys are the PmsmTuning fields, values checked by its __post_init__."""
 
 
 def derive_tuning(params: PmsmParams, T_s: float) -> PmsmTuning:
