@@ -53,7 +53,7 @@ from __future__ import annotations
 import importlib.resources
 import math
 import tomllib
-from dataclasses import MISSING, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal, Union
 
@@ -244,10 +244,6 @@ def im_circuit(params: ImParams, model: str) -> dict[str, float]:
         a = p.L_m / p.L_r
         return {"R_s": p.R_s, "R_R": a * a * p.R_r, "L_sgm": p.L_s - a * p.L_m, "L_M": a * p.L_m}
     raise ConfigError(f"machine.model must be one of {', '.join(IM_CIRCUITS)}, got {model!r}")
-
-
-def _init_field_names(cls: type) -> set[str]:
-    return {f.name for f in fields(cls) if f.init and f.name != "rating"}
 
 
 def _ohm(name: str, doc: str) -> Key:
