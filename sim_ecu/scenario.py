@@ -297,7 +297,7 @@ SCENARIO_FILE = Table("scenario file", (
     Key("machine", "table", None, "an inline machine (instead of scenario.machine)"),
     Key("rating", "table", None, "the inline machine's rating"),
     Key("initial", "table", {}, "initial state"),
-    Key("speed", "table", REQUIRED, "w_M reference profile"),
+    Key("speed", "table", None, "w_M reference profile (required; checked after [scenario])"),
     Key("load", "table", {}, "load torque profile"),
     Key("parameter_steps", "list", [], "true plant parameter jumps", expect="an array of tables [[parameter_steps]]"),
     Key("parameter_ramps", "list", [], "true plant parameter drifts", expect="an array of tables [[parameter_ramps]]"),
@@ -442,6 +442,8 @@ def scenario_from_dict(data: dict[str, Any], name: str = "scenario", base_dir: P
         raise ConfigError("initial.premagnetise only applies to an induction machine")
     initial = InitialState(it["w_M"], it["theta_M"], it["premagnetise"])
 
+    if doc["speed"] is None:
+        raise ConfigError("missing [speed] table")
     speed, _ = _profile(doc["speed"], "speed")
     load, lt = _profile(doc["load"], "load", LOAD)
     k_w = lt["k_w"]

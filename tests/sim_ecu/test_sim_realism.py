@@ -183,9 +183,9 @@ initial = 10.0
 
 @pytest.mark.parametrize("machine, extra, match", [
     ("pmsm-paper", "[saturation]\nb = 7.0\n", "only applies to an induction machine"),
-    ("pmsm-paper", "[parameter_file]\nR_r = 1.1\n", r"unknown key 'R_r' in \[parameter_file\]"),
-    ("pmsm-paper", "[parameter_file]\nR_s = -1.0\n", "R_s must be > 0"),
-    ("im-paper", "[parameter_file]\nL_m = 0\n", "L_m must be > 0"),
+    ("pmsm-paper", "[parameter_file]\nR_r = 1.1\n", r"parameter_file: unknown key 'R_r'"),
+    ("pmsm-paper", "[parameter_file]\nR_s = -1.0\n", "parameter_file.R_s must be a positive number, got -1.0"),
+    ("im-paper", "[parameter_file]\nL_m = 0\n", "parameter_file.L_m must be a positive number, got 0"),
     ("pmsm-paper", "[sensors]\noffset = [0.1]\n", r"sensors.offset must be \[phase a, phase b\]"),
     ("pmsm-paper", "[sensors]\nbits = 30\n", "sensors.bits"),
     ("pmsm-paper", "[sensors]\nnoise = 0.01\n[noise]\ni_sigma = 0.1\n", "either as"),
