@@ -23,7 +23,8 @@ One job: the loop above it sees frames or None, never an exception from the bus.
   (`send_dropped_down`). `reconnects`, `reconnect_failures`, `bus_down` (0/1) and `bus_down_ms`
   (total) go into `counters`; `bus_down` / `bus_up` / `bus_off` events into the log.
 
-A full kernel receive buffer drops frames silently: the E2E counters make those gaps visible
+A full kernel receive buffer drops frames: on the fast paths the socket's kernel drop count
+(SO_RXQ_OVFL, `frame_io`) goes into `rx_overflows` too; the E2E counters make the gaps visible
 (`samples_lost` / `discontinuities` of the drive's supervisor); with SocketCAN the controller may
 also report CAN_ERR_CRTL_RX_OVERFLOW (counted here).
 """
@@ -113,6 +114,7 @@ class BusGuard:
     def _set_io(self, io: Any) -> None:
         self.io = io
         self.fast = getattr(io, "fast", False)
+        self.transport = getattr(io, "transport", "python-can")
         self._recv = io.recv
         self._send = io.send
 

@@ -104,7 +104,8 @@ class Service:
                                                   command_handler=self._zenoh_command))
         event(self.log, "started", drives=",".join(f"{d.id}:{d.algorithm}" for d in self.drives),
               bus=_describe_bus(self.cfg.bus), record=cfg.log.record or "-",
-              zenoh=bool(self.publishers), can_out=self.can_out, fast_io=self.io.fast)
+              zenoh=bool(self.publishers), can_out=self.can_out, fast_io=self.io.fast,
+              transport=self.io.transport)
 
     def manage_gc(self) -> None:
         """For a process that is this service (`fluxtrack serve`): the start-up heap (numba,
@@ -271,6 +272,8 @@ class Service:
             s = d.status(now)
             drives[str(d.id)] = {"state": s.state, "algorithm": s.algorithm, "counters": s.counters,
                                  "latency_us": s.latency_us, "rates": s.rates, "health": s.extra.get("health")}
+            if hasattr(d.est, "tracker_status"):  # stf-pso: its rounds (run, rejected, ...)
+                drives[str(d.id)]["pso"] = d.est.tracker_status
         return {"drives": drives, "service": dict(self.service_counters),
                 "recorded": self.recorder.written if self.recorder is not None else None,
                 "duration_s": round((self.stopped or time.time()) - self.started, 3)}

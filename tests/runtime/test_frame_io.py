@@ -121,7 +121,7 @@ def test_kernel_filter_drops_skipped_ids_before_user_space(netns_bus):
         while (r := io.recv(0.3)) is not None:
             got.append((r[0], r[5]))
         assert got == [(i, i > 0x7FF) for i in ids if i not in skip]
-        assert counters == {"ignored": 0, "undecodable": 1}
+        assert counters == {"ignored": 0, "undecodable": 1, "rx_overflows": 0}
         # keep=True: only the listed ids, nothing foreign
         assert _drain(keep) == [(0x140, False), (0x7F, False)]
         assert rx._multicast._socket.family == socket.AF_INET
@@ -198,3 +198,102 @@ def test_service_receive_buffer_is_enlarged_past_rmem_max(netns_bus):
         assert got >= 2 * (8 << 20), (got, Path("/proc/sys/net/core/rmem_max").read_text().strip())
     finally:
         rx.shutdown()
+
+
+@pytest.mark.netns
+def test_kernel_drops_on_a_full_receive_queue_are_counted(netns_bus):
+    """SO_RXQ_OVFL on the udp_multicast fast path (no BPF filter: a recorder, or no skipped ids):
+    a receive buffer too small for a burst drops datagrams in the kernel; every one of them is
+    counted in rx_overflows, so received + counted = sent exactly."""
+    import socket
+
+    from fluxtrack.runtime.frame_io import frame_io
+
+    tx = netns_bus.bus(fd=True)
+    rx = netns_bus.bus(fd=True)
+    counters = {"ignored": 0}
+    sock = rx._multicast._socket
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # the kernel's minimum: a few datagrams
+    io = frame_io(rx, set(), counters)
+    try:
+        assert io.fast and io.drop_counting
+        n = 400
+        for i in range(n):
+            tx.send(can.Message(arbitration_id=0x100, data=i.to_bytes(2, "little"), is_extended_id=False))
+        got = []
+        while (r := io.recv(0.3)) is not None:
+            got.append(int.from_bytes(bytes(r[1]), "little"))
+        # one more datagram after the drops carries the final count (it rides on each datagram)
+        tx.send(can.Message(arbitration_id=0x100, data=n.to_bytes(2, "little"), is_extended_id=False))
+        r = io.recv(1.0)
+        assert r is not None
+        got.append(int.from_bytes(bytes(r[1]), "little"))
+        assert 0 < len(got) < n  # the burst overflowed the queue
+        assert got == sorted(got)
+        assert len(got) + counters["rx_overflows"] == n + 1
+    finally:
+        for b in (tx, rx):
+            b.shutdown()
+
+
+@pytest.mark.netns
+def test_no_drop_count_with_the_bpf_filter(netns_bus):
+    """UDP counts what a socket filter drops as drops: with the BPF filter attached, SO_RXQ_OVFL
+    is off, so the service's own filtered outputs are never counted as overflows."""
+    from fluxtrack.runtime.frame_io import frame_io
+
+    tx = netns_bus.bus(fd=True)
+    rx = netns_bus.bus(fd=True)
+    counters = {"ignored": 0}
+    io = frame_io(rx, {0x140}, counters, kernel_filter=True)
+    try:
+        assert io.kernel_filter and not io.drop_counting
+        for i in range(5):
+            tx.send(can.Message(arbitration_id=0x140, data=b"\x01", is_extended_id=False))
+        tx.send(can.Message(arbitration_id=0x100, data=b"\x02", is_extended_id=False))
+        r = io.recv(1.0)
+        assert r is not None and r[0] == 0x100
+        assert counters["rx_overflows"] == 0
+    finally:
+        for b in (tx, rx):
+            b.shutdown()
+
+
+@settings(max_examples=200, deadline=None)
+@given(fid=st.integers(0, 0x7FF), fd=st.booleans(), data=st.data())
+def test_socketcan_frames_are_byte_identical_to_python_cans(fid, fd, data):
+    """SocketcanIO's send templates: struct can(fd)_frame exactly as python-can's
+    build_can_frame, and read back by python-can's dissect_can_frame as the same frame."""
+    from can.interfaces.socketcan.socketcan import build_can_frame, dissect_can_frame
+
+    from fluxtrack.runtime.frame_io import SocketcanIO
+
+    class _T:
+        _templates: dict = {}
+        _build = staticmethod(build_can_frame)
+        template = SocketcanIO.template
+        packed = SocketcanIO.packed
+
+    n = data.draw(st.sampled_from(_FD_LENGTHS) if fd else st.integers(0, 8))
+    payload = data.draw(st.binary(min_size=n, max_size=n))
+    t = _T()
+    t._templates = {}
+    want = build_can_frame(can.Message(arbitration_id=fid, data=payload, is_extended_id=False, is_fd=fd,
+                                       bitrate_switch=fd))
+    got = t.packed(fid, payload, fd)
+    assert got == want and len(got) == (72 if fd else 16)
+    can_id, dlc, flags, back = dissect_can_frame(got)
+    assert can_id == fid and bytes(back) == payload and dlc == n
+
+
+def test_fast_paths_are_registered_by_interface_name():
+    from fluxtrack.runtime.frame_io import FAST_PATHS, FastIO, GenericIO, SocketcanIO, UdpMulticastIO, frame_io
+
+    assert FAST_PATHS == {"socketcan": SocketcanIO, "udp_multicast": UdpMulticastIO}
+    assert all(issubclass(c, FastIO) and c.transport == k for k, c in FAST_PATHS.items())
+    bus = can.Bus(interface="virtual", channel="fio-reg")
+    try:
+        io = frame_io(bus, {0x140}, {"ignored": 0})
+        assert isinstance(io, GenericIO) and not io.fast  # any other interface: python-can's path
+    finally:
+        bus.shutdown()
