@@ -35,6 +35,12 @@ def _drain_fast(io, timeout: float) -> list:
     return out
 
 
+def _drain_guard(guard, calls: int, timeout: float) -> list:
+    """`calls` receives through the bus guard: it returns None for a frame it consumed (error,
+    remote) as for a timeout, so a drain cannot stop at the first None."""
+    return [r for r in (guard.recv(timeout) for _ in range(calls)) if r is not None]
+
+
 def _view(r) -> tuple:
     return (r[0], bytes(r[1]), r[2], r[5])
 
@@ -122,7 +128,7 @@ def test_skipped_ids_are_dropped_in_the_kernel(vcan_channel, time_scale):
             tx.send(m, timeout=1)
         want = _drain_ref(ref, len(sent), 2.0 * time_scale)
         assert len(want) == len(sent)
-        got = _drain_fast(guard, 0.5 * time_scale)
+        got = _drain_guard(guard, len(sent) + 2, 0.3 * time_scale)
         keep = [m for m in want if not m.is_remote_frame and (m.is_extended_id or m.arbitration_id not in skip)]
         assert [_view(r) for r in got] == [_msg_view(m) for m in keep]
         assert counters["ignored"] == 0 and counters["remote_frames"] == 1
@@ -172,11 +178,11 @@ def test_error_frames_and_bus_off_go_through_the_guard(vcan_channel, time_scale)
                                 data=bytes(8))
         for m in (err, busoff):
             tx.send(m, timeout=1)
-        assert _drain_fast(guard, 0.5 * time_scale) == []  # nothing reaches the loop
+        assert _drain_guard(guard, 4, 0.3 * time_scale) == []  # nothing reaches the loop
         assert guard.state is BUS_OFF
         for m in (restarted, can.Message(arbitration_id=0x100, data=b"\x09", is_extended_id=False)):
             tx.send(m, timeout=1)
-        got = _drain_fast(guard, 0.5 * time_scale)
+        got = _drain_guard(guard, 4, 0.3 * time_scale)
         assert [_view(r) for r in got] == [(0x100, b"\x09", False, False)]
         assert guard.state is UP
         assert counters["error_frames"] == 3 and counters["bus_off"] == 1 and counters["bus_restarts"] == 1
