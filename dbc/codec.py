@@ -21,6 +21,7 @@
     par.encode_frames(r_s, l_s, J, tau_L, lam, nis)   # or all pages (one frame each)
 
     rx = codec.receiver()                     # per-message counter supervision state
+    rx.decode_source                          # the generated Python of rx.decode (a DecodeFn)
     r = rx.decode(frame_id, data, is_fd=False)     # Decoded or Rejection, never raises on bytes
     if r.ok:   # Decoded: .name .values (signal_names order, SI) .counter .lost .status .rows
         ...    # .status: E2EStatus.OK / OK_SOME_LOST (lost > 0) / INITIAL; batches: .rows
@@ -62,12 +63,13 @@ raises TypeError. `bytes` are returned. Counters are per encoder: one encoder pe
 from __future__ import annotations
 
 import functools
+import linecache
 import math
 import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Protocol
 
 import cantools
 import cantools.database.can as can_db
@@ -84,7 +86,7 @@ from fluxtrack.dbc.e2e import check as check_crc
 from fluxtrack.dbc.layout import (COUNT_SIGNAL, E2E_SIGNALS, LayoutError, MessageLayout, decode_source,
                                   encode_source, layout_of)
 
-__all__ = ["Codec", "Encoder", "Receiver", "Decoded", "BatchDecoded", "Rejection", "RejectKind", "E2EStatus",
+__all__ = ["Codec", "Encoder", "Receiver", "DecodeFn", "Decoded", "BatchDecoded", "Rejection", "RejectKind", "E2EStatus",
            "ReceiverStats", "CodecError", "DEFAULT_PATHS", "N_DRIVES", "DRIVE_ID_MASK"]
 
 DEFAULT_PATHS: tuple[Path, ...] = (DBC_DIR / "fluxtrack.dbc", DBC_DIR / "fluxtrack_fd.dbc")
@@ -341,6 +343,12 @@ class Codec:
                         self.resync_frames if resync_frames is None else resync_frames, tables=tables)
 
 
+def _exec_generated(src: str, filename: str, ns: dict[str, Any]) -> None:
+    """exec our own generated source; linecache holds it, so tracebacks and inspect show it."""
+    linecache.cache[filename] = (len(src), None, src.splitlines(keepends=True), filename)
+    exec(compile(src, filename, "exec"), ns)  # noqa: S102 - our own generated source
+
+
 def _has_e2e(msg: can_db.Message) -> bool:
     from fluxtrack.dbc.layout import e2e_header
     try:
@@ -396,7 +404,7 @@ class Encoder:
             "self": self, "_round": round, "_bytearray": bytearray, "_protect": e2e_p01_protect,
             "_pack_into": struct.Struct(fmt).pack_into if fmt else None,
         }
-        exec(compile(src, f"<fluxtrack.dbc.codec encode {lay.name}>", "exec"), scope)  # noqa: S102 - our own generated source
+        _exec_generated(src, f"<fluxtrack.dbc.codec encode {lay.name} data id {self.data_id:#x} mod {self.counter_modulo}>", scope)
         return scope[f"encode_{lay.name}"]
 
     def encode(self, *values: float) -> bytes:
@@ -554,8 +562,22 @@ def _indent(src: str, n: int) -> str:
     return "".join(" " * n + line + "\n" if line.strip() else "" for line in src.splitlines())
 
 
+class DecodeFn(Protocol):
+    """`Receiver.decode`: one frame -> Decoded or Rejection, never raises on bytes."""
+
+    def __call__(self, frame_id: int, data: bytes | bytearray, is_fd: bool = False) -> Decoded | Rejection: ...
+
+
 class Receiver:
-    """Decodes frames of one drive with per-message counter supervision; see the module doc."""
+    """Decodes frames of one drive with per-message counter supervision; see the module doc.
+
+    `decode` is generated per receiver from the DBC layouts (straight-line code, the counter
+    check inline) and compiled in __init__; `decode_source` is its Python source, and
+    tracebacks through it show those lines.
+    """
+
+    decode: DecodeFn
+    decode_source: str
 
     def __init__(self, codec: Codec, max_delta: int = DEFAULT_MAX_DELTA,
                  resync_frames: int = DEFAULT_RESYNC_FRAMES, *, tables: bool = True) -> None:
@@ -563,6 +585,8 @@ class Receiver:
         self.counter_modulo = codec.counter_modulo
         self._batch: dict[str, Any] | None = None  # decode_batch tables, built on first use
         self._use_tables = tables  # lookup tables for small scaled fields (False: arithmetic)
+        # the generated source differs with these; one linecache entry per variant
+        self._source_tag = f" drive {codec.drive_id} mod {codec.counter_modulo}{'' if tables else ' arith'}"
         self._counts: dict[RejectKind, int] = {k: 0 for k in RejectKind}
         self._sup: dict[str, CounterSupervisor] = {}
         handlers: dict[int, Callable[[Any, bool], Decoded | Rejection]] = {}
@@ -587,12 +611,8 @@ class Receiver:
             src += f"    if frame_id == {wire_id}:\n{_indent(body, 8)}"
         src += ("    h = _get(frame_id)\n    if h is None:\n        return _unknown(frame_id, data)\n"
                 "    return h(data, is_fd)\n")
-        decode = self._compile(src, "decode", "decode", scope)
-        self.decode = decode  # a closure: no attribute look-ups per frame
-
-    def decode(self, frame_id: int, data: bytes | bytearray, is_fd: bool = False) -> Decoded | Rejection:  # noqa: F811
-        """One frame -> Decoded or Rejection (replaced per instance by a closure in __init__)."""
-        raise NotImplementedError  # pragma: no cover
+        self.decode_source = src
+        self.decode = self._compile(src, "decode", "decode", scope)  # a closure: no attribute look-ups per frame
 
     # -------------------------------------------------------- rejections
 
@@ -641,13 +661,12 @@ class Receiver:
 
     # -------------------------------------------------------- handlers
 
-    @staticmethod
-    def _compile(src: str, func: str, label: str, scope: dict[str, Any]) -> Callable[..., Any]:
+    def _compile(self, src: str, func: str, label: str, scope: dict[str, Any]) -> Callable[..., Any]:
         """exec generated source in a closure factory whose arguments are the names in `scope`."""
         names = list(scope)
         factory = f"def make({', '.join(names)}):\n{_indent(src, 4)}    return {func}\n"
         ns: dict[str, Any] = {}
-        exec(compile(factory, f"<fluxtrack.dbc.codec receive {label}>", "exec"), ns)  # noqa: S102 - our own generated source
+        _exec_generated(factory, f"<fluxtrack.dbc.codec receive {label}{self._source_tag}>", ns)
         return ns["make"](*(scope[n] for n in names))
 
     def _fast_body(self, info: _MsgInfo, sup: CounterSupervisor, sfx: str, scope: dict[str, Any]) -> str:

@@ -179,3 +179,23 @@ def test_table_and_arithmetic_decoders_agree(name: str) -> None:
         assert a.ok and b.ok and all(_same(x, y) for x, y in zip(a.values, b.values))
 
     check()
+
+
+def test_the_generated_decoder_is_typed_and_its_source_readable() -> None:
+    import inspect
+    import textwrap
+    import typing
+
+    from fluxtrack.dbc.codec import DecodeFn, Receiver
+
+    assert typing.get_type_hints(Receiver)["decode"] is DecodeFn  # declared, not a stub
+    assert "decode" not in vars(Receiver)
+    codec = Codec.load(drive_id=3)
+    rx = codec.receiver()
+    fid = codec.frame_id("DRIVE_SAMPLE")
+    assert rx.decode_source.startswith("def decode(frame_id, data, is_fd=False):")
+    assert f"if frame_id == {fid}:" in rx.decode_source
+    # inspect (and tracebacks) find the generated lines
+    assert textwrap.dedent(inspect.getsource(rx.decode)) == rx.decode_source
+    r = rx.decode(fid, codec.encoder("DRIVE_SAMPLE").encode(1.0, -1.0, 10.0, -10.0))
+    assert r.ok and r.values == pytest.approx((1.0, -1.0, 10.0, -10.0), abs=0.01)
