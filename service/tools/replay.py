@@ -134,18 +134,22 @@ def _drive_of(config: str | Path, params_path: str | Path | None, drive_id: int 
     if drive_id is None:
         if len(cfg.drives) > 1:
             raise ConfigError(f"{config}: {len(cfg.drives)} drives configured; choose one with --drive-id")
-        return cfg.drives[0]
+        return cfg.drives[0], cfg.warnings
     for d in cfg.drives:
         if d.id == drive_id:
-            return d
+            return d, cfg.warnings
     raise ConfigError(f"--drive-id {drive_id}: not configured in {config} (drives {sorted(d.id for d in cfg.drives)})")
 
 
 def resolve(params_path: str | Path | None, algorithm: str | None, drive_id: int | None = None,
-            config: str | Path | None = None) -> tuple[MachineSpec, float, str, Any, int]:
-    """(machine spec, T_s, algorithm, foreign [input] mapping or None, drive id) of a replay."""
+            config: str | Path | None = None, warn: bool = True) -> tuple[MachineSpec, float, str, Any, int]:
+    """(machine spec, T_s, algorithm, foreign [input] mapping or None, drive id) of a replay;
+    warn: print the config's warnings (once per run)."""
     if config is not None:
-        d = _drive_of(config, params_path, drive_id)
+        d, warnings = _drive_of(config, params_path, drive_id)
+        if warn and algorithm is None:  # as serve: a config algorithm replaced for --params' machine says so
+            for w in warnings:
+                print(f"fluxtrack replay: warning: {w}", file=sys.stderr)
         name = algorithm or d.algorithm or est_base.default_name(d.spec.params.type)
         return d.spec, d.T_s, name, None if d.input.builtin else d.input, d.id
     if params_path is None:
@@ -199,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
                             args.config)
     for n in rec.notes:
         print(f"note: {n}", file=sys.stderr)
-    name = args.algorithm or f"{resolve(args.params, None, args.drive_id, args.config)[2]} (default)"
+    name = args.algorithm or f"{resolve(args.params, None, args.drive_id, args.config, warn=False)[2]} (default)"
     n_valid = int(np.sum(est.state == int(EstimatorState.VALID)))
     print(f"{args.file}: {len(rec)} samples, {name} -> {args.out} ({n_valid} valid)")
     if rec.stats:

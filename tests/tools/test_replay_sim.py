@@ -274,3 +274,24 @@ def test_cli_pmsm_params_take_the_pmsm_default_and_refuse_an_im_algorithm(pmsm_c
     assert err.startswith("fluxtrack replay: error:") and len(err.splitlines()) == 1
     assert "algorithm 'stf' is for induction machines, not pmsm" in err
     assert not (tmp_path / "f.csv").exists()
+
+
+def test_cli_config_with_pmsm_params_replaces_its_algorithm_with_one_warning(pmsm_case, tmp_path, capsys):
+    """replay --config (the shipped, induction config: algorithm = "stf") --params pmsm: as serve,
+    the PMSM default runs and one warning line says so; an explicit --algorithm gets no warning."""
+    from fluxtrack.runtime.config import DEFAULT_CONFIG
+
+    sc, machine = pmsm_case
+    r = run_closed_loop(sc, "pmsm-ekf", "sensored", duration=0.05)
+    np.savetxt(tmp_path / "s.csv", np.column_stack([r.t, r.meas["i_s_ab"], r.meas["u_s_ab"]]), delimiter=",",
+               header="t,i_alpha,i_beta,u_alpha,u_beta", comments="", fmt="%.17g")
+    argv = ["replay", str(tmp_path / "s.csv"), "--config", str(DEFAULT_CONFIG), "--params", str(machine)]
+    assert main([*argv, "--out", str(tmp_path / "e.csv")]) == 0
+    cap = capsys.readouterr()
+    warn = [ln for ln in cap.err.splitlines() if "warning" in ln]
+    assert len(warn) == 1 and "'stf' does not fit the pmsm machine of --params: using 'pmsm-ekf'" in warn[0]
+    assert "pmsm-ekf" in cap.out
+    est = samples_io.read_estimates_csv(tmp_path / "e.csv")
+    assert np.max(np.abs(est["w_M_hat"] - r.est.w_M)) < 1e-9  # the PMSM EKF's own estimates
+    assert main([*argv, "--algorithm", "pmsm-ekf-mech", "--out", str(tmp_path / "f.csv")]) == 0
+    assert "warning" not in capsys.readouterr().err
