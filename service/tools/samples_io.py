@@ -280,6 +280,32 @@ class _Stream:
         return self.idx
 
 
+def _log_frames(src: str, stats: dict[str, int]):
+    """(1-based frame number, message) of every data frame of a python-can log; error and remote
+    frames are counted in `stats`, data frames in stats["frames"]. A file python-can cannot
+    open or parse is one ConfigError naming the frame."""
+    import can
+
+    try:
+        reader = iter(can.LogReader(src))
+    except (ValueError, OSError, NotImplementedError) as exc:
+        raise ConfigError(f"{src}: cannot read as a CAN log: {exc}") from None
+    n_frame = 0
+    while True:
+        try:
+            msg = next(reader)
+        except StopIteration:
+            return
+        except Exception as exc:  # python-can readers raise assorted errors on malformed files
+            raise ConfigError(f"{src}: frame {n_frame + 1}: cannot parse the CAN log: {exc}") from None
+        n_frame += 1
+        if msg.is_error_frame or msg.is_remote_frame:
+            stats["error/remote frames"] = stats.get("error/remote frames", 0) + 1
+            continue
+        stats["frames"] += 1
+        yield n_frame, msg
+
+
 def read_can_log(path: str | Path, T_s: float, n_p: int, drive_id: int = 0,
                  jitter_tol: float = DEFAULT_JITTER_TOL) -> Recording:
     """Decode a python-can log (.asc, .blf, candump .log, python-can .csv, ...) into samples.
@@ -303,8 +329,6 @@ def read_can_log(path: str | Path, T_s: float, n_p: int, drive_id: int = 0,
     samples are aligned by their own counters, their first frame to the latest sample seen
     (the sim ECU sends DRIVE_SAMPLE k first), or to sample 0 when none has been seen yet.
     """
-    import can
-
     from fluxtrack.dbc.codec import Codec
     from fluxtrack.dbc.e2e import RejectKind
 
@@ -319,55 +343,40 @@ def read_can_log(path: str | Path, T_s: float, n_p: int, drive_id: int = 0,
     stats: dict[str, int] = {"frames": 0, "foreign": 0}
     rejected: dict[str, int] = {}
     t_s_seen: list[float] = []
-    try:
-        reader = can.LogReader(src)
-    except (ValueError, OSError, NotImplementedError) as exc:
-        raise ConfigError(f"{src}: cannot read as a CAN log: {exc}") from None
-    n_frame = 0
-    try:
-        for msg in reader:
-            n_frame += 1
-            if msg.is_error_frame or msg.is_remote_frame:
-                stats["error/remote frames"] = stats.get("error/remote frames", 0) + 1
-                continue
-            stats["frames"] += 1
-            r = rx.decode(msg.arbitration_id, bytes(msg.data), bool(msg.is_fd))
-            if not r.ok:
-                if r.kind in (RejectKind.UNKNOWN_ID, RejectKind.FOREIGN_DRIVE):
-                    stats["foreign"] += 1
-                else:
-                    rejected[r.kind.value] = rejected.get(r.kind.value, 0) + 1
-                continue
-            name = r.name
-            ts = float(msg.timestamp)
-            if name == "DRIVE_SAMPLE_FD":
-                n_rows, seq = r.values
-                if fd_seq0 is None:
-                    fd_seq0 = int(seq)
-                base = (int(seq) - fd_seq0) & 0xFFFFFFFF
-                if base >= 0x80000000:  # before the first frame (reordered log): negative
-                    base -= 0x100000000
-                for j, row in enumerate(r.rows):
-                    fd_rows[base + j] = row
-                fd_last = max(fd_last, base + len(r.rows) - 1)
-                latest = max(latest, fd_last)
-            elif name in streams:
-                st = streams[name]
-                anchor = 0 if name == "DRIVE_SAMPLE" else max(latest, 0)
-                k = st.advance(r.status, r.lost, ts, anchor, T_s)
-                st.values[k] = r.values
-                if name == "DRIVE_SAMPLE":
-                    latest = max(latest, k)
-            elif name == "DRIVE_STATUS":
-                T_S_frame = float(r.values[1])
-                if T_S_frame > 0 and abs(T_S_frame - T_s) > max(jitter_tol * T_s, 1e-7):
-                    raise ConfigError(f"{src}: frame {n_frame}: DRIVE_STATUS.T_S = {T_S_frame:g} s, the machine "
-                                      f"file says T_s = {T_s:g} s")
-                t_s_seen.append(T_S_frame)
-    except ConfigError:
-        raise
-    except Exception as exc:  # python-can readers raise assorted errors on malformed files
-        raise ConfigError(f"{src}: frame {n_frame + 1}: cannot parse the CAN log: {exc}") from None
+    for n_frame, msg in _log_frames(src, stats):
+        r = rx.decode(msg.arbitration_id, bytes(msg.data), bool(msg.is_fd))
+        if not r.ok:
+            if r.kind in (RejectKind.UNKNOWN_ID, RejectKind.FOREIGN_DRIVE):
+                stats["foreign"] += 1
+            else:
+                rejected[r.kind.value] = rejected.get(r.kind.value, 0) + 1
+            continue
+        name = r.name
+        ts = float(msg.timestamp)
+        if name == "DRIVE_SAMPLE_FD":
+            n_rows, seq = r.values
+            if fd_seq0 is None:
+                fd_seq0 = int(seq)
+            base = (int(seq) - fd_seq0) & 0xFFFFFFFF
+            if base >= 0x80000000:  # before the first frame (reordered log): negative
+                base -= 0x100000000
+            for j, row in enumerate(r.rows):
+                fd_rows[base + j] = row
+            fd_last = max(fd_last, base + len(r.rows) - 1)
+            latest = max(latest, fd_last)
+        elif name in streams:
+            st = streams[name]
+            anchor = 0 if name == "DRIVE_SAMPLE" else max(latest, 0)
+            k = st.advance(r.status, r.lost, ts, anchor, T_s)
+            st.values[k] = r.values
+            if name == "DRIVE_SAMPLE":
+                latest = max(latest, k)
+        elif name == "DRIVE_STATUS":
+            T_S_frame = float(r.values[1])
+            if T_S_frame > 0 and abs(T_S_frame - T_s) > max(jitter_tol * T_s, 1e-7):
+                raise ConfigError(f"{src}: frame {n_frame}: DRIVE_STATUS.T_S = {T_S_frame:g} s, the machine "
+                                  f"file says T_s = {T_s:g} s")
+            t_s_seen.append(T_S_frame)
 
     notes: list[str] = []
     if fd_rows:
@@ -433,8 +442,6 @@ def read_foreign_log(path: str | Path, mapping, T_s: float) -> Recording:
     E2E where the mapping says so), so the replay sees the samples serve saw. Time:
     t_k = (k - k_0) T_s from the source's sample numbers; gaps (lost samples) are counted and
     noted, rejected frames counted per kind and never used; frames of other ids are `foreign`."""
-    import can
-
     from fluxtrack.runtime.inputs import ForeignSource, load_dbc
 
     src = str(path)
@@ -447,28 +454,15 @@ def read_foreign_log(path: str | Path, mapping, T_s: float) -> Recording:
     stats: dict[str, int] = {"frames": 0, "foreign": 0}
     seqs: list[int] = []
     rows: list[tuple[float, float, float, float, float]] = []
-    try:
-        reader = can.LogReader(src)
-    except (ValueError, OSError, NotImplementedError) as exc:
-        raise ConfigError(f"{src}: cannot read as a CAN log: {exc}") from None
-    n_frame = 0
-    try:
-        for msg in reader:
-            n_frame += 1
-            if msg.is_error_frame or msg.is_remote_frame:
-                stats["error/remote frames"] = stats.get("error/remote frames", 0) + 1
-                continue
-            stats["frames"] += 1
-            if msg.arbitration_id not in source.frame_ids:
-                stats["foreign"] += 1
-                continue
-            smp = source.feed(msg.arbitration_id, bytes(msg.data), float(msg.timestamp))
-            if smp is not None:
-                seqs.append(smp.seq)
-                w = smp.w_M_meas
-                rows.append((*smp.i_s_ab, *smp.u_s_ab, math.nan if w is None else w))
-    except Exception as exc:  # python-can readers raise assorted errors on malformed files
-        raise ConfigError(f"{src}: frame {n_frame + 1}: cannot parse the CAN log: {exc}") from None
+    for _, msg in _log_frames(src, stats):
+        if msg.arbitration_id not in source.frame_ids:
+            stats["foreign"] += 1
+            continue
+        smp = source.feed(msg.arbitration_id, bytes(msg.data), float(msg.timestamp))
+        if smp is not None:
+            seqs.append(smp.seq)
+            w = smp.w_M_meas
+            rows.append((*smp.i_s_ab, *smp.u_s_ab, math.nan if w is None else w))
     if not rows:
         raise ConfigError(f"{src}: no complete sample of the [input] mapping "
                           f"({', '.join(mapping.sample_messages())}) in {stats['frames']} frames, "
