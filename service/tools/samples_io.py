@@ -306,6 +306,22 @@ def _log_frames(src: str, stats: dict[str, int]):
         yield n_frame, msg
 
 
+def _log_counts(src: str, ks: np.ndarray, rejected: dict[str, int], stats: dict[str, int], notes: list[str]) -> None:
+    """Samples, lost samples (gaps in the sorted sample numbers ks) and rejections per kind of
+    a decoded log, into `stats` and one note each."""
+    lost = int(ks[-1] - ks[0] + 1 - ks.size)
+    stats["samples"] = int(ks.size)
+    stats["samples lost"] = lost
+    for kind, n in sorted(rejected.items()):
+        stats[f"rejected {kind}"] = n
+    stats["rejected"] = sum(rejected.values())
+    if rejected:
+        notes.append(f"{src}: {stats['rejected']} frames rejected by the E2E/framing checks ("
+                     + ", ".join(f"{k} {n}" for k, n in sorted(rejected.items())) + "); not used")
+    if lost:
+        notes.append(f"{src}: {lost} samples lost (sample-number gaps); the estimator gets the rest in order")
+
+
 def read_can_log(path: str | Path, T_s: float, n_p: int, drive_id: int = 0,
                  jitter_tol: float = DEFAULT_JITTER_TOL) -> Recording:
     """Decode a python-can log (.asc, .blf, candump .log, python-can .csv, ...) into samples.
@@ -418,17 +434,7 @@ def read_can_log(path: str | Path, T_s: float, n_p: int, drive_id: int = 0,
             truth["w_M"] = w_M_meas.copy()
             truth["w_m"] = n_p * w_M_meas
             notes.append(f"{src}: speed truth is the sim's encoder (DRIVE_ENCODER.W_M); SIM_TRUTH carries no speed")
-    lost = int(ks[-1] - k0 + 1 - ks.size)
-    stats["samples"] = int(ks.size)
-    stats["samples lost"] = lost
-    for kind, n in sorted(rejected.items()):
-        stats[f"rejected {kind}"] = n
-    stats["rejected"] = sum(rejected.values())
-    if rejected:
-        notes.append(f"{src}: {stats['rejected']} frames rejected by the E2E/framing checks ("
-                     + ", ".join(f"{k} {n}" for k, n in sorted(rejected.items())) + "); not used")
-    if lost:
-        notes.append(f"{src}: {lost} samples lost (sample-number gaps); the estimator gets the rest in order")
+    _log_counts(src, ks, rejected, stats, notes)
     if stats["foreign"]:
         notes.append(f"{src}: {stats['foreign']} frames of other ids or drives ignored")
     return Recording(SampleBatch(t=t, i_s_ab=i_s_ab, u_s_ab=u_s_ab, w_M_meas=w_M_meas), truth, notes, stats,
@@ -471,17 +477,7 @@ def read_foreign_log(path: str | Path, mapping, T_s: float) -> Recording:
     vals = np.asarray(rows, dtype=float)
     w_M_meas = vals[:, 4].copy() if mapping.w_M is not None else None
     notes: list[str] = []
-    lost = int(ks[-1] - ks[0] + 1 - ks.size)
-    stats["samples"] = int(ks.size)
-    stats["samples lost"] = lost
-    for kind, n in sorted(rejected.items()):
-        stats[f"rejected {kind}"] = n
-    stats["rejected"] = sum(rejected.values())
-    if rejected:
-        notes.append(f"{src}: {stats['rejected']} frames rejected by the E2E/framing checks ("
-                     + ", ".join(f"{k} {n}" for k, n in sorted(rejected.items())) + "); not used")
-    if lost:
-        notes.append(f"{src}: {lost} samples lost (sample-number gaps); the estimator gets the rest in order")
+    _log_counts(src, ks, rejected, stats, notes)
     if stats["foreign"]:
         notes.append(f"{src}: {stats['foreign']} frames of ids outside the [input] mapping ignored")
     return Recording(SampleBatch(t=(ks - ks[0]) * T_s, i_s_ab=np.ascontiguousarray(vals[:, 0:2]),
