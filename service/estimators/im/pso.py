@@ -208,15 +208,12 @@ def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarra
     With cfg[C_PSI0] the window's initial rotor flux is fitted too, in closed form: with the
     speed sequence given the electrical model is linear in (i, psi), so the simulated current is
     i_hat(k) + G(k) d for a start-flux correction d, G(k) = d i_hat(k) / d psi_r_ab(0) propagated
-    beside the model (forward Euler: a sensitivity needs no second-order accuracy; with the exact
-    discretisation, the same transition as the model). The best d
+    beside the model (forward Euler: a sensitivity needs no second-order accuracy). The best d
     leaves the residual sum |e|^2 - b^T A^-1 b, A = sum G^T G, b = sum G^T e."""
     R_s, L_s, J = th0, th1, th2
     L_r, L_m, n_p, B, T = pfix[P_LR], pfix[P_LM], pfix[P_NP], pfix[P_B], pfix[P_TS]
     xi, etr, eta, lmtr, itr, isl, _, _, _ = M.coefficients(R_s, L_s, pfix[P_RR], L_r, L_m, n_p, J, B)
-    disc = int(cfg[C_DISC])
-    heun = disc == 1
-    exact = disc == 2
+    heun = cfg[C_DISC] != 0.0
     ia, ib, pa, pb = win[0, 5], win[0, 6], win[0, 7], win[0, 8]
     w0 = win[0, 4]
     e_i = 0.0
@@ -239,12 +236,8 @@ def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarra
         w = win[k - 1, 4]
         S += M.torque(ia, ib, pa, pb, n_p, L_m, L_r) - B * w / n_p
         ua, ub = win[k, 0], win[k, 1]
-        if exact:
-            # the filter's exact discretisation (model.transition), at the reference speed
-            p00, p01, p10, p11, g0, g1 = M.transition(w, T, xi, etr, eta, lmtr, itr, isl)
-            ia, ib, pa, pb = M.electrical_step(ia, ib, pa, pb, ua, ub, p00, p01, p10, p11, g0, g1)
-        elif heun:
-            d0, d1, d2, d3 = M.electrical(ia, ib, pa, pb, w, ua, ub, xi, etr, eta, lmtr, itr, isl)
+        d0, d1, d2, d3 = M.electrical(ia, ib, pa, pb, w, ua, ub, xi, etr, eta, lmtr, itr, isl)
+        if heun:
             ja, jb, qa, qb = ia + T * d0, ib + T * d1, pa + T * d2, pb + T * d3
             e0, e1, e2, e3 = M.electrical(ja, jb, qa, qb, w, ua, ub, xi, etr, eta, lmtr, itr, isl)
             ia += h * (d0 + e0)
@@ -252,7 +245,6 @@ def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarra
             pa += h * (d2 + e2)
             pb += h * (d3 + e3)
         else:
-            d0, d1, d2, d3 = M.electrical(ia, ib, pa, pb, w, ua, ub, xi, etr, eta, lmtr, itr, isl)
             ia += T * d0
             ib += T * d1
             pa += T * d2
@@ -260,11 +252,7 @@ def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarra
         ea = win[k, 2] - ia
         eb = win[k, 3] - ib
         e_i += ea * ea + eb * eb
-        if fit_psi0 and exact:
-            # sensitivities to psi_r(0) by the same transition (no input)
-            xia, xib, xpa, xpb = M.electrical_step(xia, xib, xpa, xpb, 0.0, 0.0, p00, p01, p10, p11, g0, g1)
-            yia, yib, ypa, ypb = M.electrical_step(yia, yib, ypa, ypb, 0.0, 0.0, p00, p01, p10, p11, g0, g1)
-        elif fit_psi0:
+        if fit_psi0:
             wp = win[k - 1, 4]
             q0, q1, q2, q3 = M.electrical(xia, xib, xpa, xpb, wp, 0.0, 0.0, xi, etr, eta, lmtr, itr, isl)
             xia += T * q0
@@ -276,7 +264,6 @@ def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarra
             yib += T * q1
             ypa += T * q2
             ypb += T * q3
-        if fit_psi0:
             b0 += xia * ea + xib * eb
             b1 += yia * ea + yib * eb
             a00 += xia * xia + xib * xib
