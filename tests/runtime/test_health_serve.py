@@ -200,9 +200,10 @@ def test_wrong_pole_pairs_detected_reset_fallback_never_valid_after(kit, serve_v
 
 
 def test_pmsm_wrong_flux_seen_in_the_nis_no_fallback_ends_in_fault(kit, serve_virtual, pmsm_trajectory):
-    """psi_f -30 % on pmsm-ekf, no encoder: the innovations show it (mean NIS above the band);
-    pmsm-ekf has no fallback, so the second alarm is a fault; nothing valid from the first on."""
-    cfg = _config(machine_file="pmsm-paper", change={"psi_f": 0.7}, algorithm="pmsm-ekf")
+    """psi_f -50 % on pmsm-ekf, no encoder (beyond the 1.5x its magnet-flux state may adapt):
+    the innovations show it (mean NIS above the band); pmsm-ekf has no fallback, so the second
+    alarm is a fault; nothing valid from the first on."""
+    cfg = _config(machine_file="pmsm-paper", change={"psi_f": 0.5}, algorithm="pmsm-ekf")
     s = serve_virtual(cfg)
     d = s.drive(0)
     _send(kit, s, _frames(pmsm_trajectory, N, encoder=False))

@@ -47,6 +47,9 @@ def _fill_config(mem: np.ndarray, params: PmsmParams, T_s: float, tuning: PmsmTu
     mem[kn.C_DOB_FILTER_TAU] = 1.0 if tuning.dob_filter_tau else 0.0
     mem[kn.C_R_MIN] = tuning.R_min
     mem[kn.C_R_MAX] = tuning.R_max
+    mem[kn.C_PSI_MIN] = tuning.psi_min
+    mem[kn.C_PSI_MAX] = tuning.psi_max if math.isfinite(tuning.psi_max) else 1e300
+    mem[kn.C_W_PSI] = tuning.w_psi
     mem[kn.C_COAST_W2] = (tuning.coast_w_frac * params.n_p * params.nominal().w_M_n) ** 2
     # Q: currents diagonal; [w_e, theta_e] as integrated white acceleration (per-step q_w)
     Q = np.zeros((kn.NX, kn.NX))
@@ -55,10 +58,12 @@ def _fill_config(mem: np.ndarray, params: PmsmParams, T_s: float, tuning: PmsmTu
     Q[2, 3] = Q[3, 2] = tuning.q_w * T_s / 2.0
     Q[3, 3] = tuning.q_w * T_s**2 / 3.0 + tuning.q_th
     Q[4, 4] = tuning.q_R
+    Q[5, 5] = tuning.q_psi
     mem[kn.Q0:kn.Q0 + kn.NXX] = Q.ravel()
-    mem[kn.P00:kn.P00 + kn.NXX] = np.diag([*tuning.P0, tuning.P0_R]).ravel()
+    mem[kn.P00:kn.P00 + kn.NXX] = np.diag([*tuning.P0, tuning.P0_R, tuning.P0_psi]).ravel()
     mem[kn.X00:kn.X00 + 4] = tuning.x0
     mem[kn.X00 + 4] = 0.0
+    mem[kn.X00 + 5] = 0.0
 
 
 class _PmsmEkfBase(Estimator):
@@ -86,6 +91,7 @@ class _PmsmEkfBase(Estimator):
                 raise ConfigError("x0 must be 4 finite numbers [i_alpha, i_beta, w_e, theta_e]")
             self.mem[kn.X00:kn.X00 + 4] = x
             self.mem[kn.X00 + 4] = 0.0
+            self.mem[kn.X00 + 5] = 0.0
         else:
             self.mem[kn.X00:kn.X00 + 4] = self.tuning.x0
         kn.pmsm_reset(self.mem)
@@ -142,7 +148,7 @@ class _PmsmEkfBase(Estimator):
         m = self.mem
         w_e = float(m[kn.X0 + 2])
         th = float(m[kn.X0 + 3])
-        psi_f = self.params.psi_f
+        psi_f = self.params.psi_f + float(m[kn.X0 + 5])
         return Estimate(
             t=float(t),
             seq=int(seq),
@@ -182,7 +188,7 @@ class _PmsmEkfBase(Estimator):
             w_M=w_e / p.n_p,
             w_m=w_e.copy(),
             theta_e=th.copy(),
-            psi_r_ab=p.psi_f * np.column_stack((np.cos(th), np.sin(th))),
+            psi_r_ab=(p.psi_f + out[:, kn.O_DPSI])[:, None] * np.column_stack((np.cos(th), np.sin(th))),
             tau_L=out[:, self._tau_column].copy(),
             R_s=p.R_s + out[:, kn.O_DR],
             L_s=np.full(n, p.L_s),
@@ -202,12 +208,12 @@ class _PmsmEkfBase(Estimator):
     # --- extras ---------------------------------------------------------------------------
     @property
     def x(self) -> np.ndarray:
-        """Current state [i_alpha, i_beta, w_e, theta_e, dR_s] (copy)."""
+        """Current state [i_alpha, i_beta, w_e, theta_e, dR_s, dpsi_f] (copy)."""
         return self.mem[kn.X0:kn.X0 + kn.NX].copy()
 
     @property
     def P(self) -> np.ndarray:
-        """Current covariance (5x5 copy)."""
+        """Current covariance (6x6 copy)."""
         return self.mem[kn.P0:kn.P0 + kn.NXX].reshape(kn.NX, kn.NX).copy()
 
 

@@ -41,13 +41,16 @@ C_P_FLOOR = 16  # smallest allowed covariance diagonal
 C_DOB_FILTER_TAU = 17  # 1.0: low-pass tau_M with the same filter as the derivative
 C_R_MIN = 18  # smallest R_s + dR_s the model may use (ohm)
 C_R_MAX = 19  # largest (ohm)
+C_PSI_MIN = 20  # smallest psi_f + dpsi_f the model may use (Wb)
+C_PSI_MAX = 21  # largest (Wb)
+C_W_PSI = 22  # |w_e| below which dpsi_f is held (electrical rad/s): the back-EMF carries no psi_f
 NX = N_X  # state size (pmsm_model.N_X)
 NXX = N_X * N_X
-Q0 = 20  # Q (NX x NX, row-major)
+Q0 = 23  # Q (NX x NX, row-major)
 P00 = Q0 + NXX  # P(0)
 X00 = P00 + NXX  # x(0)
 # --- state ----------------------------------------------------------------------------------
-X0 = X00 + NX  # x = [i_alpha, i_beta, w_e, theta_e, dR_s]
+X0 = X00 + NX  # x = [i_alpha, i_beta, w_e, theta_e, dR_s, dpsi_f]
 P0 = X0 + NX  # P (NX x NX)
 S_NIS = P0 + NXX
 S_NIS_AVG = S_NIS + 1
@@ -75,8 +78,8 @@ S_DU2 = S_COAST_N + 4  # average |u_k - u_{k-1}|^2 (V^2): how far a held voltage
 MEM_SIZE = S_COAST_N + 5
 
 # output columns of the batch kernel
-O_W_E, O_TH, O_TAU_DOB, O_TAU_MECH, O_W_MECH, O_NIS, O_STATE, O_TAU_M, O_I_A, O_I_B, O_DR = range(11)
-N_OUT = 11
+O_W_E, O_TH, O_TAU_DOB, O_TAU_MECH, O_W_MECH, O_NIS, O_STATE, O_TAU_M, O_I_A, O_I_B, O_DR, O_DPSI = range(12)
+N_OUT = 12
 
 ST_INIT, ST_CONVERGING, ST_VALID, ST_DEGRADED = 0, 1, 2, 3
 
@@ -104,7 +107,7 @@ def _observers(mem: np.ndarray) -> None:
     n_p = mem[C_N_P]
     th = mem[X0 + 3]
     i_q = -mem[X0] * math.sin(th) + mem[X0 + 1] * math.cos(th)
-    tau_M = 1.5 * n_p * mem[C_PSI_F] * i_q
+    tau_M = 1.5 * n_p * (mem[C_PSI_F] + mem[X0 + 5]) * i_q
     mem[D_TAU_M] = tau_M
     w_M = mem[X0 + 2] / n_p
     dob_step(mem[D_W_PREV:D_W_PREV + DOB_SIZE], w_M, tau_M, mem[C_J], mem[C_T_I], mem[C_T_S],
@@ -130,9 +133,25 @@ def _views(mem: np.ndarray):
 
 @njit(cache=True, nogil=True, inline="always")
 def _n_active(P: np.ndarray, Q: np.ndarray) -> int:
-    """States the products run over: dR_s frozen (no process noise, no variance) keeps its row
-    and column of P at 0, so then only the first 4 (the paper's 4-state EKF, at its cost)."""
-    return NX if (Q[4, 4] > 0.0 or P[4, 4] > 0.0) else NX - 1
+    """States the products run over: dR_s and dpsi_f frozen (no process noise, no variance)
+    keep their rows and columns of P at 0, so then only the first 4 (the paper's 4-state EKF,
+    at its cost); dpsi_f frozen alone: the first 5."""
+    if Q[5, 5] > 0.0 or P[5, 5] > 0.0:
+        return NX
+    return NX - 1 if (Q[4, 4] > 0.0 or P[4, 4] > 0.0) else NX - 2
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _hold_psi(mem: np.ndarray, x: np.ndarray, P: np.ndarray, nx: int) -> int:
+    """dpsi_f only where the back-EMF carries it (|w_e| >= C_W_PSI): below, it is a known
+    constant for this step (its cross-covariances cleared, its variance kept; the products run
+    over the other states). Returns the number of states the step runs over."""
+    if nx == NX and abs(x[2]) < mem[C_W_PSI]:
+        for j in range(NX - 1):
+            P[5, j] = 0.0
+            P[j, 5] = 0.0
+        return NX - 1
+    return nx
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -181,7 +200,7 @@ def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -
         return 1
     _save(mem)
     x, P, xp, F, FP, M, Q, K = _views(mem)
-    nx = _n_active(P, Q)
+    nx = _hold_psi(mem, x, P, _n_active(P, Q))
     # predict
     _predict_state(mem, x, u_a, u_b, xp, F)
     _matmul_into(F, P, FP, nx)
@@ -216,6 +235,7 @@ def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -
     x[3] = wrap_angle(x[3])
     # keep R_s + dR_s physical (dR_s wanders where the current is too small to observe it)
     x[4] = min(max(x[4], mem[C_R_MIN] - mem[C_R_S]), mem[C_R_MAX] - mem[C_R_S])
+    x[5] = min(max(x[5], mem[C_PSI_MIN] - mem[C_PSI_F]), mem[C_PSI_MAX] - mem[C_PSI_F])
     # Joseph form: P = (I - K H) P (I - K H)^T + K R K^T, M = I - K H
     for i in range(nx):
         for j in range(nx):
@@ -240,7 +260,7 @@ def pmsm_step(mem: np.ndarray, i_a: float, i_b: float, u_a: float, u_b: float) -
             P[i, i] = floor  # states without process noise (dR_s frozen) may sit at 0
         if not math.isfinite(x[i]):
             ok = False
-    if not (ok and math.isfinite(nis) and math.isfinite(P[0, 0] + P[1, 1] + P[2, 2] + P[3, 3] + P[4, 4])):
+    if not (ok and math.isfinite(nis) and math.isfinite(P[0, 0] + P[1, 1] + P[2, 2] + P[3, 3] + P[4, 4] + P[5, 5])):
         _reject(mem, nx)
         return 1
     # voltage statistics for coasting (held-voltage error)
@@ -288,7 +308,7 @@ def pmsm_coast(mem: np.ndarray, n: int, u_a: float, u_b: float) -> int:
         return -1
     _save(mem)
     x, P, xp, F, FP, _, Q, _ = _views(mem)
-    nx = _n_active(P, Q)
+    nx = _hold_psi(mem, x, P, _n_active(P, Q))
     n_obs = W_XP - D_W_PREV  # both observers' states (contiguous); W_K is free while coasting
     for i in range(n_obs):
         mem[W_K + i] = mem[D_W_PREV + i]
@@ -355,4 +375,5 @@ def pmsm_run(mem: np.ndarray, i_ab: np.ndarray, u_ab: np.ndarray, out: np.ndarra
         out[k, O_I_A] = mem[X0]
         out[k, O_I_B] = mem[X0 + 1]
         out[k, O_DR] = mem[X0 + 4]
+        out[k, O_DPSI] = mem[X0 + 5]
     return n_rej

@@ -1,6 +1,7 @@
 """Surface-PMSM model in the stationary frame, as the PMSM EKF sees it.
 
-State x = [i_alpha, i_beta, w_e, theta_e, dR_s] (A, A, electrical rad/s, electrical rad, ohm), input
+State x = [i_alpha, i_beta, w_e, theta_e, dR_s, dpsi_f] (A, A, electrical rad/s, electrical rad,
+ohm, Wb), input
 u = [u_alpha, u_beta] (V), output y = [i_alpha, i_beta]. The physics (the seed paper's eqs. (1),
 (9), (13) carry sign typos; these are the corrected forms, see shared/notes/models.md)::
 
@@ -9,6 +10,12 @@ u = [u_alpha, u_beta] (V), output y = [i_alpha, i_beta]. The physics (the seed p
     d w_e/dt     = 0                      (random walk, as the paper models it)
     d theta_e/dt = w_e
     d dR_s/dt    = 0                      (random walk; R_s + dR_s is used above)
+    d dpsi_f/dt  = 0                      (random walk; psi_f + dpsi_f is used above)
+
+dpsi_f is our extension too: a magnet flux off in the parameter file (tolerance, temperature)
+scales the back-EMF; without it the only state that can scale the back-EMF is w_e, which then
+reads high by psi_f_true / psi_f_file while the angle stays locked (its rate is the true speed).
+With dpsi_f the speed state keeps the rate of the angle.
 
 dR_s is our extension (off in the paper's tuning: zero process noise and zero initial variance,
 which makes the filter exactly the paper's 4-state EKF). It absorbs voltage errors proportional
@@ -45,20 +52,22 @@ EULER = 0
 EXACT = 1
 METHODS: dict[str, int] = {"euler": EULER, "exact": EXACT}
 
-N_X = 5  # state size
-I_A, I_B, W_E, TH_E, D_R = 0, 1, 2, 3, 4
+N_X = 6  # state size
+I_A, I_B, W_E, TH_E, D_R, D_PSI = 0, 1, 2, 3, 4, 5
 
 
 @njit(cache=True, nogil=True)
 def transition(x: np.ndarray, u_a: float, u_b: float, R_s: float, L_s: float, psi_f: float,
                T_s: float, method: int, R_min: float, R_max: float, x_out: np.ndarray,
                F: np.ndarray) -> None:
-    """One step k-1 -> k: x_out = phi(x, u) and F = d phi / dx (5x5). theta is wrapped.
+    """One step k-1 -> k: x_out = phi(x, u) and F = d phi / dx (6x6). theta is wrapped.
 
     The model resistance is R_s + dR_s, limited to [R_min, R_max] (ohm; the derivative
-    column of dR_s is zero where the limit acts). `x_out` may not alias `x`.
+    column of dR_s is zero where the limit acts); the magnet flux psi_f + dpsi_f (the caller
+    keeps dpsi_f in its limits). `x_out` may not alias `x`.
     """
     i_a, i_b, w, th = x[I_A], x[I_B], x[W_E], x[TH_E]
+    psi_f = psi_f + x[D_PSI]
     R = R_s + x[D_R]
     limited = False
     if R < R_min:
@@ -73,9 +82,11 @@ def transition(x: np.ndarray, u_a: float, u_b: float, R_s: float, L_s: float, ps
     F[3, 2] = T_s
     F[3, 3] = 1.0
     F[4, 4] = 1.0
+    F[5, 5] = 1.0
     x_out[W_E] = w
     x_out[TH_E] = wrap_angle_jit(th + w * T_s)
     x_out[D_R] = x[D_R]
+    x_out[D_PSI] = x[D_PSI]
     if method == EULER:
         c = psi_f / L_s
         s, co = math.sin(th), math.cos(th)
@@ -89,6 +100,8 @@ def transition(x: np.ndarray, u_a: float, u_b: float, R_s: float, L_s: float, ps
         F[1, 3] = T_s * c * w * s
         d_R_a = -T_s * i_a / L_s
         d_R_b = -T_s * i_b / L_s
+        F[0, 5] = T_s * w * s / L_s
+        F[1, 5] = -T_s * w * co / L_s
     else:
         ed = math.exp(-a * T_s)
         gain_u = (1.0 - ed) / (a * L_s)
@@ -117,6 +130,10 @@ def transition(x: np.ndarray, u_a: float, u_b: float, R_s: float, L_s: float, ps
         d_emf = -1j * rot * dga
         d_R_a = (-T_s * ed * i_a + dgu * u_a + d_emf.real) / L_s
         d_R_b = (-T_s * ed * i_b + dgu * u_b + d_emf.imag) / L_s
+        # the back-EMF term is linear in psi_f: d/dpsi_f = -j e^{j theta} g / psi_f
+        d_psi = -1j * rot * (w * num / den) / L_s
+        F[0, 5] = d_psi.real
+        F[1, 5] = d_psi.imag
     if not limited:
         F[0, 4] = d_R_a
         F[1, 4] = d_R_b

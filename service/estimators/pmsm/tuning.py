@@ -21,6 +21,16 @@ simulators and motors given only a machine TOML and T_s. The derivation (rating 
   that bias (to about 1 r/min) but lets R and w trade off during the start and the load step:
   the start-up overshoot and the dip got worse, so it stays an opt-in. The model resistance
   is kept in [0.5 R_s, 3 R_s] when it is on.
+- Magnet-flux state dpsi_f (our extension, ON by default): the parameter file's psi_f is off
+  by the magnet tolerance and temperature (NdFeB about -0.1 %/K: -10 % over 100 K). Without
+  it the back-EMF magnitude error goes into w_e (psi_f 8 % low: speed 4-5 % high while the
+  angle stays locked, measured on pmsm-real-thermal). P0_psi = (10 % psi_f)^2, random walk
+  q_psi = (5 % psi_f)^2 T_s / 1 s (thermal drift is slower still), psi_f + dpsi_f kept in
+  [0.5, 1.5] psi_f. Observable only where the back-EMF outweighs the resistive voltage
+  uncertainty: |w_e| >= w_psi = R_s i_n / psi_f (paper machine: 99 rad/s electrical, 16 % of
+  rated speed); below it dpsi_f is held (no process noise, no gain). With i_d = 0 the
+  resistance and the magnet flux both act on the q axis, so dR_s stays off by default (with
+  both on, dR_s wandered to 2x R_s unloaded at start-up and the sensorless start failed).
 - P(0): currents known (zero at start) to sigma_i; speed to 1 % of w_e_n; angle to 0.1 rad.
   Start-up assumption: the drive starts from standstill with the rotor aligned at
   theta_e(0) = theta_e0 (default 0, as after the usual DC alignment and as in the paper's
@@ -69,6 +79,9 @@ class PmsmTuning:
     w_o_mech: mechanical-observer double pole (rad/s)
     q_R: dR_s random-walk variance per step (ohm^2); P0_R: its initial variance (ohm^2);
     R_min, R_max: limits of R_s + dR_s (ohm). q_R = P0_R = 0: the paper's 4-state EKF.
+    q_psi: dpsi_f random-walk variance per step (Wb^2); P0_psi: its initial variance (Wb^2);
+    psi_min, psi_max: limits of psi_f + dpsi_f (Wb); w_psi: |w_e| (electrical rad/s) below which
+    dpsi_f is held. q_psi = P0_psi = 0: no magnet-flux state.
     coast_w_frac: a coasted estimate (prediction only over missing samples) stays VALID only
     while sigma(w_e) <= coast_w_frac * w_e_n (rated electrical speed) and sigma(theta_e) <=
     theta_sigma_max; beyond either it is DEGRADED.
@@ -91,6 +104,11 @@ class PmsmTuning:
     P0_R: float = 0.0
     R_min: float = 0.0
     R_max: float = math.inf
+    q_psi: float = 0.0
+    P0_psi: float = 0.0
+    psi_min: float = 0.0
+    psi_max: float = math.inf
+    w_psi: float = 0.0
     dob_filter_tau: bool = True
     p_floor: float = 1e-14
     coast_w_frac: float = 0.02
@@ -107,7 +125,7 @@ class PmsmTuning:
                 raise ConfigError(f"tuning.{f.name} must have 4 entries, got {len(vals)}")
             for e in vals:
                 if isinstance(e, bool) or not isinstance(e, (int, float)) or math.isnan(e) or (
-                        math.isinf(e) and f.name != "R_max"):
+                        math.isinf(e) and f.name not in ("R_max", "psi_max")):
                     raise ConfigError(f"tuning.{f.name} must be finite numbers, got {v!r}")
                 if f.name != "x0" and e < 0:
                     raise ConfigError(f"tuning.{f.name} must be >= 0, got {v!r}")
@@ -156,15 +174,20 @@ def derive_tuning(params: PmsmParams, T_s: float) -> PmsmTuning:
         P0_R=0.0,
         R_min=0.5 * params.R_s,
         R_max=3.0 * params.R_s,
+        q_psi=(0.05 * params.psi_f) ** 2 * T_s / 1.0,
+        P0_psi=(0.1 * params.psi_f) ** 2,
+        psi_min=0.5 * params.psi_f,
+        psi_max=1.5 * params.psi_f,
+        w_psi=params.R_s * rating.i_n / params.psi_f,
     )
 
 
 def paper_tuning(params: PmsmParams, T_s: float) -> PmsmTuning:
     """The paper's choices where it gives them: Euler discretisation (its eq. (14)), T_i = 2 ms,
-    Delta_hat = tau_M - J (filtered dw/dt) with raw tau_M, and the 4-state EKF (no dR_s). It gives
-    no Q, R: those are derived."""
+    Delta_hat = tau_M - J (filtered dw/dt) with raw tau_M, and the 4-state EKF (no dR_s, no
+    dpsi_f). It gives no Q, R: those are derived."""
     return replace(derive_tuning(params, T_s), method="euler", T_i=2e-3, w_o_mech=500.0,
-                   dob_filter_tau=False, q_R=0.0, P0_R=0.0)
+                   dob_filter_tau=False, q_R=0.0, P0_R=0.0, q_psi=0.0, P0_psi=0.0)
 
 
 def resolve_tuning(params: PmsmParams, T_s: float, tuning: Any) -> PmsmTuning:

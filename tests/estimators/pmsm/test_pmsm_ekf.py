@@ -64,8 +64,9 @@ def test_tracks_speed_and_angle_across_the_wrap(fast_run):
     steady = t > 0.15  # the speed estimate lags during the start-up acceleration
     assert np.abs(out.w_M[steady] - fast_run["w_M"][steady]).max() < 0.02 * w_ref
     assert np.all(out.state[late] == EstimatorState.VALID)
-    # psi_r_ab is the magnet flux on the estimated rotor axis
-    np.testing.assert_allclose(np.hypot(*out.psi_r_ab.T), P.psi_f)
+    # psi_r_ab is the (adapted) magnet flux on the estimated rotor axis: the true one at speed
+    np.testing.assert_allclose(np.hypot(*out.psi_r_ab[steady].T), P.psi_f, rtol=0.02)
+    np.testing.assert_allclose(np.arctan2(out.psi_r_ab[:, 1], out.psi_r_ab[:, 0]), out.theta_e, atol=1e-12)
 
 
 @pytest.mark.parametrize("dw, dth", [(0.4, 0.0), (-0.3, 0.8), (0.0, -1.2), (0.25, 1.3)])
@@ -145,6 +146,7 @@ def test_covariance_stays_symmetric_positive_definite(fast_run):
             np.testing.assert_array_equal(Pc, Pc.T)
             assert np.linalg.eigvalsh(Pc[:4, :4]).min() > 0  # dR_s is frozen (variance 0) by default
             assert np.all(Pc[4] == 0.0)
+            assert np.linalg.eigvalsh(Pc[np.ix_([0, 1, 2, 3, 5], [0, 1, 2, 3, 5])]).min() > 0
 
 
 def test_nis_is_consistent_then_degrades_with_a_wrong_model(fast_run):
@@ -154,12 +156,21 @@ def test_nis_is_consistent_then_degrades_with_a_wrong_model(fast_run):
     assert np.mean(good.nis[late]) < 2.0
     assert np.all(good.state[late] == EstimatorState.VALID)
     weak_magnet = PmsmParams(n_p=2, R_s=2.875, L_s=0.0085, psi_f=0.7 * 0.175, J=0.003, rating=P.rating)
-    bad_psi = PmsmEkf(weak_magnet, T_S).run_batch(_batch(fast_run))
-    bad_u = PmsmEkf(P, T_S).run_batch(
+    # without the magnet-flux state (the paper's EKF) a wrong psi_f or voltage is a model error
+    fixed = {"q_psi": 0.0, "P0_psi": 0.0}
+    bad_psi = PmsmEkf(weak_magnet, T_S, fixed).run_batch(_batch(fast_run))
+    bad_u = PmsmEkf(P, T_S, fixed).run_batch(
         SampleBatch(t=fast_run["t"], i_s_ab=fast_run["i_ab"], u_s_ab=0.8 * fast_run["u_ab"]))
     for bad in (bad_psi, bad_u):
         assert np.mean(bad.nis[late]) > 5 * np.mean(good.nis[late])
         assert np.count_nonzero(bad.state[late] == EstimatorState.DEGRADED) > 0.9 * np.count_nonzero(late)
+    # the default adapts psi_f at speed: the file's 30 % low magnet is found, the NIS stays
+    # consistent and the speed is the true one (not 1/0.7 high)
+    adapted = PmsmEkf(weak_magnet, T_S).run_batch(_batch(fast_run))
+    end = fast_run["t"] > 0.2
+    assert np.hypot(*adapted.psi_r_ab[end].T).mean() == pytest.approx(0.175, rel=0.02)
+    assert np.mean(adapted.nis[end]) < 2.0
+    assert np.abs(adapted.w_M[end] - fast_run["w_M"][end]).max() < 0.02 * fast_run["w_M"][end].mean()
 
 
 def test_starts_in_init_then_converging():
