@@ -253,10 +253,12 @@ class ImStfPso(ImStf):
     A round runs every ``tuning.pso.period`` accepted samples once ``window`` samples are
     recorded, on the last ``window`` samples (never on a window spanning a `coast` gap).
     ``mode="sync"``: inline, deterministic (step and run_batch give the same results);
-    ``mode="thread"``: a worker thread (the numba round runs without the GIL), the result
+    ``mode="process"``: a worker process (spawned once, the window handed over in shared memory,
+    no GIL shared with the sample loop), the result applied at the first sample after it
+    finishes; ``mode="thread"``: a worker thread (the numba round runs without the GIL), the result
     applied at the first sample after it finishes; a round due while the worker is still busy
     is dropped and counted (``dropped_rounds``). run_batch always runs rounds inline, like sync.
-    ``tuning.pso.mode = "auto"`` (default): thread when created for real time (``create``'s
+    ``tuning.pso.mode = "auto"`` (default): process when created for real time (``create``'s
     default), sync otherwise. ``set_tracking(False)`` stops the rounds (the parameters stay at
     their last tracked values); tracking is on after construction and kept over ``reset``.
     """
@@ -269,17 +271,17 @@ class ImStfPso(ImStf):
         super().__init__(params, T_s, tuning, realtime=realtime)
         self.tuning.pso.validate()
         m = self.tuning.pso.mode
-        self._mode = ("thread" if self.realtime else "sync") if m == "auto" else m
+        self._mode = ("process" if self.realtime else "sync") if m == "auto" else m
         self._tracking_on = True
         self.tracker = ImParamTracker(self.tuning.pso, self._mode)
         self._win = np.zeros_like(self.hist)
         self.skipped_rounds = 0
+        self.rounds_due = 0  # rounds started or dropped (not the skipped ones)
 
     def reset(self, x0=None) -> None:
         super().reset(x0)
         if self.tracker is not None:
-            self.tracker.close()
-            self.tracker = ImParamTracker(self.tuning.pso, self._mode)
+            self.tracker.reset()
 
     @property
     def tracking(self) -> bool:
@@ -302,10 +304,14 @@ class ImStfPso(ImStf):
 
     @mode.setter
     def mode(self, value: str) -> None:
-        if value not in ("sync", "thread"):
-            raise ConfigError(f"stf-pso mode must be 'sync' or 'thread', got {value!r}")
+        if value not in ("sync", "thread", "process"):
+            raise ConfigError(f"stf-pso mode must be 'sync', 'thread' or 'process', got {value!r}")
+        if "process" in (value, self.tracker.mode) and value != self.tracker.mode:
+            self.tracker.close()  # the rounds' state lives in the worker process: start afresh
+            self.tracker = ImParamTracker(self.tuning.pso, value)
+        else:
+            self.tracker.mode = value
         self._mode = value
-        self.tracker.mode = value
 
     def _window(self) -> np.ndarray:
         r = int(self.st[K.ST_HIDX])
@@ -334,6 +340,7 @@ class ImStfPso(ImStf):
         if not self._filter_ok() or (self.st[K.ST_SPEED_REF] == 2.0 and self.tuning.pso.estimate_ref == "hold"):
             self.skipped_rounds += 1
             return
+        self.rounds_due += 1
         anchor = np.array([self.p[P_RS], self.p[P_LS], self.p[P_J]])
         disc = int(self.cfg[K.CF_DISC])
         hcnt = int(self.st[K.ST_HCNT])
@@ -371,18 +378,25 @@ class ImStfPso(ImStf):
 
     @property
     def tracker_status(self) -> dict[str, int | str]:
-        """The tracker's counters: rounds run, rejected (R_s, L_s kept: no significant improvement
+        """The tracker's counters: rounds due (started or dropped), done (finished in the worker:
+        run or deferred), rounds run, rejected (R_s, L_s kept: no significant improvement
         on the newest samples), limited (trust region), deferred (too few samples since a change
         point), changes (parameter changes detected), dropped (thread mode, worker busy), skipped
-        (filter not converged or no encoder reference), and the speed reference in use."""
+        (filter not converged or no encoder reference), the speed reference in use, and the median
+        CPU time of a round in the worker after the first (cold) one (ms; None in sync mode)."""
         st = self.tracker.status()
         st["rounds_skipped"] = self.skipped_rounds
+        st["rounds_due"] = self.rounds_due
+        # finished: swarm rounds run plus rounds that ended deferred (a change point too recent)
+        st["rounds_done"] = st["rounds"] + st["rounds_deferred"]
+        cpu = self.tracker.round_cpu_s
+        st["round_cpu_ms_median"] = round(1e3 * float(np.median(cpu[1:] if len(cpu) > 1 else cpu)), 3) if cpu else None
         st["speed_ref"] = _SPEED_REF[int(self.st[K.ST_SPEED_REF])].value
         return st
 
     def _after_accepted(self) -> None:
         tr = self.tracker
-        if tr.mode == "thread":
+        if tr.mode != "sync":
             res = tr.poll()
             if res is not None and self._tracking_on:
                 self._adopt(res)

@@ -56,6 +56,7 @@ from __future__ import annotations
 import math
 import os
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,6 +67,12 @@ from fluxtrack.estimators.im import model as M
 from fluxtrack.estimators.im.model import P_B, P_J, P_LM, P_LR, P_LS, P_NP, P_RR, P_RS, P_TS
 from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.machines import ImParams
+
+
+# named settings of the swarm's effort: "paper" = the paper's 50 x 200 in every round; "realtime"
+# = 50 x 200 in the first round, then 50 x iter_warm from the warm swarm (a round's CPU time
+# ~1/20th: it fits the period between rounds at 10 kHz, see README "Real time")
+PSO_PRESETS = ("realtime", "paper")
 
 
 @dataclass(frozen=True)
@@ -82,9 +89,14 @@ class PsoTuning:
     estimate, which depends on the tracked parameters (R_s and speed are jointly unobservable
     near standstill): "hold" skips those rounds (measured: "track" diverges on im-stf-paper),
     "track" runs them anyway; mode: "sync" (rounds inline: deterministic, blocks the sample
-    loop ~0.17 s per round), "thread" (a worker thread: the real-time choice) or "auto" (thread
-    for an estimator created for real time, sync otherwise: ``base.create(..., realtime=)``);
-    parallel: prange over the particles.
+    loop ~0.17 s per round), "thread" (a worker thread), "process" (a worker process on the other
+    core, the window handed over in shared memory: no GIL shared with the sample loop; the
+    real-time choice) or "auto" (process for an estimator created for real time, sync otherwise:
+    ``base.create(..., realtime=)``); parallel: prange over the particles; preset: "realtime"
+    (default: the first round runs iter_max iterations, every later one iter_warm, the swarm
+    warm-started from the last round: positions, velocities and personal bests carried over,
+    the current parameters as particle 0's memory) or "paper" (iter_max every round, the
+    paper's 50 x 200).
 
     Adoption guard (``ImParamTracker.run_round``; all three derived, none per scenario):
     scale: the parameters' own scales (R_s, sigma L_s, J): L_s enters the model only through the
@@ -126,6 +138,8 @@ class PsoTuning:
     step_frac: float = 0.1
     accept_alpha: float = 0.01
     change_alpha: float = 1e-6
+    preset: str = "realtime"
+    iter_warm: int = 10
 
     @property
     def chi(self) -> float:
@@ -141,8 +155,12 @@ class PsoTuning:
             raise ConfigError("pso: window must be >= 10 samples and period >= 1")
         if self.estimate_ref not in ("hold", "track"):
             raise ConfigError(f"pso.estimate_ref must be 'hold' or 'track', got {self.estimate_ref!r}")
-        if self.mode not in ("auto", "sync", "thread"):
-            raise ConfigError(f"pso.mode must be 'auto', 'sync' or 'thread', got {self.mode!r}")
+        if self.mode not in ("auto", "sync", "thread", "process"):
+            raise ConfigError(f"pso.mode must be 'auto', 'sync', 'thread' or 'process', got {self.mode!r}")
+        if not (isinstance(self.iter_warm, int) and self.iter_warm >= 1):
+            raise ConfigError(f"pso.iter_warm must be a positive integer, got {self.iter_warm!r}")
+        if self.preset not in PSO_PRESETS:
+            raise ConfigError(f"pso.preset must be one of {', '.join(PSO_PRESETS)}, got {self.preset!r}")
         for a, b in zip(self.lo, self.hi):
             if not 0.0 < a < b:
                 raise ConfigError("pso: bounds must satisfy 0 < lo < hi")
@@ -403,13 +421,16 @@ class Swarm:
             self.pos[idx] = self.lo + (self.hi - self.lo) * self.rng.random((n_imm, 3))
             self.vel[idx] = 0.0
             self.pbest[idx] = self.pos[idx]
-        self.rng.random(out=self.r1)
-        self.rng.random(out=self.r2)
+        # warm rounds (the swarm carried over from the last round) run iter_warm iterations
+        iters = self.s.iter_max if (self.rounds == 0 or self.s.preset == "paper") else min(self.s.iter_warm, self.s.iter_max)
+        r1, r2 = self.r1[:iters], self.r2[:iters]
+        self.rng.random(out=r1)
+        self.rng.random(out=r2)
         self.cfg[C_DISC] = float(disc)
         n = win.shape[0]
         fn = pso_round_parallel if self.s.parallel else pso_round
-        self.cfg[C_IT0], self.cfg[C_ITN] = 0.0, float(self.s.iter_max)
-        gf = fn(self.pos, self.vel, self.pbest, self.pbest_f, self.gbest, self.fbuf, self.r1, self.r2,
+        self.cfg[C_IT0], self.cfg[C_ITN] = 0.0, float(iters)
+        gf = fn(self.pos, self.vel, self.pbest, self.pbest_f, self.gbest, self.fbuf, r1, r2,
                 self.lo, self.hi, self.vmax, self.cfg, pfix, win, n, anchor, self.nom)
         self.rounds += 1
         theta = self.gbest.copy()
@@ -527,6 +548,8 @@ class ImParamTracker:
         self._cfg_w[C_PRIOR] = 0.0
         self._pending: np.ndarray | None = None  # the last round's candidate, judged next round
         self.log: list[dict] | None = None  # set to [] to record every round's decision
+        self._proc: _ProcessWorker | None = None  # process mode: the worker holding the tracker
+        self.round_cpu_s: list[float] = []  # CPU time of each finished round (worker thread/process)
 
     # --- the guarded round ---------------------------------------------------------------
     def _cost(self, th: np.ndarray, pfix: np.ndarray, w: np.ndarray, disc: int) -> float:
@@ -709,10 +732,18 @@ class ImParamTracker:
         return (c_a - c_b) * 2.0 * M / c_b
 
     def status(self) -> dict[str, int]:
-        """Counters of the rounds (for the tracker status)."""
+        """Counters of the rounds (for the tracker status); process mode: the worker's, as of
+        its last finished round."""
+        if self.mode == "process" and self._proc is not None:
+            return {**self._proc.status, "rounds_dropped": self.dropped}
         return {"rounds": self.swarm.rounds, "rounds_rejected": self.rounds_rejected,
                 "rounds_limited": self.rounds_limited, "rounds_deferred": self.rounds_deferred,
                 "changes": self.changes, "rounds_dropped": self.dropped}
+
+    @property
+    def rounds(self) -> int:
+        """Rounds run (process mode: finished in the worker)."""
+        return int(self.status()["rounds"])
 
     # --- running beside the filter ---------------------------------------------------------
     def _ensure_thread(self) -> None:
@@ -721,21 +752,7 @@ class ImParamTracker:
             self._thread.start()
 
     def _worker(self) -> None:
-        # the sample loop must win any competition for a core: the worker runs at the lowest
-        # priority (Linux: setpriority on the thread id affects this thread only; no privilege
-        # needed to lower it). A round then takes longer when the machine is busy, never a sample.
-        tid = threading.get_native_id()
-        try:
-            # a real-time service (systemd CPUSchedulingPolicy=fifo, chrt) hands its policy to
-            # new threads, and nice means nothing under SCHED_FIFO: back to the normal policy
-            if os.sched_getscheduler(tid) != os.SCHED_OTHER:
-                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
-        except (AttributeError, OSError):  # pragma: no cover - not Linux, or not allowed
-            pass
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, 19)
-        except (AttributeError, OSError):  # pragma: no cover - not Linux
-            pass
+        _lowest_priority()
         while True:
             self._wake.wait()
             self._wake.clear()
@@ -744,7 +761,9 @@ class ImParamTracker:
             job = self._job
             self._job = None
             if job is not None:
+                c0 = time.thread_time()
                 res = self.run_round(*job)
+                self.round_cpu_s.append(time.thread_time() - c0)
                 if res is not None:
                     with self._lock:
                         self._result = res
@@ -752,12 +771,22 @@ class ImParamTracker:
 
     @property
     def busy(self) -> bool:
+        if self.mode == "process":
+            return self._proc is not None and self._proc.busy
         return self._busy.is_set()
 
     def submit(self, win: np.ndarray, pfix: np.ndarray, anchor: np.ndarray, disc: int,
                hcnt: int | None = None, mem: np.ndarray | None = None) -> bool:
         if self.mode == "sync":
             self._result = self.run_round(win, pfix, anchor, disc, hcnt, mem)
+            return True
+        if self.mode == "process":
+            if self._proc is None:
+                self._proc = _ProcessWorker(self.s, win.shape[0])
+            if self._proc.busy:
+                self.dropped += 1
+                return False
+            self._proc.submit(win, pfix, anchor, disc, hcnt, mem)
             return True
         if self._busy.is_set():
             self.dropped += 1
@@ -771,6 +800,12 @@ class ImParamTracker:
         return True
 
     def poll(self) -> RoundResult | None:
+        if self.mode == "process":
+            res = self._proc.poll() if self._proc is not None else None
+            if res is not None:
+                self.round_cpu_s.append(self._proc.last_cpu_s)
+                self.last_fitness = res.fitness
+            return res
         if self._result is None:
             return None
         with self._lock:
@@ -781,18 +816,192 @@ class ImParamTracker:
 
     def wait_idle(self, timeout: float = 10.0) -> bool:
         """Thread mode: wait until the worker has finished its round (bounded)."""
-        import time
-
         deadline = time.monotonic() + timeout
-        while self._busy.is_set():
+        while self.busy:
             if time.monotonic() > deadline:
                 return False
             time.sleep(0.001)
         return True
 
+    def reset(self) -> None:
+        """Forget every round (a filter reset): a fresh tracker; process mode keeps its worker
+        process (no new start-up) and tells it to start afresh."""
+        if self.mode == "process" and self._proc is not None:
+            self._proc.reset()
+            proc, self._proc = self._proc, None
+            self.__init__(self.s, "process")
+            self._proc = proc
+            return
+        mode = self.mode
+        self.close()
+        self.__init__(self.s, mode)
+
     def close(self) -> None:
+        if self._proc is not None:
+            self._proc.close()
+            self._proc = None
         self._stop = True
         self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
+
+
+def _lowest_priority() -> None:
+    """The sample loop must win any competition for a core: a worker (thread or process) runs at
+    the lowest priority (Linux: setpriority on the thread id affects this thread only; no
+    privilege needed to lower it). A round then takes longer when the machine is busy, never a
+    sample."""
+    tid = threading.get_native_id()
+    try:
+        # a real-time service (systemd CPUSchedulingPolicy=fifo, chrt) hands its policy to new
+        # threads and processes, and nice means nothing under SCHED_FIFO: back to the normal policy
+        if os.sched_getscheduler(tid) != os.SCHED_OTHER:
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux, or not allowed
+        pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, 19)
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        pass
+
+
+# --- process mode: the tracker in a worker process, the window in shared memory --------------
+_HDR = 2  # shared header: [rounds submitted (parent), rounds finished (worker)]
+
+
+def _shm_arrays(buf, n_rows: int):
+    off = 8 * _HDR
+    hdr = np.ndarray((_HDR,), np.float64, buf, 0)
+    win = np.ndarray((n_rows, K.N_H), np.float64, buf, off)
+    off += 8 * n_rows * K.N_H
+    mem = np.ndarray((K.M_HIST,), np.float64, buf, off)
+    return hdr, win, mem
+
+
+def _shm_size(n_rows: int) -> int:
+    return 8 * (_HDR + n_rows * K.N_H + K.M_HIST)
+
+
+def worker_main(argv: list[str] | None = None) -> None:
+    """Entry of the worker process (``python -c``, argv: socket fd, shared-memory name, rows):
+    started by `_ProcessWorker` with ``subprocess`` (not multiprocessing's spawn, which would
+    re-run the parent's main script)."""
+    import sys
+    from multiprocessing.connection import Connection
+
+    a = sys.argv[1:] if argv is None else argv
+    conn = Connection(int(a[0]))
+    s = conn.recv()
+    _process_main(conn, a[1], int(a[2]), s)
+
+
+def _process_main(conn, shm_name: str, n_rows: int, s: PsoTuning) -> None:
+    """The worker process: one sync-mode tracker running each round it is handed on the window
+    the parent wrote into shared memory; answers (result, status, CPU s) on the socket, then marks
+    the round finished in the shared header (the parent reads it without a system call)."""
+    from multiprocessing import resource_tracker, shared_memory
+
+    _lowest_priority()
+    shm = shared_memory.SharedMemory(name=shm_name)
+    try:  # the parent owns (and unlinks) the segment
+        resource_tracker.unregister(shm._name, "shared_memory")  # noqa: SLF001
+    except Exception:  # pragma: no cover
+        pass
+    hdr, win, mem = _shm_arrays(shm.buf, n_rows)
+    tr = ImParamTracker(s, "sync")
+    try:
+        while True:
+            try:
+                msg = conn.recv()
+            except EOFError:
+                return
+            if msg[0] == "stop":
+                return
+            if msg[0] == "reset":
+                tr = ImParamTracker(s, "sync")
+                continue
+            _, pfix, anchor, disc, hcnt, has_mem = msg
+            c0 = time.thread_time()
+            res = tr.run_round(win, pfix, anchor, disc, hcnt, mem if has_mem else None)
+            cpu = time.thread_time() - c0
+            conn.send((res, tr.status(), cpu))
+            hdr[1] += 1.0
+    finally:
+        del hdr, win, mem
+        shm.close()
+
+
+_ZERO_STATUS = {"rounds": 0, "rounds_rejected": 0, "rounds_limited": 0, "rounds_deferred": 0, "changes": 0}
+
+
+class _ProcessWorker:
+    """The parent's side of a worker process (spawned once, kept over filter resets)."""
+
+    def __init__(self, s: PsoTuning, n_rows: int) -> None:
+        import socket
+        import subprocess
+        import sys
+        from multiprocessing import shared_memory
+        from multiprocessing.connection import Connection
+
+        self.n_rows = n_rows
+        self.shm = shared_memory.SharedMemory(create=True, size=_shm_size(n_rows))
+        self.hdr, self.win, self.mem = _shm_arrays(self.shm.buf, n_rows)
+        self.hdr[:] = 0.0
+        # a fresh interpreter (never fork a process that runs zenoh and bus threads), started
+        # like any command: multiprocessing's spawn would re-import the parent's main script
+        mine, theirs = socket.socketpair()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", "from fluxtrack.estimators.im.pso import worker_main; worker_main()",
+             str(theirs.fileno()), self.shm.name, str(n_rows)],
+            pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
+        theirs.close()
+        self.conn = Connection(mine.detach())
+        self.conn.send(s)
+        self.status = dict(_ZERO_STATUS)
+        self.last_cpu_s = math.nan
+        self._received = 0
+
+    @property
+    def busy(self) -> bool:
+        return self.hdr[1] < self.hdr[0]  # a round handed over and not finished
+
+    def submit(self, win, pfix, anchor, disc, hcnt, mem) -> None:
+        self.win[:] = win
+        if mem is not None:
+            self.mem[:] = mem[:K.M_HIST]
+        self.hdr[0] += 1.0
+        self.conn.send(("round", np.array(pfix, float), np.array(anchor, float), int(disc), hcnt,
+                        mem is not None))
+
+    def poll(self) -> RoundResult | None:
+        if self._received >= self.hdr[1]:
+            return None  # nothing finished: a memory read, no system call
+        res, self.status, self.last_cpu_s = self.conn.recv()
+        self._received += 1
+        return res
+
+    def reset(self) -> None:
+        while self.busy and self.proc.poll() is None:  # let a round in flight finish (bounded by the round)
+            if self.hdr[1] > self._received:
+                self.poll()
+            else:
+                time.sleep(0.001)
+        self.conn.send(("reset",))
+        self.status = dict(_ZERO_STATUS)
+
+    def close(self) -> None:
+        try:
+            self.conn.send(("stop",))
+        except (BrokenPipeError, OSError):
+            pass
+        try:
+            self.proc.wait(timeout=5.0)
+        except Exception:  # pragma: no cover - a round far beyond its budget
+            self.proc.kill()
+            self.proc.wait(timeout=5.0)
+        self.conn.close()
+        del self.hdr, self.win, self.mem
+        self.shm.close()
+        self.shm.unlink()

@@ -274,7 +274,11 @@ class Feeder:
             collect(t_next)
             t_next += period
             sends.append(time.perf_counter())
-            self.send(g)
+            if isinstance(g, tuple):  # one sample in several frames (DRIVE_SAMPLE + DRIVE_ENCODER)
+                for d in g:
+                    self.send(d)
+            else:
+                self.send(g)
         deadline = time.perf_counter() + 0.5
         while len(arrivals) < len(sends) and time.perf_counter() < deadline:
             collect(min(deadline, time.perf_counter() + 0.05))
@@ -288,10 +292,10 @@ def _cpu_s(pid: int) -> float:
 
 
 def _start_serve(ns: PrivateNetns, tmp: Path, fd: bool, tag: str,
-                 prefix: list[str] | None = None) -> tuple[subprocess.Popen, Path]:
+                 prefix: list[str] | None = None, algorithm: str = "stf") -> tuple[subprocess.Popen, Path]:
     summary, ready = tmp / f"{tag}.json", tmp / f"{tag}.ready"
     argv = list(prefix or []) + [sys.executable, "-m", "fluxtrack.cli", "serve", "-i", "udp_multicast", "-c", UDP_CHANNEL,
-            "--algorithm", "stf", "--no-zenoh", "--summary", str(summary), "--ready-file", str(ready)]
+            "--algorithm", algorithm, "--no-zenoh", "--summary", str(summary), "--ready-file", str(ready)]
     if fd:
         argv.append("--fd")
     err = open(tmp / f"{tag}.err", "w")
@@ -531,3 +535,83 @@ if __name__ == "__main__":
     print(json.dumps(bench_service(int(sys.argv[1]) if len(sys.argv) > 1 else 20000,
                                    repeats=int(sys.argv[2]) if len(sys.argv) > 2 else 3,
                                    rt_priority=int(sys.argv[3]) if len(sys.argv) > 3 else None), indent=1))
+
+
+def _frames_encoder(n: int) -> list[tuple[tuple[int, bytes, bool], tuple[int, bytes, bool]]]:
+    """n samples of one continuous IM run (im-load-step, held at its last operating point past
+    its 4 s) as (DRIVE_SAMPLE, DRIVE_ENCODER) frame pairs."""
+    from dataclasses import replace
+
+    from fluxtrack.dbc.codec import Codec
+    from fluxtrack.sim_ecu.drive import run
+    from fluxtrack.sim_ecu.scenario import load_scenario
+
+    sc = load_scenario("im-load-step")
+    tr = run(replace(sc, duration=(n + 10) * sc.T_s, segments=()))
+    i_al, i_be, u = tr.i_s_ab[:, 0], tr.i_s_ab[:, 1], tr.u_s_ab
+    i_b = 0.5 * (-i_al + math.sqrt(3) * i_be)
+    codec = Codec.load(0)
+    enc, enc_w = codec.encoder("DRIVE_SAMPLE"), codec.encoder("DRIVE_ENCODER")
+    w = tr.w_M_enc
+    return [((enc.frame_id, enc.encode(i_al[k], i_b[k], u[k, 0], u[k, 1]), False),
+             (enc_w.frame_id, enc_w.encode(w[k], 0.0), False)) for k in range(n)]
+
+
+def bench_serve_pso(seconds: float = 20.0, quick: bool = False) -> dict[str, Any]:
+    """`fluxtrack serve` fed in real time at the machine's rate (im-paper: 10 kHz), DRIVE_SAMPLE +
+    DRIVE_ENCODER per sample, for `seconds`: once with ``stf``, once with ``stf-pso`` (its PSO
+    rounds in the worker process, as serve runs them). Reports, from serve's own summary, the
+    rounds due and done over the run (``stf_pso_serve_rounds_due`` / ``_done``), the median CPU
+    time of a round in the worker (``stf_pso_round_cpu_ms``), and the loop's latency percentiles
+    (frame reception -> EST_STATE, the service's own ring over its last 4096 samples) for both,
+    with ``stf_pso_serve_p99_vs_stf`` their ratio. Needs the private netns (root)."""
+    if not netns_usable():
+        return {"stf_pso_serve": f"skipped: {netns_unavailable()}"}
+    from fluxtrack.core.machines import load_machine
+
+    if quick:
+        seconds = min(seconds, 3.0)
+    T_s = float(load_machine("im-paper").T_s)  # the shipped config's machine: its sample period
+    n = int(round(seconds / T_s))
+    W = 301
+    id_load = _load_id()
+    load0 = os.getloadavg()[0]
+    res: dict[str, Any] = {}
+    ns = PrivateNetns()
+    try:
+        with tempfile.TemporaryDirectory(prefix="fluxtrack-bench-pso-") as td:
+            tmp = Path(td)
+            with ns.entered():
+                bus = can.Bus(interface="udp_multicast", channel=UDP_CHANNEL, fd=True)
+            try:
+                feeder = Feeder(bus, {ID_STATE, id_load})
+                pairs = _frames_encoder(W + n)
+                dgrams = [tuple(feeder.pack(list(p))) for p in pairs]
+                for alg in ("stf", "stf-pso"):
+                    key = alg.replace("-", "_")
+                    proc, summary = _start_serve(ns, tmp, False, f"pso-{key}", algorithm=alg)
+                    feeder.paced(dgrams[:W], 1.0 / T_s, id_load)
+                    rtt = feeder.paced(dgrams[W:], 1.0 / T_s, id_load)
+                    d = _stop_serve(proc, summary)
+                    lat = d["latency_us"]
+                    res[f"{key}_serve_p50_us"] = lat.get("p50")
+                    res[f"{key}_serve_p99_us"] = lat.get("p99")
+                    res[f"{key}_serve_answered"] = len(rtt)
+                    res[f"{key}_serve_samples_lost"] = d["counters"]["samples_lost"]
+                    tr = d.get("pso")
+                    if alg == "stf-pso" and tr:
+                        res["stf_pso_serve_rounds_due"] = tr["rounds_due"]
+                        res["stf_pso_serve_rounds_done"] = tr["rounds_done"]
+                        res["stf_pso_serve_rounds_dropped"] = tr["rounds_dropped"]
+                        res["stf_pso_round_cpu_ms"] = tr["round_cpu_ms_median"]
+            finally:
+                bus.shutdown()
+    finally:
+        ns.close()
+    due = res.get("stf_pso_serve_rounds_due") or 0
+    res["stf_pso_serve_done_vs_due"] = round(res.get("stf_pso_serve_rounds_done", 0) / due, 3) if due else None
+    if res.get("stf_serve_p99_us") and res.get("stf_pso_serve_p99_us"):
+        res["stf_pso_serve_p99_vs_stf"] = round(res["stf_pso_serve_p99_us"] / res["stf_serve_p99_us"], 2)
+    res["stf_pso_serve_seconds"] = seconds
+    res["loadavg"] = [round(load0, 2), round(os.getloadavg()[0], 2)]
+    return res

@@ -82,9 +82,9 @@ def test_tracking_off_holds_the_parameters_and_on_resumes(traj):
     f.close(), g.close()
 
 
-def test_create_chooses_thread_for_real_time_and_sync_offline(traj):
+def test_create_chooses_process_for_real_time_and_sync_offline(traj):
     pr, T_s = traj.scenario.params, traj.T_s
-    cases = [({}, True, "thread"), ({}, False, "sync"), ({"mode": "sync"}, True, "sync"),
+    cases = [({}, True, "process"), ({}, False, "sync"), ({"mode": "sync"}, True, "sync"),
              ({"mode": "thread"}, False, "thread")]
     for pso, realtime, mode in cases:
         tun = with_changes(default_im_tuning(pr, T_s), pso=pso)  # a [drive.tuning.pso] table
@@ -92,7 +92,7 @@ def test_create_chooses_thread_for_real_time_and_sync_offline(traj):
         assert est.mode == mode and est.tracker.mode == mode, (pso, realtime)
         est.close()
     est = create("stf-pso", pr, T_s)
-    assert est.mode == "thread" and est.realtime
+    assert est.mode == "process" and est.realtime
     est.close()
     assert ImStfPso(pr, T_s).mode == "sync"  # direct construction: offline
     with pytest.raises(ConfigError, match="unknown key 'modus'"):
@@ -106,7 +106,8 @@ def test_thread_mode_drops_and_counts_rounds_it_cannot_keep_up_with(traj):
     rounds due meanwhile dropped and counted; the result is taken up once it is there."""
     pr, T_s = traj.scenario.params, traj.T_s
     # R_s 25 % off: the rounds have something to correct (a right R_s is kept: no significant gain)
-    f = create("stf-pso", dataclasses.replace(pr, R_s=1.25 * pr.R_s), T_s)  # real time: thread mode
+    tun = with_changes(default_im_tuning(pr, T_s), pso={"mode": "thread", "preset": "paper"})
+    f = create("stf-pso", dataclasses.replace(pr, R_s=1.25 * pr.R_s), T_s, tun)
     try:
         k0 = int(0.9 / T_s)
         f.set_tracking(False)

@@ -1,0 +1,114 @@
+"""The PSO tracker in a worker process (the real-time mode of serve) and the warm-started
+"realtime" preset: the worker process runs exactly the rounds the inline tracker runs; a warm
+round costs a fraction of the paper's; the paper's settings stay available as a preset.
+
+Data from the sim_ecu plant (im-stf-paper: R_s and J jump to 1.2x at 1.5 s), not from the
+estimator's own model."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from fluxtrack.core.errors import ConfigError
+from fluxtrack.estimators.base import create
+from fluxtrack.estimators.im.pso import ImParamTracker
+from fluxtrack.estimators.im.tuning import default_im_tuning, with_changes
+from fluxtrack.sim_ecu.drive import run
+from fluxtrack.sim_ecu.scenario import load_scenario
+
+
+@pytest.fixture(scope="module")
+def traj():
+    return run(load_scenario("im-stf-paper").shortened(2.0), seed=2)
+
+
+def test_worker_process_runs_the_same_rounds_as_the_inline_tracker(traj, pso_window):
+    """Windows before and across the R_s/J jump, handed one at a time: the process-mode tracker
+    (shared-memory window, a fresh interpreter) returns bit for bit the inline tracker's results,
+    its counters come back with them, and its reset starts afresh like a new tracker."""
+    pr, T_s = traj.scenario.params, traj.T_s
+    s = dataclasses.replace(default_im_tuning(pr, T_s).pso, n_particles=16, iter_max=25, iter_warm=5)
+    anchor = np.array([pr.R_s, pr.L_s, pr.J])
+    ends = [int(t / T_s) for t in (1.3, 1.325, 1.35, 1.6, 1.625, 1.65, 1.675)]
+    jobs = [(pso_window(traj, k, s.window), 10000 + k) for k in ends]
+    sync, proc = ImParamTracker(s, "sync"), ImParamTracker(s, "process")
+    try:
+        assert proc.mode == "process" and not proc.busy
+        for ((win, p), hcnt) in jobs:
+            a = sync.run_round(win, p, anchor, 1, hcnt)
+            assert proc.submit(win, p, anchor, 1, hcnt)
+            assert proc.busy
+            assert not proc.submit(win, p, anchor, 1, hcnt)  # busy: dropped and counted
+            assert proc.wait_idle(120.0)
+            b = proc.poll()
+            assert proc.poll() is None  # handed over once
+            if a is None:
+                assert b is None
+                continue
+            assert np.array_equal(a.theta, b.theta) and np.array_equal(a.theta_pso, b.theta_pso)
+            assert a.fitness == b.fitness and a.change_at == b.change_at and a.rows == b.rows
+            anchor = a.theta
+        st = proc.status()
+        assert st == {**sync.status(), "rounds_dropped": len(jobs)}
+        assert st["rounds"] >= 5
+        assert len(proc.round_cpu_s) == st["rounds"] + st["rounds_deferred"]
+        proc.reset()
+        assert proc.status()["rounds"] == 0 and proc.dropped == 0
+        win, p = jobs[0][0]
+        fresh = ImParamTracker(s, "sync").run_round(win, p, np.array([pr.R_s, pr.L_s, pr.J]), 1, 1)
+        proc.submit(win, p, np.array([pr.R_s, pr.L_s, pr.J]), 1, 1)
+        assert proc.wait_idle(120.0)
+        assert np.array_equal(proc.poll().theta_pso, fresh.theta_pso)
+    finally:
+        proc.close()
+    assert proc._proc is None
+
+
+def test_warm_rounds_run_iter_warm_iterations_and_the_paper_preset_iter_max(traj, pso_window):
+    """After the first (cold) round the realtime preset iterates iter_warm times: its rounds
+    evaluate (1 + iter_warm) x particles candidates instead of (1 + iter_max) x particles (counted
+    through the random numbers drawn); the paper preset draws iter_max every round."""
+    pr, T_s = traj.scenario.params, traj.T_s
+    base = default_im_tuning(pr, T_s).pso
+    assert (base.preset, base.n_particles, base.iter_max) == ("realtime", 50, 200) and base.iter_warm < 20
+    win, p = pso_window(traj, int(1.4 / T_s), base.window)
+    anchor = np.array([pr.R_s, pr.L_s, pr.J])
+    draws = {}
+    for preset in ("realtime", "paper"):
+        s = dataclasses.replace(base, n_particles=8, iter_max=40, iter_warm=4, preset=preset)
+        tr = ImParamTracker(s, "sync")
+        n = []
+        for _ in range(3):
+            before = tr.swarm.rng.bit_generator.state["state"]["state"]
+            tr.swarm.round(win, p, anchor, 1)
+            after = tr.swarm.rng.bit_generator.state["state"]["state"]
+            n.append((before, after))
+        g = np.random.default_rng(s.seed)
+        sizes = []
+        for b, a in n:  # how many uniforms each round drew: replay the generator
+            k = 0
+            while g.bit_generator.state["state"]["state"] != a:
+                g.random()
+                k += 1
+            sizes.append(k)
+        draws[preset] = sizes
+    # per round: 2 x iterations x particles x 3 uniforms (+ the start / immigrant draws)
+    rt, paper = draws["realtime"], draws["paper"]
+    assert rt[1] - 2 * 4 * 8 * 3 == paper[1] - 2 * 40 * 8 * 3
+    assert rt[0] == paper[0]  # the first round is cold in both: iter_max
+    with pytest.raises(ConfigError, match="pso.preset"):
+        with_changes(default_im_tuning(pr, T_s), pso={"preset": "fast"})
+    with pytest.raises(ConfigError, match="pso.iter_warm"):
+        with_changes(default_im_tuning(pr, T_s), pso={"iter_warm": 0})
+
+
+def test_realtime_estimator_defaults_to_the_worker_process(traj):
+    pr, T_s = traj.scenario.params, traj.T_s
+    est = create("stf-pso", pr, T_s)
+    try:
+        assert est.realtime and est.mode == "process"
+        est.mode = "thread"  # switched at run time: a thread-mode tracker instead
+        assert est.tracker.mode == "thread"
+    finally:
+        est.close()
