@@ -106,7 +106,7 @@ def markdown(rows: list[dict]) -> str:
         e, s = r["ekf"], r["stf"]
         jump = "; ".join(f"{a:.3f} / {b:.3f} ({_ratio(a, b):.2f}x)" for a, b in zip(e["jump"], s["jump"]))
         steady = "; ".join(f"{a:.3f} / {b:.3f} ({_ratio(b, a):.3f}x)" for a, b in zip(e["steady"], s["steady"]))
-        out.append(f"| {r['case']} | {r['noise']} | {jump} | {steady} | {s['faded_pct']:.1f} % of samples, "
+        out.append(f"| {r['case']} | {r['noise']} | {jump} | {steady} | {s['faded_pct']:.2g} % of samples, "
                    f"lambda <= {s['lam_max']:.2f} |")
     return "\n".join(out)
 
@@ -117,7 +117,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--states", type=int, default=6, choices=(5, 6),
                     help="6: the default filter (load-torque state); 5: the paper's form (load as process noise)")
     ap.add_argument("--json", default="", help="write the rows as JSON to this file")
+    ap.add_argument("--render", default="", help="print the table of a JSON file written by --json (no run)")
     a = ap.parse_args(argv)
+    if a.render:
+        with open(a.render) as f:
+            print(markdown(json.load(f)))
+        return 0
     rows = measure(a.variant, progress=True, tau_L_state=a.states == 6)
     print(markdown(rows))
     if a.json:

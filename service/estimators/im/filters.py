@@ -274,6 +274,7 @@ class ImStfPso(ImStf):
         self._mode = ("process" if self.realtime else "sync") if m == "auto" else m
         self._tracking_on = True
         self.tracker = ImParamTracker(self.tuning.pso, self._mode)
+        self.tracker.start()  # process mode: the worker starts with the estimator, not at a sample
         self._win = np.zeros_like(self.hist)
         self.skipped_rounds = 0
         self.rounds_due = 0  # rounds started or dropped (not the skipped ones)
@@ -309,6 +310,7 @@ class ImStfPso(ImStf):
         if "process" in (value, self.tracker.mode) and value != self.tracker.mode:
             self.tracker.close()  # the rounds' state lives in the worker process: start afresh
             self.tracker = ImParamTracker(self.tuning.pso, value)
+            self.tracker.start()
         else:
             self.tracker.mode = value
         self._mode = value

@@ -781,8 +781,7 @@ class ImParamTracker:
             self._result = self.run_round(win, pfix, anchor, disc, hcnt, mem)
             return True
         if self.mode == "process":
-            if self._proc is None:
-                self._proc = _ProcessWorker(self.s, win.shape[0])
+            self.start()
             if self._proc.busy:
                 self.dropped += 1
                 return False
@@ -822,6 +821,12 @@ class ImParamTracker:
                 return False
             time.sleep(0.001)
         return True
+
+    def start(self) -> None:
+        """Process mode: start the worker now (a fresh interpreter takes ~1 s to be ready), not at
+        the first round's sample; the other modes need nothing."""
+        if self.mode == "process" and self._proc is None:
+            self._proc = _ProcessWorker(self.s, self.s.window)
 
     def reset(self) -> None:
         """Forget every round (a filter reset): a fresh tracker; process mode keeps its worker

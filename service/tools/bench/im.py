@@ -243,9 +243,10 @@ def bench_stf_pso_realtime(n: int = 20000, quick: bool = False) -> dict[str, flo
     rounds run: ``stf``, ``stf-pso`` in thread mode (the real-time default of ``create``) and in
     sync mode, fed at full speed with samples of the sim plant (im-stf-paper with the encoder
     speed, so that rounds are due every ``period`` samples once warmed up). Returns median,
-    p99, mean and max (us) per variant, the rounds finished / dropped in thread mode, and
-    ``thread_vs_stf_median`` / ``thread_vs_stf_p99``. The thread-mode variant is paced at T_s in
-    real time (n = 20000: 2 s), so that its rounds do run while it is measured."""
+    p99, mean and max (us) per variant, the rounds finished / dropped in process and thread mode,
+    and ``process_vs_stf_*`` / ``thread_vs_stf_*`` (median, p99). The process- and thread-mode
+    variants are paced at T_s in real time (n = 20000: 2 s), so that their rounds do run while
+    they are measured."""
     from fluxtrack.core.signals import Sample
     from fluxtrack.estimators.base import create
     from fluxtrack.sim_ecu.drive import run
@@ -261,9 +262,13 @@ def bench_stf_pso_realtime(n: int = 20000, quick: bool = False) -> dict[str, flo
                for k in range(warm + n)]
     res: dict[str, float] = {}
     clock = time.perf_counter_ns
-    for key, name, realtime in (("stf", "stf", True), ("stf_pso_thread", "stf-pso", True),
-                                ("stf_pso_sync", "stf-pso", False)):
-        est = create(name, sc.params, sc.T_s, realtime=realtime)
+    from fluxtrack.estimators.im.tuning import default_im_tuning, with_changes
+
+    for key, name, realtime, mode in (("stf", "stf", True, None), ("stf_pso_process", "stf-pso", True, "process"),
+                                      ("stf_pso_thread", "stf-pso", True, "thread"),
+                                      ("stf_pso_sync", "stf-pso", False, "sync")):
+        tun = None if mode is None else with_changes(default_im_tuning(sc.params, sc.T_s), pso={"mode": mode})
+        est = create(name, sc.params, sc.T_s, tun, realtime=realtime)
         dt = np.empty(n)
         try:
             step = est.step
@@ -285,7 +290,10 @@ def bench_stf_pso_realtime(n: int = 20000, quick: bool = False) -> dict[str, flo
                     if ahead > 1e6:  # sleep (GIL released) once a millisecond ahead
                         time.sleep(ahead * 1e-9)
             if name == "stf-pso":
-                res[f"{key}_rounds"] = float(est.tracker.swarm.rounds)
+                if mode != "sync":
+                    est.tracker.wait_idle(30.0)  # the last round in flight counts as done
+                    est.tracker.poll()
+                res[f"{key}_rounds"] = float(est.tracker.rounds)
                 res[f"{key}_dropped"] = float(est.dropped_rounds)
         finally:
             est.close()
@@ -296,4 +304,6 @@ def bench_stf_pso_realtime(n: int = 20000, quick: bool = False) -> dict[str, flo
         res[f"{key}_step_max_us"] = float(dt.max())
     res["thread_vs_stf_median"] = res["stf_pso_thread_step_median_us"] / res["stf_step_median_us"]
     res["thread_vs_stf_p99"] = res["stf_pso_thread_step_p99_us"] / res["stf_step_p99_us"]
+    res["process_vs_stf_median"] = res["stf_pso_process_step_median_us"] / res["stf_step_median_us"]
+    res["process_vs_stf_p99"] = res["stf_pso_process_step_p99_us"] / res["stf_step_p99_us"]
     return res
