@@ -32,7 +32,7 @@ DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "fluxtrack.toml"  # the p
 MAX_DRIVES = 16
 LOG_LEVELS = ("debug", "info", "warning", "error")
 LOG_FORMATS = ("json", "kv")
-RECORD_SUFFIXES = (".asc", ".blf", ".log", ".csv", ".trc", ".txt")
+RECORD_SUFFIXES = (".asc", ".blf", ".log", ".csv", ".trc", ".txt", ".mf4", ".mcap")
 FD_MODES = ("auto", "on", "off")
 
 
@@ -72,7 +72,7 @@ class PublishConfig:
 @dataclass(frozen=True)
 class LogConfig:
     """level, format ('json' lines or 'kv' key=value), file ('' = stderr), record: path of a CAN
-    recording of every received frame ('' = off; format by suffix: .asc .blf .log .csv .trc .txt),
+    recording of every received frame ('' = off; format by suffix: .asc .blf .log .csv .trc .txt .mf4 .mcap),
     report_interval_s: period of the status log line (0 = only at exit)."""
 
     level: str = "info"

@@ -75,9 +75,11 @@ class Service:
                 if name in d.codec.names and fid not in self._handlers:
                     self._ignore.add(fid)  # our own outputs (echoed by udp_multicast), SIM_TRUTH, ...
         if cfg.log.record:
-            from fluxtrack.runtime.recorder import Recorder
+            from fluxtrack.runtime.recorder import open_recorder
 
-            self.recorder = Recorder(cfg.log.record)
+            self.recorder = open_recorder(cfg.log.record, cfg.zenoh)
+            if isinstance(self.recorder, Publisher):  # .mcap: the estimates beside the frames
+                self.publishers.append(self.recorder)
         if self.bus is None:
             kwargs = dict(cfg.bus)
             if kwargs.get("interface") == "socketcan":

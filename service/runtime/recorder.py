@@ -17,6 +17,8 @@ from pathlib import Path
 import can
 
 from fluxtrack.core.errors import ConfigError
+from fluxtrack.core.signals import Estimate
+from fluxtrack.runtime.publish.base import Publisher, StatusSnapshot
 
 
 class Recorder:
@@ -66,3 +68,108 @@ class Recorder:
         except (OSError, ValueError, AttributeError):
             pass
         self._writer.stop()
+
+
+class McapRecorder(Publisher):
+    """`serve --record session.mcap`: every received frame on `/can` (`fluxtrack.CanFrame`) and the
+    estimates, params and status of every drive (`/<prefix>/<drive>/...`, the schemas of
+    `fluxtrack.runtime.publish.schemas`) in one MCAP file.
+
+    Estimates are thinned as the zenoh output is (`[zenoh] decimation`, `max_rate_hz` in sample
+    time): the file holds what zenoh subscribers get, while the frames hold every sample (replay
+    re-creates every estimate). Log times share one clock, python-can's reception time
+    (frames: their timestamp; estimates, params, status: the wall clock when the loop published
+    them); an estimate's publish time is its sample time t. The loop thread only appends
+    references; records are formatted and written at `flush()` (every `flush_every` frames and at
+    each status tick). The file is complete after `close()` (the MCAP summary)."""
+
+    def __init__(self, path: str | Path, prefix: str = "fluxtrack", decimation: int = 1, max_rate_hz: float = 100.0,
+                 flush_every: int = 256) -> None:
+        import time
+
+        from fluxtrack.runtime.mcap_log import McapLog
+
+        self.path = Path(path)
+        self._log = McapLog(self.path, "log.record")
+        self.prefix = prefix
+        self.flush_every = flush_every
+        self._decimation = max(1, int(decimation))
+        self._min_dt = (1.0 - 1e-6) / max_rate_hz if max_rate_hz > 0 else 0.0
+        self._count: dict[int, int] = {}
+        self._t_last: dict[int, float] = {}
+        self._frames: list[can.Message] = []
+        self._est: list[tuple[int, int, Estimate]] = []
+        self._other: list[tuple[str, int, int, object]] = []
+        self._now_ns = time.time_ns
+        self.written = 0
+        self.estimates = 0
+        self._closed = False
+
+    # ---- the loop's side: references only -----------------------------------------------------
+    def add(self, msg: can.Message) -> None:
+        p = self._frames
+        p.append(msg)
+        if len(p) >= self.flush_every:
+            self.flush()
+
+    def publish_estimate(self, drive_id: int, estimate: Estimate) -> None:
+        n = self._count.get(drive_id, 0) + 1
+        if n < self._decimation:
+            self._count[drive_id] = n
+            return
+        self._count[drive_id] = 0
+        if self._min_dt:
+            t, t_last = estimate.t, self._t_last.get(drive_id, float("-inf"))
+            if not t - t_last >= self._min_dt and not t < t_last:   # the zenoh publisher's rule
+                return
+            self._t_last[drive_id] = t
+        self._est.append((drive_id, self._now_ns(), estimate))
+
+    def publish_params(self, drive_id: int, estimate: Estimate) -> None:
+        self._other.append(("params", drive_id, self._now_ns(), estimate))
+
+    def publish_status(self, status: StatusSnapshot) -> None:
+        self._other.append(("status", status.drive_id, self._now_ns(), status))
+
+    # ---- writing ----------------------------------------------------------------------------
+    def flush(self) -> None:
+        if self._closed:
+            return
+        from fluxtrack.runtime.mcap_log import ns
+        from fluxtrack.runtime.publish import zenoh_payloads as payloads
+        from fluxtrack.runtime.publish.schemas import CAN_TOPIC, can_frame_record, topic
+
+        log = self._log
+        for m in self._frames:
+            log.write(CAN_TOPIC, "can", ns(m.timestamp), can_frame_record(m))
+        self.written += len(self._frames)
+        self._frames.clear()
+        for d, t_ns, e in self._est:
+            rec = payloads.estimate_record(e)
+            rec["drive"] = d
+            log.write(topic(self.prefix, d, "estimate"), "estimate", t_ns, rec, ns(e.t))
+        self.estimates += len(self._est)
+        self._est.clear()
+        for kind, d, t_ns, obj in self._other:
+            rec = payloads.params_record(d, obj) if kind == "params" else payloads.status_record(obj)
+            log.write(topic(self.prefix, d, kind), kind, t_ns, rec)
+        self._other.clear()
+        log.flush()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self.flush()
+        self._closed = True
+        self._log.close()
+
+
+def open_recorder(path: str | Path, zenoh: object | None = None) -> "Recorder | McapRecorder":
+    """The recorder for `[log] record`, by suffix; `.mcap` thins estimates with the `[zenoh]`
+    settings (`ZenohConfig`: key_prefix, decimation, max_rate_hz) when given."""
+    if Path(path).suffix.lower() == ".mcap":
+        kw = {}
+        if zenoh is not None:
+            kw = {"prefix": zenoh.key_prefix, "decimation": zenoh.decimation, "max_rate_hz": zenoh.max_rate_hz}
+        return McapRecorder(path, **kw)
+    return Recorder(path)

@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--drive", type=int, action="append", metavar="N",
                         help="serve only drive N (repeatable); with one configured drive, serve it as N")
     parser.add_argument("--algorithm", choices=sorted(ALGORITHM_IDS), help="algorithm for every drive")
-    parser.add_argument("--record", metavar="FILE", help="record every received frame (.asc .blf .log .csv .trc; .txt is print-only, not replayable)")
+    parser.add_argument("--record", metavar="FILE", help="record every received frame (.asc .blf .log .csv .trc .mf4; .mcap: with the estimates; .txt is print-only, not replayable)")
     parser.add_argument("--no-zenoh", action="store_true", help="no zenoh session")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     parser.add_argument("--summary", metavar="FILE", help="write the final counters as JSON ('-' = stdout)")

@@ -23,6 +23,7 @@ import argparse
 import collections
 import json
 import math
+import signal
 import sys
 import threading
 import time
@@ -214,6 +215,7 @@ def run(args: argparse.Namespace, out: TextIO | None = None) -> int:
         on_sample, on_liveliness = _both(state.on_sample, recorder.on_sample), _both(state.on_liveliness, recorder.on_liveliness)
     session = _open_session(args)
     subs: list[Any] = []
+    old_term = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM ends like Ctrl-C: the MCAP file is closed
     try:
         subs = subscribe(session, prefix, args.drive, on_sample, on_liveliness)
         finite = args.once or args.duration is not None
@@ -236,9 +238,14 @@ def run(args: argparse.Namespace, out: TextIO | None = None) -> int:
         out.flush()
         return 0 if state.any_estimate() else 1
     finally:
+        signal.signal(signal.SIGTERM, old_term)
         close_session(session, subs)
         if recorder is not None:
             recorder.close()
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
 
 
 def _both(a: Any, b: Any) -> Any:

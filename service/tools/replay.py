@@ -16,6 +16,10 @@ tau_L_hat (N m), R_s_hat, L_s_hat, J_hat, state (init/converging/valid/degraded/
 error columns where truth exists: w_M_err (rad/s), theta_e_err (rad, wrapped),
 psi_r_err_pct (%), tau_L_err (N m), R_s_err_pct, L_s_err_pct, J_err_pct (%).
 
+`--out x.mcap` writes the same estimates as MCAP instead (`fluxtrack.tools.mcap_io.write_estimates`:
+every estimate on /fluxtrack/<drive>/estimate at log time t, the schema's error fields where truth
+exists, params every 100 ms). CAN logs may be .mf4 (ASAM MDF 4 through python-can and asammdf).
+
 Angle truth: for the induction machine the estimate is the rotor-*flux* angle, so the truth
 is atan2(psi_r_beta, psi_r_alpha) when the file has the true flux; otherwise the file's
 theta_e column is used as given.
@@ -38,19 +42,20 @@ from fluxtrack.estimators.base import Estimator
 from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.machines import MachineParams, MachineSpec, load_machine
 
-CAN_LOG_SUFFIXES = {".asc", ".blf", ".log", ".trc", ".mf4", ".db"}
+CAN_LOG_SUFFIXES = {".asc", ".blf", ".log", ".trc", ".mf4", ".db", ".mcap"}
 PRINT_ONLY_SUFFIXES = {".txt"}  # python-can's can.Printer text: for reading by eye, no reader exists
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("file", metavar="FILE", help="sample CSV, or a CAN log (.asc, .blf, candump .log, python-can .csv)")
+    parser.add_argument("file", metavar="FILE", help="sample CSV, or a CAN log (.asc, .blf, candump .log, python-can .csv, .mf4, serve's .mcap)")
     parser.add_argument("--params", metavar="TOML", help="machine TOML ([machine], [sample] T_s); "
                         "with --config it replaces the config's machine, as in serve")
     parser.add_argument("--config", metavar="TOML", help="a serve config: CAN logs are decoded through its [input] "
                         "mapping (foreign DBC), with its drive's machine, T_s and algorithm")
     parser.add_argument("--algorithm", default=None, metavar="NAME",
                         help="estimator name (ekf, stf, stf-pso, pmsm-ekf, pmsm-ekf-mech); default: the best for the machine type")
-    parser.add_argument("--out", required=True, metavar="CSV", help="estimates CSV to write")
+    parser.add_argument("--out", required=True, metavar="CSV|MCAP",
+                        help="estimates to write: CSV, or MCAP by the suffix .mcap (the Foxglove topics and schemas)")
     parser.add_argument("--jitter-tol", type=float, default=samples_io.DEFAULT_JITTER_TOL, metavar="FRACTION",
                         help="largest sample-period deviation from T_s, as a fraction of T_s (default 0.01 = 1 %%)")
     parser.add_argument("--scenario", default=None, metavar="NAME",
@@ -180,7 +185,13 @@ def replay(path: str | Path, params_path: str | Path | None, algorithm: str | No
     finally:
         estimator.close()
     truth = truth_signals(rec.truth, spec.params.type)
-    samples_io.write_estimates_csv(out, est, error_columns(est, truth))
+    errors = error_columns(est, truth)
+    if Path(out).suffix.lower() == ".mcap":
+        from fluxtrack.tools.mcap_io import write_estimates
+
+        write_estimates(out, est, errors, drive=drive_id)
+    else:
+        samples_io.write_estimates_csv(out, est, errors)
     rows: list[M.SegmentMetrics] = []
     if truth:
         rows = M.segment_metrics(est.t, estimate_signals(est), truth, segments)

@@ -20,7 +20,8 @@ Sample CSV (header row required; columns in any order):
   required column, a non-numeric or non-finite cell, time not strictly increasing, a sample
   period off T_s by more than the jitter tolerance (default 1 % of T_s).
 
-CAN logs (python-can's .asc, .blf, candump .log, .csv via `can.LogReader`) are decoded with
+CAN logs (python-can's .asc, .blf, candump .log, .csv, .mf4 via `can.LogReader`, and the `/can`
+topic of a `serve --record x.mcap` file) are decoded with
 the project DBC through `fluxtrack.dbc.codec` (`read_can_log`), or through a service config's
 foreign-DBC `[input]` mapping (`read_foreign_log`, `fluxtrack replay --config`).
 """
@@ -287,7 +288,12 @@ def _log_frames(src: str, stats: dict[str, int]):
     import can
 
     try:
-        reader = iter(can.LogReader(src))
+        if Path(src).suffix.lower() == ".mcap":  # `serve --record x.mcap`: its /can topic
+            from fluxtrack.tools.mcap_io import can_messages
+
+            reader = iter(can_messages(src))
+        else:
+            reader = iter(can.LogReader(src))
     except (ValueError, OSError, NotImplementedError) as exc:
         raise ConfigError(f"{src}: cannot read as a CAN log: {exc}") from None
     n_frame = 0

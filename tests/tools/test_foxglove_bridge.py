@@ -190,7 +190,11 @@ def test_foxglove_client_sees_the_zenoh_estimates_and_est_state(kit, im_trajecto
     assert status[-1] == {"v": 1, "drive": 0, "state": "down", "alive": False}
     assert all(s["alive"] is True for s in status[:-1]) and status[0]["algorithm"] == "stf"
     assert counters["drives"]["0"]["received"] == n_pub and counters["drives"]["0"]["alive"] is False
-    assert (tmp_path / "bridge.mcap").stat().st_size > 0
+    # --mcap: the SDK's writer recorded what was served, message by message (read with the mcap reader)
+    from fluxtrack.tools.mcap_io import read_messages
+
+    rec = [(lt, m) for tp, sn, lt, _, m in read_messages(tmp_path / "bridge.mcap") if tp == "/fluxtrack/0/estimate"]
+    assert rec == fox
 
 
 def test_a_drive_appearing_later_gets_its_channels():
