@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "scenario": ("fluxtrack.tools.scenario_runner", "offline scenario runner (estimators in the loop, as fast as possible)"),
     "replay": ("fluxtrack.tools.replay", "run an estimator over a CSV or CAN log and write estimates"),
     "monitor": ("fluxtrack.tools.monitor", "live terminal view of estimates published on zenoh"),
+    "plot": ("fluxtrack.tools.plot", "PNG plots of a recorded session (MCAP, MF4, CAN log, estimates CSV)"),
     "foxglove": ("fluxtrack.tools.foxglove_bridge", "serve the zenoh estimates to Foxglove (WebSocket, MCAP)"),
     "bench": ("fluxtrack.tools.bench.suite", "benchmarks: codec, plant, filters, PSO, service"),
     "faults": ("fluxtrack.tools.faults", "fault-injection and robustness report"),

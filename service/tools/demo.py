@@ -659,30 +659,19 @@ def _plots(plan: DemoPlan, t, est, truth, mask, rec, out: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     from fluxtrack.tools.metrics import angle_error, flux_error_pct
+    from fluxtrack.tools.plot import Series, speed_figure
     from fluxtrack.sim_ecu.drive import MEAS_FIELDS
 
     w_ref = rec.meas[:, MEAS_FIELDS.index("w_M_ref")]
     files = []
-    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-    ax[0].plot(t, w_ref, "k:", lw=1, label="w_M_ref")
-    ax[0].plot(t, truth["w_M"], lw=1.2, label="w_M (plant)")
-    ax[0].plot(t[mask], est["w_M"][mask], lw=0.8, label="w_M estimate (EST_STATE)")
-    ax[0].set_ylabel("rad/s")
-    ax[0].legend(loc="best", fontsize=8)
-    ax[0].set_title(f"{plan.scenario.name}: sensorless over CAN, {plan.algorithm}, {plan.clock}")
-    ax[1].plot(t[mask], (est["w_M"] - truth["w_M"])[mask], lw=0.8)
-    ax[1].set_ylabel("speed error (rad/s)")
-    ax[2].plot(t[mask], angle_error(est["theta_e"], truth["theta_e"])[mask], lw=0.8, label="angle error (rad)")
+    errors = {"w_M_err": (est["w_M"] - truth["w_M"])[mask],
+              "theta_e_err": angle_error(est["theta_e"], truth["theta_e"])[mask]}
     if plan.scenario.params.type == "induction":
-        ax2 = ax[2].twinx()
-        ax2.plot(t[mask], flux_error_pct(est["psi_r_ab"], truth["psi_r_ab"])[mask], "C1", lw=0.8)
-        ax2.set_ylabel("flux error (%)", color="C1")
-    ax[2].set_ylabel("angle error (rad)")
-    ax[2].set_xlabel("t (s)")
-    fig.tight_layout()
+        errors["psi_r_err_pct"] = flux_error_pct(est["psi_r_ab"], truth["psi_r_ab"])[mask]
+    series = Series(f"{plan.scenario.name}: sensorless over CAN, {plan.algorithm}, {plan.clock}", t[mask],
+                    est["w_M"][mask], truth["w_M"][mask], w_ref[mask], errors)
     p = out / "demo-speed.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
+    speed_figure(series, p, "w_M estimate (EST_STATE)")
     files.append(p)
     if plan.clock == "realtime":
         lat = (rec.t_rx - rec.t_send)

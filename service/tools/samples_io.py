@@ -281,7 +281,7 @@ class _Stream:
         return self.idx
 
 
-def _log_frames(src: str, stats: dict[str, int]):
+def _log_frames(src: str, stats: dict[str, int], progress: Callable[[int], None] | None = None):
     """(1-based frame number, message) of every data frame of a python-can log; error and remote
     frames are counted in `stats`, data frames in stats["frames"]. A file python-can cannot
     open or parse is one ConfigError naming the frame."""
@@ -305,6 +305,8 @@ def _log_frames(src: str, stats: dict[str, int]):
         except Exception as exc:  # python-can readers raise assorted errors on malformed files
             raise ConfigError(f"{src}: frame {n_frame + 1}: cannot parse the CAN log: {exc}") from None
         n_frame += 1
+        if progress is not None and not n_frame & 4095:
+            progress(4096)  # frames read since the last call (a progress bar)
         if msg.is_error_frame or msg.is_remote_frame:
             stats["error/remote frames"] = stats.get("error/remote frames", 0) + 1
             continue
@@ -329,7 +331,7 @@ def _log_counts(src: str, ks: np.ndarray, rejected: dict[str, int], stats: dict[
 
 
 def read_can_log(path: str | Path, T_s: float, n_p: int, drive_id: int = 0,
-                 jitter_tol: float = DEFAULT_JITTER_TOL) -> Recording:
+                 jitter_tol: float = DEFAULT_JITTER_TOL, progress: Callable[[int], None] | None = None) -> Recording:
     """Decode a python-can log (.asc, .blf, candump .log, python-can .csv, ...) into samples.
 
     Frames are decoded with the project DBC through `fluxtrack.dbc.codec` (E2E P01 checked, counters
@@ -365,7 +367,7 @@ def read_can_log(path: str | Path, T_s: float, n_p: int, drive_id: int = 0,
     stats: dict[str, int] = {"frames": 0, "foreign": 0}
     rejected: dict[str, int] = {}
     t_s_seen: list[float] = []
-    for n_frame, msg in _log_frames(src, stats):
+    for n_frame, msg in _log_frames(src, stats, progress):
         r = rx.decode(msg.arbitration_id, bytes(msg.data), bool(msg.is_fd))
         if not r.ok:
             if r.kind in (RejectKind.UNKNOWN_ID, RejectKind.FOREIGN_DRIVE):
