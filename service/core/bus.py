@@ -9,9 +9,12 @@ variables, exactly as `can.Bus()` does.
 from __future__ import annotations
 
 import argparse
+import ctypes
+import os
 import socket
 import sys
-from typing import Any
+from contextlib import contextmanager
+from typing import Any, Iterator
 
 import can
 import can.cli
@@ -43,12 +46,41 @@ def bus_kwargs_from_args(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+_CLONE_NEWNET = 0x40000000
+
+
+@contextmanager
+def netns_entered(target: str | int) -> Iterator[None]:
+    """Move the calling thread into a network namespace (a path such as /proc/PID/ns/net or
+    /run/netns/NAME, or an open fd of one) for the block; sockets made meanwhile stay in it."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    fd = os.open(target, os.O_RDONLY) if isinstance(target, str) else target
+    own = os.open("/proc/thread-self/ns/net", os.O_RDONLY)
+    try:
+        if libc.setns(fd, _CLONE_NEWNET) != 0:
+            raise OSError(ctypes.get_errno(), f"setns into {target} failed")
+        yield
+    finally:
+        libc.setns(own, _CLONE_NEWNET)
+        os.close(own)
+        if isinstance(target, str):
+            os.close(fd)
+
+
 def open_bus(default: dict[str, Any] | None = None, **overrides: Any) -> can.BusABC:
     """Open a bus: `overrides` (command line) over `default` (fluxtrack config) over python-can's
-    own config files and environment. Raises BusOpenError with a one-line reason."""
+    own config files and environment. Raises BusOpenError with a one-line reason.
+
+    `netns` (not python-can's): open the bus inside that network namespace (a path, see
+    `netns_entered`; needs root), e.g. a udp_multicast bus of a private namespace while the
+    process's zenoh session stays on the host's loopback (`fluxtrack demo --fleet`)."""
     kwargs: dict[str, Any] = dict(default or {})
     kwargs.update({k: v for k, v in overrides.items() if v is not None})
+    netns = kwargs.pop("netns", None)
     try:
+        if netns:
+            with netns_entered(str(netns)):
+                return can.Bus(**kwargs)
         return can.Bus(**kwargs)
     except can.CanInterfaceNotImplementedError as exc:
         raise BusOpenError(f"cannot open CAN bus {_describe(kwargs)}: {_one_line(exc)}") from None

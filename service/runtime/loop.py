@@ -276,7 +276,12 @@ class Service:
                                  "latency_us": s.latency_us, "rates": s.rates, "health": s.extra.get("health")}
             if hasattr(d.est, "tracker_status"):  # stf-pso: its rounds (run, rejected, ...)
                 drives[str(d.id)]["pso"] = d.est.tracker_status
-        return {"drives": drives, "service": dict(self.service_counters),
+        zpub: dict[str, int] = {}
+        for p in self.publishers:
+            by_drive = getattr(p, "published_by_drive", None)
+            if by_drive is not None:
+                zpub.update({str(k): v for k, v in by_drive().items()})
+        return {"drives": drives, "service": dict(self.service_counters), "zenoh_published": zpub,
                 "recorded": self.recorder.written if self.recorder is not None else None,
                 "duration_s": round((self.stopped or time.time()) - self.started, 3)}
 

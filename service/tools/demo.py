@@ -176,6 +176,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--deadline", type=float, default=None, metavar="S",
                         help="wall-time bound of the run: both sides are stopped after S s, what was "
                              "recorded is reported, exit 1 (default 60 s + 5 ms per sample)")
+    parser.add_argument("--fleet", type=int, default=None, metavar="N",
+                        help="a fleet instead: one zenoh router, N services x 2 drives, each with its sim ECUs on "
+                             "its own netns bus; delivery per drive, liveliness, router latency (needs root)")
     parser.add_argument("--in-netns", action="store_true", help=argparse.SUPPRESS)  # set by the re-run in the namespace
 
 
@@ -280,6 +283,12 @@ def _private_netns() -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.fleet is not None:
+        if not 1 <= args.fleet <= 8:
+            raise ConfigError(f"--fleet must be 1..8 services (2 drives each, ids 0..15), got {args.fleet}")
+        from fluxtrack.tools.fleet import demo as fleet_demo
+
+        return fleet_demo(args.fleet, Path(args.out) / "fleet")
     plan = _plan(args)  # every input checked before anything starts
     try:
         plan.out.mkdir(parents=True, exist_ok=True)

@@ -8,15 +8,13 @@ Needs root, util-linux (`unshare`) and iproute2 (`ip`).
 
 from __future__ import annotations
 
-import ctypes
 import os
 import shutil
 import subprocess
 from contextlib import contextmanager
 from typing import Iterator
 
-_CLONE_NEWNET = 0x40000000
-
+from fluxtrack.core.bus import netns_entered
 
 def netns_unavailable() -> str | None:
     """None when a private namespace can be made here, else the reason (one line)."""
@@ -45,18 +43,16 @@ class PrivateNetns:
             self.close()
             raise RuntimeError("cannot create a private network namespace")
         self.fd = os.open(f"/proc/{self.holder.pid}/ns/net", os.O_RDONLY)
-        self._libc = ctypes.CDLL(None, use_errno=True)
 
     @contextmanager
     def entered(self) -> Iterator["PrivateNetns"]:
-        own = os.open("/proc/thread-self/ns/net", os.O_RDONLY)
-        try:
-            if self._libc.setns(self.fd, _CLONE_NEWNET) != 0:
-                raise OSError(ctypes.get_errno(), "setns failed")
+        with netns_entered(self.fd):
             yield self
-        finally:
-            self._libc.setns(own, _CLONE_NEWNET)
-            os.close(own)
+
+    @property
+    def path(self) -> str:
+        """The namespace as a path (`[bus] netns`, `open_bus(netns=...)`)."""
+        return f"/proc/{self.holder.pid}/ns/net"
 
     def popen(self, argv, **kwargs) -> subprocess.Popen:
         """Start a process inside the namespace."""

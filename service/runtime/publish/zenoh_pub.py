@@ -163,6 +163,10 @@ class ZenohPublisher(Publisher):
             "messages": self.messages,
         }
 
+    def published_by_drive(self) -> dict[int, int]:
+        """Estimates put on zenoh so far, per drive (what a subscriber should have received)."""
+        return {d.drive_id: d.published for d in list(self._drives.values())}
+
     def key(self, drive_id: int, leaf: str) -> str:
         return f"{self._prefix}/{int(drive_id)}/{leaf}"
 
