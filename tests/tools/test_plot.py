@@ -64,7 +64,7 @@ def test_plot_of_an_mcap_draws_the_same_series_as_its_csv(sim, tmp_path):
 
 def test_plot_of_an_mf4_can_log_replays_it(sim, tmp_path):
     from fluxtrack.dbc.codec import Codec
-    from fluxtrack.tools.samples_io import SQRT3
+    from fluxtrack.core.transforms import inverse_clarke
 
     d, _, machine, tr = sim
     codec = Codec.load(0)
@@ -74,8 +74,8 @@ def test_plot_of_an_mf4_can_log_replays_it(sim, tmp_path):
     with can.Logger(str(log)) as w:
         for k in range(len(tr.t)):
             ts = 1000.0 + k * 1e-4
-            for fid, data in ((enc_s.frame_id, enc_s.encode(i_al[k], 0.5 * (-i_al[k] + SQRT3 * i_be[k]),
-                                                            tr.u_s_ab[k, 0], tr.u_s_ab[k, 1])),
+            i_a, i_b = inverse_clarke(i_al[k], i_be[k])
+            for fid, data in ((enc_s.frame_id, enc_s.encode(i_a, i_b, tr.u_s_ab[k, 0], tr.u_s_ab[k, 1])),
                               (enc_e.frame_id, enc_e.encode(tr.w_M[k], 0.0)),
                               (enc_t.frame_id, enc_t.encode(tr.psi_r_ab[k, 0], tr.psi_r_ab[k, 1], 0.0, 0.0))):
                 w.on_message_received(can.Message(timestamp=ts, arbitration_id=fid, data=data, is_extended_id=False))
