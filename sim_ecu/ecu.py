@@ -36,14 +36,24 @@ Clocks (`EcuConfig.clock`):
   Classic CAN carries one sample per frame: use FD batching above ~5-8 kS/s.
 - lockstep: after sending sample k the ECU waits for the service's answer to sample k before it
   actuates and sends k+1, so the closed loop is the offline runner's, whatever the speed of the
-  machines. The answer is the first EST_LOAD accepted after sending k: the service sends one
-  for every processed sample whatever its state (EST_STATE only while converging/valid), so a
-  healthy service answers every sample, also in INIT and after a reset. The feedback comes from
-  EST_STATE (classic: the one accepted after sending k is k's, it precedes k's EST_LOAD;
-  EST_STATE_FD by SEQ) when one came for k, else the last one is held (before the first: the
+  machines. The answer is the EST_LOAD that names sample k (SAMPLE_COUNTER, below): the service
+  sends one for every processed sample whatever its state (EST_STATE only while converging/valid),
+  so a healthy service answers every sample, also in INIT and after a reset. The feedback comes
+  from EST_STATE (classic: matched by SAMPLE_COUNTER, it precedes k's EST_LOAD; EST_STATE_FD by
+  SEQ) when one came for k, else the last one is held (before the first: the
   start-up assumption). With a DBC without EST_LOAD, EST_STATE(_FD) is the answer. Bounded:
   `lockstep_timeout_s` once answers flow (a timeout is counted, the last estimate held),
   `startup_wait_s` per sample before the first answer. Lockstep needs batch = 1.
+  Matching: EST_STATE and EST_LOAD carry SAMPLE_COUNTER, the COUNTER of the DRIVE_SAMPLE they
+  answer (FD: the low nibble of the sample number); a reply is attributed to the newest sample
+  sent with that counter, so after a lost, corrupted, repeated or late frame (a stalled service
+  answering after the ECU timed out and moved on) no reply is taken for a neighbouring sample:
+  an answer to a sample the ECU stopped waiting for is kept for that sample (`load_late`),
+  repeated or older ones are counted (`load_stale`, `est_stale`) and unused.
+  At most `modulo - 1` samples may be outstanding (4-bit counter).
+- delay compensation (sensorless): the feedback estimate is of sample j <= k; its angle is
+  advanced by the electrical speed over the delay, theta_e + n_p w_M (k - j) T_s (lockstep with
+  the answer in: j = k, nothing to add; realtime: normally one period).
 
 Stop: at the end of the scenario (or `duration`), or when `stop` is set (SIGINT/SIGTERM in the
 CLI). The bus belongs to the caller.
@@ -132,6 +142,9 @@ class EcuSummary:
     est_stale: int = 0
     est_used: int = 0
     load_received: int = 0
+    load_stale: int = 0
+    load_late: int = 0
+    delay_compensated: int = 0
     rejected_by_kind: dict[str, int] = field(default_factory=dict)
     lockstep_timeouts: int = 0
     startup_waits: int = 0
@@ -182,7 +195,8 @@ class EcuRecord:
     none received for k); fb: [N, 4] the feedback actuate() used after sample k (w_M, theta_e,
     tau_L_ff, psi_r; NaN row: sensored); t_send: wall time (perf_counter) the sample's frame
     went out; t_rx: wall time its estimate was received (NaN: none); params [N, 3] true R_s,
-    L_s, J in effect."""
+    L_s, J in effect; load [N, 2]: STATE and TAU_L of the EST_LOAD that answered sample k
+    (matched by its SAMPLE_COUNTER; NaN: no answer accepted)."""
 
     meas: np.ndarray
     est: np.ndarray
@@ -190,16 +204,19 @@ class EcuRecord:
     t_send: np.ndarray
     t_rx: np.ndarray
     params: np.ndarray
+    load: np.ndarray | None = None
     n: int = 0
 
     @classmethod
     def empty(cls, n: int) -> "EcuRecord":
         nan = lambda *s: np.full(s, np.nan)  # noqa: E731
-        return cls(meas=nan(n, N_MEAS), est=nan(n, 3), fb=nan(n, 4), t_send=nan(n), t_rx=nan(n), params=nan(n, 3))
+        return cls(meas=nan(n, N_MEAS), est=nan(n, 3), fb=nan(n, 4), t_send=nan(n), t_rx=nan(n), params=nan(n, 3),
+                   load=nan(n, 2))
 
     def trimmed(self) -> "EcuRecord":
         n = self.n
-        return EcuRecord(self.meas[:n], self.est[:n], self.fb[:n], self.t_send[:n], self.t_rx[:n], self.params[:n], n)
+        load = self.load[:n] if self.load is not None else None
+        return EcuRecord(self.meas[:n], self.est[:n], self.fb[:n], self.t_send[:n], self.t_rx[:n], self.params[:n], load, n)
 
     def trajectory(self, scenario: Scenario):
         """The true trajectory of the recorded samples (fluxtrack.sim_ecu.drive.Trajectory)."""
@@ -210,13 +227,15 @@ class EcuRecord:
 
     def save(self, path) -> None:
         r = self.trimmed()
+        extra = {"load": r.load} if r.load is not None else {}
         np.savez(path, meas=r.meas, est=r.est, fb=r.fb, t_send=r.t_send, t_rx=r.t_rx, params=r.params,
-                 fields=np.array(MEAS_FIELDS))
+                 fields=np.array(MEAS_FIELDS), **extra)
 
     @classmethod
     def load(cls, path) -> "EcuRecord":
         with np.load(path) as z:
-            return cls(z["meas"], z["est"], z["fb"], z["t_send"], z["t_rx"], z["params"], int(z["meas"].shape[0]))
+            load = z["load"] if "load" in z.files else None
+            return cls(z["meas"], z["est"], z["fb"], z["t_send"], z["t_rx"], z["params"], load, int(z["meas"].shape[0]))
 
 
 def startup_feedback(sim: DriveSimulation) -> Feedback:
@@ -274,6 +293,14 @@ class SimEcu:
         if self.has_est_load:
             ln = c.signal_names("EST_LOAD")
             self._load_state_i, self._load_tau_i = ln.index("STATE"), ln.index("TAU_L")
+            self._load_k_i = ln.index("SAMPLE_COUNTER") if "SAMPLE_COUNTER" in ln else -1
+        sn = c.signal_names("EST_STATE")
+        self._state_k_i = sn.index("SAMPLE_COUNTER") if "SAMPLE_COUNTER" in sn else -1
+        # SAMPLE_COUNTER of a reply: DRIVE_SAMPLE's COUNTER (0..modulo-1), or with FD input the
+        # low nibble of the sample number
+        self._modulo = 16 if settings.fd else c.counter_modulo
+        self._c_sent = -1  # COUNTER of the newest DRIVE_SAMPLE sent (that of sample _k_sent)
+        self._n_p = self.sim.scenario.params.n_p
         self._ack_seq = -1  # newest sample answered (lockstep): EST_LOAD, or EST_STATE(_FD) without it
         cyc = c.cycle_time_s("DRIVE_STATUS") or 0.1
         self._status_every = max(1, int(round(cyc / self.sim.T_s)))
@@ -322,8 +349,9 @@ class SimEcu:
                 sm.rejected_by_kind[k] = sm.rejected_by_kind.get(k, 0) + 1
                 return False
             if fid == self.id_state:
-                seq = self._k_sent
-                w, th, psi = r[1]
+                vals = r[1]
+                seq = self._answered(vals[self._state_k_i]) if self._state_k_i >= 0 else self._k_sent
+                w, th, psi = vals[0], vals[1], vals[2]
                 n_rows = 1
             else:
                 rows = r[5]
@@ -363,11 +391,21 @@ class SimEcu:
                 sm.rejected_by_kind[k] = sm.rejected_by_kind.get(k, 0) + 1
                 return False
             self.summary.load_received += 1
-            if self._k_sent > self._ack_seq:
-                self._ack_seq = self._k_sent  # no SEQ: the first one after sending k answers k
+            vals = r[1]
+            # the sample it answers: by its SAMPLE_COUNTER (a DBC without it: the newest sent)
+            seq = self._answered(vals[self._load_k_i]) if self._load_k_i >= 0 else self._k_sent
+            if seq <= self._ack_seq:  # a late or stray answer to a sample already answered or passed
+                self.summary.load_stale += 1
+                return False
+            if seq < self._k_sent:
+                self.summary.load_late += 1  # answers a sample the ECU had given up waiting for
+            self._ack_seq = seq
             self._load_seen = True
-            if r[1][self._load_state_i] in _LOAD_USABLE:  # TAU_L means something only then
-                self._tau_ff = r[1][self._load_tau_i]
+            if vals[self._load_state_i] in _LOAD_USABLE:  # TAU_L means something only then
+                self._tau_ff = vals[self._load_tau_i]
+            rec = self.record
+            if rec is not None and 0 <= seq < self.n:
+                rec.load[seq] = (vals[self._load_state_i], vals[self._load_tau_i])
             return True
         if fid == self.id_params and self.s.compensation and not self._load_seen:
             r = self.rx.decode(fid, msg.data, msg.is_fd)
@@ -380,6 +418,16 @@ class SimEcu:
                 self.summary.service_state = int(r[1][0])
                 self.summary.service_e2e_errors = int(r[1][2])
         return False
+
+    def _answered(self, c: float) -> int:
+        """The sample a reply answers, from its SAMPLE_COUNTER: the newest sample sent whose
+        DRIVE_SAMPLE carried that counter (-1: none yet, or a counter no sample carries, e.g. 15
+        with P01 counters). Replies older than `modulo` samples alias: lockstep keeps at most a
+        few samples outstanding."""
+        c = int(c)
+        if self._c_sent < 0 or not 0 <= c < self._modulo:
+            return -1
+        return self._k_sent - (self._c_sent - c) % self._modulo
 
     def _drain(self) -> None:
         recv = self.bus.recv
@@ -422,16 +470,23 @@ class SimEcu:
                 self._on_frame(msg, pc())
 
     # ------------------------------------------------------------------ the loop
-    def _feedback(self, m_vals) -> Feedback | None:
+    def _feedback(self, m_vals, k: int) -> Feedback | None:
         s = self.s
         if s.feedback == "sensored":
             if not s.compensation:
                 return None
             psi = math.hypot(m_vals[_M["psi_r_alpha"]], m_vals[_M["psi_r_beta"]]) if self._is_im else None
             return Feedback(m_vals[_M["w_M"]], m_vals[_M["theta_e"]], self._tau_ff, psi)
+        th = self._th
         if self._est_seq >= 0:
             self.summary.est_used += 1
-        return Feedback(self._w, self._th, self._tau_ff if s.compensation else 0.0, self._psi)
+            # the estimate is of sample _est_seq, the control acts after sample k: advance the angle
+            # by the electrical speed over the delay (lockstep with its answer in: delay 0)
+            delay = (k - self._est_seq) * self.sim.T_s
+            if delay > 0.0:
+                th = math.remainder(th + self._n_p * self._w * delay, 2.0 * math.pi)
+                self.summary.delay_compensated += 1
+        return Feedback(self._w, th, self._tau_ff if s.compensation else 0.0, self._psi)
 
     def run(self, stop: threading.Event | None = None, duration: float | None = None) -> EcuSummary:
         """Run the scenario (or its first `duration` s) until done or `stop` is set."""
@@ -442,7 +497,8 @@ class SimEcu:
         clock = s.clock
         realtime, lockstep = clock == "realtime", clock == "lockstep"
         sensorless = s.feedback == "sensorless"
-        enc_sample = self._enc["DRIVE_SAMPLE"].encode
+        enc_s = self._enc["DRIVE_SAMPLE"]
+        enc_sample = enc_s.encode
         enc_fd = self._enc["DRIVE_SAMPLE_FD"].encode_batch
         enc_encoder = self._enc["DRIVE_ENCODER"].encode
         enc_truth = self._enc["SIM_TRUTH"].encode
@@ -496,8 +552,10 @@ class SimEcu:
                         first = k - len(rows) + 1
                         send("DRIVE_SAMPLE_FD", enc_fd(first, rows))
                         rows = []
+                        self._c_sent = k & 15  # FD: replies name the low nibble of the sample number
                     else:
                         send("DRIVE_SAMPLE", enc_sample(i_al, i_b, v[u_a_i], v[u_b_i]))
+                        self._c_sent = enc_s.counter  # its COUNTER: replies name it in SAMPLE_COUNTER
                     now = pc()
                     self._k_sent = k
                     if rec is not None:
@@ -508,7 +566,7 @@ class SimEcu:
                         self._wait_estimate(k)
                     elif not realtime:
                         self._drain()
-                fb = self._feedback(v)
+                fb = self._feedback(v, k)
                 if rec is not None:
                     rec.meas[k] = v
                     rec.params[k] = sim._p[pidx]

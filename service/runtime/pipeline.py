@@ -123,6 +123,7 @@ class DrivePipe:
         self.decimation = d.decimation
         self._dec = 0
         self.seq = -1
+        self.sample_counter = 0  # SAMPLE_COUNTER of EST_STATE / EST_LOAD: the answered sample's counter
         self.last_u = (0.0, 0.0)
         self.last: Estimate | None = None
         self.w_M_meas: float | None = None
@@ -192,6 +193,7 @@ class DrivePipe:
         lost = r[3]
         disc = r[4] is self._INITIAL and self.seq >= 0
         self.seq += 1 + lost
+        self.sample_counter = r[2]  # EST_STATE / EST_LOAD name the sample they answer
         i_s_ab, u_s_ab = self.convert(r[1])
         self.step(Sample(self.seq * self.T_s, self.seq, i_s_ab, u_s_ab, self.w_M_meas), lost, disc, t_rx)
         self.publish_last(t_rx)
@@ -217,6 +219,7 @@ class DrivePipe:
         seq_before = self.seq
         if batch and self.use_run_batch and len(rows) > 1 and seq > self.seq:
             rows_out = self._step_rows(seq, rows, t_rx)
+            self.sample_counter = self.seq & 15  # FD: the low nibble of the newest sample's number
             if rows_out:
                 self.publish_batch(rows_out, t_rx)
             self.send_load()
@@ -229,6 +232,7 @@ class DrivePipe:
                 continue
             gap = seq - self.seq - 1 if self.seq >= 0 else 0
             self.seq = seq
+            self.sample_counter = seq & 15
             i_s_ab, u_s_ab = conv(row)
             e = self.step(Sample(seq * T_s, seq, i_s_ab, u_s_ab, w), gap, False, t_rx)
             if e is not None:
@@ -329,6 +333,7 @@ class DrivePipe:
         sup.decoded += 1
         gap = s.seq - self.seq - 1 if self.seq >= 0 else 0
         self.seq = s.seq
+        self.sample_counter = s.seq & 15  # foreign input: the low nibble of the sample number
         self.step(s, gap, False, t_rx)
         self.publish_last(t_rx)
 
@@ -409,7 +414,7 @@ class DrivePipe:
             return
         e = self.last
         if e is None or e.seq != self.seq:
-            self.svc.send(self.id_load, self.enc_load.encode(int(self.sup.state), 0.0, 0.0), False)
+            self.svc.send(self.id_load, self.enc_load.encode(int(self.sup.state), 0.0, 0.0, self.sample_counter), False)
             return
         state = e.state
         tau_L = tau_M = 0.0
@@ -420,7 +425,7 @@ class DrivePipe:
             tau_M = self.k_tau * (pa * i_b - pb * i_a)
             if not math.isfinite(tau_M):
                 tau_M = 0.0
-        self.svc.send(self.id_load, self.enc_load.encode(int(state), tau_L, tau_M), False)
+        self.svc.send(self.id_load, self.enc_load.encode(int(state), tau_L, tau_M, self.sample_counter), False)
 
     def publish_last(self, t_rx: float) -> None:
         e = self.last
@@ -437,7 +442,8 @@ class DrivePipe:
         if may_publish_on_can(e.state):
             if svc.can_out:
                 pa, pb = e.psi_r_ab
-                svc.send(self.id_state, self.enc_state.encode(e.w_M, e.theta_e, _hypot(pa, pb)), False)
+                svc.send(self.id_state, self.enc_state.encode(e.w_M, e.theta_e, _hypot(pa, pb), self.sample_counter),
+                         False)
             sup.published += 1
         else:
             sup.suppressed += 1

@@ -125,7 +125,8 @@ class CanPathEstimator:
                 r = self._through("EST_STATE_FD", self._e_state.encode_batch(s.seq, [(e.w_M, e.theta_e, e.psi_r)]), True)
                 self._held = r.rows[0]
             else:
-                self._held = self._through("EST_STATE", self._e_state.encode(e.w_M, e.theta_e, e.psi_r), False).values
+                self._held = self._through("EST_STATE", self._e_state.encode(e.w_M, e.theta_e, e.psi_r, s.seq & 15),
+                                           False).values[:3]
             self.published += 1
         w_M, th, psi = self._held
         return replace(e, w_M=w_M, theta_e=th, psi_r_ab=(psi, 0.0))

@@ -120,7 +120,7 @@ def test_ranges_cover_the_requirements(codec: Codec) -> None:
     # EST_LOAD feeds the speed loop: +-800 N m at 0.001 N m or finer; the codec's value order is
     # by start bit (STATE 12|4 first), so consumers index by name
     load = codec.db.get_message_by_name("EST_LOAD")
-    assert codec.signal_names("EST_LOAD") == ("STATE", "TAU_L", "TAU_M")
+    assert codec.signal_names("EST_LOAD") == ("STATE", "TAU_L", "TAU_M", "SAMPLE_COUNTER")
     for sig in ("TAU_L", "TAU_M"):
         s = load.get_signal_by_name(sig)
         assert s.is_signed and s.scale <= 0.001 and s.minimum <= -800 and s.maximum >= 800
@@ -158,3 +158,19 @@ def test_bad_drive_id_and_bad_paths() -> None:
         Codec.load(0, ["/nonexistent.dbc"])
     with pytest.raises(CodecError, match="unknown message"):
         Codec.load().frame_id("NOPE")
+
+
+def test_replies_name_the_sample_they_answer(codec: Codec) -> None:
+    """EST_STATE and EST_LOAD carry SAMPLE_COUNTER (the answered DRIVE_SAMPLE's 4-bit counter) in
+    the top nibble; the compiled codec and cantools agree on it."""
+    for name, values in (("EST_STATE", (123.456, -2.5, 0.8008, 13)), ("EST_LOAD", (2, -12.3456, 45.6784, 14))):
+        msg = codec.db.get_message_by_name(name)
+        s = msg.get_signal_by_name("SAMPLE_COUNTER")
+        assert (s.start, s.length, s.is_signed, s.scale) == (60, 4, False, 1)
+        assert codec.signal_names(name)[-1] == "SAMPLE_COUNTER"
+        data = codec.encoder(name).encode(*values)
+        ref = msg.decode(data, decode_choices=False)
+        assert ref["SAMPLE_COUNTER"] == values[-1]
+        r = codec.receiver().decode(codec.frame_id(name), data)
+        assert r.ok and r.values[-1] == values[-1]
+        assert all(abs(a - ref[n]) < 1e-9 for a, n in zip(r.values, codec.signal_names(name)))

@@ -108,7 +108,8 @@ def test_frame_order_encoder_truth_then_sample(request):
 class _Estimator(threading.Thread):
     """A stand-in service: answers each DRIVE_SAMPLE with an EST_STATE whose values are given by
     `answer(k)` (None: suppressed, not sent) and then, like `serve`, an EST_LOAD (STATE, TAU_L,
-    TAU_M) = `load(k)` (None: no EST_LOAD); `corrupt(k)` flips an EST_STATE payload bit (the CRC
+    TAU_M) = `load(k)` (None: no EST_LOAD), both naming the sample by its COUNTER
+    (SAMPLE_COUNTER); `corrupt(k)` flips an EST_STATE payload bit (the CRC
     must catch it)."""
 
     def __init__(self, bus, answer, corrupt=lambda k: False, load=lambda k: (2, 0.0, 0.0)):
@@ -127,8 +128,9 @@ class _Estimator(threading.Thread):
             if m is None or m.arbitration_id != self.id_sample:
                 continue
             a = self.answer(self.k)
+            c = m.data[1] & 15  # the answered sample's COUNTER
             if a is not None:
-                data = bytearray(self.enc.encode(*a))
+                data = bytearray(self.enc.encode(*a, c))
                 if self.corrupt(self.k):
                     data[5] ^= 0x10
                 self.bus.send(can.Message(arbitration_id=self.enc.frame_id, data=data, is_extended_id=False))
@@ -137,7 +139,7 @@ class _Estimator(threading.Thread):
                 state, tau_L, tau_M = ld
                 self.bus.send(can.Message(arbitration_id=self.enc_load.frame_id, is_extended_id=False,
                                           data=self.enc_load.encode_dict({"STATE": state, "TAU_L": tau_L,
-                                                                          "TAU_M": tau_M})))
+                                                                          "TAU_M": tau_M, "SAMPLE_COUNTER": c})))
             self.k += 1
 
 
@@ -168,9 +170,15 @@ def test_lockstep_sensorless_uses_est_state_and_rejects_bad_crc(request):
     good = np.array([k % 10 != 9 for k in range(n)])
     assert np.all(np.isnan(rec.est[~good, 0]))
     assert np.max(np.abs(rec.est[good, 0] - ref.w_M[good])) <= 0.001 + 1e-9
-    # feedback after a rejected frame = the previous (k-1) estimate
+    # feedback after a rejected frame = the previous (k-1) estimate, its angle advanced by the
+    # electrical speed over the one period it is old (delay compensation); else delay 0
     k_bad = np.flatnonzero(~good)
     assert np.allclose(rec.fb[k_bad, 0], rec.est[k_bad - 1, 0])
+    n_p, T_s = sc.params.n_p, sc.T_s
+    want = np.remainder(rec.est[k_bad - 1, 1] + n_p * rec.est[k_bad - 1, 0] * T_s + np.pi, 2 * np.pi) - np.pi
+    assert np.max(np.abs(np.remainder(rec.fb[k_bad, 1] - want + np.pi, 2 * np.pi) - np.pi)) < 1e-9
+    assert np.max(np.abs(n_p * rec.est[k_bad - 1, 0] * T_s)) > 2e-3  # the advance is really there (at speed)
+    assert np.array_equal(rec.fb[good, 1], rec.est[good, 1]) and summ.delay_compensated == len(k_bad)
 
 
 def test_lockstep_est_load_answers_suppressed_samples_and_gates_the_feed_forward(request):
@@ -202,9 +210,11 @@ def test_lockstep_est_load_answers_suppressed_samples_and_gates_the_feed_forward
     assert np.all(np.isnan(rec.est[sup, 0])) and np.all(np.isfinite(rec.est[~sup, 0]))
     # feedback during the reset = the last estimate before it (sample 79), feed-forward held too
     assert np.all(rec.fb[80:120, 0] == rec.est[79, 0])
-    assert np.allclose(rec.fb[80:120, 2], 0.079, atol=1e-4)
+    assert np.allclose(rec.fb[80:120, 2], 0.079, atol=2e-4)  # TAU_L LSB 0.4 mNm
     assert np.all(rec.fb[:20, 2] == 0.0)  # the INIT frames' 99 N m never used
-    assert np.allclose(rec.fb[20:80, 2], 0.001 * np.arange(20, 80), atol=1e-4)
+    assert np.allclose(rec.fb[20:80, 2], 0.001 * np.arange(20, 80), atol=2e-4)
+    # each EST_LOAD recorded for the sample it names
+    assert np.allclose(rec.load[20:80, 1], 0.001 * np.arange(20, 80), atol=2e-4)
 
 
 def test_sensorless_start_up_feedback_before_any_estimate(request):

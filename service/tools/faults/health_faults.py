@@ -166,7 +166,7 @@ def bench_health(n: int = 20000, repeats: int = 5, algorithm: str = "stf") -> di
         for k in range(lo, hi):
             v = decode(fid, frames[k], False)[1]
             e = step(Sample(k * T_s, k, clarke(v[0], v[1]), (v[2], v[3]), samples[k].w_M_meas))
-            enc_out(e.w_M, e.theta_e, e.psi_r)
+            enc_out(e.w_M, e.theta_e, e.psi_r, k & 15)
 
     def direct(step, decode, lo, hi):
         for k in range(lo, hi):
