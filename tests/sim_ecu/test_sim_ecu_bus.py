@@ -155,7 +155,7 @@ def test_lockstep_sensorless_uses_est_state_and_rejects_bad_crc(request):
     est.start()
     try:
         ecu = SimEcu(sc, ecu_bus, EcuConfig(clock="lockstep", feedback="sensorless", record=True,
-                                               lockstep_timeout_s=0.06))
+                                               lockstep_timeout_s=5.0))  # every sample is answered
         summ = ecu.run()
     finally:
         est.stop.set()

@@ -176,7 +176,7 @@ def test_foxglove_client_sees_the_zenoh_estimates_and_est_state(kit, im_trajecto
         assert log_time == round(z["t"] * 1e9)        # log time = the sample time
         assert set(m) <= set(ESTIMATE["properties"]) and set(ESTIMATE["required"]) <= set(m)
         if m["seq"] in can_by_seq:
-            w, th_e, psi = can_by_seq[m["seq"]]
+            w, th_e, psi = can_by_seq[m["seq"]][:3]  # then SAMPLE_COUNTER
             assert abs(m["w_M"] - w) <= lsb["W_M"]
             assert abs(math.remainder(m["theta_e"] - th_e, 2 * math.pi)) <= lsb["THETA_E"]
             assert abs(m["psi_r"] - psi) <= lsb["PSI_R"]
