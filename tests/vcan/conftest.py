@@ -507,7 +507,7 @@ def flood_spec(rounds: int, gap: float) -> dict:
                ("drive2_input", c2.frame_id("DRIVE_STATUS"), False,
                 c2.encoder("DRIVE_STATUS").encode(560.0, 1e-3, 0, 3, 0).hex()),
                ("drive2_output", c2.frame_id("SIM_TRUTH"), False, c2.encoder("SIM_TRUTH").encode(0.5, 0.0, 0.0, 0.0).hex()),
-               ("drive2_output", c2.frame_id("EST_STATE"), False, c2.encoder("EST_STATE").encode(5.0, 0.1, 0.5).hex())]
+               ("drive2_output", c2.frame_id("EST_STATE"), False, c2.encoder("EST_STATE").encode(5.0, 0.1, 0.5, 0).hex())]
     assert not fluxtrack_ids & {f[1] for f in frames if f[0] == "foreign_std"}
     marker = ("drive2_input", c2.frame_id("DRIVE_STATUS"), False, "f1a9f1a9f1a9f1a9")
     return {"frames": frames, "rounds": rounds, "gap": gap, "marker": marker}
