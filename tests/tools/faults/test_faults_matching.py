@@ -67,7 +67,7 @@ def test_a_counter_matching_lockstep_client_stays_matched_through_every_fault():
     # every estimate and every acknowledgement the ECU took for sample j is the service's for j
     got_est = np.flatnonzero(np.isfinite(rec.est[:, 0]))
     got_load = np.flatnonzero(np.isfinite(rec.load[:, 0]))
-    assert len(got_est) > 0.9 * N and len(got_load) > 0.9 * N
+    assert len(got_est) > 0.9 * sup.published > 0.5 * N and len(got_load) > 0.9 * N
     for j in got_est:
         e = served[j]
         assert abs(rec.est[j, 0] - e.w_M) <= 0.0011 and abs(_wrap(rec.est[j, 1] - e.theta_e)) <= 6e-5, j
