@@ -333,55 +333,49 @@ def _dbc_name(m: InputMapping) -> str:
 Converter = Callable[[Sequence[float]], tuple[tuple[float, float], tuple[float, float]]]
 
 
+def _reader(refs: Sequence[SignalRef], slot: Callable[[SignalRef], int],
+            combine: Callable[..., tuple[float, float]] | None) -> Callable[[Sequence[float]], tuple[float, float]]:
+    """v -> combine(the refs' SI values) (None: the two values as they are); positions and
+    gains folded in now."""
+    (i0, g0), (i1, g1), *rest = [(slot(r), r.gain) for r in refs]
+    if combine is None:
+        return lambda v: (v[i0] * g0, v[i1] * g1)
+    if not rest:
+        return lambda v: combine(v[i0] * g0, v[i1] * g1)
+    ((i2, g2),) = rest
+    return lambda v: combine(v[i0] * g0, v[i1] * g1, v[i2] * g2)
+
+
 def build_converter(m: InputMapping, slot: Callable[[SignalRef], int]) -> Converter:
     """A function values -> (i_s_ab, u_s_ab) for this mapping. `slot(ref)` is the position of the
     ref's raw physical value in the sequence the function will get. Gains folded in at build time
     so the per-sample cost is a handful of float operations."""
     c = m.current
     if m.current_kind == "alphabeta":
-        ia_i, ia_g = slot(c["alpha"]), c["alpha"].gain
-        ib_i, ib_g = slot(c["beta"]), c["beta"].gain
-
-        def cur(v: Sequence[float]) -> tuple[float, float]:
-            return (v[ia_i] * ia_g, v[ib_i] * ib_g)
+        cur = _reader((c["alpha"], c["beta"]), slot, None)
     elif "c" in c:
-        a_i, a_g, b_i, b_g = slot(c["a"]), c["a"].gain, slot(c["b"]), c["b"].gain
-        c_i, c_g = slot(c["c"]), c["c"].gain
-
-        def cur(v: Sequence[float]) -> tuple[float, float]:
-            return clarke3(v[a_i] * a_g, v[b_i] * b_g, v[c_i] * c_g)
+        cur = _reader((c["a"], c["b"], c["c"]), slot, clarke3)
     else:
-        a_i, a_g, b_i, b_g = slot(c["a"]), c["a"].gain, slot(c["b"]), c["b"].gain
-
-        def cur(v: Sequence[float]) -> tuple[float, float]:
-            return clarke(v[a_i] * a_g, v[b_i] * b_g)
+        cur = _reader((c["a"], c["b"]), slot, clarke)
 
     u = m.voltage
     if m.voltage_kind == "alphabeta":
-        ua_i, ua_g = slot(u["alpha"]), u["alpha"].gain
-        ub_i, ub_g = slot(u["beta"]), u["beta"].gain
+        volt = _reader((u["alpha"], u["beta"]), slot, None)
+    elif m.voltage_kind == "phase":
+        volt = _reader((u["a"], u["b"], u["c"]), slot, clarke3)
+    else:
+        # (d_x - mean d) * U_DC, then Clarke of the phase voltages: the mean is the common
+        # mode clarke3 drops, so it need not be formed.
+        duty = _reader((u["a"], u["b"], u["c"]), slot, clarke3)
+        if isinstance(m.u_dc, SignalRef):
+            dc_i, dc_g = slot(m.u_dc), m.u_dc.gain
+        else:
+            dc_i, dc_g = -1, float(m.u_dc)  # type: ignore[arg-type]
 
         def volt(v: Sequence[float]) -> tuple[float, float]:
-            return (v[ua_i] * ua_g, v[ub_i] * ub_g)
-    else:
-        pa_i, pa_g = slot(u["a"]), u["a"].gain
-        pb_i, pb_g = slot(u["b"]), u["b"].gain
-        pc_i, pc_g = slot(u["c"]), u["c"].gain
-        if m.voltage_kind == "phase":
-            def volt(v: Sequence[float]) -> tuple[float, float]:
-                return clarke3(v[pa_i] * pa_g, v[pb_i] * pb_g, v[pc_i] * pc_g)
-        else:
-            if isinstance(m.u_dc, SignalRef):
-                dc_i, dc_g = slot(m.u_dc), m.u_dc.gain
-            else:
-                dc_i, dc_g = -1, float(m.u_dc)  # type: ignore[arg-type]
-
-            def volt(v: Sequence[float]) -> tuple[float, float]:
-                u_dc = v[dc_i] * dc_g if dc_i >= 0 else dc_g
-                # (d_x - mean d) * U_DC, then Clarke of the phase voltages: the mean is the
-                # common mode clarke3 drops, so it need not be formed.
-                d_al, d_be = clarke3(v[pa_i] * pa_g, v[pb_i] * pb_g, v[pc_i] * pc_g)
-                return (d_al * u_dc, d_be * u_dc)
+            u_dc = v[dc_i] * dc_g if dc_i >= 0 else dc_g
+            d_al, d_be = duty(v)
+            return (d_al * u_dc, d_be * u_dc)
 
     def convert(v: Sequence[float]) -> tuple[tuple[float, float], tuple[float, float]]:
         return cur(v), volt(v)
