@@ -72,6 +72,7 @@ class Relay:
         self.received: dict[int, int] = {}
         self.logged: dict[int, int] = {}
         self.bad = 0
+        self._keys: dict[str, tuple[int, str] | None] = {}
         self._lock = threading.Lock()   # channel creation only
         self._sinks: list[Any] = []
 
@@ -107,22 +108,28 @@ class Relay:
         return ch
 
     def on_sample(self, sample: Any) -> None:
-        where = zenoh_view.parse_key(self.prefix, str(sample.key_expr), self.drive)
+        key = str(sample.key_expr)
+        where = self._keys.get(key, False)
+        if where is False:  # parsed once per key
+            where = self._keys[key] = zenoh_view.parse_key(self.prefix, key, self.drive)
         if where is None:
             return
         d, leaf = where
         if leaf not in schemas.KINDS:
             return
-        try:
-            body = _loads(sample.payload.to_bytes())
-        except ValueError:
-            self.bad += 1
-            return
-        if not isinstance(body, dict):
-            self.bad += 1
-            return
-        ch = self._channels(d)
         if leaf == "estimate":
+            raw = sample.payload.to_bytes()
+            if self._estimates_fast(d, raw):
+                return
+            try:
+                body = _loads(raw)
+            except ValueError:
+                self.bad += 1
+                return
+            if not isinstance(body, dict):
+                self.bad += 1
+                return
+            ch = self._channels(d)
             samples = body.get("samples")
             if not isinstance(samples, list):
                 self.bad += 1
@@ -141,13 +148,66 @@ class Relay:
             self.logged[d] += len(samples)
             if t_ns is not None:
                 self.last_t[d] = t_ns
-        elif leaf == "params":
+            return
+        raw = sample.payload.to_bytes()
+        if raw.startswith(b'{"v":1,"drive":%d,' % d) and raw.endswith(b"}"):
+            # the service's own params/status (compact JSON): relayed as they are, no JSON round trip
+            ch = self._channels(d)
+            if leaf == "params":
+                t_ns = self.last_t.get(d)
+                j = raw.find(b',"t":')
+                if j > 0:
+                    try:
+                        t_ns = max(0, round(float(raw[j + 5:raw.index(b",", j + 5)]) * 1e9))
+                    except ValueError:
+                        pass
+                ch["params"].base.log(raw, t_ns)
+            else:
+                ch["status"].base.log(raw[:-1] + b',"alive":true}', self.last_t.get(d))
+            return
+        try:
+            body = _loads(raw)
+        except ValueError:
+            self.bad += 1
+            return
+        if not isinstance(body, dict):
+            self.bad += 1
+            return
+        ch = self._channels(d)
+        if leaf == "params":
             t = body.get("t")
             t_ns = max(0, round(t * 1e9)) if isinstance(t, (int, float)) else self.last_t.get(d)
             ch["params"].base.log(_dumps(body, separators=(",", ":")).encode(), t_ns)
         else:
             body["alive"] = True
             ch["status"].base.log(_dumps(body, separators=(",", ":")).encode(), self.last_t.get(d))
+
+    def _estimates_fast(self, d: int, raw: bytes) -> bool:
+        """The service's own batches (`zenoh_payloads.estimate_batch`: compact JSON, flat sample
+        records starting with "t") split into their samples without a JSON round trip (a parse
+        and a dump per sample cost ~10x more); anything else: False, the general path."""
+        i = raw.find(b'"samples":[{')
+        if not raw.startswith(b'{"v":1,') or i < 0 or not raw.endswith(b"}]}"):
+            return False
+        pieces = raw[i + 12:-3].split(b"},{")
+        if not all(p.startswith(b'"t":') for p in pieces):
+            return False
+        ch = self._channels(d)
+        log = ch["estimate"].base.log
+        head = b'{"drive":%d,' % d
+        t_ns = None
+        for p in pieces:
+            try:
+                t_ns = max(0, round(float(p[4:p.index(b",")]) * 1e9))
+            except ValueError:  # "t":null -- a record without a time is not relayed
+                self.bad += 1
+                continue
+            log(head + p + b"}", t_ns)
+        self.received[d] += len(pieces)
+        self.logged[d] += len(pieces)
+        if t_ns is not None:
+            self.last_t[d] = t_ns
+        return True
 
     def on_liveliness(self, sample: Any) -> None:
         import zenoh

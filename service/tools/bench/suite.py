@@ -33,6 +33,7 @@ TARGETS: list[tuple[str, float, str, str, str]] = [
     ("service_latency_p99_us", 1000.0, "max", "us", "input frame -> EST_STATE, p99 at 1 kHz"),
     ("throughput_vs_echo", 0.5, "min", "x", "service vs bare python-can echo"),
     ("zenoh_overhead_pct", 10.0, "max", "%", "zenoh publishing added to the per-sample cost"),
+    ("foxglove_bridge_cpu_16_drives_pct", 5.0, "max", "%", "fluxtrack foxglove: 16 drives at 100 Hz, CPU of one core"),
     ("stf_pso_serve_done_vs_due", 0.95, "min", "x", "serve at 10 kHz, 20 s: PSO rounds done / due"),
     ("stf_pso_serve_p99_vs_stf", 1.5, "max", "x", "serve at 10 kHz: loop p99 latency, stf-pso / stf"),
 ]
@@ -100,6 +101,8 @@ PARTS: list[Part] = [
     Part("service", _service, "service between processes, and a bare echo"),
     Part("serve-pso", _serve_pso, "serve at 10 kHz for 20 s: stf vs stf-pso (rounds due/done, round CPU, p99)"),
     Part("zenoh", lambda quick: {}, "zenoh publishing cost (needs the service figure)"),
+    Part("foxglove", lambda quick: __import__("fluxtrack.tools.bench.foxglove", fromlist=["bench_foxglove"]).bench_foxglove(
+        seconds=3.0 if quick else 10.0), "fluxtrack foxglove: CPU with 16 drives at 100 Hz and a subscribed client"),
     Part("hardening", lambda quick: __import__("fluxtrack.tools.bench.hardening", fromlist=["bench_guard"]).bench_guard(
         n=5000 if quick else 20000, repeats=5 if quick else 9), "per-sample cost of BusGuard (+ health monitor) vs bare"),
 ]
