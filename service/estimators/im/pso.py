@@ -547,6 +547,7 @@ class ImParamTracker:
         self._cfg_w[C_IS2] = math.inf
         self._cfg_w[C_PRIOR] = 0.0
         self._pending: np.ndarray | None = None  # the last round's candidate, judged next round
+        self.rounds_held = [0, 0, 0]  # rounds whose window did not excite R_s, L_s, J (held)
         self.log: list[dict] | None = None  # set to [] to record every round's decision
         self._proc: _ProcessWorker | None = None  # process mode: the worker holding the tracker
         self.round_cpu_s: list[float] = []  # CPU time of each finished round (worker thread/process)
@@ -676,6 +677,13 @@ class ImParamTracker:
                     out[2] = cand[2]
         # 2. the swarm on the window since the last change point, from the parameters now taken up
         theta, gf = self.swarm.round(w, pfix, out, disc)
+        theta_pso = theta.copy()
+        # 2b. excitation test: a parameter the window does not inform is held
+        excited = self.excitation(out, pfix, w, disc)
+        for j in range(3):
+            if not excited[j]:
+                theta[j] = out[j]
+                self.rounds_held[j] += 1
         # 3. trust region: shorten the whole step (its direction is the swarm's answer)
         d = theta - out
         ad = np.abs(d)
@@ -686,15 +694,51 @@ class ImParamTracker:
         if np.any(d != 0.0):
             self._pending = out + min(1.0, k) * d
         if self.log is not None:
-            self.log.append({**entry, "deferred": False, "theta_pso": theta.copy(), "theta": out.copy(),
+            self.log.append({**entry, "deferred": False, "theta_pso": theta_pso, "theta": out.copy(), "excited": excited,
                              "limited": limited, "accepted": accepted, "stat": stat, "rows": w.shape[0]})
         x_new = P_new = x_old = None
         if mem is not None and np.any(out != anchor):
             x_new, P_new = self._refilter(mem, win, n0, out)
             x_old = win[N - 1, K.H_X:K.H_X + 6].copy()
-        return RoundResult(theta=out, theta_pso=theta, fitness=float(gf), accepted=accepted, limited=limited,
+        return RoundResult(theta=out, theta_pso=theta_pso, fitness=float(gf), accepted=accepted, limited=limited,
                            rows=int(w.shape[0]), change_at=None if r is None else first + r, hcnt=hcnt,
                            x_old=x_old, x_new=x_new, P_new=P_new)
+
+    def excitation(self, th: np.ndarray, pfix: np.ndarray, w: np.ndarray, disc: int) -> tuple[bool, bool, bool]:
+        """Which of (R_s, L_s, J) the window ``w`` informs, at the parameters th.
+
+        Fisher information per parameter from the fitness's curvature: with the residual sum c
+        in units of the noise variance (c = -2 log L + const), I_j = (1/2) d^2 c / d theta_j^2,
+        by central differences over one trust-region step h_j. The residual is not white (model
+        errors), so I_j is divided by the residual level c0 / (2 (n - 1)) where that exceeds 1
+        (the per-sample residual against the sensor noise: fewer independent samples). R_s and
+        L_s on the current term; J on the speed term (s_w as its noise, the electrical fit is
+        driven by the speed reference and does not see J). A parameter is excited when the
+        window tells a change of one trust-region step apart at the acceptance significance:
+        I_j h_j^2 >= chi-square_1 quantile at accept_alpha (6.6 for 0.01). The others are held
+        this round (``rounds_held`` counts them per parameter)."""
+        n = w.shape[0]
+        h = self._step
+        out = []
+        self._cfg_w[C_DISC] = float(disc)
+        for j in range(3):
+            if j < 2:
+                cost = lambda t: self._cost(t, pfix, w, disc)  # noqa: E731
+            else:
+                g = max(self.s.gamma, 1e-300)
+                cost = lambda t: fitness(t[0], t[1], t[2], pfix, w, n, self._cfg_w, t, self.swarm.nom) / g  # noqa: E731
+            c0 = cost(th)
+            tp, tm = th.copy(), th.copy()
+            tp[j] += h[j]
+            tm[j] = max(tm[j] - h[j], 0.5 * tm[j])
+            hm = th[j] - tm[j]
+            cp, cm = cost(tp), cost(tm)
+            # second difference on the (possibly uneven) stencil
+            curv = 2.0 * (hm * cp + h[j] * cm - (h[j] + hm) * c0) / (h[j] * hm * (h[j] + hm))
+            level = max(1.0, c0 / (2.0 * max(1, n - 1)))
+            info = 0.5 * curv / level
+            out.append(bool(math.isfinite(info) and info * h[j] ** 2 >= self._chi2_accept_j))
+        return tuple(out)
 
     def _refilter(self, mem: np.ndarray, win: np.ndarray, j0: int, theta: np.ndarray):
         """The filter (its settings and covariance from ``mem``) re-run over win[j0+1:] with theta,
@@ -738,7 +782,8 @@ class ImParamTracker:
             return {**self._proc.status, "rounds_dropped": self.dropped}
         return {"rounds": self.swarm.rounds, "rounds_rejected": self.rounds_rejected,
                 "rounds_limited": self.rounds_limited, "rounds_deferred": self.rounds_deferred,
-                "changes": self.changes, "rounds_dropped": self.dropped}
+                "changes": self.changes, "rounds_dropped": self.dropped,
+                "held_R_s": self.rounds_held[0], "held_L_s": self.rounds_held[1], "held_J": self.rounds_held[2]}
 
     @property
     def rounds(self) -> int:
@@ -937,7 +982,8 @@ def _process_main(conn, shm_name: str, n_rows: int, s: PsoTuning) -> None:
         shm.close()
 
 
-_ZERO_STATUS = {"rounds": 0, "rounds_rejected": 0, "rounds_limited": 0, "rounds_deferred": 0, "changes": 0}
+_ZERO_STATUS = {"rounds": 0, "rounds_rejected": 0, "rounds_limited": 0, "rounds_deferred": 0, "changes": 0,
+                "held_R_s": 0, "held_L_s": 0, "held_J": 0}
 
 
 class _ProcessWorker:

@@ -112,3 +112,26 @@ def test_realtime_estimator_defaults_to_the_worker_process(traj):
         assert est.tracker.mode == "thread"
     finally:
         est.close()
+
+
+def test_excitation_test_holds_what_the_window_does_not_inform(pso_window):
+    """The Fisher information per parameter (the fitness's curvature over one trust-region step)
+    decides what a round may move: J only in windows where the drive accelerates the rotor (the
+    2 -> 80 rad/s step at 2 s), not at a constant 2 or 80 rad/s; R_s in every window with the
+    encoder as speed reference. A held parameter is counted and stays at the current value."""
+    traj = run(load_scenario("im-stf-paper").shortened(3.0), seed=2)
+    pr, T_s = traj.scenario.params, traj.T_s
+    s = default_im_tuning(pr, T_s).pso
+    tr = ImParamTracker(s, "sync")
+    th = np.array([pr.R_s, pr.L_s, pr.J])
+    ex = {}
+    for t_end in (1.4, 2.05, 2.3, 2.8):
+        w, p = pso_window(traj, int(t_end / T_s) - s.window, s.window)
+        ex[t_end] = tr.excitation(th, p, w, 1)
+    assert [ex[t][2] for t in (1.4, 2.05, 2.3, 2.8)] == [False, True, True, False]
+    assert all(ex[t][0] for t in ex)
+    # a round on a constant-speed window holds J, whatever the swarm found
+    w, p = pso_window(traj, int(1.4 / T_s) - s.window, s.window)
+    r = tr.run_round(w, p, th, 1, hcnt=20000)
+    assert tr.rounds_held[2] == 1 and tr.status()["held_J"] == 1
+    assert r.theta[2] == th[2]
