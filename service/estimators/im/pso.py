@@ -69,9 +69,9 @@ from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.machines import ImParams
 
 
-# named settings of the swarm's effort: "paper" = the paper's 50 x 200 in every round; "realtime"
-# = 50 x 200 in the first round, then 50 x iter_warm from the warm swarm (a round's CPU time
-# ~1/20th: it fits the period between rounds at 10 kHz, see README "Real time")
+# named settings of the swarm's effort: "paper" (default) = the paper's 50 x 200 in every round;
+# "realtime" = 50 x 200 in the first round, then 50 x iter_warm from the warm swarm (a round's CPU
+# time ~1/20th: it fits the period between rounds at 10 kHz, see README "Real time")
 PSO_PRESETS = ("realtime", "paper")
 
 
@@ -92,11 +92,12 @@ class PsoTuning:
     loop ~0.17 s per round), "thread" (a worker thread), "process" (a worker process on the other
     core, the window handed over in shared memory: no GIL shared with the sample loop; the
     real-time choice) or "auto" (process for an estimator created for real time, sync otherwise:
-    ``base.create(..., realtime=)``); parallel: prange over the particles; preset: "realtime"
-    (default: the first round runs iter_max iterations, every later one iter_warm, the swarm
-    warm-started from the last round: positions, velocities and personal bests carried over,
-    the current parameters as particle 0's memory) or "paper" (iter_max every round, the
-    paper's 50 x 200).
+    ``base.create(..., realtime=)``); parallel: prange over the particles; preset: "paper"
+    (default: iter_max every round, the paper's 50 x 200) or "realtime" (the first round runs
+    iter_max iterations, every later one iter_warm, the swarm warm-started from the last round:
+    positions, velocities and personal bests carried over, the current parameters as particle
+    0's memory; measured: the same tracking on im-stf-paper, but 3.2x the paper preset's speed
+    error through the loaded reversal of im-low-speed-reversal, so not the default).
 
     Adoption guard (``ImParamTracker.run_round``; all three derived, none per scenario):
     scale: the parameters' own scales (R_s, sigma L_s, J): L_s enters the model only through the
@@ -138,7 +139,7 @@ class PsoTuning:
     step_frac: float = 0.1
     accept_alpha: float = 0.01
     change_alpha: float = 1e-6
-    preset: str = "realtime"
+    preset: str = "paper"
     iter_warm: int = 10
 
     @property

@@ -28,7 +28,8 @@ def test_worker_process_runs_the_same_rounds_as_the_inline_tracker(traj, pso_win
     (shared-memory window, a fresh interpreter) returns bit for bit the inline tracker's results,
     its counters come back with them, and its reset starts afresh like a new tracker."""
     pr, T_s = traj.scenario.params, traj.T_s
-    s = dataclasses.replace(default_im_tuning(pr, T_s).pso, n_particles=16, iter_max=25, iter_warm=5)
+    s = dataclasses.replace(default_im_tuning(pr, T_s).pso, n_particles=16, iter_max=25, iter_warm=5,
+                            preset="realtime")
     anchor = np.array([pr.R_s, pr.L_s, pr.J])
     ends = [int(t / T_s) for t in (1.3, 1.325, 1.35, 1.6, 1.625, 1.65, 1.675)]
     jobs = [(pso_window(traj, k, s.window), 10000 + k) for k in ends]
@@ -71,7 +72,7 @@ def test_warm_rounds_run_iter_warm_iterations_and_the_paper_preset_iter_max(traj
     through the random numbers drawn); the paper preset draws iter_max every round."""
     pr, T_s = traj.scenario.params, traj.T_s
     base = default_im_tuning(pr, T_s).pso
-    assert (base.preset, base.n_particles, base.iter_max) == ("realtime", 50, 200) and base.iter_warm < 20
+    assert (base.preset, base.n_particles, base.iter_max) == ("paper", 50, 200) and base.iter_warm < 20
     win, p = pso_window(traj, int(1.4 / T_s), base.window)
     anchor = np.array([pr.R_s, pr.L_s, pr.J])
     draws = {}

@@ -106,7 +106,7 @@ def test_thread_mode_drops_and_counts_rounds_it_cannot_keep_up_with(traj):
     rounds due meanwhile dropped and counted; the result is taken up once it is there."""
     pr, T_s = traj.scenario.params, traj.T_s
     # R_s 25 % off: the rounds have something to correct (a right R_s is kept: no significant gain)
-    tun = with_changes(default_im_tuning(pr, T_s), pso={"mode": "thread", "preset": "paper"})
+    tun = with_changes(default_im_tuning(pr, T_s), pso={"mode": "thread"})
     f = create("stf-pso", dataclasses.replace(pr, R_s=1.25 * pr.R_s), T_s, tun)
     try:
         k0 = int(0.9 / T_s)
