@@ -1,7 +1,7 @@
 """fluxtrack frame codec: the DBC (via cantools) + compiled fast paths + AUTOSAR E2E P01.
 
     codec = Codec.load(drive_id=0)            # dbc/fluxtrack.dbc + dbc/fluxtrack_fd.dbc
-    Codec.load(drive_id=0, counter_modulo=15) # strict AUTOSAR P01 peers: E2E counter 0..14
+    Codec.load(drive_id=0, counter_modulo=16) # the nibble16 option: E2E counter 0..15 (default: P01 0..14)
     codec.db                                  # the cantools Database (the reference)
     codec.drive_id, codec.names               # 0..15; message names
     codec.frame_id("DRIVE_SAMPLE")            # wire id for this drive (DBC id + drive_id)

@@ -2,13 +2,14 @@
 
 Frame layout (every fluxtrack message): byte 0 = CRC-8 SAE J1850 over the data id (mode BOTH:
 low byte, then high byte) and bytes 1..n-1; low nibble of byte 1 = the alive counter, +1 per
-frame of that message, **all 16 values, wrapping 15 -> 0** (the project's contract). Data id =
-the frame id on the wire (see codec.py).
+frame of that message, **strict AUTOSAR P01 by default: 0..14, 15 invalid** (what the C
+implementation `autosar-e2e` does with `e2e_p01_protect(increment_counter=True)`;
+`AUTOSAR_COUNTER_MODULO`, the default `COUNTER_MODULO`). Data id = the frame id on the wire (see
+codec.py).
 
-Strict AUTOSAR P01 peers count 0..14 and treat 15 as invalid (that is what the C implementation
-`autosar-e2e` does with `e2e_p01_protect(increment_counter=True)`): `counter_modulo=15`
-(`AUTOSAR_COUNTER_MODULO`) on the codec / the supervisor gives exactly that behaviour. The CRC is
-the same in both modes; only the counter sequence differs.
+The 16-value nibble counter (0..15, wrapping 15 -> 0) stays available as an explicit option:
+`counter_modulo=16` (`NIBBLE_COUNTER_MODULO`; config `[e2e] counter = "nibble16"`). The CRC is
+the same in both modes; only the counter sequence differs; sender and receiver must agree.
 
     protect(buf, data_id)            CRC into buf[0] (counter already in buf[1]); buf is a bytearray
     protect_next(buf, data_id, prev, modulo=16) -> int   counter after `prev` into buf[1], then CRC
@@ -49,11 +50,15 @@ import functools
 from e2e.crc import calculate_crc8
 from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
-COUNTER_MODULO = 16
-"""Default: counter values 0..15, wrapping 15 -> 0 (the fluxtrack contract)."""
 AUTOSAR_COUNTER_MODULO = 15
-"""Strict AUTOSAR P01: counter values 0..14, 15 is invalid."""
-COUNTER_MODULI = (AUTOSAR_COUNTER_MODULO, COUNTER_MODULO)
+"""Strict AUTOSAR P01: counter values 0..14, 15 is invalid (the default, both directions)."""
+NIBBLE_COUNTER_MODULO = 16
+"""The 16-value nibble counter 0..15, wrapping 15 -> 0: an explicit option (`[e2e] counter = "nibble16"`)."""
+COUNTER_MODULO = AUTOSAR_COUNTER_MODULO
+"""The default counter modulo: strict AUTOSAR P01."""
+COUNTER_MODULI = (AUTOSAR_COUNTER_MODULO, NIBBLE_COUNTER_MODULO)
+COUNTER_RULES = {"p01": AUTOSAR_COUNTER_MODULO, "nibble16": NIBBLE_COUNTER_MODULO}
+"""Config names of the counter rules (`[e2e] counter`, `sim-ecu --e2e-counter`) -> modulo."""
 
 DEFAULT_MAX_DELTA = 3
 DEFAULT_RESYNC_FRAMES = 3
@@ -135,6 +140,23 @@ def crc_p01(data: bytes | bytearray, data_id: int) -> int:
     AUTOSAR P01), so frames with counter 15 have their CRC checked through this.
     """
     return calculate_crc8(bytes(data[1:]), _data_id_state(data_id), False) ^ 0xFF
+
+
+def check_any_counter(data: bytes | bytearray, data_id: int, data_id_mode: int | None = None) -> bool:
+    """The P01 CRC of `data` for `data_id` in any data id mode, whatever the counter (0..15):
+    `e2e_p01_check` also refuses counter 15, which a nibble16 sender uses."""
+    if len(data) < 2:
+        return False
+    buf = bytearray(data)
+    if data_id_mode is None:
+        return e2e_p01_check(buf, data_id) or (buf[1] & 15 == 15 and crc_p01(buf, data_id) == buf[0])
+    if e2e_p01_check(buf, data_id, data_id_mode=data_id_mode):
+        return True
+    if buf[1] & 15 != 15:
+        return False
+    ref = bytearray(buf)
+    e2e_p01_protect(ref, data_id, data_id_mode=data_id_mode, increment_counter=False)
+    return ref[0] == buf[0]
 
 
 def check(data: bytes | bytearray, data_id: int) -> bool:

@@ -54,6 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="run length in s (default: the scenario's)")
     parser.add_argument("--seed", type=int, default=None, help="noise seed (default: the scenario's)")
     parser.add_argument("--no-truth", action="store_true", help="do not send SIM_TRUTH")
+    parser.add_argument("--e2e-counter", choices=("p01", "nibble16"), default="p01",
+                        help="E2E alive counter, as serve's [e2e] counter: p01 = AUTOSAR P01 0..14 (default), "
+                             "nibble16 = 0..15")
     parser.add_argument("--print", dest="print_frames", action="store_true",
                         help=f"print decoded frames as they are sent (cyclic ones all, per-sample ones every {PRINT_EVERY}th)")
     parser.add_argument("--lockstep-timeout", type=float, default=1.0, metavar="S",
@@ -123,7 +126,8 @@ def build(args: argparse.Namespace):
     settings = EcuConfig(drive_id=args.drive, clock=args.clock, feedback=args.feedback,
                            compensation=args.compensation, fd=fd, batch=batch, truth=not args.no_truth,
                            lockstep_timeout_s=args.lockstep_timeout, startup_wait_s=args.startup_wait,
-                           record=bool(args.record_out or args.truth_out), progress_every=max(0, args.progress))
+                           record=bool(args.record_out or args.truth_out), progress_every=max(0, args.progress),
+                           e2e_counter=args.e2e_counter)
     settings.validate()
     return scenario, settings, kw, in_process
 
@@ -131,11 +135,11 @@ def build(args: argparse.Namespace):
 class _Printer:
     """Decodes and prints the frames seen on a second handle of the bus (--print)."""
 
-    def __init__(self, bus_kwargs: dict[str, Any], drive_id: int) -> None:
+    def __init__(self, bus_kwargs: dict[str, Any], drive_id: int, counter_modulo: int) -> None:
         from fluxtrack.dbc.codec import Codec
         from fluxtrack.core.bus import open_bus
 
-        self.codec = Codec.load(drive_id)
+        self.codec = Codec.load(drive_id, counter_modulo=counter_modulo)
         self.rx = self.codec.receiver()
         self.bus = open_bus(bus_kwargs)
         self.counts: dict[str, int] = {}
@@ -190,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
               f"virtual bus {kw['channel']!r} and printing what is sent", file=sys.stderr)
     if kw.get("interface") == "virtual":
         kw.setdefault("receive_own_messages", False)
-    printer = _Printer(kw, settings.drive_id) if want_print else None  # a listener first: nothing is missed
+    printer = _Printer(kw, settings.drive_id, settings.counter_modulo) if want_print else None  # a listener first: nothing is missed
     try:
         bus = open_bus(kw)
     except ConfigError:

@@ -94,7 +94,8 @@ class EcuConfig:
     frame (1..7, 1 on classic); truth: send SIM_TRUTH; lockstep_timeout_s / startup_wait_s: see
     the module doc; stale_s: sensorless, no estimate for this long -> DRIVE_STATUS.FAULT =
     estimate_lost; record: keep per-sample arrays (`SimEcu.record`); progress_every: call the
-    progress callback every this many samples.
+    progress callback every this many samples; e2e_counter: the E2E alive-counter rule, "p01"
+    (AUTOSAR P01, 0..14, the default) or "nibble16" (0..15), as serve's `[e2e] counter`.
     """
 
     drive_id: int = 0
@@ -109,10 +110,21 @@ class EcuConfig:
     stale_s: float = 0.1
     record: bool = False
     progress_every: int = 0
+    e2e_counter: str = "p01"
+
+    @property
+    def counter_modulo(self) -> int:
+        from fluxtrack.dbc.e2e import COUNTER_RULES
+
+        return COUNTER_RULES[self.e2e_counter]
 
     def validate(self) -> None:
         if not isinstance(self.drive_id, int) or not 0 <= self.drive_id <= 15:
             raise ConfigError(f"drive id must be 0..15, got {self.drive_id!r}")
+        from fluxtrack.dbc.e2e import COUNTER_RULES
+
+        if self.e2e_counter not in COUNTER_RULES:
+            raise ConfigError(f"e2e counter must be one of {', '.join(COUNTER_RULES)}, got {self.e2e_counter!r}")
         if self.clock not in CLOCKS:
             raise ConfigError(f"clock must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
         if self.feedback not in FEEDBACKS:
@@ -267,7 +279,7 @@ class SimEcu:
         warm.actuate(None)
         self.sim = DriveSimulation(scenario, seed=seed)
         self.n = self.sim.n_samples
-        self.codec = codec if codec is not None else Codec.load(settings.drive_id)
+        self.codec = codec if codec is not None else Codec.load(settings.drive_id, counter_modulo=settings.counter_modulo)
         if self.codec.drive_id != settings.drive_id:
             raise ConfigError(f"codec is for drive {self.codec.drive_id}, settings say drive {settings.drive_id}")
         self.rx = self.codec.receiver()

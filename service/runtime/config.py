@@ -27,6 +27,7 @@ from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.schema import Key, Table
 from fluxtrack.core.signals import ALGORITHM_IDS
 from fluxtrack.core.machines import MachineSpec, load_machine, read_toml, spec_from_dict
+from fluxtrack.dbc.e2e import COUNTER_RULES
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "fluxtrack.toml"  # the package root (service/)
 MAX_DRIVES = 16
@@ -104,6 +105,18 @@ class SupervisionConfig:
 
 
 @dataclass(frozen=True)
+class E2EConfig:
+    """counter: the E2E alive-counter rule of every protected frame, received and sent alike:
+    "p01" (strict AUTOSAR Profile 1: 0..14, 15 invalid; the default) or "nibble16" (0..15)."""
+
+    counter: str = "p01"
+
+    @property
+    def counter_modulo(self) -> int:
+        return COUNTER_RULES[self.counter]
+
+
+@dataclass(frozen=True)
 class ServiceConfig:
     """Everything `serve` runs with. bus: python-can kwargs; zenoh: the validated ZenohConfig."""
 
@@ -115,6 +128,7 @@ class ServiceConfig:
     log: LogConfig
     supervision: SupervisionConfig
     warnings: tuple[str, ...] = ()  # one line each, logged by the service once it has a logger
+    e2e: E2EConfig = field(default_factory=E2EConfig)  # [e2e]: the counter rule, both directions
 
 
 def fit_algorithm(algorithm: str | None, spec: MachineSpec, where: str, from_params: bool) -> tuple[str | None, str | None]:
@@ -144,6 +158,7 @@ CONFIG = Table("config", (
     Key("zenoh", "table", None, "zenoh session and publishing"),
     Key("log", "table", {}, "logs and CAN recording"),
     Key("supervision", "table", {}, "gap and timeout limits"),
+    Key("e2e", "table", {}, "the E2E counter rule"),
 ), doc_keys=False, document=True)
 DRIVE = Table("drive", (
     Key("id", "int", None, "drive id, added to every frame id", ge=0, le=MAX_DRIVES - 1, doc_default="position"),
@@ -195,7 +210,11 @@ HEALTH = Table("supervision.health", (
     Key("fallback", "table", dict(_H0.fallback), "algorithm -> the algorithm switched to on a second alarm",
         expect="a table of algorithm = algorithm"),
 ))
-TABLES = (CONFIG, DRIVE, PUBLISH, LOG, SUPERVISION, HEALTH)
+E2E = Table("e2e", (
+    Key("counter", "str", "p01", "E2E alive counter of every protected frame, both directions: p01 (AUTOSAR "
+        "Profile 1, 0..14, 15 invalid) or nibble16 (0..15, wrapping 15 -> 0)", choices=tuple(COUNTER_RULES)),
+))
+TABLES = (CONFIG, DRIVE, PUBLISH, LOG, SUPERVISION, HEALTH, E2E)
 """The service config's own tables ([input] and [zenoh]: fluxtrack.runtime.inputs / zenoh_config)."""
 
 
@@ -299,10 +318,11 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
         if sup.fault_cycles <= sup.coast_cycles:
             raise ConfigError(f"supervision.fault_cycles ({sup.fault_cycles}) must be larger than coast_cycles ({sup.coast_cycles})")
         zenoh = zenoh_config_from_dict(top["zenoh"])
+        e2e = E2EConfig(**E2E.check(top["e2e"], "e2e"))
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
     return ServiceConfig(source=source, bus=MappingProxyType(dict(bus)), drives=tuple(drives),
-                         publish=publish, zenoh=zenoh, log=log, supervision=sup, warnings=tuple(warnings))
+                         publish=publish, zenoh=zenoh, log=log, supervision=sup, warnings=tuple(warnings), e2e=e2e)
 
 
 def load_config(path: str | Path | None = None, params: str | Path | None = None) -> ServiceConfig:

@@ -63,7 +63,7 @@ from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.schema import REQUIRED, Key, Table
 from fluxtrack.core.transforms import clarke, clarke3
 from fluxtrack.dbc import DBC_DIR
-from fluxtrack.dbc.e2e import CounterSupervisor, E2EStatus, RejectKind
+from fluxtrack.dbc.e2e import COUNTER_MODULO, CounterSupervisor, E2EStatus, RejectKind, check_any_counter
 
 DEFAULT_DBC = DBC_DIR / "fluxtrack.dbc"
 DEFAULT_DBCS = (DEFAULT_DBC, DEFAULT_DBC.with_name("fluxtrack_fd.dbc"))
@@ -401,7 +401,7 @@ class _MessagePart:
     __slots__ = ("msg", "name", "length", "slots", "counter_signal", "e2e_id", "e2e_mode", "alive")
 
     def __init__(self, msg: Any, slots: list[tuple[str, int]], counter_signal: str | None,
-                 e2e: E2ECheck | None) -> None:
+                 e2e: E2ECheck | None, e2e_modulo: int) -> None:
         self.msg = msg
         self.name = msg.name
         self.length = msg.length
@@ -409,7 +409,8 @@ class _MessagePart:
         self.counter_signal = counter_signal
         self.e2e_id = None if e2e is None else (msg.frame_id if e2e.data_id is None else e2e.data_id)
         self.e2e_mode = None if e2e is None else _e2e_mode_id(e2e.data_id_mode)
-        self.alive = CounterSupervisor() if e2e is not None else None  # the E2E alive counter
+        # the E2E alive counter, by the configured rule ([e2e] counter: P01 0..14 or nibble16 0..15)
+        self.alive = CounterSupervisor(modulo=e2e_modulo) if e2e is not None else None
 
 
 class ForeignSource:
@@ -418,10 +419,12 @@ class ForeignSource:
     `feed(frame_id, data, timestamp)` returns a `Sample` when one is complete, else None;
     rejected frames are reported through `on_reject(kind, detail)` (kinds as the codec's
     RejectKind names: BAD_CRC, REPEATED, WRONG_SEQUENCE, BAD_LENGTH, DECODE_ERROR).
+    `e2e_modulo`: the E2E counter rule of the messages in `[input.e2e]`, as the service's own
+    (`[e2e] counter`): 15 = AUTOSAR P01 (0..14; a 15 is WRONG_SEQUENCE), 16 = nibble16 (0..15).
     """
 
     def __init__(self, m: InputMapping, db: Any, T_s: float,
-                 on_reject: Callable[[str, str], None]) -> None:
+                 on_reject: Callable[[str, str], None], e2e_modulo: int = COUNTER_MODULO) -> None:
         from fluxtrack.core.signals import Sample
 
         self._Sample = Sample
@@ -442,11 +445,11 @@ class ForeignSource:
             msg = by_name[name]
             slots = [(sig, i) for i, (mn, sig) in enumerate(flat) if mn == name]
             cs = m.counter.get(name) if m.align == "counter" else None
-            self._parts[msg.frame_id] = _MessagePart(msg, slots, cs, m.e2e.get(name))
+            self._parts[msg.frame_id] = _MessagePart(msg, slots, cs, m.e2e.get(name), e2e_modulo)
         self._speed_part: _MessagePart | None = None
         if m.w_M is not None:
             msg = by_name[m.w_M.message]
-            part = self._parts.get(msg.frame_id) or _MessagePart(msg, [], None, m.e2e.get(msg.name))
+            part = self._parts.get(msg.frame_id) or _MessagePart(msg, [], None, m.e2e.get(msg.name), e2e_modulo)
             self._speed_part = part
             self._parts.setdefault(msg.frame_id, part)
         self.frame_ids = frozenset(self._parts)
@@ -514,9 +517,9 @@ class ForeignSource:
             self.on_reject("BAD_LENGTH", f"{part.name}: {len(data)} bytes, expected {part.length}")
             return None
         if part.e2e_id is not None:
-            from e2e.p01 import e2e_p01_check
-
-            if not e2e_p01_check(bytearray(data), part.e2e_id, data_id_mode=part.e2e_mode):
+            # the CRC whatever the counter (the P01 library check also refuses 15); the counter
+            # rule is the supervisor's: under P01 a 15 is WRONG_SEQUENCE, under nibble16 valid
+            if not check_any_counter(data, part.e2e_id, part.e2e_mode):
                 self.on_reject("BAD_CRC", f"{part.name}: E2E CRC mismatch")
                 return None
             status, _lost = part.alive.check(data[1] & 0x0F)

@@ -108,7 +108,7 @@ class DrivePipe:
         self.settings = d
         self.id = d.id
         self.T_s = d.T_s
-        self.codec = Codec.load(d.id)
+        self.codec = Codec.load(d.id, counter_modulo=svc.cfg.e2e.counter_modulo)  # [e2e] counter, both ways
         self.rx = self.codec.receiver()
         self.decode = self.rx.decode
         self.sup = DriveSupervisor(d.id, self.T_s, svc.cfg.supervision)
@@ -162,7 +162,8 @@ class DrivePipe:
         else:
             from fluxtrack.runtime.inputs import ForeignSource, load_dbc
 
-            self.source = ForeignSource(m, load_dbc(m.dbc), self.T_s, self.sup.reject)
+            self.source = ForeignSource(m, load_dbc(m.dbc), self.T_s, self.sup.reject,
+                                        e2e_modulo=svc.cfg.e2e.counter_modulo)
 
     # ---- frame handlers (hot path) ---------------------------------------------------------
     def handlers(self, commands: bool) -> dict[int, Handler]:

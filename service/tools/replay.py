@@ -40,6 +40,7 @@ from fluxtrack.estimators import base as est_base
 from fluxtrack.core.signals import EstimateBatch, EstimatorState
 from fluxtrack.estimators.base import Estimator
 from fluxtrack.core.errors import ConfigError
+from fluxtrack.dbc.e2e import COUNTER_MODULO
 from fluxtrack.core.machines import MachineParams, MachineSpec, load_machine
 
 CAN_LOG_SUFFIXES = {".asc", ".blf", ".log", ".trc", ".mf4", ".db", ".mcap"}
@@ -79,8 +80,10 @@ def is_can_log(path: Path) -> bool:
 
 
 def read_recording(path: str | Path, params: MachineParams, T_s: float,
-                   jitter_tol: float = samples_io.DEFAULT_JITTER_TOL, drive_id: int = 0) -> samples_io.Recording:
-    """Read a sample CSV or CAN log (chosen by `is_can_log`)."""
+                   jitter_tol: float = samples_io.DEFAULT_JITTER_TOL, drive_id: int = 0,
+                   counter_modulo: int = COUNTER_MODULO) -> samples_io.Recording:
+    """Read a sample CSV or CAN log (chosen by `is_can_log`); CAN logs' E2E counters by
+    `counter_modulo` (15: P01, the default; 16: nibble16)."""
     p = Path(path)
     if not p.exists():
         raise ConfigError(f"{p}: file not found")
@@ -88,7 +91,8 @@ def read_recording(path: str | Path, params: MachineParams, T_s: float,
         raise ConfigError(f"{p}: a .txt recording is python-can's print-only text format and cannot be replayed; "
                           "record as .log (candump), .asc, .blf, .csv or .trc for fluxtrack replay")
     if is_can_log(p):
-        return samples_io.read_can_log(p, T_s, params.n_p, drive_id=drive_id, jitter_tol=jitter_tol)
+        return samples_io.read_can_log(p, T_s, params.n_p, drive_id=drive_id, jitter_tol=jitter_tol,
+                                       counter_modulo=counter_modulo)
     return samples_io.read_csv(p, T_s, params.n_p, jitter_tol=jitter_tol)
 
 
@@ -139,28 +143,29 @@ def _drive_of(config: str | Path, params_path: str | Path | None, drive_id: int 
     if drive_id is None:
         if len(cfg.drives) > 1:
             raise ConfigError(f"{config}: {len(cfg.drives)} drives configured; choose one with --drive-id")
-        return cfg.drives[0], cfg.warnings
+        return cfg.drives[0], cfg.warnings, cfg.e2e.counter_modulo
     for d in cfg.drives:
         if d.id == drive_id:
-            return d, cfg.warnings
+            return d, cfg.warnings, cfg.e2e.counter_modulo
     raise ConfigError(f"--drive-id {drive_id}: not configured in {config} (drives {sorted(d.id for d in cfg.drives)})")
 
 
 def resolve(params_path: str | Path | None, algorithm: str | None, drive_id: int | None = None,
-            config: str | Path | None = None, warn: bool = True) -> tuple[MachineSpec, float, str, Any, int]:
-    """(machine spec, T_s, algorithm, foreign [input] mapping or None, drive id) of a replay;
-    warn: print the config's warnings (once per run)."""
+            config: str | Path | None = None, warn: bool = True) -> tuple[MachineSpec, float, str, Any, int, int]:
+    """(machine spec, T_s, algorithm, foreign [input] mapping or None, drive id, E2E counter
+    modulo: the config's `[e2e] counter`, else P01) of a replay; warn: print the config's
+    warnings (once per run)."""
     if config is not None:
-        d, warnings = _drive_of(config, params_path, drive_id)
+        d, warnings, modulo = _drive_of(config, params_path, drive_id)
         if warn and algorithm is None:  # as serve: a config algorithm replaced for --params' machine says so
             for w in warnings:
                 print(f"fluxtrack replay: warning: {w}", file=sys.stderr)
         name = algorithm or d.algorithm or est_base.default_name(d.spec.params.type)
-        return d.spec, d.T_s, name, None if d.input.builtin else d.input, d.id
+        return d.spec, d.T_s, name, None if d.input.builtin else d.input, d.id, modulo
     if params_path is None:
         raise ConfigError("replay needs --params (a machine TOML or a shipped name) or --config (a serve config)")
     spec = load_machine(params_path)
-    return spec, spec.T_s, algorithm or est_base.default_name(spec.params.type), None, drive_id or 0
+    return spec, spec.T_s, algorithm or est_base.default_name(spec.params.type), None, drive_id or 0, COUNTER_MODULO
 
 
 def replay(path: str | Path, params_path: str | Path | None, algorithm: str | None, out: str | Path,
@@ -172,15 +177,15 @@ def replay(path: str | Path, params_path: str | Path | None, algorithm: str | No
     With `config` (a serve config) the machine, T_s, algorithm and the CAN-log decoding come from
     its drive, exactly as serve would run it: a foreign-DBC `[input]` decodes the log through
     the same mapping (`samples_io.read_foreign_log`)."""
-    spec, T_s, name, mapping, drive_id = resolve(params_path, algorithm, drive_id, config)
+    spec, T_s, name, mapping, drive_id, modulo = resolve(params_path, algorithm, drive_id, config)
     # ConfigError on unknown / wrong machine type; realtime=False: deterministic (stf-pso rounds inline)
     estimator = est_base.create(name, spec.params, T_s, realtime=False)
     try:
         p = Path(path)
         if mapping is not None and p.exists() and p.suffix.lower() not in PRINT_ONLY_SUFFIXES and is_can_log(p):
-            rec = samples_io.read_foreign_log(p, mapping, T_s)
+            rec = samples_io.read_foreign_log(p, mapping, T_s, e2e_modulo=modulo)
         else:
-            rec = read_recording(path, spec.params, T_s, jitter_tol, drive_id)
+            rec = read_recording(path, spec.params, T_s, jitter_tol, drive_id, counter_modulo=modulo)
         est = run_estimator(estimator, rec)
     finally:
         estimator.close()

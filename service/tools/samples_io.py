@@ -331,7 +331,8 @@ def _log_counts(src: str, ks: np.ndarray, rejected: dict[str, int], stats: dict[
 
 
 def read_can_log(path: str | Path, T_s: float, n_p: int, drive_id: int = 0,
-                 jitter_tol: float = DEFAULT_JITTER_TOL, progress: Callable[[int], None] | None = None) -> Recording:
+                 jitter_tol: float = DEFAULT_JITTER_TOL, progress: Callable[[int], None] | None = None,
+                 counter_modulo: int | None = None) -> Recording:
     """Decode a python-can log (.asc, .blf, candump .log, python-can .csv, ...) into samples.
 
     Frames are decoded with the project DBC through `fluxtrack.dbc.codec` (E2E P01 checked, counters
@@ -357,7 +358,9 @@ def read_can_log(path: str | Path, T_s: float, n_p: int, drive_id: int = 0,
     from fluxtrack.dbc.e2e import RejectKind
 
     src = str(path)
-    codec = Codec.load(drive_id=drive_id)
+    # the E2E counter rule of the recording (None: the default, P01; 16: nibble16)
+    codec = Codec.load(drive_id=drive_id) if counter_modulo is None else Codec.load(drive_id=drive_id,
+                                                                                    counter_modulo=counter_modulo)
     rx = codec.receiver()
     streams = {name: _Stream() for name in _PER_SAMPLE}
     fd_rows: dict[int, tuple] = {}
@@ -449,7 +452,7 @@ def read_can_log(path: str | Path, T_s: float, n_p: int, drive_id: int = 0,
                      seq=ks - k0)
 
 
-def read_foreign_log(path: str | Path, mapping, T_s: float) -> Recording:
+def read_foreign_log(path: str | Path, mapping, T_s: float, e2e_modulo: int | None = None) -> Recording:
     """Decode a python-can log recorded from a foreign inverter through a service `[input]`
     mapping (`fluxtrack.runtime.config.DriveConfig.input`): the same `ForeignSource` as
     `fluxtrack serve` (cantools decoding, scale and sign, phase/duty conversions, alignment,
@@ -464,7 +467,8 @@ def read_foreign_log(path: str | Path, mapping, T_s: float) -> Recording:
     def on_reject(kind: str, detail: str) -> None:
         rejected[kind.lower()] = rejected.get(kind.lower(), 0) + 1
 
-    source = ForeignSource(mapping, load_dbc(mapping.dbc), T_s, on_reject)
+    kw = {} if e2e_modulo is None else {"e2e_modulo": e2e_modulo}  # the config's [e2e] counter rule
+    source = ForeignSource(mapping, load_dbc(mapping.dbc), T_s, on_reject, **kw)
     stats: dict[str, int] = {"frames": 0, "foreign": 0}
     seqs: list[int] = []
     rows: list[tuple[float, float, float, float, float]] = []

@@ -137,7 +137,7 @@ def test_batch_equals_per_frame_on_random_streams_with_faults(modulo: int, seed:
 
 
 def test_batch_values_equal_cantools_for_random_payloads() -> None:
-    codec = Codec.load()
+    codec = Codec.load(counter_modulo=16)  # nibble16, max_delta 14: nearly every counter is taken (values under test)
     rng = np.random.default_rng(11)
     for name in codec.names:
         if not codec.is_fast(name):

@@ -7,10 +7,12 @@ import pytest
 from fluxtrack.dbc.codec import Codec, Decoded, E2EStatus, RejectKind, Rejection
 from e2e.p01 import e2e_p01_check, e2e_p01_protect
 
-from fluxtrack.dbc.e2e import (AUTOSAR_COUNTER_MODULO, COUNTER_MODULO, CounterSupervisor, check, crc_p01,
-                               protect)
+from fluxtrack.dbc.e2e import (AUTOSAR_COUNTER_MODULO, COUNTER_MODULO, NIBBLE_COUNTER_MODULO, CounterSupervisor,
+                               check, crc_p01, protect)
 
-CODEC = Codec.load()
+# most tests here run the nibble16 option (0..15: counter 15 and the 16-wrap covered); the
+# default, strict AUTOSAR P01 (0..14), has its own tests
+CODEC = Codec.load(counter_modulo=NIBBLE_COUNTER_MODULO)
 FID = CODEC.frame_id("DRIVE_SAMPLE")
 
 
@@ -39,7 +41,7 @@ def test_crc_is_p01_over_data_id_both_then_payload() -> None:
 
 
 def test_encoder_counter_runs_0_to_15_and_wraps() -> None:
-    assert COUNTER_MODULO == 16
+    assert NIBBLE_COUNTER_MODULO == 16 and CODEC.counter_modulo == 16
     assert [f[1] & 15 for f in frames(40)] == [i % 16 for i in range(40)]
     par = CODEC.encoder("EST_PARAMS")  # the cantools path counts alike
     assert [par.encode(1, 0.1, 0.1, 0, 1, 0)[1] & 15 for _ in range(40)] == [i % 16 for i in range(40)]
@@ -62,8 +64,10 @@ def test_counter_15_frames_pass_the_crc_check_and_only_with_the_right_crc() -> N
     assert r.ok and r.counter == 15
 
 
-def test_strict_autosar_option_counts_0_to_14_like_the_c_library() -> None:
-    strict = Codec.load(counter_modulo=AUTOSAR_COUNTER_MODULO)
+def test_strict_autosar_p01_is_the_default_and_counts_0_to_14_like_the_c_library() -> None:
+    assert COUNTER_MODULO == AUTOSAR_COUNTER_MODULO == 15
+    strict = Codec.load()
+    assert strict.counter_modulo == 15 and CounterSupervisor().modulo == 15
     got = frames(40, codec=strict)
     assert [f[1] & 15 for f in got] == [i % 15 for i in range(40)]
     # a strict P01 sender: the C library increments the counter itself (14 -> 0)

@@ -86,7 +86,7 @@ def test_decode_equals_cantools_for_any_payload(name: str) -> None:
     rows_names = CODEC.row_names(name)
 
     @SETTINGS
-    @given(payload=st.binary(min_size=msg.length, max_size=msg.length), counter=st.integers(0, 15))
+    @given(payload=st.binary(min_size=msg.length, max_size=msg.length), counter=st.integers(0, CODEC.counter_modulo - 1))
     def check(payload: bytes, counter: int) -> None:
         buf = bytearray(payload)
         buf[1] = (buf[1] & 0xF0) | counter
