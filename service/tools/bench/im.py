@@ -2,7 +2,9 @@
 
 ``bench_im()`` returns medians: ``stf_step_us`` (one 5-state STF kernel call from Python on the
 filter's single ``mem`` array, as ``ImFilter.step`` makes it; ``stf_step_6args_us`` the same step
-with the six arrays passed separately),
+with the six arrays passed separately), ``stf_api_step_us`` (``Estimator.step(Sample)`` of the
+default 6-state STF, as the service calls it, the ``Estimate`` included) beside ``stf6_step_us``
+(the kernel call of that same 6-state filter),
 ``replay_samples_per_s`` (``filter_run`` over a batch), ``pso_round_s`` (one 50 x 200 round on
 a 1000-sample window, serial and ``pso_round_parallel_s`` with prange), and the reference
 points ``numpy_ekf_step_us`` (a plain numpy EKF step on the same model, ``NumpyImEkf``) and
@@ -154,6 +156,29 @@ def bench_im(quick: bool = False) -> dict[str, float]:
     res["stf_step_us"] = _median_time(run_mem_steps, n_step) * 1e6
     f.reset()
     res["stf_step_6args_us"] = _median_time(run_steps, n_step) * 1e6
+
+    # the default form as the service calls it: 6 states (tau_L), Estimator.step(Sample) with the
+    # Estimate it returns, beside the kernel call on the same 6-state filter
+    from fluxtrack.core.signals import Sample
+
+    f6 = ImStf(pr, T_s, default_im_tuning(pr, T_s))
+    samples = [Sample(k * T_s, k, (ia[k], ib[k]), (ua[k], ub[k])) for k in range(n_step)]
+    f6.step(samples[0])
+    mem6 = f6.mem
+
+    def run_api_steps(n):
+        est_step = f6.step
+        for s in samples[:n]:
+            est_step(s)
+
+    def run_mem6_steps(n):
+        for k in range(n):
+            mstep(mem6, ia[k], ib[k], ua[k], ub[k], nan)
+
+    f6.reset()
+    res["stf_api_step_us"] = _median_time(run_api_steps, n_step) * 1e6
+    f6.reset()
+    res["stf6_step_us"] = _median_time(run_mem6_steps, n_step) * 1e6
 
     n_rep = 20000 if quick else 100000
     out = np.empty((n_rep, K.N_O))

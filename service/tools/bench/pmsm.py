@@ -1,7 +1,7 @@
 """Benchmarks of the PMSM estimators (called by `service/tools/bench/suite.py`; medians of repeats).
 
 - ekf_pmsm_step_us: one EKF + observer step called from Python, kernel call only (target <= 2 us)
-- ekf_pmsm_estimator_step_us: `Estimator.step(Sample)` including the `Estimate` it builds
+- pmsm_api_step_us: `Estimator.step(Sample)` including the `Estimate` it builds (the service's call)
 - ekf_pmsm_batch_samples_per_s: `pmsm_run` over a recorded-like batch (target >= 1e6 /s)
 """
 
@@ -71,7 +71,7 @@ def bench_pmsm(n_step: int = 20000, n_batch: int = 200000, repeats: int = 5) -> 
         raise RuntimeError("PMSM benchmark diverged")
     return {
         "ekf_pmsm_step_us": float(np.median(kernel_us)),
-        "ekf_pmsm_estimator_step_us": float(np.median(api_us)),
+        "pmsm_api_step_us": float(np.median(api_us)),
         "ekf_pmsm_batch_samples_per_s": float(np.median(rates)),
     }
 

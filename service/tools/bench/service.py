@@ -16,36 +16,54 @@ replies reach it (not its own frames looped back, not the other outputs), read n
 bursts. Its CPU time per sample is reported (`feeder_cpu_us_per_sample`). The serve and echo
 processes are python-can as they are (`fluxtrack serve`; the echo is bus.recv + bus.send).
 
-Measurements (the service runs as `fluxtrack serve`, STF, no zenoh):
-  service_samples_per_s   classic DRIVE_SAMPLE, one frame per sample, closed loop at saturation:
+Transports: `udp_multicast` (above) or `socketcan` on a vcan interface (`transport="socketcan"`,
+`channel`; the vcan tier runs it, tests/vcan/test_vcan_bench.py). The feeder then works on its
+python-can socketcan bus's raw CAN_RAW socket (`SocketcanIO`), with python-can kernel filters
+that pass only the replies.
+
+Run rule (`run_counts`): a rate counts only from a clean run -- every sample acknowledged and the
+service's own counters at samples_lost = 0 and rejected = 0 (an echo: every sample answered). A
+figure with a run that breaks it is reported as None (FAILED in the table), its reasons in
+`service_runs_failed`, never as a rate; the ratios built on it too.
+
+Measurements (medians over `repeats`, each repeat runs every part once, ratios per repeat):
+  service_samples_per_s   minimal: `fluxtrack serve --algorithm stf --no-zenoh`, classic
+                          DRIVE_SAMPLE, one frame per sample, closed loop at saturation:
                           the feeder keeps `window` samples in flight, counted back by the
                           service's EST_LOAD (its per-sample acknowledgement, sent for every
                           processed sample), so the service is never idle and never overrun; the
-                          figure is samples / (first send -> last acknowledgement). It is a rate
-                          the service sustains with no sample lost: every run must end with every
-                          sample acknowledged and the service's own counters at samples_lost = 0
-                          and rejected = 0 (summed in `samples_lost`); EST_STATE frames are
-                          counted too (`service_est_state_per_sample`, estimates really out)
-  service_fd_samples_per_s  the same with DRIVE_SAMPLE_FD batches of 7 samples (EST_STATE_FD and
+                          figure is samples / (first send -> last acknowledgement); EST_STATE
+                          frames are counted too (`service_est_state_per_sample`)
+  service_shipped_samples_per_s  the shipped configuration (service/fluxtrack.toml: health on,
+                          zenoh on -- on a private tcp/127.0.0.1 port, no scouting) with the IM
+                          default stf-pso (its PSO rounds run in their worker thread meanwhile:
+                          `service_shipped_pso_rounds`), fed DRIVE_ENCODER + DRIVE_SAMPLE per
+                          sample as the sim ECU sends them
+  service_fd_samples_per_s  minimal with DRIVE_SAMPLE_FD batches of 7 samples (EST_STATE_FD and
                           one EST_LOAD per batch out); window `fd_window` samples
+  zenoh_on_vs_off         minimal with zenoh on (private port) / minimal with zenoh off
+  fast_echo_samples_per_s an echo on the service's own I/O path (`frame_io`'s fast path with its
+                          kernel filter, a process that answers each DRIVE_SAMPLE with one frame)
+  echo_samples_per_s      python-can's bare echo (bus.recv + bus.send), the same feeder
+  throughput_vs_echo / service_vs_fast_echo / shipped_vs_fast_echo  ratios per repeat
   open_loop_*             a check of the closed-loop figure without flow control: the feeder
                           floods at a fixed offered rate (`open_loop_fraction` x the classic
                           figure, paced by the clock in bursts of 1 ms) for `open_loop_s`
                           seconds; open_loop_kept = in how many repeats every sample was
                           acknowledged and the last acknowledgement came within 20 ms of the
                           last send (no backlog built up)
-  service_latency_p50_us / _p99_us  at 1 kHz, the service's own figure: frame reception
+  service_latency_p50_us / _p99_us  minimal at 1 kHz, the service's own figure: frame reception
                           timestamp -> EST_STATE sent (its latency ring)
   roundtrip_p50_us / _p99_us  the same run seen by the feeder: send -> that sample's EST_LOAD
                           received (it follows the sample's EST_STATE; every sample has one, so
                           late answers count too)
-  echo_samples_per_s      a bare python-can process (bus.recv + bus.send) that answers each
-                          DRIVE_SAMPLE with one frame, fed by the same feeder with the same window
-  throughput_vs_echo      service / echo, median of the per-repeat ratios (same repeat = same
-                          machine load)
-  samples_lost            lost + rejected samples reported by the service over all runs (must be 0)
-  service_cpu_us_per_sample / service_fd_cpu_us_per_sample / echo_cpu_us_per_sample /
-  feeder_cpu_us_per_sample
+  roundtrip_p50_10khz_us / roundtrip_p99_10khz_us  the shipped configuration fed at 10 kHz
+                          (DRIVE_ENCODER + DRIVE_SAMPLE per period), round trip at the feeder;
+                          serve under SCHED_FIFO 10 as the systemd unit ships it where the bench
+                          may (root: `roundtrip_10khz_sched`)
+  samples_lost            lost + rejected samples reported by the service over all runs
+  service_cpu_us_per_sample / service_shipped_cpu_us_per_sample / service_fd_cpu_us_per_sample /
+  echo_cpu_us_per_sample / fast_echo_cpu_us_per_sample / feeder_cpu_us_per_sample
                           CPU time (user + system, /proc) per sample during the measured part:
                           what each costs, independent of how busy the machine is (throughput on
                           a shared machine is not)
@@ -63,6 +81,7 @@ import json
 import math
 import os
 import select
+import shutil
 import signal
 import socket
 import statistics
@@ -75,13 +94,14 @@ from typing import Any
 
 import can
 
+from fluxtrack.runtime.frame_io import _ID_AT
 from fluxtrack.tools.netns import PrivateNetns, netns_unavailable
 
 UDP_CHANNEL = "239.74.163.2"
 ID_STATE, ID_STATE_FD = 0x140, 0x150  # drive 0 (the echo answers with 0x140 too)
 _ECHO = r"""
 import sys, can
-bus = can.Bus(interface="udp_multicast", channel=sys.argv[1], fd=True)
+bus = can.Bus(interface=sys.argv[1], channel=sys.argv[2], fd=True)
 print("ready", flush=True)
 n = 0
 while True:
@@ -96,6 +116,66 @@ while True:
 bus.shutdown()
 print(n, flush=True)
 """
+# the same echo on the service's own I/O path (frame_io's fast path and kernel filter)
+_FAST_ECHO = r"""
+import sys, can
+from fluxtrack.runtime.frame_io import frame_io
+bus = can.Bus(interface=sys.argv[1], channel=sys.argv[2], fd=True)
+io = frame_io(bus, {0x140}, {"ignored": 0}, kernel_filter=True)
+assert io.fast, "no fast path for this bus"
+print("ready", flush=True)
+recv, send, n = io.recv, io.send, 0
+while True:
+    r = recv(1.0)
+    if r is None:
+        continue
+    if r[0] == 0x7FF:
+        break
+    if r[0] in (0x100, 0x110):
+        send(0x140, bytes(r[1][:8]), False)
+        n += 1
+bus.shutdown()
+print(n, flush=True)
+"""
+
+
+class UdpTransport:
+    """python-can udp_multicast inside a private network namespace."""
+
+    name = "udp_multicast"
+
+    def __init__(self, ns: PrivateNetns | None = None) -> None:
+        self.ns = ns or PrivateNetns()
+        self.channel = UDP_CHANNEL
+
+    def bus(self) -> can.BusABC:
+        with self.ns.entered():
+            return can.Bus(interface="udp_multicast", channel=UDP_CHANNEL, fd=True)
+
+    def popen(self, argv: list[str], **kw: Any) -> subprocess.Popen:
+        with self.ns.entered():
+            return subprocess.Popen(argv, **kw)
+
+    def close(self) -> None:
+        self.ns.close()
+
+
+class SocketcanTransport:
+    """python-can socketcan on an existing (v)can interface."""
+
+    name = "socketcan"
+
+    def __init__(self, channel: str) -> None:
+        self.channel = channel
+
+    def bus(self) -> can.BusABC:
+        return can.Bus(interface="socketcan", channel=self.channel, fd=True)
+
+    def popen(self, argv: list[str], **kw: Any) -> subprocess.Popen:
+        return subprocess.Popen(argv, **kw)
+
+    def close(self) -> None:
+        pass
 
 
 def netns_usable() -> bool:
@@ -108,10 +188,10 @@ def _load_id() -> int:
     return Codec.load(0).frame_id("EST_LOAD")
 
 
-def _frames(n: int, fd: bool) -> list[tuple[int, bytes, bool]]:
+def _frames(n: int, fd: bool, encoder: bool = False) -> list:
     """n samples of a running IM as DRIVE_SAMPLE(_FD) frames: one continuous sim ECU trajectory
     (im-load-step, up to its 4 s = 40000 samples; repeated beyond, which the estimator sees as a
-    jump)."""
+    jump). encoder: each sample is (DRIVE_ENCODER, DRIVE_SAMPLE), as the sim ECU sends them."""
     from fluxtrack.core.transforms import inverse_clarke
     from fluxtrack.dbc.codec import Codec
     from fluxtrack.sim_ecu.drive import run
@@ -125,23 +205,47 @@ def _frames(n: int, fd: bool) -> list[tuple[int, bytes, bool]]:
     rows = [(i_al[k % len(tr)], i_b[k % len(tr)], u[k % len(tr), 0], u[k % len(tr), 1]) for k in range(n)]
     if not fd:
         enc = codec.encoder("DRIVE_SAMPLE")
+        if encoder:
+            ew = codec.encoder("DRIVE_ENCODER")
+            m = len(tr)
+            return [((ew.frame_id, ew.encode(tr.w_M_enc[k % m], tr.theta_M_enc[k % m]), False),
+                     (enc.frame_id, enc.encode(*r), False)) for k, r in enumerate(rows)]
         return [(enc.frame_id, enc.encode(*r), False) for r in rows]
     enc = codec.encoder("DRIVE_SAMPLE_FD")
     return [(enc.frame_id, enc.encode_batch(k, rows[k:k + 7]), True) for k in range(0, n, 7)]
 
 
+def _udp_id(raw: bytes) -> int:
+    b = raw[_ID_AT] if len(raw) > _ID_AT + 2 else -1
+    return (raw[_ID_AT + 1] << 8) | raw[_ID_AT + 2] if b == 0xCD else b if b < 0x80 else -1
+
+
+def _socketcan_id(raw: bytes) -> int:
+    return int.from_bytes(raw[:4], sys.byteorder) if len(raw) >= 8 else -1  # flags set: no match
+
+
 class Feeder:
-    """The drive ECU's side of the bench (see the module docstring): pre-packed python-can
-    datagrams sent on the raw socket of a python-can udp_multicast bus; only the frames with
-    `watch` ids reach it (kernel filter), counted per id from the datagram's fixed prefix."""
+    """The drive ECU's side of the bench (see the module docstring): pre-packed frames (python-can
+    datagrams on udp_multicast, struct can_frame on socketcan: byte for byte what python-can
+    sends) on the raw socket of a python-can bus; only the frames with `watch` ids reach it
+    (kernel filter), counted per id. A packed item is one frame or a tuple of frames (a sample
+    of the shipped configuration: DRIVE_ENCODER, DRIVE_SAMPLE)."""
 
     def __init__(self, bus: can.BusABC, watch: set[int]) -> None:
-        from fluxtrack.runtime.frame_io import UdpMulticastIO, attach_id_filter
+        from fluxtrack.runtime.frame_io import SocketcanIO, UdpMulticastIO, attach_id_filter
 
-        self.io = UdpMulticastIO(bus, set(), {"ignored": 0})  # non-blocking socket, templates
+        if type(bus).__name__ == "SocketcanBus":
+            bus.set_filters([{"can_id": i, "can_mask": 0x7FF | 0x40000000 | 0x80000000, "extended": False}
+                             for i in sorted(watch)])
+            self.io = SocketcanIO(bus, set(), {"ignored": 0})
+            self.filtered = bus._is_filtered
+            self._id_of = _socketcan_id
+        else:
+            self.io = UdpMulticastIO(bus, set(), {"ignored": 0})  # non-blocking socket, templates
+            self.filtered = attach_id_filter(self.io.sock, watch, keep=True)
+            self._id_of = _udp_id
         self.sock = self.io.sock
-        self.dest = self.io._dest
-        self.filtered = attach_id_filter(self.sock, watch, keep=True)
+        self._raw_send = self.io._sock_send
         for opt in (33, socket.SO_RCVBUF):  # SO_RCVBUFFORCE (root), else up to rmem_max:
             try:                            # a descheduled feeder must not drop replies
                 self.sock.setsockopt(socket.SOL_SOCKET, opt, 16 << 20)
@@ -153,21 +257,20 @@ class Feeder:
         self.poll.register(self.sock.fileno(), select.POLLIN)
         self.count = {i: 0 for i in watch}
 
-    def pack(self, frames: list[tuple[int, bytes, bool]]) -> list[bytes]:
-        return [self.io.packed(fid, data, is_fd) for fid, data, is_fd in frames]
+    def pack(self, frames: list) -> list:
+        def one(f):
+            return tuple(one(g) for g in f) if isinstance(f[0], tuple) else self.io.packed(*f)
+        return [one(f) for f in frames]
 
     def drain(self) -> int:
         """Read what is queued (non-blocking); returns how many watched frames came."""
-        from fluxtrack.runtime.frame_io import _ID_AT
-
-        recv, count, got = self.sock.recv, self.count, 0
+        recv, count, got, id_of = self.sock.recv, self.count, 0, self._id_of
         while True:
             try:
-                raw = recv(4096)
+                raw = recv(4096, socket.MSG_DONTWAIT)
             except BlockingIOError:
                 return got
-            b = raw[_ID_AT] if len(raw) > _ID_AT + 2 else -1
-            fid = (raw[_ID_AT + 1] << 8) | raw[_ID_AT + 2] if b == 0xCD else b if b < 0x80 else -1
+            fid = id_of(raw)
             if fid in count:
                 count[fid] += 1
                 got += 1
@@ -175,12 +278,16 @@ class Feeder:
     def wait(self, timeout_s: float) -> bool:
         return bool(self.poll.poll(timeout_s * 1000.0))
 
-    def send(self, dgram: bytes) -> None:
+    def send(self, item: bytes | tuple) -> None:
+        if isinstance(item, tuple):
+            for f in item:
+                self.send(f)
+            return
         try:
-            self.sock.sendto(dgram, self.dest)
+            self._raw_send(item)
         except BlockingIOError:  # the socket's send buffer is full: wait for room
             select.select([], [self.sock], [], 0.1)
-            self.sock.sendto(dgram, self.dest)
+            self._raw_send(item)
 
     def windowed(self, dgrams: list[bytes], ack_id: int, per_frame: int, window: int,
                  sleep_s: float = 0.0002) -> tuple[float, int]:
@@ -216,7 +323,7 @@ class Feeder:
             if new > acked:
                 acked, t_ack = new, now
                 t_last = now
-            elif now - t_ack > 0.5:
+            elif now - t_ack > 0.5 * _TIME_SCALE:  # slower in the emulated VM
                 break
         return t_last - t0, acked
 
@@ -291,40 +398,6 @@ def _cpu_s(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _start_serve(ns: PrivateNetns, tmp: Path, fd: bool, tag: str,
-                 prefix: list[str] | None = None, algorithm: str = "stf") -> tuple[subprocess.Popen, Path]:
-    summary, ready = tmp / f"{tag}.json", tmp / f"{tag}.ready"
-    argv = list(prefix or []) + [sys.executable, "-m", "fluxtrack.cli", "serve", "-i", "udp_multicast", "-c", UDP_CHANNEL,
-            "--algorithm", algorithm, "--no-zenoh", "--summary", str(summary), "--ready-file", str(ready)]
-    if fd:
-        argv.append("--fd")
-    err = open(tmp / f"{tag}.err", "w")
-    with ns.entered():
-        proc = subprocess.Popen(argv, cwd=tmp, stdout=subprocess.DEVNULL, stderr=err)
-    err.close()
-    deadline = time.monotonic() + 60
-    while not ready.exists() and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.02)
-    if not ready.exists():
-        proc.kill()
-        raise RuntimeError("fluxtrack serve did not start")
-    return proc, summary
-
-
-def _stop_serve(proc: subprocess.Popen, summary: Path) -> dict[str, Any]:
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(5)
-    if not summary.exists():
-        err = summary.with_suffix(".err")
-        tail = err.read_text().strip().splitlines()[-3:] if err.exists() else []
-        raise RuntimeError(f"fluxtrack serve exited {proc.returncode} without a summary: {' | '.join(tail)}")
-    return json.loads(summary.read_text())["drives"]["0"]
-
-
 def run_counts(expected: int, acknowledged: int, samples_lost: int = 0, rejected: int = 0) -> str | None:
     """The rule a measured run must keep to count as a rate (README, "How the service figures are
     measured"): every one of the `expected` samples acknowledged and the service reporting 0
@@ -339,143 +412,293 @@ def run_counts(expected: int, acknowledged: int, samples_lost: int = 0, rejected
     return "; ".join(why) or None
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _config(tmp: Path, tag: str, zenoh: bool) -> Path:
+    """The shipped fluxtrack.toml as it is, zenoh on a private loopback port (scouting stays off)
+    or off."""
+    from fluxtrack.runtime.config import DEFAULT_CONFIG
+
+    text = Path(DEFAULT_CONFIG).read_text()
+    old = 'listen             = ["tcp/127.0.0.1:7447"]'
+    assert old in text, "the shipped config's zenoh listen line changed"
+    text = text.replace(old, f'listen             = ["tcp/127.0.0.1:{_free_port()}"]')
+    if not zenoh:
+        text = text.replace("enabled            = true", "enabled            = false", 1)
+    path = tmp / f"{tag}.toml"  # the shipped machine is named, not a path: any folder will do
+    path.write_text(text)
+    return path
+
+
+def _start_serve(tr: Any, tmp: Path, fd: bool, tag: str, prefix: list[str] | None = None,
+                 algorithm: str = "stf", zenoh: bool = False) -> tuple[subprocess.Popen, Path]:
+    if isinstance(tr, PrivateNetns):  # a caller with its own namespace: udp_multicast in it
+        tr = UdpTransport(tr)
+    summary, ready = tmp / f"{tag}.json", tmp / f"{tag}.ready"
+    cfg = _config(tmp, tag, zenoh)
+    argv = list(prefix or []) + [sys.executable, "-m", "fluxtrack.cli", "serve", "--config", str(cfg),
+                                 "-i", tr.name, "-c", tr.channel, "--algorithm", algorithm,
+                                 "--summary", str(summary), "--ready-file", str(ready)]
+    if not zenoh:
+        argv.append("--no-zenoh")
+    if fd:
+        argv.append("--fd")
+    err = open(tmp / f"{tag}.err", "w")
+    proc = tr.popen(argv, cwd=tmp, stdout=subprocess.DEVNULL, stderr=err)
+    err.close()
+    deadline = time.monotonic() + 60 * _TIME_SCALE
+    while not ready.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    if not ready.exists():
+        proc.kill()
+        tail = (tmp / f"{tag}.err").read_text().strip().splitlines()[-3:]
+        raise RuntimeError(f"fluxtrack serve did not start: {' | '.join(tail)}")
+    return proc, summary
+
+
+def _stop_serve(proc: subprocess.Popen, summary: Path) -> dict[str, Any]:
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(20 * _TIME_SCALE)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
+    if not summary.exists():
+        err = summary.with_suffix(".err")
+        tail = err.read_text().strip().splitlines()[-3:] if err.exists() else []
+        raise RuntimeError(f"fluxtrack serve exited {proc.returncode} without a summary: {' | '.join(tail)}")
+    return json.loads(summary.read_text())["drives"]["0"]
+
+
+_TIME_SCALE = float(os.environ.get("FLUXTRACK_VCAN_TIME_SCALE") or
+                    (10.0 if os.environ.get("FLUXTRACK_IN_VCAN_VM") == "1" else 1.0))
+
+
+def _pct(v: list[float], q: float) -> float:
+    v = sorted(v)
+    return v[int(q * (len(v) - 1))] if v else float("nan")
+
+
 def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_samples: int = 5000,
                   fd_window: int | None = None, rt_priority: int | None = None,
                   open_loop_s: float = 1.0, open_loop_fraction: float = 0.9,
-                  feeder_sleep_s: float = 0.0002) -> dict[str, Any]:
+                  feeder_sleep_s: float = 0.0002, transport: str = "udp_multicast", channel: str = "vcan0",
+                  parts: tuple[str, ...] = ("minimal", "fd", "shipped", "zenoh", "latency", "echo"),
+                  rt_latency: int | None = 10, latency_10khz_samples: int = 20000) -> dict[str, Any]:
     """Run the measurements described in the module docstring; medians over `repeats`."""
-    if not netns_usable():
-        return _bench_virtual(n, window)
+    if transport == "udp_multicast":
+        if not netns_usable():
+            return _bench_virtual(n, window)
+        tr: Any = UdpTransport()
+    elif transport == "socketcan":
+        tr = SocketcanTransport(channel)
+    else:
+        raise ValueError(f"unknown transport {transport!r}")
     fd_window = fd_window or 7 * window
     prefix = ["chrt", "-f", str(rt_priority)] if rt_priority else None
+    rt_ok = rt_latency and os.geteuid() == 0 and shutil.which("chrt")
+    prefix_lat = ["chrt", "-f", str(rt_latency)] if rt_ok else prefix
     load0 = os.getloadavg()[0]
-    keys = ("svc", "fd", "echo", "ratio", "p50", "p99", "rtt50", "rtt99", "cpu_svc", "cpu_fd", "cpu_echo",
-            "cpu_feed", "state_per_sample", "ol_offered", "ol_achieved", "ol_lag")
-    out: dict[str, list[float]] = {k: [] for k in keys}
+    out: dict[str, list[float]] = {}
+
+    def put(k: str, v: float) -> None:
+        out.setdefault(k, []).append(v)
+
     lost = 0
-    failed: dict[str, list[str]] = {"svc": [], "fd": [], "echo": []}  # runs that broke the rule
+    unclean: dict[str, list[str]] = {}  # runs that broke the rule, with the reasons
     ol_kept = 0
+    pso_rounds: list[int] = []
     id_load = _load_id()
     # one continuous stream per run: the warm-up (through the estimator's INIT) and then the
     # measured part, so that counters and SEQ continue as from a real drive
     W = 301
     n_ol = 0
-    ns = PrivateNetns()
     try:
         with tempfile.TemporaryDirectory(prefix="fluxtrack-bench-") as td:
             tmp = Path(td)
-            with ns.entered():
-                bus = can.Bus(interface="udp_multicast", channel=UDP_CHANNEL, fd=True)
+            bus = tr.bus()
             try:
                 feeder = Feeder(bus, {ID_STATE, ID_STATE_FD, id_load})
-                n_ol_max = int(40000 * open_loop_s)  # enough for an open-loop run at 40 kS/s
-                classic_all, fd_all = feeder.pack(_frames(W + n + n_ol_max, False)), feeder.pack(_frames(W + n, True))
+                n_ol_max = int(40000 * open_loop_s) if "minimal" in parts else 0
+                classic_all = feeder.pack(_frames(W + n + n_ol_max, False))
                 warm, classic, ol_frames = classic_all[:W], classic_all[W:W + n], classic_all[W + n:]
+                fd_all = feeder.pack(_frames(W + n, True)) if "fd" in parts else []
                 warm_fd, fd_frames = fd_all[:W // 7], fd_all[W // 7:]
                 n_fd = sum(len(range(k, min(k + 7, W + n))) for k in range(0, W + n, 7)[W // 7:])
-                for r in range(repeats):
-                    rate = {}
-                    for fd in (False, True):
-                        proc, summary = _start_serve(ns, tmp, fd, f"s{r}{int(fd)}", prefix)
-                        win, per = (fd_window, 7) if fd else (window, 1)
-                        frames, n_s = (fd_frames, n_fd) if fd else (classic, n)
-                        state_id = ID_STATE_FD if fd else ID_STATE
-                        feeder.windowed(warm_fd if fd else warm, id_load, per, win)  # through INIT
-                        s0 = feeder.count[state_id]
-                        c0, f0 = _cpu_s(proc.pid), time.process_time()
-                        dt, acks = feeder.windowed(frames, id_load, per, win, feeder_sleep_s)
-                        c1, f1 = _cpu_s(proc.pid), time.process_time()
-                        states = feeder.count[state_id] - s0
-                        # a stall (no acknowledgement for 0.5 s) ends a run short: what was
-                        # answered gives the open-loop check its rate, but the run fails the rule
-                        done = n_s if acks >= len(frames) else acks * per
-                        rate_r = done / dt if dt > 0 else 0.0
-                        if not fd and open_loop_s > 0 and rate_r > 0:
-                            # without flow control, at a fraction of the rate just measured
-                            rate_ol = open_loop_fraction * rate_r
-                            n_ol = min(len(ol_frames), max(100, int(rate_ol * open_loop_s)))
-                            ol = feeder.open_loop(ol_frames[:n_ol], id_load, 1, rate_ol)
-                            out["ol_offered"].append(ol["offered"])
-                            out["ol_achieved"].append(ol["achieved"])
-                            out["ol_lag"].append(ol["lag_ms"])
-                            ol_kept += ol["acked"] == ol["frames"] and ol["lag_ms"] < 20.0
-                        d = _stop_serve(proc, summary)
-                        lost += d["counters"]["samples_lost"] + d["counters"]["rejected"] + (n_s - done)
-                        why = run_counts(n_s, done, d["counters"]["samples_lost"], d["counters"]["rejected"])
-                        rate[fd] = rate_r if why is None else math.nan
-                        if why is None:
-                            out["fd" if fd else "svc"].append(rate_r)
-                        else:
-                            failed["fd" if fd else "svc"].append(f"repeat {r}: {why}")
-                        out["cpu_fd" if fd else "cpu_svc"].append((c1 - c0) / n_s * 1e6)
-                        if not fd:
-                            out["cpu_feed"].append((f1 - f0) / n_s * 1e6)
-                            out["state_per_sample"].append(states / n_s)
-                    # latency at 1 kHz
-                    proc, summary = _start_serve(ns, tmp, False, f"l{r}", prefix)
-                    feeder.paced(warm, 2000.0, id_load)
-                    rtt = feeder.paced(classic[:latency_samples], 1000.0, id_load)  # > the latency ring
+                need_enc = "shipped" in parts or "latency" in parts
+                n_enc = max(n, latency_10khz_samples) if "latency" in parts else n
+                enc_all = feeder.pack(_frames(W + n_enc, False, encoder=True)) if need_enc else []
+                warm_enc, enc_frames = enc_all[:W], enc_all[W:]
+
+                def serve_run(tag: str, key: str, fd: bool = False, **kw: Any) -> float | None:
+                    """One closed-loop run; the rate if it was clean, else None (counted)."""
+                    nonlocal lost
+                    proc, summary = _start_serve(tr, tmp, fd, tag, prefix, **kw)
+                    win, per = (fd_window, 7) if fd else (window, 1)
+                    shipped = key == "shipped"
+                    frames, n_s = (fd_frames, n_fd) if fd else ((enc_frames[:n], n) if shipped else (classic, n))
+                    state_id = ID_STATE_FD if fd else ID_STATE
+                    feeder.windowed(warm_fd if fd else (warm_enc if shipped else warm), id_load, per, win)
+                    s0 = feeder.count[state_id]
+                    c0, f0 = _cpu_s(proc.pid), time.process_time()
+                    dt, acks = feeder.windowed(frames, id_load, per, win, feeder_sleep_s)
+                    c1, f1 = _cpu_s(proc.pid), time.process_time()
+                    states = feeder.count[state_id] - s0
+                    rate_r = n_s / dt if dt > 0 else 0.0
+                    if key == "minimal" and open_loop_s > 0 and acks >= len(frames):
+                        # without flow control, at a fraction of the rate just measured
+                        nonlocal n_ol, ol_kept
+                        rate_ol = open_loop_fraction * rate_r
+                        n_ol = min(len(ol_frames), max(100, int(rate_ol * open_loop_s)))
+                        ol = feeder.open_loop(ol_frames[:n_ol], id_load, 1, rate_ol)
+                        put("ol_offered", ol["offered"])
+                        put("ol_achieved", ol["achieved"])
+                        put("ol_lag", ol["lag_ms"])
+                        ol_kept += ol["acked"] == ol["frames"] and ol["lag_ms"] < 20.0
                     d = _stop_serve(proc, summary)
-                    out["p50"].append(d["latency_us"].get("p50", float("nan")))
-                    out["p99"].append(d["latency_us"].get("p99", float("nan")))
-                    if rtt:
-                        rtt.sort()
-                        out["rtt50"].append(rtt[len(rtt) // 2])
-                        out["rtt99"].append(rtt[int(0.99 * (len(rtt) - 1))])
-                    # bare echo on the same bus, the same feeder
-                    with ns.entered():
-                        echo = subprocess.Popen(list(prefix or []) + [sys.executable, "-c", _ECHO, UDP_CHANNEL],
-                                                stdout=subprocess.PIPE, text=True)
-                    echo.stdout.readline()
+                    c = d["counters"]
+                    done = n_s if acks >= len(frames) else acks * per
+                    lost += c["samples_lost"] + c["rejected"] + (n_s - done)
+                    why = run_counts(n_s, done, c["samples_lost"], c["rejected"])
+                    if shipped:
+                        pso_rounds.append(int((d.get("pso") or {}).get("rounds", -1)))
+                    put(f"cpu_{key}", (c1 - c0) / n_s * 1e6)
+                    if key == "minimal":
+                        put("cpu_feed", (f1 - f0) / n_s * 1e6)
+                        put("state_per_sample", states / n_s)
+                    if why is not None:  # the run rule: no rate from a run that lost or left a sample
+                        unclean.setdefault(key, []).append(f"repeat {tag[1:]}: {why}")
+                        return None
+                    put(key, rate_r)
+                    return rate_r
+
+                def echo_run(script: str, key: str) -> float | None:
+                    echo = tr.popen(list(prefix or []) + [sys.executable, "-c", script, tr.name, tr.channel],
+                                    stdout=subprocess.PIPE, text=True)
+                    if echo.stdout.readline().strip() != "ready":
+                        echo.kill()
+                        raise RuntimeError(f"{key} did not start")
                     feeder.windowed(warm, ID_STATE, 1, window)
                     c0 = _cpu_s(echo.pid)
-                    dt, acks_e = feeder.windowed(classic, ID_STATE, 1, window, feeder_sleep_s)
-                    out["cpu_echo"].append((_cpu_s(echo.pid) - c0) / n * 1e6)
+                    dt, acks = feeder.windowed(classic, ID_STATE, 1, window, feeder_sleep_s)
+                    put(f"cpu_{key}", (_cpu_s(echo.pid) - c0) / n * 1e6)
                     bus.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))
-                    echo.communicate(timeout=10)
-                    why = run_counts(n, acks_e)
-                    echo_rate = n / dt if dt > 0 and why is None else math.nan
-                    if why is None:
-                        out["echo"].append(echo_rate)
-                    else:
-                        failed["echo"].append(f"repeat {r}: {why}")
-                    if math.isfinite(rate[False]) and math.isfinite(echo_rate):
-                        out["ratio"].append(rate[False] / echo_rate)
+                    try:
+                        echo.communicate(timeout=10 * _TIME_SCALE)
+                    except subprocess.TimeoutExpired:
+                        echo.kill()
+                        echo.communicate()
+                    why = run_counts(n, acks) or (None if dt > 0 else "no time measured")
+                    if why is not None:
+                        unclean.setdefault(key, []).append(why)
+                        return None
+                    put(key, n / dt)
+                    return n / dt
+
+                for r in range(repeats):
+                    rate: dict[str, float | None] = {}
+                    if "minimal" in parts:
+                        rate["minimal"] = serve_run(f"m{r}", "minimal")
+                    if "fd" in parts:
+                        rate["fd"] = serve_run(f"f{r}", "fd", fd=True)
+                    if "shipped" in parts:
+                        rate["shipped"] = serve_run(f"s{r}", "shipped", algorithm="stf-pso", zenoh=True)
+                    if "zenoh" in parts:
+                        rate["zenoh"] = serve_run(f"z{r}", "zenoh_on", zenoh=True)
+                    if "latency" in parts:
+                        # minimal at 1 kHz: the service's own latency ring and the feeder's round trip
+                        proc, summary = _start_serve(tr, tmp, False, f"l{r}", prefix)
+                        feeder.paced(warm, 2000.0, id_load)
+                        rtt = feeder.paced(classic[:latency_samples], 1000.0, id_load)  # > the latency ring
+                        d = _stop_serve(proc, summary)
+                        put("p50", d["latency_us"].get("p50", float("nan")))
+                        put("p99", d["latency_us"].get("p99", float("nan")))
+                        if len(rtt) == latency_samples:
+                            put("rtt50", _pct(rtt, 0.5))
+                            put("rtt99", _pct(rtt, 0.99))
+                        else:
+                            unclean.setdefault("latency_1khz", []).append(run_counts(latency_samples, len(rtt)))
+                        # the shipped configuration at 10 kHz, SCHED_FIFO as the systemd unit
+                        proc, summary = _start_serve(tr, tmp, False, f"k{r}", prefix_lat,
+                                                     algorithm="stf-pso", zenoh=True)
+                        feeder.paced(warm_enc, 2000.0, id_load)
+                        k = latency_10khz_samples
+                        rtt = feeder.paced(enc_frames[:k], 10000.0, id_load)
+                        d = _stop_serve(proc, summary)
+                        if len(rtt) == k and d["counters"]["samples_lost"] == 0:
+                            put("rtt50_10k", _pct(rtt, 0.5))
+                            put("rtt99_10k", _pct(rtt, 0.99))
+                        else:
+                            unclean.setdefault("latency_10khz", []).append(
+                                run_counts(k, len(rtt), d["counters"]["samples_lost"]))
+                    if "echo" in parts:
+                        rate["echo"] = echo_run(_ECHO, "echo")
+                        rate["fast_echo"] = echo_run(_FAST_ECHO, "fast_echo")
+                    for a, b, key in (("minimal", "echo", "ratio"), ("minimal", "fast_echo", "ratio_fast"),
+                                      ("shipped", "fast_echo", "ratio_shipped_fast"), ("zenoh", "minimal", "zenoh_ratio"),
+                                      ("shipped", "echo", "ratio_shipped_echo")):
+                        if rate.get(a) and rate.get(b):
+                            put(key, rate[a] / rate[b])
             finally:
                 bus.shutdown()
     finally:
-        ns.close()
-    med = {k: statistics.median(v) if v else float("nan") for k, v in out.items()}
-    # a figure whose runs broke the rule is reported as failed (None), never as a rate
-    svc = None if failed["svc"] or not out["svc"] else round(med["svc"])
-    fd_rate = None if failed["fd"] or not out["fd"] else round(med["fd"])
-    echo_ok = not failed["echo"] and out["echo"]
+        tr.close()
+    med = {k: statistics.median(v) for k, v in out.items() if v}
+
+    fails = {"minimal": ("minimal", "cpu_feed", "state_per_sample", "ol_offered", "ol_achieved", "ol_lag"),
+             "fd": ("fd",), "shipped": ("shipped",), "zenoh_on": ("zenoh_ratio",), "echo": ("echo",),
+             "fast_echo": ("fast_echo",), "latency_1khz": ("rtt50", "rtt99"), "latency_10khz": ("rtt50_10k", "rtt99_10k")}
+    dead = {k for part in unclean for k in fails.get(part, ())}
+    dead |= {"ratio"} if {"minimal", "echo"} & set(unclean) else set()
+    dead |= {"ratio_fast"} if {"minimal", "fast_echo"} & set(unclean) else set()
+    dead |= {"ratio_shipped_fast"} if {"shipped", "fast_echo"} & set(unclean) else set()
+    dead |= {"ratio_shipped_echo"} if {"shipped", "echo"} & set(unclean) else set()
+    dead |= {"zenoh_ratio"} if "minimal" in unclean else set()
+
+    def m(k: str, nd: int | None = None) -> float | None:
+        """The median; None (FAILED) when a run of this figure broke the rule, never a rate."""
+        if k in dead:
+            return None
+        v = med.get(k, float("nan"))
+        return round(v, nd) if nd is not None else (round(v) if math.isfinite(v) else v)
+
     res = {
-        "transport": "udp_multicast between processes in a private netns",
-        "service_samples_per_s": svc,
-        "service_fd_samples_per_s": fd_rate,
-        "service_runs_failed": {k: v for k, v in (("classic", failed["svc"]), ("fd", failed["fd"]),
-                                                  ("echo", failed["echo"])) if v},
-        "service_latency_p50_us": round(med["p50"], 1),
-        "service_latency_p99_us": round(med["p99"], 1),
-        "roundtrip_p50_us": round(med["rtt50"], 1),
-        "roundtrip_p99_us": round(med["rtt99"], 1),
-        "echo_samples_per_s": round(med["echo"]) if echo_ok else None,
-        "throughput_vs_echo": round(med["ratio"], 2) if svc is not None and echo_ok else None,
-        "samples_lost": lost,
-        "service_est_state_per_sample": round(med["state_per_sample"], 3),
-        "service_cpu_us_per_sample": round(med["cpu_svc"], 1),
-        "service_fd_cpu_us_per_sample": round(med["cpu_fd"], 1),
-        "echo_cpu_us_per_sample": round(med["cpu_echo"], 1),
-        "feeder_cpu_us_per_sample": round(med["cpu_feed"], 1),
+        "transport": f"{tr.name} ({'between processes in a private netns' if tr.name == 'udp_multicast' else tr.channel})",
+        "samples_lost": lost, "service_runs_failed": dict(unclean),
         "loadavg": [round(load0, 2), round(os.getloadavg()[0], 2)],
         "n": n, "repeats": repeats, "window": window, "fd_window": fd_window, "rt_priority": rt_priority,
     }
-    if open_loop_s > 0:
-        res.update({"open_loop_offered_per_s": round(med["ol_offered"]),
-                    "open_loop_samples_per_s": round(med["ol_achieved"]),
-                    "open_loop_lag_ms": round(med["ol_lag"], 1), "open_loop_kept": f"{ol_kept}/{repeats}",
-                    "open_loop_samples": n_ol})
+    if "minimal" in parts:
+        res.update({"service_samples_per_s": m("minimal"), "service_cpu_us_per_sample": m("cpu_minimal", 1),
+                    "feeder_cpu_us_per_sample": m("cpu_feed", 1),
+                    "service_est_state_per_sample": m("state_per_sample", 3)})
+        if open_loop_s > 0:
+            res.update({"open_loop_offered_per_s": m("ol_offered"), "open_loop_samples_per_s": m("ol_achieved"),
+                        "open_loop_lag_ms": m("ol_lag", 1), "open_loop_kept": f"{ol_kept}/{repeats}",
+                        "open_loop_samples": n_ol})
+    if "fd" in parts:
+        res.update({"service_fd_samples_per_s": m("fd"), "service_fd_cpu_us_per_sample": m("cpu_fd", 1)})
+    if "shipped" in parts:
+        res.update({"service_shipped_samples_per_s": m("shipped"),
+                    "service_shipped_cpu_us_per_sample": m("cpu_shipped", 1),
+                    "service_shipped_pso_rounds": pso_rounds})
+    if "zenoh" in parts:
+        res["zenoh_on_vs_off"] = m("zenoh_ratio", 3)
+    if "latency" in parts:
+        res.update({"service_latency_p50_us": m("p50", 1), "service_latency_p99_us": m("p99", 1),
+                    "roundtrip_p50_us": m("rtt50", 1), "roundtrip_p99_us": m("rtt99", 1),
+                    "roundtrip_p50_10khz_us": m("rtt50_10k", 1), "roundtrip_p99_10khz_us": m("rtt99_10k", 1),
+                    "roundtrip_10khz_sched": f"SCHED_FIFO {rt_latency}" if rt_ok else "SCHED_OTHER"})
+    if "echo" in parts:
+        res.update({"echo_samples_per_s": m("echo"), "fast_echo_samples_per_s": m("fast_echo"),
+                    "echo_cpu_us_per_sample": m("cpu_echo", 1), "fast_echo_cpu_us_per_sample": m("cpu_fast_echo", 1),
+                    "throughput_vs_echo": m("ratio", 2), "service_vs_fast_echo": m("ratio_fast", 2),
+                    "shipped_vs_fast_echo": m("ratio_shipped_fast", 2),
+                    "shipped_vs_echo": m("ratio_shipped_echo", 2)})
     return res
 
 
@@ -613,5 +836,5 @@ def bench_serve_pso(seconds: float = 20.0, quick: bool = False) -> dict[str, Any
     if res.get("stf_serve_p99_us") and res.get("stf_pso_serve_p99_us"):
         res["stf_pso_serve_p99_vs_stf"] = round(res["stf_pso_serve_p99_us"] / res["stf_serve_p99_us"], 2)
     res["stf_pso_serve_seconds"] = seconds
-    res["loadavg"] = [round(load0, 2), round(os.getloadavg()[0], 2)]
+    res["stf_pso_serve_loadavg"] = [round(load0, 2), round(os.getloadavg()[0], 2)]  # keys are unique per run
     return res

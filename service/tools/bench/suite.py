@@ -7,6 +7,12 @@ the targets, and with `--json` prints one JSON object whose keys are stable (out
 read them). The machines are shared and noisy: every figure is a median of repeats, and the
 comparisons (fast codec vs cantools, kernel vs numpy/filterpy EKF, service vs bare echo) are
 ratios measured in the same run.
+
+Two parts reporting the same key is an error (`DuplicateFigure`), never a silent first-wins.
+The SocketCAN figures come from the vcan tier (tests/vcan/test_vcan_bench.py, in the VM where
+the kernel has no CAN), which writes them to a JSON file (`vcan_json_path()`); `fluxtrack bench`
+merges that file when it is present (`vcan_bench_file` names it, `vcan_loadavg` its load), under
+the same no-duplicates rule.
 """
 
 from __future__ import annotations
@@ -14,9 +20,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 # (key, target, "max" = at most / "min" = at least, unit, what)
@@ -28,14 +36,22 @@ TARGETS: list[tuple[str, float, str, str, str]] = [
     ("ekf_pmsm_step_us", 2.0, "max", "us", "one PMSM EKF step from Python"),
     ("replay_samples_per_s", 1e6, "min", "1/s", "batch replay, kernel only"),
     ("pso_round_s", 0.5, "max", "s", "one PSO round, 50 x 200 on a 1000-sample window"),
-    ("service_samples_per_s", 8000.0, "min", "1/s", "service, classic frame per sample, STF"),
+    ("service_samples_per_s", 8000.0, "min", "1/s", "service minimal (STF, no zenoh), udp_multicast"),
+    ("service_shipped_samples_per_s", 10000.0, "min", "1/s",
+     "service shipped (stf-pso, health, zenoh, ENCODER + SAMPLE), udp_multicast"),
     ("service_fd_samples_per_s", 20000.0, "min", "1/s", "service, FD batches"),
     ("service_latency_p99_us", 1000.0, "max", "us", "input frame -> EST_STATE, p99 at 1 kHz"),
-    ("throughput_vs_echo", 0.5, "min", "x", "service vs bare python-can echo"),
+    ("throughput_vs_echo", 0.5, "min", "x", "service minimal vs python-can's bare echo, udp_multicast"),
+    ("roundtrip_p99_10khz_us", 1000.0, "max", "us", "shipped at 10 kHz, feeder round trip p99 (quiet machine)"),
+    ("vcan_service_vs_python_can_echo", 0.5, "min", "x", "service minimal vs python-can's bare echo, socketcan"),
     ("zenoh_overhead_pct", 10.0, "max", "%", "zenoh publishing added to the per-sample cost"),
     ("foxglove_bridge_cpu_16_drives_pct", 5.0, "max", "%", "fluxtrack foxglove: 16 drives at 100 Hz, CPU of one core"),
     ("stf_pso_serve_done_vs_due", 0.95, "min", "x", "serve at 10 kHz, 20 s: PSO rounds done / due"),
     ("stf_pso_serve_p99_vs_stf", 1.5, "max", "x", "serve at 10 kHz: loop p99 latency, stf-pso / stf"),
+    ("vcan_service_vs_fast_echo", 0.0, "min", "x", "service minimal vs the fast-path echo, socketcan (reported)"),
+    ("overload_5x_accounted", 0.99, "min", "x", "5x flood: (processed + lost + shed) / sent"),
+    ("overload_5x_published_age_max_us", 500.0, "max", "us", "5x flood: oldest estimate published (max_age 5 T_s)"),
+    ("overload_5x_recover_ms", 100.0, "max", "ms", "after the 5x flood: first valid EST_LOAD"),
 ]
 
 
@@ -82,7 +98,7 @@ def _service(quick: bool) -> dict[str, Any]:
     from fluxtrack.tools.bench.service import bench_service
 
     if quick:
-        return bench_service(n=4000, repeats=1, latency_samples=1000)
+        return bench_service(n=4000, repeats=1, latency_samples=1000, latency_10khz_samples=2000)
     return bench_service()
 
 
@@ -103,6 +119,7 @@ PARTS: list[Part] = [
     Part("zenoh", lambda quick: {}, "zenoh publishing cost (needs the service figure)"),
     Part("foxglove", lambda quick: __import__("fluxtrack.tools.bench.foxglove", fromlist=["bench_foxglove"]).bench_foxglove(
         seconds=3.0 if quick else 10.0), "fluxtrack foxglove: CPU with 16 drives at 100 Hz and a subscribed client"),
+    Part("overload", lambda quick: {}, "floods at 2x and 5x the service's capacity (needs the service figure)"),
     Part("hardening", lambda quick: __import__("fluxtrack.tools.bench.hardening", fromlist=["bench_guard"]).bench_guard(
         n=5000 if quick else 20000, repeats=5 if quick else 9), "per-sample cost of BusGuard (+ health monitor) vs bare"),
 ]
@@ -124,17 +141,56 @@ def run_all(only: set[str] | None, quick: bool, progress: bool) -> dict[str, Any
         t0 = time.perf_counter()
         if progress:
             print(f"bench: {part.name:8s} {part.what} ...", file=sys.stderr, flush=True)
-        if part.name == "zenoh":
+        if part.name == "overload":
+            from fluxtrack.tools.bench.overload import bench_overload
+
+            rate = figures.get("service_samples_per_s")
+            result = bench_overload(rate if isinstance(rate, (int, float)) and rate > 0 else 10000.0,
+                                    duration_s=2.0 if quick else 10.0)
+        elif part.name == "zenoh":
             rate = figures.get("service_samples_per_s")
             baseline = 1e6 / rate if isinstance(rate, (int, float)) and rate > 0 else None
             result = _zenoh(quick, baseline)
         else:
             result = part.run(quick)
-        for key, value in result.items():
-            figures.setdefault(key, value)
+        merge(figures, result, part.name)
         elapsed[part.name] = round(time.perf_counter() - t0, 2)
+    vcan = vcan_json_path()
+    if vcan.is_file():
+        data = json.loads(vcan.read_text())
+        merge(figures, {k: v for k, v in data.items()}, f"vcan tier ({vcan})")
+        figures["vcan_bench_file"] = str(vcan)
     figures["bench_parts_s"] = elapsed
     return figures
+
+
+class DuplicateFigure(RuntimeError):
+    pass
+
+
+def merge(figures: dict[str, Any], result: dict[str, Any], source: str) -> None:
+    """Add a part's figures; a key another part already reported is an error."""
+    clash = sorted(set(result) & set(figures))
+    if clash:
+        raise DuplicateFigure(f"bench: {source} reports {', '.join(clash)} already reported by another part")
+    figures.update(result)
+    for k in result:
+        _SOURCE[k] = source
+
+
+_SOURCE: dict[str, str] = {}
+
+
+def vcan_json_path() -> Path:
+    """Where the vcan tier writes its figures: $FLUXTRACK_VCAN_BENCH_JSON, else the VM's
+    read-write share (<cache>/rw/vcan-bench.json, the same path in the guest and on the host)."""
+    env = os.environ.get("FLUXTRACK_VCAN_BENCH_JSON")
+    if env:
+        return Path(env)
+    rundir = os.environ.get("FLUXTRACK_VM_RUNDIR")  # in the guest: <cache>/rw/runs/<id>
+    if rundir:
+        return Path(rundir).parent.parent / "vcan-bench.json"
+    return Path(os.environ.get("FLUXTRACK_VM_CACHE") or "/var/cache/fluxtrack/vcan-vm") / "rw" / "vcan-bench.json"
 
 
 def _fmt(value: Any) -> str:
