@@ -92,6 +92,9 @@ class SupervisionConfig:
     latency_window: size of the latency ring (samples); converge_cycles: an estimator still
     CONVERGING after this many samples is published DEGRADED (its estimates withheld), and after
     twice as many it is reset (a filter that settled on a wrong solution gets a fresh start);
+    max_age_cycles: realtime mode only -- a sample older than this (kernel receive time -> now)
+    when the loop gets to it is shed (a backlog: skipped, counted, bridged to the newest), and no
+    estimate older than this is published as valid;
     health: the estimator health monitor's settings (`[supervision.health]`, times in s), None
     when `enabled = false`."""
 
@@ -101,6 +104,7 @@ class SupervisionConfig:
     late_cycles: int = 10
     latency_window: int = 4096
     converge_cycles: int = 5000
+    max_age_cycles: int = 5
     health: HealthConfig | None = field(default_factory=HealthConfig)
 
 
@@ -191,6 +195,8 @@ SUPERVISION = Table("supervision", (
     Key("late_cycles", "int", 10, "processed later than this after reception: late", unit="T_s", ge=1),
     Key("latency_window", "int", 4096, "latency percentiles over the last N samples", ge=16, le=1 << 20),
     Key("converge_cycles", "int", 5000, "CONVERGING longer than this: degraded; twice: reset", unit="T_s", ge=1),
+    Key("max_age_cycles", "int", 5, "realtime mode: older samples are shed, no older estimate published valid",
+        unit="T_s", ge=1),
     Key("health", "table", {}, "the estimator health monitor ([supervision.health])"),
 ))
 HEALTH = Table("supervision.health", (

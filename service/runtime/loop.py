@@ -98,6 +98,8 @@ class Service:
         self.io = service_guard(self, lambda b: frame_io(b, self._ignore, self.service_counters,
                                                          want_msg=self.recorder is not None, kernel_filter=True),
                                 kwargs if self._own_bus else None, reopen if self._own_bus else None)
+        for d in self.drives:  # kernel receive times: realtime loss and age checks can trust t_rx
+            d.sup.kernel_clock = bool(self.io.fast)
         if self._make_publishers and cfg.zenoh.enabled:
             from fluxtrack.runtime.publish.zenoh_pub import ZenohPublisher
 
@@ -274,6 +276,7 @@ class Service:
             s = d.status(now)
             drives[str(d.id)] = {"state": s.state, "algorithm": s.algorithm, "counters": s.counters,
                                  "latency_us": s.latency_us, "rates": s.rates, "health": s.extra.get("health")}
+            drives[str(d.id)]["published_age_max_us"] = d.sup.published_age_max_us
             if hasattr(d.est, "tracker_status"):  # stf-pso: its rounds (run, rejected, ...)
                 drives[str(d.id)]["pso"] = d.est.tracker_status
         zpub: dict[str, int] = {}

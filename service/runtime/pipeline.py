@@ -193,6 +193,14 @@ class DrivePipe:
         sup.decoded += 1
         lost = r[3]
         disc = r[4] is self._INITIAL and self.seq >= 0
+        if sup.realtime:
+            lost = sup.resolve_gap(lost, t_rx, self.svc.service_counters.get("rx_overflows", 0))
+            if sup.is_stale(t_rx, time.time()):  # a backlog: skip to the newest samples
+                self.seq += 1 + lost
+                if not sup.pending_shed:  # EST_LOAD says degraded once per shed run: shedding
+                    self.send_load(shed=True)  # must cost far less than a step
+                sup.on_shed(lost, t_rx)
+                return
         self.seq += 1 + lost
         self.sample_counter = r[2]  # EST_STATE / EST_LOAD name the sample they answer
         i_s_ab, u_s_ab = self.convert(r[1])
@@ -359,6 +367,7 @@ class DrivePipe:
         self.u_dc = vals.get("U_DC")
         # lockstep: the ECU waits for our reply, wall-time silence is no gap (supervision.py)
         self.sup.lockstep = vals.get("MODE") == _MODE_LOCKSTEP
+        self.sup.realtime = not self.sup.lockstep  # the ECU samples on its own clock
         T_s = vals.get("T_S")
         if T_s and abs(T_s - self.T_s) > 0.01 * self.T_s and not getattr(self, "_warned_T_s", False):
             self._warned_T_s = True
@@ -408,10 +417,14 @@ class DrivePipe:
         self.last = e
         return e
 
-    def send_load(self) -> None:
+    def send_load(self, shed: bool = False) -> None:
         """EST_LOAD of the newest processed sample: STATE = its published state (FAULT when it
-        gave no estimate), TAU_L / TAU_M only while that state is converging or valid (else 0)."""
+        gave no estimate), TAU_L / TAU_M only while that state is converging or valid (else 0);
+        shed (a stale sample skipped, or an estimate withheld as too old): DEGRADED, no torques."""
         if self.enc_load is None or not self.svc.load_out:
+            return
+        if shed:
+            self.svc.send(self.id_load, self.enc_load.encode(int(EstimatorState.DEGRADED), 0.0, 0.0), False)
             return
         e = self.last
         if e is None or e.seq != self.seq:
@@ -440,6 +453,14 @@ class DrivePipe:
         self._dec = 0
         svc = self.svc
         sup = self.sup
+        now = time.time()
+        if sup.realtime and may_publish_on_can(e.state) and sup.is_stale(t_rx, now):
+            # ready only after max_age: never out as current (a drive may close its loop on it)
+            sup.stale_withheld += 1
+            sup.suppressed += 1
+            sup.state = EstimatorState.DEGRADED
+            self.send_load(shed=True)
+            return
         if may_publish_on_can(e.state):
             if svc.can_out:
                 pa, pb = e.psi_r_ab
@@ -455,6 +476,8 @@ class DrivePipe:
         sup.latency.add(dt)
         if dt > sup.late_s:
             sup.late += 1
+        if may_publish_on_can(e.state) and (now - t_rx) * 1e6 > sup.published_age_max_us:
+            sup.published_age_max_us = int((now - t_rx) * 1e6)  # its age when the decision to send it fell
 
     def publish_batch(self, rows: list[Estimate], t_rx: float) -> None:
         sup = self.sup
@@ -489,6 +512,8 @@ class DrivePipe:
         sup.latency.add(dt)
         if dt > sup.late_s:
             sup.late += 1
+        if ok and dt * 1e6 > sup.published_age_max_us:
+            sup.published_age_max_us = int(dt * 1e6)
 
     def _send_fd(self, run: list[Estimate]) -> None:
         data = self.enc_state_fd.encode_batch(run[0].seq, [(e.w_M, e.theta_e, _hypot(*e.psi_r_ab)) for e in run])

@@ -22,6 +22,22 @@ reset suppresses the replies, and the ECU waits again: a livelock). Gaps are the
 sample counter / SEQ only, and `tick` does not report silence. Realtime and unknown modes keep
 the wall-time supervision: that is what protects a real drive.
 
+Realtime mode (DRIVE_STATUS seen with any MODE but lockstep: the ECU samples on its own clock),
+on a bus whose receive times are the kernel's (`kernel_clock`: the SocketCAN and udp_multicast
+fast paths; a replayed log's timestamps are another clock):
+- loss beyond the 4-bit counter: when the kernel reports dropped frames (SO_RXQ_OVFL, counted
+  in rx_overflows), the kernel receive time since the previous frame against T_s says how many
+  samples are missing; of the counts the counter allows (gap + 16 k, at most what was dropped)
+  the one nearest to it is taken (`resolve_gap`), so a burst of 16 or more lost frames is
+  counted, not aliased to a small gap;
+- overload: a sample older than max_age_cycles T_s when the loop gets to it is shed (`on_shed`:
+  counted in `samples_shed`, not stepped, EST_STATE withheld, EST_LOAD says degraded -- once
+  per run of shed samples, so that shedding costs a fraction of a step); the next
+  fresh sample bridges the whole gap as any gap (coast up to coast_cycles, else degraded for
+  recover_samples), so the service skips to the newest samples instead of working through a
+  backlog; an estimate that is older than max_age when it is ready is withheld too
+  (`stale_withheld`). sent = samples + samples_lost + samples_shed.
+
 Latency (frame reception -> EST_STATE sent) goes into a fixed ring (no allocation per sample);
 percentiles are computed only when a status is built.
 """
@@ -71,7 +87,8 @@ class DriveSupervisor:
 
     COUNTERS = ("frames_in", "decoded", "samples", "samples_lost", "coasted", "published",
                 "suppressed", "nonfinite", "late", "resets", "commands", "commands_rejected",
-                "unknown_id", "foreign_drive", "discontinuities", "stuck_converging")
+                "unknown_id", "foreign_drive", "discontinuities", "stuck_converging", "samples_shed",
+                "stale_withheld", "aliased_gaps")
 
     def __init__(self, drive_id: int, T_s: float, settings: SupervisionConfig) -> None:
         self.drive_id = drive_id
@@ -90,6 +107,14 @@ class DriveSupervisor:
         self.coasted = self.published = self.suppressed = self.nonfinite = self.late = 0
         self.resets = self.commands = self.commands_rejected = 0
         self.unknown_id = self.foreign_drive = self.discontinuities = 0
+        self.samples_shed = self.stale_withheld = self.aliased_gaps = 0
+        self.published_age_max_us = 0       # oldest estimate published (reception -> EST_STATE sent);
+                                            # a timing, not a counter: in the summary only
+        self.realtime = False               # DRIVE_STATUS.MODE known and not lockstep
+        self.kernel_clock = False           # t_rx are kernel receive times (a fast path), not a log's
+        self.max_age_s = settings.max_age_cycles * T_s
+        self.pending_shed = 0               # shed samples not yet bridged by a processed one
+        self._drops_seen = 0                # the kernel drop count (rx_overflows) at the last sample
         self.rejected: dict[str, int] = {}
         self.last_detail = ""
         self.hold = 0                       # samples still to be flagged DEGRADED
@@ -116,6 +141,37 @@ class DriveSupervisor:
         return sum(r.get(k, 0) for k in ("BAD_CRC", "REPEATED", "WRONG_SEQUENCE", "BAD_LENGTH"))
 
     # ---- samples -----------------------------------------------------------------------------
+    def resolve_gap(self, gap: int, t_rx: float, drops: int, modulus: int = 16) -> int:
+        """Realtime mode: the missing samples before one received at t_rx, from its counter gap
+        (known modulo `modulus`), the kernel's drop count (`drops`: rx_overflows so far, the
+        evidence that frames were lost at all) and the receive-time gap (n T_s since the previous
+        frame: n - 1 missing): with new drops, the count the counter allows nearest to the
+        time's, at most what was dropped. Without new drops the counter is taken as it is -- a
+        sender's jitter (bursts of a USB adapter, a loaded host) is never counted as loss."""
+        new = drops - self._drops_seen
+        self._drops_seen = drops
+        if new <= gap:
+            return gap
+        silence = t_rx - self.last_rx
+        if not self.had_sample or silence <= 0.0 or not self.kernel_clock or self.lockstep:
+            return gap
+        k = min(round((silence / self.T_s - 1.0 - gap) / modulus), (new - gap) // modulus)
+        if k <= 0:
+            return gap
+        self.aliased_gaps += 1
+        return gap + modulus * k
+
+    def is_stale(self, t_rx: float, now: float) -> bool:
+        return self.realtime and self.kernel_clock and not self.lockstep and now - t_rx > self.max_age_s
+
+    def on_shed(self, gap: int, t_rx: float) -> None:
+        """A received sample skipped as stale (after `gap` missing ones): counted, bridged later."""
+        self.samples_lost += gap
+        self.samples_shed += 1
+        self.pending_shed += gap + 1
+        self.last_rx = t_rx
+        self.state = EstimatorState.DEGRADED
+
     def on_sample(self, gap: int, discontinuity: bool, t_rx: float) -> int:
         """A good sample arrived after `gap` missing ones (from its counter); `discontinuity`: the
         counter lost track (resynchronised), the gap length is unknown; t_rx: its reception time
@@ -133,11 +189,14 @@ class DriveSupervisor:
         if not self.had_sample:
             self.had_sample = True
             return STEP
+        if gap > 0:
+            self.samples_lost += gap
+        if self.pending_shed:  # received but shed: bridged here with the missing ones
+            gap += self.pending_shed
+            self.pending_shed = 0
         if gap <= 0 and not discontinuity:
             if silence < self.fault_s:
                 return STEP
-        if gap > 0:
-            self.samples_lost += gap
         if discontinuity:
             self.discontinuities += 1
         if silence >= self.fault_s or gap >= self.settings.fault_cycles:

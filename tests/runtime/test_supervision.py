@@ -117,3 +117,62 @@ def test_stuck_converging_is_withheld_then_reset():
     assert sup.publish_state(S.VALID) == S.VALID
     for _ in range(40):
         assert sup.publish_state(S.CONVERGING) == S.CONVERGING
+
+
+def _rt(t0=100.0, kernel_clock=True):
+    sup = DriveSupervisor(0, T_s, SupervisionConfig(coast_cycles=10, fault_cycles=1000, recover_samples=5,
+                                                    max_age_cycles=5))
+    sup.realtime, sup.kernel_clock = True, kernel_clock
+    assert sup.on_sample(0, False, t0) == STEP
+    return sup
+
+
+def test_realtime_loss_beyond_the_4_bit_counter_is_resolved_when_the_kernel_dropped_frames():
+    """A burst of 37 dropped frames (the kernel reports 40 drops, SO_RXQ_OVFL): the counter says
+    5 (37 mod 16), the kernel receive time 38 T_s; the count the counter allows nearest to the
+    time's, at most what was dropped, is 37. Jitter of a few periods does not change it. Without
+    new kernel drops a long silence is a sender's jitter, never loss; without kernel receive
+    times (a replay) or in lockstep the counter is all there is."""
+    def case(gap, dt, drops, **kw):
+        sup = _rt(**{k: v for k, v in kw.items() if k == "kernel_clock"})
+        sup.lockstep = kw.get("lockstep", False)
+        return sup.resolve_gap(gap, 100.0 + dt * T_s, drops)
+
+    assert case(37 % 16, 38, 40) == 37
+    assert case(37 % 16, 38 + 5, 40) == 37   # late by 5 periods
+    assert case(37 % 16, 38 - 6, 40) == 37   # early by 6
+    assert case(37 % 16, 38, 30) == 21       # no more than the kernel dropped
+    assert case(37 % 16, 38, 0) == 5         # no drops: the counter
+    assert case(0, 17.5, 0) == 0             # a 1.6 ms burst gap of a USB adapter: no loss
+    assert case(3, 0.2, 50) == 3             # frames faster than T_s: time says nothing more
+    assert case(5, 38, 40, kernel_clock=False) == 5
+    assert case(5, 38, 40, lockstep=True) == 5
+    sup = _rt()
+    assert sup.resolve_gap(5, 100.0 + 38 * T_s, 40) == 37
+    assert sup.resolve_gap(0, 100.0 + 38 * T_s + 17 * T_s, 40) == 0  # the same drops, seen already
+
+
+def test_stale_samples_are_shed_counted_and_bridged_by_the_next_fresh_one():
+    sup = _rt()
+    t = 100.0
+    assert not sup.is_stale(t, t + 4.9 * T_s) and sup.is_stale(t, t + 5.1 * T_s)
+    # 30 stale samples (2 of them after a lost one), then a fresh one with one more lost
+    for k in range(30):
+        sup.on_shed(1 if k in (3, 17) else 0, t + (k + 1) * T_s)
+    assert sup.samples_shed == 30 and sup.samples_lost == 2 and sup.current_state is S.DEGRADED
+    act = sup.on_sample(1, False, t + 34 * T_s)
+    # bridged as one gap of 33 samples (> coast_cycles): degraded for recover_samples
+    assert act == STEP and sup.samples_lost == 3 and sup.samples_shed == 30
+    assert [sup.publish_state(S.VALID) for _ in range(6)] == [S.DEGRADED] * 5 + [S.VALID]
+    assert sup.samples == 2  # the shed ones were never stepped: sent = samples + lost + shed
+    assert sup.samples + sup.samples_lost + sup.samples_shed == 1 + 1 + 30 + 3
+    # a short shed run is coasted over, as any short gap
+    sup.on_shed(0, t + 35 * T_s)
+    assert sup.on_sample(0, False, t + 36 * T_s) == COAST and sup.coasted == 1
+
+
+def test_age_is_judged_only_in_realtime_mode_on_kernel_receive_times():
+    for realtime, kernel, lockstep in ((False, True, False), (True, False, False), (True, True, True)):
+        sup = _rt(kernel_clock=kernel)
+        sup.realtime, sup.lockstep = realtime, lockstep
+        assert not sup.is_stale(100.0, 200.0)
