@@ -565,7 +565,8 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
                     lost += c["samples_lost"] + c["rejected"] + (n_s - done)
                     why = run_counts(n_s, done, c["samples_lost"], c["rejected"])
                     if shipped:
-                        pso_rounds.append(int((d.get("pso") or {}).get("rounds", -1)))
+                        pso = d.get("pso") or {}
+                        pso_rounds.append(int(pso.get("rounds_done", pso.get("rounds", -1))))
                     put(f"cpu_{key}", (c1 - c0) / n_s * 1e6)
                     if key == "minimal":
                         put("cpu_feed", (f1 - f0) / n_s * 1e6)
