@@ -286,6 +286,7 @@ class Service:
                 zpub.update({str(k): v for k, v in by_drive().items()})
         return {"drives": drives, "service": dict(self.service_counters), "zenoh_published": zpub,
                 "recorded": self.recorder.written if self.recorder is not None else None,
+                "record_dropped": getattr(self.recorder, "dropped", 0) if self.recorder is not None else None,
                 "duration_s": round((self.stopped or time.time()) - self.started, 3)}
 
     def close(self) -> None:

@@ -2,16 +2,23 @@
 
 The format follows the file suffix (python-can's `can.Logger`): .asc, .blf, .log (candump),
 .csv, .trc (all replayable); .txt is python-can's print-only text (`can.Printer`), which no
-reader parses: `fluxtrack replay` refuses it. The loop only appends the received `can.Message` to a list (no formatting on
-the hot path); the list is written out every `flush_every` frames and at every status tick, and
-the file is flushed to the OS each time, so a SIGTERM (which ends the loop normally) loses
-nothing already received, and a hard kill loses at most the last batch. BLF compresses whole
-containers: it is complete only after `close()`.
+reader parses: `fluxtrack replay` refuses it.
+
+The loop thread only appends the received `can.Message` to a bounded queue (`add`: no
+formatting, no I/O, never blocks); a writer thread formats and writes what is queued every
+`interval_s` (and when `flush()` asks, at every status tick) and flushes the file to the OS each
+time, so a SIGTERM (which ends the loop normally and calls `close()`) loses nothing received,
+and a hard kill loses at most the last interval. A full queue (the writer more than
+`max_pending` frames behind) drops the new frame and counts it (`dropped`): the loop is never
+held up by the disk. BLF compresses whole containers: it is complete only after `close()`. (`.mcap`:
+`McapRecorder` below, formatted at its flushes.)
 """
 
 from __future__ import annotations
 
+import collections
 import os
+import threading
 from pathlib import Path
 
 import can
@@ -24,43 +31,76 @@ from fluxtrack.runtime.publish.base import Publisher, StatusSnapshot
 class Recorder:
     """Append-only recording of received frames; `close()` writes the rest and closes the file."""
 
-    def __init__(self, path: str | Path, flush_every: int = 256) -> None:
+    def __init__(self, path: str | Path, max_pending: int = 1 << 16, interval_s: float = 0.02) -> None:
         self.path = Path(path)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._writer = can.Logger(str(self.path))
         except (OSError, ValueError) as exc:
             raise ConfigError(f"log.record: cannot write {self.path}: {exc}") from None
-        self._pending: list[can.Message] = []
-        self.flush_every = flush_every
+        # deque append / popleft are atomic: the loop and the writer share it without a lock
+        self._q: collections.deque[can.Message] = collections.deque()
+        self.max_pending = max_pending
+        self.interval_s = interval_s
+        self.added = 0
+        self.dropped = 0  # frames not recorded because the queue was full
         self.written = 0
+        self.error: str | None = None  # the writer's first failure (it stops writing then)
+        self._wake = threading.Event()
+        self._stop = False
         self._closed = False
+        self._thread = threading.Thread(target=self._run, name="fluxtrack-recorder", daemon=True)
+        self._thread.start()
 
     def add(self, msg: can.Message) -> None:
-        """Hot path: keep a reference (python-can messages are not reused by the bus)."""
-        p = self._pending
-        p.append(msg)
-        if len(p) >= self.flush_every:
-            self.flush()
+        """Hot path (loop thread): keep a reference (python-can messages are not reused by the bus)."""
+        q = self._q
+        if len(q) >= self.max_pending:
+            self.dropped += 1
+            return
+        q.append(msg)
+        self.added += 1
 
     def flush(self) -> None:
-        """Write what is pending and push it to the OS."""
-        if self._closed:
-            return
-        w = self._writer
-        for m in self._pending:
-            w.on_message_received(m)
-        self.written += len(self._pending)
-        self._pending.clear()
-        f = getattr(w, "file", None)
-        if f is not None and hasattr(f, "flush") and not f.closed:
-            f.flush()  # to the OS: survives the process; fsync only at close (it costs ms)
+        """Ask the writer to write what is queued now (does not wait: the loop calls it)."""
+        self._wake.set()
+
+    def _write_pending(self) -> None:
+        q, w = self._q, self._writer
+        n = 0
+        while q:
+            w.on_message_received(q.popleft())
+            n += 1
+        if n:
+            self.written += n
+            f = getattr(w, "file", None)
+            if f is not None and hasattr(f, "flush") and not f.closed:
+                f.flush()  # to the OS: survives the process; fsync only at close (it costs ms)
+
+    def _run(self) -> None:
+        while True:
+            self._wake.wait(self.interval_s)
+            self._wake.clear()
+            stop = self._stop
+            try:
+                self._write_pending()
+            except Exception as exc:  # a full disk: keep the loop alive, say so at close
+                self.error = f"{type(exc).__name__}: {exc}"
+                self._q.clear()
+                return
+            if stop:
+                return
 
     def close(self) -> None:
+        """Write everything queued (in order), fsync and close the file; idempotent."""
         if self._closed:
             return
-        self.flush()
         self._closed = True
+        self._stop = True
+        self._wake.set()
+        self._thread.join()
+        if self.error is None and self._q:  # the writer stopped before the last frames came
+            self._write_pending()
         f = getattr(self._writer, "file", None)
         try:
             if f is not None and not f.closed:
@@ -68,6 +108,8 @@ class Recorder:
         except (OSError, ValueError, AttributeError):
             pass
         self._writer.stop()
+        if self.error is not None:
+            raise OSError(f"recording {self.path}: {self.error}")
 
 
 class McapRecorder(Publisher):

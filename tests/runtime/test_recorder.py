@@ -62,5 +62,6 @@ def test_sigterm_mid_run_loses_nothing_recorded(netns_bus, kit, im_trajectory, t
     assert counted["frames_in"] == len(samples) == n
     assert counted["samples"] == n and counted["samples_lost"] == 0
     assert s["recorded"] == len(recorded)
-    assert bytes(samples[-1].data) == frames[-1][1]
+    assert [bytes(m.data) for m in samples] == [data for _, data in frames]  # every one, in order
+    assert s["record_dropped"] == 0
     assert "event=stopped" in err

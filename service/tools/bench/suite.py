@@ -120,6 +120,8 @@ PARTS: list[Part] = [
     Part("foxglove", lambda quick: __import__("fluxtrack.tools.bench.foxglove", fromlist=["bench_foxglove"]).bench_foxglove(
         seconds=3.0 if quick else 10.0), "fluxtrack foxglove: CPU with 16 drives at 100 Hz and a subscribed client"),
     Part("overload", lambda quick: {}, "floods at 2x and 5x the service's capacity (needs the service figure)"),
+    Part("record", lambda quick: __import__("fluxtrack.tools.bench.record", fromlist=["bench_record"]).bench_record(
+        n=3000 if quick else 8000, repeats=3 if quick else 5), "the loop's per-frame p99 with the CAN recording on vs off"),
     Part("hardening", lambda quick: __import__("fluxtrack.tools.bench.hardening", fromlist=["bench_guard"]).bench_guard(
         n=5000 if quick else 20000, repeats=5 if quick else 9), "per-sample cost of BusGuard (+ health monitor) vs bare"),
 ]
