@@ -3,6 +3,8 @@
 #   ./run.sh demo [ARGS]   closed-loop HIL demo (sim ECU + estimator service), no hardware needed
 #   ./run.sh test [ARGS]   the whole test suite: host tiers, then the SocketCAN (vcan) tier
 # Creates ./.venv on first use (installs python3-venv through apt when it is missing and we are root).
+# `test` as root also installs the vcan tier's QEMU VM (deploy/vcan-vm/install-deps.sh) when the
+# kernel has no vcan and the VM is missing; without root it says what to run.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 cd "$here"
@@ -41,6 +43,8 @@ case "$cmd" in
     ;;
   test)
     ensure_venv
+    # as root, install the vcan tier's VM when neither vcan0 nor the VM is there (like python3-venv)
+    export FLUXTRACK_INSTALL_VCAN_DEPS="${FLUXTRACK_INSTALL_VCAN_DEPS:-1}"
     exec "$venv/bin/python" tests/run_tiers.py "$@"
     ;;
   *)
