@@ -169,17 +169,23 @@ def test_im_correct_parameters_no_alarm():
     assert r.alarms == 0 and r.final == "OK" and r.wrong_valid == 0
 
 
-@pytest.mark.parametrize("change,within", [({"n_p": 3}, 0.3), ({"J": 3.0}, 0.3)])
-def test_im_wrong_parameters_detected(change, within):
-    r = _case("wrong", "im-stf-paper", "stf", "sensored", change, 0.6) if "J" in change else \
-        _case("wrong", "im-load-step", "stf", "sensored", change, 1.0)
-    if "J" in change and r.t_wrong is None:
-        # the 6-state filter's load-torque state absorbs a wrong J here: the estimate never goes
-        # wrong, so there is nothing to detect -- and nothing wrong may have been published
-        assert r.wrong_valid == 0 and r.alarms == 0
-        return
+def test_im_wrong_pole_pairs_detected():
+    r = _case("wrong", "im-load-step", "stf", "sensored", {"n_p": 3}, 1.0)
     assert r.t_wrong is not None and r.t_alarm is not None
-    assert r.t_alarm - r.t_wrong < within
+    assert r.t_alarm - r.t_wrong < 0.3
+    assert r.final in ("DEGRADED", "FALLBACK", "FAULT")
+
+
+def test_im_wrong_inertia_is_absorbed_and_raises_no_alarm():
+    """J x3 in the filter: the 6-state filter's load-torque state absorbs the inertia error
+    ((J_true - J_model) dw/dt appears as load), so the speed estimate stays right (measured:
+    also for J x0.03 .. x30) and there is nothing to detect. Asserted as such, not branched on:
+    the estimate going wrong, or any alarm on a right estimate, fails."""
+    r = _case("wrong", "im-stf-paper", "stf", "sensored", {"J": 3.0}, 0.6)
+    assert r.t_wrong is None  # the estimate stays within the health speed tolerance throughout
+    assert r.alarms == 0 and r.final == "OK" and r.wrong_valid == 0
+    right = _case("ok", "im-stf-paper", "stf", "sensored", {}, 0.6)
+    assert abs(r.valid - right.valid) < 0.05  # VALID as long as with the right J
 
 
 def test_fallback_switches_algorithm_in_the_loop():
