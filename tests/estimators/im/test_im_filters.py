@@ -14,6 +14,7 @@ from fluxtrack.estimators.im.tuning import default_im_tuning, with_changes
 from fluxtrack.core.errors import ConfigError
 from fluxtrack.sim_ecu.drive import run
 from fluxtrack.sim_ecu.scenario import load_scenario
+from reference_stf import ReferenceImStf
 
 
 @pytest.fixture(scope="module")
@@ -50,15 +51,60 @@ def test_default_for_induction_machines_is_stf_pso_and_holds_without_an_encoder(
         est.close()
 
 
+def _reference_run(ref, traj, n, gate_states, start=0):
+    """Run ReferenceImStf over samples start..start+n; fading allowed at sample k when the
+    filter had converged after k-1 (`gate_states`: the published states, VALID or DEGRADED)."""
+    xs, lam = np.empty((n, ref.nx)), np.empty(n)
+    for j in range(n):
+        k = start + j
+        prev = gate_states[j - 1] if j > 0 else gate_states[-1] if start else int(EstimatorState.INIT)
+        xs[j] = ref.step(traj.i_s_ab[k], traj.u_s_ab[k], fade_allowed=prev >= int(EstimatorState.VALID))
+        lam[j] = ref.lam
+    return xs, lam
+
+
 def test_stf_with_lambda_one_is_the_ekf(traj):
+    """STF(lambda = 1) and the EKF against the independent numpy filter with lambda held at 1
+    (the plain EKF), 4000 plant samples; and the kernel's two paths are the same bits."""
     pr, T_s = traj.scenario.params, traj.T_s
     tun = default_im_tuning(pr, T_s)
-    b = _batch(traj, 10000)
+    n = 4000
+    b = _batch(traj, n)
     ekf = ImEkf(pr, T_s, tun).run_batch(b)
     stf1 = ImStf(pr, T_s, with_changes(tun, lam_max=1.0)).run_batch(b)
+    xs, lam = _reference_run(ReferenceImStf(pr, T_s, with_changes(tun, lam_max=1.0)), traj, n, stf1.state)
+    assert np.all(lam == 1.0) and np.all(stf1.lam == 1.0) and np.all(ekf.lam == 1.0)
+    np.testing.assert_allclose(stf1.w_m, xs[:, 4], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(stf1.psi_r_ab, xs[:, 2:4], rtol=1e-9, atol=1e-12)
     np.testing.assert_array_equal(ekf.w_m, stf1.w_m)
     np.testing.assert_array_equal(ekf.psi_r_ab, stf1.psi_r_ab)
-    assert np.all(ekf.lam == 1.0)
+
+
+def test_stf_fading_equals_the_reference_stf(traj):
+    """The compiled STF against the independent numpy STF through a fading episode: converge,
+    reverse the rotor-flux estimate (a jump the covariance does not explain), go on. Every
+    sample's speed, flux and fading factor agree, and the factor really left 1."""
+    pr, T_s = traj.scenario.params, traj.T_s
+    tun = default_im_tuning(pr, T_s)
+    n0, n1 = 5000, 1500
+    stf, ref = ImStf(pr, T_s, tun), ReferenceImStf(pr, T_s, tun)
+    first = stf.run_batch(_batch(traj, n0))
+    xs0, lam0 = _reference_run(ref, traj, n0, first.state)
+    stf.st[K.ST_X + 2:K.ST_X + 4] *= -1.0
+    ref.x[2:4] *= -1.0
+    rest = stf.run_batch(SampleBatch(t=traj.t[n0:n0 + n1], i_s_ab=traj.i_s_ab[n0:n0 + n1],
+                                     u_s_ab=traj.u_s_ab[n0:n0 + n1]))
+    gate = np.concatenate([rest.state, first.state[-1:]])  # [-1]: the state before sample n0
+    xs1, lam1 = _reference_run(ref, traj, n1, gate, start=n0)
+    lam = np.concatenate([first.lam, rest.lam])
+    lam_ref = np.concatenate([lam0, lam1])
+    xs = np.vstack([xs0, xs1])
+    # the STF path, not the EKF's: the jump fades (measured: two samples, lambda 9.7 and 4.0)
+    assert np.sum(lam_ref > 1.0) >= 2 and lam_ref.max() > 3.0
+    np.testing.assert_array_equal(lam > 1.0, lam_ref > 1.0)
+    np.testing.assert_allclose(lam, lam_ref, rtol=1e-7)
+    np.testing.assert_allclose(np.concatenate([first.w_m, rest.w_m]), xs[:, 4], rtol=1e-7, atol=1e-7)
+    np.testing.assert_allclose(np.vstack([first.psi_r_ab, rest.psi_r_ab]), xs[:, 2:4], rtol=1e-7, atol=1e-10)
 
 
 def test_stf_fades_on_a_jump_only_once_converged(traj):
