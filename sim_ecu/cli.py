@@ -61,8 +61,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"print decoded frames as they are sent (cyclic ones all, per-sample ones every {PRINT_EVERY}th)")
     parser.add_argument("--lockstep-timeout", type=float, default=1.0, metavar="S",
                         help="lockstep: longest wait for an estimate once they flow (default 1 s)")
-    parser.add_argument("--startup-wait", type=float, default=0.02, metavar="S",
-                        help="lockstep: wait per sample before the first estimate (estimator INIT; default 0.02 s)")
+    parser.add_argument("--ready-timeout", type=float, default=30.0, metavar="S",
+                        help="lockstep: longest wait for the service's first EST_STATUS before sample 0 (default 30 s)")
     parser.add_argument("--truth-out", metavar="FILE.csv", help="write the true trajectory (Trajectory.to_csv format)")
     parser.add_argument("--record-out", metavar="FILE.npz",
                         help="write the per-sample record (measurements, truth, received estimates, timing; see EcuRecord)")
@@ -104,7 +104,7 @@ def build(args: argparse.Namespace):
     _positive("--T-s", args.T_s)
     _positive("--duration", args.duration)
     _positive("--lockstep-timeout", args.lockstep_timeout)
-    _positive("--startup-wait", args.startup_wait)
+    _positive("--ready-timeout", args.ready_timeout)
     if args.T_s is not None:
         if args.T_s > 6.5e-3:
             raise ConfigError(f"--T-s {args.T_s} s is longer than DRIVE_STATUS.T_S can carry (6.5 ms)")
@@ -125,7 +125,7 @@ def build(args: argparse.Namespace):
     batch = args.batch if args.batch is not None else (5 if fd and args.clock != "lockstep" else 1)
     settings = EcuConfig(drive_id=args.drive, clock=args.clock, feedback=args.feedback,
                            compensation=args.compensation, fd=fd, batch=batch, truth=not args.no_truth,
-                           lockstep_timeout_s=args.lockstep_timeout, startup_wait_s=args.startup_wait,
+                           lockstep_timeout_s=args.lockstep_timeout, ready_timeout_s=args.ready_timeout,
                            record=bool(args.record_out or args.truth_out), progress_every=max(0, args.progress),
                            e2e_counter=args.e2e_counter)
     settings.validate()
@@ -240,4 +240,9 @@ def run(args: argparse.Namespace) -> int:
         else:
             with open(args.summary, "w", encoding="utf-8") as f:
                 f.write(text)
+    if summary.no_service:
+        print(f"sim-ecu: error: no EST_STATUS from drive {settings.drive_id}'s service within "
+              f"{settings.ready_timeout_s:g} s (--ready-timeout); lockstep sends nothing until the service "
+              f"is there: start `fluxtrack serve` on this bus", file=sys.stderr)
+        return 1
     return 0

@@ -34,16 +34,21 @@ Clocks (`EcuConfig.clock`):
   a deadline miss is a frame sent more than one frame period (N T_s) late. The schedule is
   absolute: a late frame is followed by the next ones at once (catch-up), never skipped.
   Classic CAN carries one sample per frame: use FD batching above ~5-8 kS/s.
-- lockstep: after sending sample k the ECU waits for the service's answer to sample k before it
-  actuates and sends k+1, so the closed loop is the offline runner's, whatever the speed of the
-  machines. The answer is the EST_LOAD that names sample k (SAMPLE_COUNTER, below): the service
+- lockstep: first the ECU waits for the service: nothing is sent until an E2E-valid EST_STATUS
+  of this drive has arrived (the service sends it every 100 ms from its loop, once its estimator
+  is built and warmed up and the bus is open), so start order never matters and sample 0 is
+  answered like every other. Then after sending sample k the ECU waits for the service's answer
+  to sample k before it actuates and sends k+1, so the closed loop is the offline runner's,
+  whatever the speed of the machines. The answer is the EST_LOAD that names sample k (SAMPLE_COUNTER, below): the service
   sends one for every processed sample whatever its state (EST_STATE only while converging/valid),
   so a healthy service answers every sample, also in INIT and after a reset. The feedback comes
   from EST_STATE (classic: matched by SAMPLE_COUNTER, it precedes k's EST_LOAD; EST_STATE_FD by
   SEQ) when one came for k, else the last one is held (before the first: the
-  start-up assumption). With a DBC without EST_LOAD, EST_STATE(_FD) is the answer. Bounded:
-  `lockstep_timeout_s` once answers flow (a timeout is counted, the last estimate held),
-  `startup_wait_s` per sample before the first answer. Lockstep needs batch = 1.
+  start-up assumption). With a DBC without EST_LOAD, EST_STATE(_FD) is the answer. Bounded
+  (they only catch a dead service or a lost frame, a healthy service always answers):
+  `ready_timeout_s` for the first EST_STATUS (then the run ends before sample 0, `no_service`),
+  `lockstep_timeout_s` per answer (a timeout is counted, the last estimate held). Lockstep
+  needs batch = 1.
   Matching: EST_STATE and EST_LOAD carry SAMPLE_COUNTER, the COUNTER of the DRIVE_SAMPLE they
   answer (FD: the low nibble of the sample number); a reply is attributed to the newest sample
   sent with that counter, so after a lost, corrupted, repeated or late frame (a stalled service
@@ -91,7 +96,7 @@ class EcuConfig:
 
     drive_id 0..15; clock fast|realtime|lockstep; feedback sensored|sensorless; compensation:
     tau_L feed-forward from the estimator; fd: CAN FD bus (DRIVE_SAMPLE_FD); batch: rows per FD
-    frame (1..7, 1 on classic); truth: send SIM_TRUTH; lockstep_timeout_s / startup_wait_s: see
+    frame (1..7, 1 on classic); truth: send SIM_TRUTH; lockstep_timeout_s / ready_timeout_s: see
     the module doc; stale_s: sensorless, no estimate for this long -> DRIVE_STATUS.FAULT =
     estimate_lost; record: keep per-sample arrays (`SimEcu.record`); progress_every: call the
     progress callback every this many samples; e2e_counter: the E2E alive-counter rule, "p01"
@@ -106,7 +111,7 @@ class EcuConfig:
     batch: int = 1
     truth: bool = True
     lockstep_timeout_s: float = 1.0
-    startup_wait_s: float = 0.02
+    ready_timeout_s: float = 30.0
     stale_s: float = 0.1
     record: bool = False
     progress_every: int = 0
@@ -135,7 +140,7 @@ class EcuConfig:
             raise ConfigError("batch > 1 needs a CAN FD bus (--fd): classic CAN carries one sample per frame")
         if self.batch > 1 and self.clock == "lockstep":
             raise ConfigError("lockstep needs batch = 1 (the estimate of sample k is awaited before k+1 is computed)")
-        for name in ("lockstep_timeout_s", "startup_wait_s", "stale_s"):
+        for name in ("lockstep_timeout_s", "ready_timeout_s", "stale_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be a positive number of seconds, got {v!r}")
@@ -159,7 +164,8 @@ class EcuSummary:
     delay_compensated: int = 0
     rejected_by_kind: dict[str, int] = field(default_factory=dict)
     lockstep_timeouts: int = 0
-    startup_waits: int = 0
+    service_wait_s: float = math.nan  # lockstep: from the start until the service's first EST_STATUS
+    no_service: bool = False          # lockstep: no EST_STATUS within ready_timeout_s, nothing sent
     deadline_misses: int = 0
     worst_lateness_s: float = 0.0
     lateness_p50_s: float = math.nan
@@ -183,7 +189,11 @@ class EcuSummary:
         if clock == "realtime":
             parts.append(f"deadline misses {self.deadline_misses} (worst lateness {self.worst_lateness_s * 1e6:.0f} us)")
         if clock == "lockstep":
-            parts.append(f"lockstep timeouts {self.lockstep_timeouts} (startup waits {self.startup_waits})")
+            parts.append(f"lockstep timeouts {self.lockstep_timeouts}")
+            if self.no_service:
+                parts.append("no service (no EST_STATUS)")
+            else:
+                parts.append(f"service ready after {self.service_wait_s:.2f} s")
         if self.send_errors:
             parts.append(f"send errors {self.send_errors}")
         if self.saturated:
@@ -314,6 +324,8 @@ class SimEcu:
         self._c_sent = -1  # COUNTER of the newest DRIVE_SAMPLE sent (that of sample _k_sent)
         self._n_p = self.sim.scenario.params.n_p
         self._ack_seq = -1  # newest sample answered (lockstep): EST_LOAD, or EST_STATE(_FD) without it
+        self._service_seen = False  # an E2E-valid EST_STATUS of this drive arrived
+        self.awaiting_service = threading.Event()  # set while lockstep waits for the first EST_STATUS
         cyc = c.cycle_time_s("DRIVE_STATUS") or 0.1
         self._status_every = max(1, int(round(cyc / self.sim.T_s)))
         self._fault = FAULT_NONE
@@ -427,6 +439,7 @@ class SimEcu:
         if fid == self.id_status:
             r = self.rx.decode(fid, msg.data, msg.is_fd)
             if r.ok:
+                self._service_seen = True
                 self.summary.service_state = int(r[1][0])
                 self.summary.service_e2e_errors = int(r[1][2])
         return False
@@ -462,20 +475,35 @@ class SimEcu:
             if msg is not None:
                 self._on_frame(msg, pc())
 
-    def _wait_estimate(self, k: int) -> None:
-        """Lockstep: receive until the service's answer to sample k is in, bounded."""
-        started = self._ack_seq >= 0
-        limit = self.s.lockstep_timeout_s if started else self.s.startup_wait_s
+    def _wait_service(self) -> bool:
+        """Lockstep, before sample 0: receive until the service's first EST_STATUS (bounded)."""
         recv = self.bus.recv
         pc = time.perf_counter
-        t_end = pc() + limit
+        t0 = pc()
+        t_end = t0 + self.s.ready_timeout_s
+        self.awaiting_service.set()
+        try:
+            while not self._service_seen:
+                rem = t_end - pc()
+                if rem <= 0:
+                    return False
+                msg = recv(rem)
+                if msg is not None:
+                    self._on_frame(msg, pc())
+            self.summary.service_wait_s = pc() - t0
+            return True
+        finally:
+            self.awaiting_service.clear()
+
+    def _wait_estimate(self, k: int) -> None:
+        """Lockstep: receive until the service's answer to sample k is in, bounded."""
+        recv = self.bus.recv
+        pc = time.perf_counter
+        t_end = pc() + self.s.lockstep_timeout_s
         while self._ack_seq < k:
             rem = t_end - pc()
             if rem <= 0:
-                if started:
-                    self.summary.lockstep_timeouts += 1
-                else:
-                    self.summary.startup_waits += 1
+                self.summary.lockstep_timeouts += 1
                 return
             msg = recv(rem)
             if msg is not None:
@@ -533,6 +561,9 @@ class SimEcu:
         t0 = wall0 + 0.001  # the first sample is due 1 ms from now
         k = 0
         try:
+            if lockstep and not self._wait_service():
+                sm.no_service = True
+                n = 0
             while k < n:
                 if stop_set():
                     sm.interrupted = True

@@ -397,14 +397,14 @@ def test_lockstep_with_the_ecu_survives_a_reset_and_a_pause_every_sample_answere
                                   data=cmd.encode_dict({"RESET": 1})))
     try:
         ecu = SimEcu(sc, ecu_bus, EcuConfig(clock="lockstep", feedback="sensorless", record=True,
-                                               lockstep_timeout_s=30.0, startup_wait_s=30.0, progress_every=100),
+                                               lockstep_timeout_s=30.0, ready_timeout_s=30.0, progress_every=100),
                      progress=progress)
         summ = ecu.run()
     finally:
         ecu_bus.shutdown()
         tool.shutdown()
     s.drain()
-    assert summ.samples == n and summ.lockstep_timeouts == 0 and summ.startup_waits == 0
+    assert summ.samples == n and summ.lockstep_timeouts == 0 and not summ.no_service
     assert summ.load_received == n and summ.wall_s < 25.0  # one unanswered sample would take 30 s
     assert d.sup.lockstep and d.sup.resets == 0 and resets_seen == [0] and d.sup.commands == 1
     # the reset put the estimator back into INIT: samples after 500 without EST_STATE, then again with

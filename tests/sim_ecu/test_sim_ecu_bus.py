@@ -109,20 +109,25 @@ class _Estimator(threading.Thread):
     """A stand-in service: answers each DRIVE_SAMPLE with an EST_STATE whose values are given by
     `answer(k)` (None: suppressed, not sent) and then, like `serve`, an EST_LOAD (STATE, TAU_L,
     TAU_M) = `load(k)` (None: no EST_LOAD), both naming the sample by its COUNTER
-    (SAMPLE_COUNTER); `corrupt(k)` flips an EST_STATE payload bit (the CRC
-    must catch it)."""
+    (SAMPLE_COUNTER); `corrupt(k)` flips an EST_STATE payload bit (the CRC must catch it).
+    Like `serve`, it first sends an EST_STATUS (STATE `status_state`): the lockstep ECU sends
+    nothing before it."""
 
-    def __init__(self, bus, answer, corrupt=lambda k: False, load=lambda k: (2, 0.0, 0.0)):
+    def __init__(self, bus, answer, corrupt=lambda k: False, load=lambda k: (2, 0.0, 0.0), status_state=2):
         super().__init__(daemon=True)
         self.bus, self.answer, self.corrupt, self.load = bus, answer, corrupt, load
         c = Codec.load(0)
         self.enc = c.encoder("EST_STATE")
         self.enc_load = c.encoder("EST_LOAD")
+        self.enc_status = c.encoder("EST_STATUS")
+        self.status_state = status_state
         self.id_sample = c.frame_id("DRIVE_SAMPLE")
         self.stop = threading.Event()
         self.k = 0
 
     def run(self):
+        self.bus.send(can.Message(arbitration_id=self.enc_status.frame_id, is_extended_id=False,
+                                  data=self.enc_status.encode(self.status_state, 1, 0, 0, 0, 0, 0)))
         while not self.stop.is_set():
             m = self.bus.recv(0.05)
             if m is None or m.arbitration_id != self.id_sample:
@@ -196,14 +201,14 @@ def test_lockstep_est_load_answers_suppressed_samples_and_gates_the_feed_forward
     est.start()
     try:
         ecu = SimEcu(sc, ecu_bus, EcuConfig(clock="lockstep", feedback="sensorless", compensation=True,
-                                               record=True, lockstep_timeout_s=5.0, startup_wait_s=5.0))
+                                               record=True, lockstep_timeout_s=5.0, ready_timeout_s=5.0))
         summ = ecu.run()
     finally:
         est.stop.set()
         est.join(2)
         ecu_bus.shutdown()
         svc_bus.shutdown()
-    assert summ.samples == n and summ.lockstep_timeouts == 0 and summ.startup_waits == 0
+    assert summ.samples == n and summ.lockstep_timeouts == 0 and not summ.no_service
     assert summ.load_received == n and summ.wall_s < 5.0  # one 5 s wait would exceed it
     rec = ecu.record
     sup = np.array([suppressed(k) for k in range(n)])
@@ -218,18 +223,73 @@ def test_lockstep_est_load_answers_suppressed_samples_and_gates_the_feed_forward
 
 
 def test_sensorless_start_up_feedback_before_any_estimate(request):
+    """A service in INIT the whole time (EST_STATUS, then an EST_LOAD per sample, no EST_STATE):
+    every sample is answered, and the drive holds its start-up assumption."""
     sc = load_scenario("im-load-step").shortened(0.005)
     ch = f"ecu-{request.node.name}"
-    bus = _bus(ch)
+    ecu_bus, svc_bus = _bus(ch), _bus(ch)
+    est = _Estimator(svc_bus, lambda k: None, load=lambda k: (0, 0.0, 0.0), status_state=0)
+    est.start()
     try:
-        ecu = SimEcu(sc, bus, EcuConfig(clock="lockstep", feedback="sensorless", record=True, startup_wait_s=0.001))
+        ecu = SimEcu(sc, ecu_bus, EcuConfig(clock="lockstep", feedback="sensorless", record=True,
+                                            lockstep_timeout_s=5.0, ready_timeout_s=5.0))
         summ = ecu.run()
     finally:
-        bus.shutdown()
-    assert summ.startup_waits == sc.n_samples and summ.est_received == 0
-    # nobody answers: the drive holds its start-up assumption (at rest, flux on alpha at psi_ref)
+        est.stop.set()
+        est.join(2)
+        ecu_bus.shutdown()
+        svc_bus.shutdown()
+    assert summ.samples == sc.n_samples and summ.lockstep_timeouts == 0 and summ.est_received == 0
+    assert summ.load_received == sc.n_samples and summ.service_state == 0
+    # at rest, flux on alpha at psi_ref
     assert np.all(ecu.record.fb[:, 0] == sc.initial.w_M) and np.all(ecu.record.fb[:, 1] == 0.0)
     assert np.all(ecu.record.fb[:, 3] == ecu.sim.gains.psi_ref)
+
+
+def test_lockstep_sends_nothing_without_a_service(request):
+    """No EST_STATUS within ready_timeout_s: the run ends before sample 0, nothing was sent."""
+    sc = load_scenario("im-load-step").shortened(0.005)
+    ch = f"ecu-{request.node.name}"
+    bus, listener = _bus(ch), _bus(ch)
+    try:
+        summ = SimEcu(sc, bus, EcuConfig(clock="lockstep", feedback="sensorless", ready_timeout_s=0.05)).run()
+        seen = _collect(listener)
+    finally:
+        bus.shutdown()
+        listener.shutdown()
+    assert summ.no_service and summ.samples == 0 and summ.frames == 0 and seen == []
+    assert "no service" in summ.line("lockstep")
+
+
+def test_lockstep_start_order_does_not_matter(request):
+    """The ECU first, the service later: the ECU waits for the service's EST_STATUS (by
+    protocol, no timing), then every sample is answered, the first like the others."""
+    sc = load_scenario("pmsm-load-step").shortened(0.01)
+    ref = run_sensored(sc)
+    ch = f"ecu-{request.node.name}"
+    ecu_bus, svc_bus, listener = _bus(ch), _bus(ch), _bus(ch)
+    ecu = SimEcu(sc, ecu_bus, EcuConfig(clock="lockstep", feedback="sensorless", record=True,
+                                        lockstep_timeout_s=5.0, ready_timeout_s=30.0))
+    out = {}
+    t = threading.Thread(target=lambda: out.setdefault("summ", ecu.run()), daemon=True)
+    est = _Estimator(svc_bus, lambda k: (ref.w_M[k], ref.theta_e[k], 0.1))
+    try:
+        t.start()
+        assert ecu.awaiting_service.wait(30.0)  # the ECU is up and waiting
+        assert _collect(listener) == []          # ... and has sent nothing yet
+        est.start()                              # now the service comes
+        t.join(30.0)
+        assert not t.is_alive()
+    finally:
+        est.stop.set()
+        est.join(2)
+        for b in (ecu_bus, svc_bus, listener):
+            b.shutdown()
+    summ = out["summ"]
+    n = sc.n_samples
+    assert summ.samples == n and summ.lockstep_timeouts == 0 and not summ.no_service
+    assert summ.load_received == n and summ.est_received == n and summ.service_wait_s > 0
+    np.testing.assert_allclose(ecu.record.est[:, 0], ref.w_M[:n], atol=0.001)  # sample 0 answered too
 
 
 def test_settings_are_validated():

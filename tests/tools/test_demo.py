@@ -30,7 +30,7 @@ def _demo(*args, timeout=240):
 def _check(out: Path, stdout: str, n: int, pmsm: bool) -> dict:
     s = json.loads((out / "summary.json").read_text())
     ecu = s["ecu"]
-    assert ecu["samples"] == n and ecu["lockstep_timeouts"] == 0 and ecu["startup_waits"] == 0
+    assert ecu["samples"] == n and ecu["lockstep_timeouts"] == 0 and not ecu["no_service"]
     # every sample answered (EST_LOAD), every one after the estimator's INIT got its estimate
     assert ecu["load_received"] == n and ecu["est_rejected"] == 0
     assert ecu["est_received"] == n - s["samples_without_estimate"]

@@ -248,8 +248,8 @@ argv = sys.argv[1:]
 scenario, drive = argv[argv.index("--scenario") + 1], int(argv[argv.index("--drive") + 1])
 import can.interfaces.socketcan  # noqa: F401  (python-can imports the interface on first use)
 from fluxtrack.dbc.codec import Codec
-from service import cli
-from sim_ecu import cli as _ecu_cli, ecu as _ecu  # noqa: F401
+from fluxtrack import cli
+from fluxtrack.sim_ecu import cli as _ecu_cli, ecu as _ecu  # noqa: F401
 from fluxtrack.sim_ecu.drive import DriveSimulation
 from fluxtrack.sim_ecu.scenario import load_scenario
 sim = DriveSimulation(load_scenario(scenario))
@@ -429,8 +429,9 @@ def _ecu_argv(plan, channel: str, d: int, work: Path, ts: float) -> list[str]:
 
     argv = demo._ecu_argv(plan, {"interface": "socketcan", "channel": channel}, work / f"ecu{d}.npz",
                           work / f"ecu{d}.json", 20)
-    # the emulated guest is slow: the first estimate / each lockstep answer may take a while
-    return argv + ["--drive", str(d), "--startup-wait", repr(2.0 * ts), "--lockstep-timeout", repr(2.0 * ts)]
+    # the ECU waits for its service's EST_STATUS before sample 0 (start order does not matter);
+    # the bounds only catch a dead service: a healthy one answers every sample
+    return argv + ["--drive", str(d), "--ready-timeout", repr(60.0 * ts), "--lockstep-timeout", repr(10.0 * ts)]
 
 
 def _wait_ready(path: Path, p: FluxtrackProcess, timeout: float) -> None:

@@ -30,7 +30,7 @@ def test_frames_flow_both_ways(two_drive_run, d):
     assert c["samples_lost"] == 0 and c["e2e_errors"] == 0 and c["rejected"] == 0
     # service -> ECU: one E2E-valid EST_STATE per published estimate, an EST_LOAD per sample
     # (the lockstep answer), each in time
-    assert e["est_rejected"] == 0 and e["lockstep_timeouts"] == 0 and e["startup_waits"] == 0
+    assert e["est_rejected"] == 0 and e["lockstep_timeouts"] == 0 and not e["no_service"]
     assert e["est_received"] == c["published"] == n - c["suppressed"]
     assert e["load_received"] == n
     assert np.isfinite(r.record.est[:, 0]).sum() == c["published"]
