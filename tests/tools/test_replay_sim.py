@@ -165,9 +165,12 @@ def test_can_log_replays_like_the_csv_of_its_quantised_values(im_case, tmp_path,
     # quantisation only: the CAN replay stays close to the unquantised in-loop estimates
     lsb = 0.005 if fd else 0.025
     assert np.max(np.abs(rec_can.samples.i_s_ab - r.meas["i_s_ab"])) <= 2 * lsb
-    # stated tolerance vs the unquantised in-loop estimates over this 0.3 s start at 2 rad/s:
-    # classic frames (0.025 A, 0.125 V LSB) 2 rad/s RMS, FD (0.005 A, 0.02 V) 0.4 rad/s RMS
-    assert np.sqrt(np.mean((est_can.w_M - r.est.w_M) ** 2)) < (0.4 if fd else 2.0)
+    # quantisation alone moves the replayed speed estimate off the unquantised in-loop one by
+    # (measured) 0.008 rad/s RMS on classic frames (0.025 A, 0.125 V LSB) and 0.0017 rad/s on FD
+    # (0.005 A, 0.02 V): 1 % / 0.25 % of the 2 rad/s; a replay that lost or misplaced samples
+    # would be off by far more
+    d = est_can.w_M - r.est.w_M
+    assert np.sqrt(np.mean(d ** 2)) < (0.005 if fd else 0.02)
     # SIM_TRUTH arrived as truth: flux error metrics exist and match the in-loop ones closely
     assert math.isfinite(rows_can[0].psi_r_rms_pct) and math.isfinite(rows_can[0].w_M_rms)
 
