@@ -167,7 +167,7 @@ def test_thread_mode_runs_beside_the_filter(traj):
         # a candidate is taken up once the next round has judged it on samples it has not seen:
         # let the worker finish, feed a round's worth, repeat (bounded)
         for _ in range(6):
-            assert f.tracker.wait_idle(10.0)
+            assert f.tracker.wait_idle(60.0)  # bounded; a loaded machine may take long
             for k in range(k + 1, k + 1 + tun.pso.period):
                 e = f.step(S(k))
             if e.R_s != 1.2 * pr.R_s:
@@ -175,6 +175,8 @@ def test_thread_mode_runs_beside_the_filter(traj):
         assert f.tracker.swarm.rounds >= 2
         assert e.speed_ref == SpeedReference.ENCODER
         assert e.R_s != 1.2 * pr.R_s  # a result was taken up between samples
-        assert abs(e.R_s / pr.R_s - 1.0) < 0.2  # towards the plant's R_s
+        # towards the plant's R_s, by more than noise: measured 1.10 after the rounds (each moves
+        # at most step_frac = 10 % of the scale); rounds that did nothing leave 1.2
+        assert abs(e.R_s / pr.R_s - 1.0) <= 0.12
     finally:
         f.close()

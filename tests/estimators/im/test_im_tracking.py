@@ -134,7 +134,9 @@ def test_thread_mode_drops_and_counts_rounds_it_cannot_keep_up_with(traj):
             if (f.p[0], f.p[1], f.p[2]) != before:
                 break
         assert (f.p[0], f.p[1], f.p[2]) != before  # a finished round taken up between samples
-        assert abs(f.p[0] / pr.R_s - 1.0) < 0.25  # towards the plant's R_s
+        # towards the plant's R_s, by more than noise: measured 1.125 (a round moves at most
+        # step_frac = 10 % of the scale); a round that did nothing stays at 1.25
+        assert abs(f.p[0] / pr.R_s - 1.0) <= 0.15
         # a round in flight when tracking is switched off is not taken up
         k += 1
         for k in range(k, k + period):
