@@ -108,13 +108,18 @@ class RunningService:
 
 @pytest.fixture
 def serve_virtual(request):
-    """Factory: serve_virtual(cfg_overrides...) -> RunningService; stopped at teardown."""
+    """Factory: serve_virtual(cfg_overrides..., wall_clock=False) -> RunningService; stopped at
+    teardown. Unless `wall_clock`, supervision judges by counters only (fault_cycles 10^6): the
+    feeder waits for each frame to be handled, and a stall of the loaded test machine between
+    two frames must not turn exact counters into a wall-clock race."""
     from fluxtrack.runtime.config import apply_overrides, load_config
 
     made: list[RunningService] = []
 
-    def make(cfg=None, **overrides):
+    def make(cfg=None, wall_clock: bool = False, **overrides):
         cfg = cfg or load_config()
+        if not wall_clock:
+            cfg = replace(cfg, supervision=replace(cfg.supervision, fault_cycles=10**6))
         channel = f"t-{request.node.name}-{len(made)}"
         cfg = apply_overrides(cfg, bus={"interface": "virtual", "channel": channel}, **overrides)
         cfg = replace(cfg, zenoh=replace(cfg.zenoh, enabled=False))

@@ -167,7 +167,9 @@ class Service:
         try:
             while not stop_set():
                 r = recv(timeout)
+                t_bus = None  # None: nothing queued; else the reception time of the frame in hand
                 if r is not None:
+                    t_bus = r[3]
                     fid = r[0]
                     if rec is not None:
                         rec.add(r[4])
@@ -191,7 +193,7 @@ class Service:
                         d.send_params()
                 if now >= next_status:
                     next_status += status_T * max(1, math.floor((now - next_status) / status_T) + 1)
-                    snaps = [d.status(now) for d in self.drives]
+                    snaps = [d.status(now, t_bus) for d in self.drives]
                     for d, s in zip(self.drives, snaps):
                         d.send_status(s)
                     if rec is not None:

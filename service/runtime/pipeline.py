@@ -621,9 +621,12 @@ class DrivePipe:
         for p in self.svc.publishers:
             p.publish_params(self.id, e)
 
-    def status(self, now_mono: float) -> StatusSnapshot:
+    def status(self, now_mono: float, t_bus: float | None = None) -> StatusSnapshot:
+        """t_bus: reception time of the frame the loop just handled (None: the queue was empty,
+        the bus clock is now): silence is judged on the reception clock, so a backlog after a
+        stall of our own is not taken for a silent drive."""
         sup = self.sup
-        sup.tick(time.time())
+        sup.tick(time.time() if t_bus is None else t_bus)
         c = sup.counters()
         c.update(self.svc.service_counters)
         c["est_rejected"] = int(self.est.rejected)

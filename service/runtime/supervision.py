@@ -13,7 +13,9 @@ which health state an estimate may be published with:
 - a non-finite estimate: FAULT for that sample, not published, the estimator is reset.
 
 While no sample arrives at all, `tick(now)` turns the reported state to DEGRADED after
-coast_cycles periods and FAULT after fault_cycles periods of silence.
+coast_cycles periods and FAULT after fault_cycles periods of silence. `now` is on the reception
+clock: the loop passes the reception time of the frame it is handling (wall time only when the
+queue is empty), so a backlog queued while the service itself stalled is not silence.
 
 Lockstep (`lockstep = True`, set by the service from DRIVE_STATUS.MODE = lockstep): the ECU waits
 for our reply to each sample before it computes the next one, so wall-clock silence is not a gap

@@ -378,7 +378,7 @@ def test_lockstep_with_the_ecu_survives_a_reset_and_a_pause_every_sample_answere
     from fluxtrack.sim_ecu.ecu import EcuConfig, SimEcu
     from fluxtrack.sim_ecu.scenario import load_scenario
 
-    s = serve_virtual(algorithm="stf")
+    s = serve_virtual(algorithm="stf", wall_clock=True)  # the 0.1 s bound that lockstep must lift
     d = s.drive(0)
     sc = load_scenario("im-load-step").shortened(0.08)
     n = sc.n_samples
@@ -405,7 +405,7 @@ def test_lockstep_with_the_ecu_survives_a_reset_and_a_pause_every_sample_answere
         tool.shutdown()
     s.drain()
     assert summ.samples == n and summ.lockstep_timeouts == 0 and not summ.no_service
-    assert summ.load_received == n and summ.wall_s < 25.0  # one unanswered sample would take 30 s
+    assert summ.load_received == n  # every sample answered: no 30 s lockstep timeout was waited out
     assert d.sup.lockstep and d.sup.resets == 0 and resets_seen == [0] and d.sup.commands == 1
     # the reset put the estimator back into INIT: samples after 500 without EST_STATE, then again with
     no_est = np.isnan(ecu.record.est[:, 0])

@@ -54,23 +54,56 @@ def test_silence_degrades_then_faults_and_samples_after_it_reset_the_estimator()
 
 
 def test_processing_stalls_are_not_gaps():
-    """Silence is measured between reception timestamps, not between processing times."""
+    """The service itself stalls 0.5 s (5000 periods) while the drive keeps sending: the frames
+    queue with their reception times and are then processed in a burst. Neither the samples nor
+    the status ticks inside the burst (on the reception clock: the loop passes the reception
+    time of the frame in hand) take that for a gap or silence; the latencies show the stall."""
     sup = _sup()
-    for k in range(1, 50):
-        assert sup.on_sample(0, False, 100.0 + k * T_s) == STEP
-    assert sup.resets == 0 and sup.samples_lost == 0
+    sup.state = S.VALID
+    stall, n = 0.5, 400
+    t_proc = 100.0 + stall  # processing resumes; every frame since 100.0 is queued
+    recorded = []
+    for k in range(1, n):
+        t_rx = 100.0 + k * T_s
+        assert sup.on_sample(0, False, t_rx) == STEP
+        t_proc += 2e-6  # the burst: 2 us per sample
+        recorded.append(t_proc - t_rx)
+        sup.latency.add(t_proc - t_rx)
+        if k % 50 == 0:  # status ticks fall inside the burst
+            sup.tick(t_rx)
+            assert sup.current_state is S.VALID
+    assert sup.resets == 0 and sup.samples_lost == 0 and sup.coasted == 0
+    assert sup.on_sample(0, False, 100.0 + n * T_s) == STEP  # and after the burst, just go on
+    # the latency percentiles against numpy on the recorded latencies: the stall is in them
+    p = sup.latency.percentiles_us((50.0, 99.0, 100.0))
+    want = np.percentile(np.array(recorded), [50.0, 99.0, 100.0]) * 1e6
+    assert [p["p50"], p["p99"], p["max"]] == [round(float(v), 1) for v in want]
+    assert p["max"] >= (stall - T_s) * 1e6  # the first queued frame waited the whole stall
+    # the same 0.5 s on the wall clock with nothing queued would be a silent drive
+    sup.tick(100.0 + n * T_s + 2 * stall)
+    assert sup.current_state is S.FAULT
 
 
-def test_latency_ring_is_fixed_size():
+def test_latency_ring_percentiles_are_those_of_the_last_size_latencies():
+    """Random latencies, recorded independently: while filling and after many wraps, p50, p90,
+    p99 and max equal numpy's percentiles of the last `size` recorded values (and not of older
+    ones: the values trend upwards, so a stale window would be lower)."""
+    rng = np.random.default_rng(7)
     ring = LatencyRing(64)
     buf = ring.buf
+    recorded: list[float] = []
+    qs = (50.0, 90.0, 99.0, 100.0)
     for k in range(1000):
-        ring.add((k % 100) * 1e-6)
-    assert ring.buf is buf and ring.n == 64
-    p = ring.percentiles_us()
-    last = np.array([(k % 100) for k in range(1000 - 64, 1000)], float)
-    assert p["p50"] == round(float(np.percentile(last, 50)), 1)
-    assert p["max"] == last.max()
+        dt = float(rng.exponential(50e-6) + k * 1e-7)
+        recorded.append(dt)
+        ring.add(dt)
+        if k in (0, 10, 63, 64, 65, 500, 999):
+            last = np.array(recorded[-64:])
+            p = ring.percentiles_us(qs)
+            assert [p["p50"], p["p90"], p["p99"], p["max"]] == \
+                [round(float(v), 1) for v in np.percentile(last, qs) * 1e6], k
+    assert ring.buf is buf and ring.n == 64  # fixed size, no reallocation
+    assert LatencyRing(8).percentiles_us() == {}
 
 
 def test_lockstep_silence_is_not_a_gap_but_the_counter_still_is():
