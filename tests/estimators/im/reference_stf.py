@@ -30,6 +30,8 @@ class ReferenceImStf:
         self.P = np.diag(np.asarray(tuning.P0, float))
         self.x = np.asarray(tuning.x0[:nx], float).copy()
         self.rho, self.beta, self.lam_max = tuning.rho, tuning.beta, tuning.lam_max
+        if tuning.discretisation not in ("heun", "euler"):
+            raise ValueError(f"the reference STF discretises by Heun or Euler, not {tuning.discretisation!r}")
         self.heun = tuning.discretisation == "heun"
         self.H = np.eye(2, nx)
         self.V: np.ndarray | None = None

@@ -65,9 +65,10 @@ def _reference_run(ref, traj, n, gate_states, start=0):
 
 def test_stf_with_lambda_one_is_the_ekf(traj):
     """STF(lambda = 1) and the EKF against the independent numpy filter with lambda held at 1
-    (the plain EKF), 4000 plant samples; and the kernel's two paths are the same bits."""
+    (the plain EKF), 4000 plant samples; and the kernel's two paths are the same bits. Heun
+    discretisation (the reference's; the exact one is tested against its own definition)."""
     pr, T_s = traj.scenario.params, traj.T_s
-    tun = default_im_tuning(pr, T_s)
+    tun = default_im_tuning(pr, T_s, discretisation="heun")
     n = 4000
     b = _batch(traj, n)
     ekf = ImEkf(pr, T_s, tun).run_batch(b)
@@ -85,7 +86,7 @@ def test_stf_fading_equals_the_reference_stf(traj):
     reverse the rotor-flux estimate (a jump the covariance does not explain), go on. Every
     sample's speed, flux and fading factor agree, and the factor really left 1."""
     pr, T_s = traj.scenario.params, traj.T_s
-    tun = default_im_tuning(pr, T_s)
+    tun = default_im_tuning(pr, T_s, discretisation="heun")
     n0, n1 = 5000, 1500
     stf, ref = ImStf(pr, T_s, tun), ReferenceImStf(pr, T_s, tun)
     first = stf.run_batch(_batch(traj, n0))
