@@ -1,5 +1,6 @@
 """The service as a real process over udp_multicast in a private network namespace: a SIGTERM
-mid-run exits 0 and the CAN recording holds every frame the service had received."""
+mid-run (samples still unanswered, by the EST_LOAD count) exits 0 and the CAN recording holds
+every frame the service had received."""
 
 from __future__ import annotations
 
@@ -29,24 +30,28 @@ def test_sigterm_mid_run_loses_nothing_recorded(netns_bus, kit, im_trajectory, t
         assert kit.wait_for(lambda: ready.exists() or proc.poll() is not None, 60.0), "serve did not start"
         assert proc.poll() is None, proc.communicate()[1]
         ecu = netns_bus.bus()
-        n = 400
+        n, window, term_after = 400, 40, 300
         frames = kit.sample_frames(im_trajectory, stop=n)
-        replies = 0
-        for k, (fid, data) in enumerate(frames):
+        acks = 0  # EST_LOAD (0x160): one per processed sample, the service's per-sample answer
+
+        def take(timeout: float) -> None:
+            nonlocal acks
+            m = ecu.recv(timeout)
+            if m is not None and m.arbitration_id == 0x160:
+                acks += 1
+
+        sent = 0
+        for fid, data in frames[:term_after]:
+            # keep `window` samples in flight: the service is busy, never idle, when we stop it
+            deadline = time.monotonic() + 30.0
+            while sent - acks >= window and time.monotonic() < deadline:
+                take(0.05)
+            assert sent - acks < window, f"the service stopped answering ({acks} of {sent})"
             ecu.send(kit.msg(fid, data))
-            # real-time-ish pacing; count the service's replies as they come
-            deadline = time.monotonic() + 0.002
-            while time.monotonic() < deadline:
-                m = ecu.recv(0.0005)
-                if m is not None and m.arbitration_id == 0x140:
-                    replies += 1
-        deadline = time.monotonic() + 5.0
-        while replies < n - 150 and time.monotonic() < deadline:
-            m = ecu.recv(0.05)
-            if m is not None and m.arbitration_id == 0x140:
-                replies += 1
-        assert replies > 0, "no EST_STATE from the service"
-        proc.send_signal(signal.SIGTERM)  # mid-run: the service is still waiting for frames
+            sent += 1
+        unanswered = sent - acks
+        assert unanswered > 0  # mid-run by protocol: samples sent and not yet answered
+        proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=20)
         assert proc.returncode == 0, err
     finally:
@@ -59,9 +64,11 @@ def test_sigterm_mid_run_loses_nothing_recorded(netns_bus, kit, im_trajectory, t
     counted = s["drives"]["0"]["counters"]
     recorded = [m for m in can.LogReader(str(rec))]
     samples = [m for m in recorded if m.arbitration_id == 0x100]
-    assert counted["frames_in"] == len(samples) == n
-    assert counted["samples"] == n and counted["samples_lost"] == 0
+    # every sample the service received is recorded, in order, bit for bit; it received at least
+    # what it had answered, and at most what was sent
+    assert acks <= counted["frames_in"] == len(samples) == counted["samples"] <= sent
+    assert counted["samples_lost"] == 0
+    assert [bytes(m.data) for m in samples] == [d for _, d in frames[:len(samples)]]
     assert s["recorded"] == len(recorded)
-    assert [bytes(m.data) for m in samples] == [data for _, data in frames]  # every one, in order
     assert s["record_dropped"] == 0
     assert "event=stopped" in err
