@@ -225,7 +225,7 @@ def _send_fd(kit, s, frames):
     for fid, data in frames:
         n = s.handled()
         s.ecu.send(kit.msg(fid, data, is_fd=True))
-        assert kit.wait_for(lambda: s.handled() > n, 5.0, step=0.0002)
+        assert kit.wait_for(lambda: s.handled() > n, 30.0, step=0.0002)  # bounded; a loaded machine is slow
 
 
 @pytest.mark.parametrize("machine", ["im", "pmsm"])

@@ -160,7 +160,7 @@ def test_lockstep_sensorless_uses_est_state_and_rejects_bad_crc(request):
     est.start()
     try:
         ecu = SimEcu(sc, ecu_bus, EcuConfig(clock="lockstep", feedback="sensorless", record=True,
-                                               lockstep_timeout_s=5.0))  # every sample is answered
+                                            lockstep_timeout_s=5.0))
         summ = ecu.run()
     finally:
         est.stop.set()
