@@ -41,7 +41,7 @@ def test_a_counter_matching_lockstep_client_stays_matched_through_every_fault():
             # the ECU waits 50 ms for an answer, then holds its feedback and goes on: during the
             # 0.3 s stall it moves ahead by a few samples (< 15: no counter alias)
             ecu = SimEcu(sc, link, EcuConfig(clock="lockstep", feedback="sensorless", record=True,
-                                             lockstep_timeout_s=0.05, startup_wait_s=2.0))
+                                             lockstep_timeout_s=0.05, ready_timeout_s=30.0))
             summ = ecu.run()
             assert h.drive.sup.samples > 0 and stall["bus"].stalled
             # the service has dealt with everything it was sent before its estimates are read
