@@ -22,13 +22,34 @@ def trajectories():
     return {name: run(name) for name in scenario_names()}
 
 
+def _load_steps(scenario, seg) -> list[float]:
+    """|delta tau_L| (N m) of each load step inside the segment, from the scenario's profile."""
+    return [abs(v - scenario.load(t - 1e-9)) for t, v in scenario.load.steps if seg.t0 <= t < seg.t1]
+
+
+def _is_transient(scenario, seg) -> bool:
+    """A speed or load step inside the segment, read from the scenario (a segment's name need not
+    say it: pmsm-real-thermal's "half load" starts with its load step)."""
+    in_seg = [t for t, _ in scenario.speed.steps if seg.t0 <= t < seg.t1]
+    return bool(in_seg or _load_steps(scenario, seg)) or any(w in seg.name for w in TRANSIENT_WORDS)
+
+
+def _design_dip(scenario, tau_step: float) -> float:
+    """Peak speed dip (rad/s) of the designed speed loop after a load step tau_step: the PI gains
+    K_p_w = w_w J / K_t, K_i_w = K_p_w w_w / 4 put a double pole at -w_w / 2, so
+    dw(t) = (tau_step / J) t exp(-w_w t / 2), peaking at 2 tau_step / (e J w_w) at t = 2 / w_w.
+    w_w is the controller's design (from the drive's parameter file), J the plant's."""
+    g = derive_gains(scenario.estimator_params, scenario.T_s, scenario.controller_overrides)
+    return 2.0 * tau_step / (math.e * scenario.params.J * g.w_w)
+
+
 def test_steady_segments_track_the_reference(trajectories):
     """Max speed error < 1 % of the reference, or < 0.5 rad/s at low speed, in every steady
     (or slowly ramping) segment."""
     checked = 0
     for name, tr in trajectories.items():
         for seg in tr.scenario.segments:
-            if any(w in seg.name for w in TRANSIENT_WORDS):
+            if _is_transient(tr.scenario, seg):
                 continue
             m = tr.segment_mask(seg.name)
             err = np.abs(tr.w_M[m] - tr.w_M_ref[m])
@@ -40,10 +61,17 @@ def test_steady_segments_track_the_reference(trajectories):
 
 def test_transients_settle_within_their_segment(trajectories):
     """Speed steps and load steps: bounded overshoot / dip, back within bounds by the segment's
-    last 20 %."""
+    last 20 %.
+
+    A load step's dip is set by the step, the inertia and the speed loop's bandwidth, not by the
+    reference speed (rated load at 4 % rated speed dips by more than 10 % of the reference with a
+    correct loop), so it is checked against the loop's design dip: within 0.8..1.2 of it. The
+    margin covers the current loop's lag (w_c = 30 w_w: a few %) and a parameter file's K_t error
+    (the loop gain scales by K_t / K_t_file: psi_f -8 % in pmsm-real-*; measured 0.94..1.02)."""
+    load_checked = 0
     for name, tr in trajectories.items():
         for seg in tr.scenario.segments:
-            if not any(w in seg.name for w in TRANSIENT_WORDS):
+            if not _is_transient(tr.scenario, seg):
                 continue
             m = tr.segment_mask(seg.name)
             ref = tr.w_M_ref[m]
@@ -51,12 +79,17 @@ def test_transients_settle_within_their_segment(trajectories):
             tail = tr.t[m] >= seg.t0 + 0.8 * (seg.t1 - seg.t0)
             bound = max(0.01 * np.abs(ref).max(), 0.5)
             assert np.abs(err[tail]).max() < bound, f"{name} / {seg.name} not settled"
-            if "load" in seg.name:
-                assert np.abs(err).max() < 0.1 * np.abs(ref).max(), f"{name} / {seg.name}: dip too large"
+            steps = _load_steps(tr.scenario, seg)
+            if steps:
+                dip, design = np.abs(err).max(), _design_dip(tr.scenario, max(steps))
+                assert 0.8 * design < dip < 1.2 * design, (
+                    f"{name} / {seg.name}: dip {dip:.3f} rad/s, design {design:.3f}")
+                load_checked += 1
             else:
                 direction = np.sign(ref[-1] - tr.w_M[m][0])  # up- or down-step
                 overshoot = np.max(direction * err)
                 assert overshoot < 0.10 * np.abs(ref).max(), f"{name} / {seg.name}: overshoot {overshoot:.2f}"
+    assert load_checked >= 15
 
 
 def test_im_flux_is_held_at_its_reference(trajectories):
