@@ -684,9 +684,14 @@ def override_params(params: Any, values: dict[str, float]) -> Any:
 
 
 def _warm_up(est: Any, T_s: float) -> None:
-    """One step on a zero sample, then reset: compiled kernels are loaded before the bus opens,
-    so the first real sample does not wait for them."""
+    """A step, a coast and a two-sample batch on zero samples, then reset: every compiled path
+    the loop can take (a lost sample coasts, an FD frame runs a batch) is loaded -- or, with a
+    stale numba cache, compiled -- before the bus opens, not inside the loop on the first lost
+    sample or FD frame (tens of seconds on a loaded host, frames queue meanwhile)."""
     est.step(Sample(0.0, 0, (0.0, 0.0), (0.0, 0.0), None))
+    coast(est, 1, (0.0, 0.0))
+    zeros = _np.zeros((2, 2))
+    est.run_batch(SampleBatch(t=_np.array([T_s, 2.0 * T_s]), i_s_ab=zeros, u_s_ab=zeros.copy()))
     est.reset()
 
 
