@@ -83,12 +83,14 @@ class RunningService:
         sc = self.svc.service_counters
         return sum(d.sup.frames_in for d in self.svc.drives) + sc["ignored"] + sc["unknown_id"] + sc["foreign_drive"]
 
-    def send(self, frames, sync: bool = True, timeout: float = 5.0) -> None:
-        """Send frames; with sync wait (bounded) until the loop has handled each one -- lockstep
-        on processing, so that the test never races the service thread."""
-        for fid, data in frames:
+    def send(self, frames, sync: bool = True, timeout: float = 60.0) -> None:
+        """Send frames ((frame_id, data) or (frame_id, data, is_fd)); with sync wait until the
+        loop has handled each one -- lockstep on processing, so that the test never races the
+        service thread. The bound is only a safety net: a frame that makes the loop build an
+        estimator (a health fallback) waits for its kernels, seconds on a loaded host."""
+        for fid, data, *fd in frames:
             n = self.handled()
-            self.ecu.send(msg(fid, data))
+            self.ecu.send(msg(fid, data, is_fd=bool(fd and fd[0])))
             if sync and not wait_for(lambda: self.handled() > n, timeout, step=0.0002):
                 raise AssertionError(f"the service did not handle frame {fid:#x} within {timeout} s")
 

@@ -65,13 +65,6 @@ def _frames(tr, n: int, fd: bool = False, encoder: bool = True):
     return out
 
 
-def _send(kit, s, frames):
-    for fid, data, is_fd in frames:
-        n = s.handled()
-        s.ecu.send(kit.msg(fid, data, is_fd=is_fd))
-        assert kit.wait_for(lambda: s.handled() > n, 5.0, step=0.0002)
-
-
 def _ids():
     from fluxtrack.dbc.codec import Codec
 
@@ -138,7 +131,7 @@ def test_wrong_pole_pairs_detected_reset_fallback_never_valid_after(kit, serve_v
     mon = d.health
     assert mon is not None and d.algorithm == "stf"
     tol = mon.speed_tol
-    _send(kit, s, _frames(im_trajectory, N, fd))
+    s.send(_frames(im_trajectory, N, fd))
     s.drain()
 
     per_sample, fd_rows = _outputs(s.received)
@@ -206,7 +199,7 @@ def test_pmsm_wrong_flux_seen_in_the_nis_no_fallback_ends_in_fault(kit, serve_vi
     cfg = _config(machine_file="pmsm-paper", change={"psi_f": 0.5}, algorithm="pmsm-ekf")
     s = serve_virtual(cfg)
     d = s.drive(0)
-    _send(kit, s, _frames(pmsm_trajectory, N, encoder=False))
+    s.send(_frames(pmsm_trajectory, N, encoder=False))
     s.drain()
     per_sample, _ = _outputs(s.received)
     assert len(per_sample) == N
@@ -233,7 +226,7 @@ def test_healthy_drive_raises_no_alarm(kit, serve_virtual, im_trajectory, pmsm_t
         tr, algo = pmsm_trajectory, "pmsm-ekf"
     s = serve_virtual(cfg)
     d = s.drive(0)
-    _send(kit, s, _frames(tr, N))
+    s.send(_frames(tr, N))
     s.drain()
     mon = d.health
     assert mon.checks >= N // mon.every - 1 and mon.speed_err == mon.speed_err  # the encoder check ran
@@ -262,7 +255,7 @@ def test_health_disabled_is_the_old_behaviour(kit, serve_virtual, im_trajectory)
     s = serve_virtual(_config(n_p=3, enabled=False))
     d = s.drive(0)
     assert d.health is None and s.svc.cfg.supervision.health is None
-    _send(kit, s, _frames(im_trajectory, N))
+    s.send(_frames(im_trajectory, N))
     s.drain()
     per_sample, _ = _outputs(s.received)
     states = [st for st, _ in per_sample]
