@@ -13,6 +13,7 @@ from pathlib import Path
 import can
 import pytest
 
+from fluxtrack.runtime.publish.base import Publisher
 from fluxtrack.tools.netns import PrivateNetns, netns_unavailable
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -161,10 +162,41 @@ def netns_bus():
         ns.close()
 
 
+def p01_crc(frame_id: int, data: bytes) -> int:
+    """Independent bitwise E2E P01 CRC of a frame (CRC-8 SAE J1850, polynomial 0x1D) over the data
+    id low byte, high byte, then the payload after the CRC byte: AUTOSAR chains Crc_CalculateCRC8
+    with start value 0xFF and not-first-call, whose internal xor makes the effective register start
+    at 0x00, and the chained results cancel the final xor."""
+    crc = 0x00
+    for b in bytes([frame_id & 0xFF, frame_id >> 8]) + bytes(data[1:]):
+        crc ^= b
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc
+
+
+class EstimateCollector(Publisher):
+    """A Publisher that keeps every estimate the service gives it, in order (what a zenoh
+    subscriber would see); params and status are dropped."""
+
+    def __init__(self) -> None:
+        self.estimates = []
+
+    def publish_estimate(self, drive_id, estimate):
+        self.estimates.append(estimate)
+
+    def publish_params(self, drive_id, estimate):
+        pass
+
+    def publish_status(self, status):
+        pass
+
+
 @pytest.fixture(scope="session")
 def kit():
     """The helpers above for test modules (importlib import mode: conftest is not importable)."""
     from types import SimpleNamespace
 
     return SimpleNamespace(ROOT=ROOT, msg=msg, sample_frames=sample_frames, wait_for=wait_for,
-                           UDP_CHANNEL=UDP_CHANNEL)
+                           UDP_CHANNEL=UDP_CHANNEL, EstimateCollector=EstimateCollector,
+                           p01_crc=p01_crc)

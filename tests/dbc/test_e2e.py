@@ -16,38 +16,25 @@ CODEC = Codec.load(counter_modulo=NIBBLE_COUNTER_MODULO)
 FID = CODEC.frame_id("DRIVE_SAMPLE")
 
 
-def crc8_p01(data: bytes) -> int:
-    """Independent bitwise CRC-8 SAE J1850 polynomial 0x1D as E2E P01 uses it: AUTOSAR chains
-    Crc_CalculateCRC8 with start value 0xFF and not-first-call, whose internal xor makes the
-    effective register start at 0x00, and the chained results cancel the final xor."""
-    crc = 0x00
-    for b in data:
-        crc ^= b
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-    return crc
-
-
 def frames(n: int, name: str = "DRIVE_SAMPLE", codec: Codec = CODEC) -> list[bytes]:
     enc = codec.encoder(name)
     return [enc.encode(0.1 * i, -0.1 * i, 1.0 * i, -1.0 * i) for i in range(n)]
 
 
-def test_crc_is_p01_over_data_id_both_then_payload() -> None:
+def test_crc_is_p01_over_data_id_both_then_payload(kit) -> None:
     for data in frames(20):
-        expect = crc8_p01(bytes([FID & 0xFF, FID >> 8]) + data[1:])
-        assert data[0] == expect
+        assert data[0] == kit.p01_crc(FID, data)
         assert check(data, FID) and not check(data, FID + 1)
 
 
-def test_encoder_counter_runs_0_to_15_and_wraps() -> None:
+def test_encoder_counter_runs_0_to_15_and_wraps(kit) -> None:
     assert NIBBLE_COUNTER_MODULO == 16 and CODEC.counter_modulo == 16
     assert [f[1] & 15 for f in frames(40)] == [i % 16 for i in range(40)]
     par = CODEC.encoder("EST_PARAMS")  # the cantools path counts alike
     assert [par.encode(1, 0.1, 0.1, 0, 1, 0)[1] & 15 for _ in range(40)] == [i % 16 for i in range(40)]
     data = frames(40)
     for f in data:  # the CRC of every counter, 15 included, is the P01 CRC
-        assert f[0] == crc8_p01(bytes([FID & 0xFF, FID >> 8]) + f[1:]) == crc_p01(f, FID)
+        assert f[0] == kit.p01_crc(FID, f) == crc_p01(f, FID)
 
 
 def test_counter_15_frames_pass_the_crc_check_and_only_with_the_right_crc() -> None:

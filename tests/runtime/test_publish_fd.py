@@ -12,25 +12,6 @@ from fluxtrack.core.errors import ConfigError
 from fluxtrack.runtime.config import load_config
 
 
-class _Estimates:
-    """A Publisher that keeps every estimate it is given (the zenoh publisher's view)."""
-
-    def __init__(self):
-        self.estimates = []
-
-    def publish_estimate(self, drive_id, estimate):
-        self.estimates.append(estimate)
-
-    def publish_params(self, drive_id, estimate):
-        pass
-
-    def publish_status(self, status):
-        pass
-
-    def close(self):
-        pass
-
-
 def _fd_frames(tr, n):
     from fluxtrack.dbc.codec import Codec
 
@@ -59,7 +40,7 @@ def _run(kit, serve_virtual, tr, decimation, n=1400):
     cfg = load_config()
     cfg = replace(cfg, drives=tuple(replace(d, decimation=decimation) for d in cfg.drives))
     s = serve_virtual(cfg, algorithm="stf")
-    pub = _Estimates()
+    pub = kit.EstimateCollector()
     s.svc.publishers.append(pub)
     # lockstep, as the sim ECU announces it: a pause of this loaded process is no wall-clock gap
     from fluxtrack.sim_ecu.ecu import MODE_IDS

@@ -12,21 +12,6 @@ import can
 import pytest
 
 from fluxtrack.runtime.publish import zenoh_payloads as payloads
-from fluxtrack.runtime.publish.base import Publisher
-
-
-class Collector(Publisher):
-    def __init__(self) -> None:
-        self.estimates = []
-
-    def publish_estimate(self, drive_id, estimate):
-        self.estimates.append(estimate)
-
-    def publish_params(self, drive_id, estimate):
-        pass
-
-    def publish_status(self, status):
-        pass
 
 
 def _run_service(kit, trajectory, record, channel, n):
@@ -38,7 +23,7 @@ def _run_service(kit, trajectory, record, channel, n):
     data["zenoh"]["enabled"] = False
     cfg = config_from_dict(data, source="t.toml", base_dir=DEFAULT_CONFIG.parent)
     cfg = apply_overrides(cfg, bus={"interface": "virtual", "channel": channel}, record=str(record))
-    coll = Collector()
+    coll = kit.EstimateCollector()
     svc = Service(cfg, bus=can.Bus(interface="virtual", channel=channel), publishers=[coll])
     ecu = can.Bus(interface="virtual", channel=channel)
     svc.open()

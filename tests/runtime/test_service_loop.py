@@ -28,12 +28,19 @@ def _est_states(received, frame_id):
     return out
 
 
-def test_bad_frames_are_counted_and_never_published(kit, serve_virtual, im_trajectory):
+def _serving(kit, serve_virtual, tr, n: int, stop: int):
+    """A service that has taken the first n of the trajectory's first `stop` sample frames:
+    (service, drive 0, frames)."""
     s = serve_virtual()
-    frames = kit.sample_frames(im_trajectory, stop=400)
-    s.send(frames[:300])
+    frames = kit.sample_frames(tr, stop=stop)
+    s.send(frames[:n])
     d = s.drive(0)
-    assert kit.wait_for(lambda: d.sup.samples == 300)
+    assert kit.wait_for(lambda: d.sup.samples == n)
+    return s, d, frames
+
+
+def test_bad_frames_are_counted_and_never_published(kit, serve_virtual, im_trajectory):
+    s, d, frames = _serving(kit, serve_virtual, im_trajectory, 300, 400)
     published_before = d.sup.published
     assert published_before > 100  # past INIT: estimates go out
 
@@ -109,11 +116,7 @@ def test_two_drives_in_one_service(kit, serve_virtual, im_trajectory, pmsm_traje
 
 
 def test_counter_discontinuity_flags_degraded_then_recovers(kit, serve_virtual, im_trajectory):
-    s = serve_virtual()
-    frames = kit.sample_frames(im_trajectory, stop=700)
-    s.send(frames[:400])
-    d = s.drive(0)
-    assert kit.wait_for(lambda: d.sup.samples == 400)
+    s, d, frames = _serving(kit, serve_virtual, im_trajectory, 400, 700)
     sup_before = d.sup.suppressed
     # 40 samples lost: beyond what the 4-bit counter can tell; the receiver resynchronises
     s.send(frames[440:700])
@@ -175,25 +178,6 @@ def test_cli_reports_config_errors_with_exit_2(kit, tmp_path, capsys, line, bad_
     assert "fluxtrack serve: error:" in err and message in err
 
 
-class _Recorder:
-    """A Publisher that keeps every estimate it is given."""
-
-    def __init__(self):
-        self.estimates = []
-
-    def publish_estimate(self, drive_id, estimate):
-        self.estimates.append(estimate)
-
-    def publish_params(self, drive_id, estimate):
-        pass
-
-    def publish_status(self, status):
-        pass
-
-    def close(self):
-        pass
-
-
 def _fd_frames(tr, n, drive_id=0, skip=()):
     """DRIVE_SAMPLE_FD batches of 7 (row k = sample k); batches starting at a seq in `skip` left out."""
     from fluxtrack.dbc.codec import Codec
@@ -239,7 +223,7 @@ def test_fd_batches_through_run_batch_equal_one_step_per_row(kit, serve_virtual,
     runs = []
     for batched in (True, False):
         s = serve_virtual(load_config(params=params), algorithm="stf" if machine == "im" else "pmsm-ekf")
-        rec = _Recorder()
+        rec = kit.EstimateCollector()
         s.svc.publishers.append(rec)
         s.drive(0).use_run_batch = batched
         _announce_lockstep(kit, s)  # the compared runs must not differ by a wall-clock timeout
@@ -295,7 +279,7 @@ def test_a_non_finite_estimate_is_never_published(kit, serve_virtual, im_traject
     data = tomllib.loads(DEFAULT_CONFIG.read_text())
     data["supervision"]["fault_cycles"] = 10**6  # a stall of the test machine is not a fault here
     s = serve_virtual(config_from_dict(data, "nan.toml", DEFAULT_CONFIG.parent), algorithm="test-nan-at")
-    rec = _Recorder()
+    rec = kit.EstimateCollector()
     s.svc.publishers.append(rec)
     n = 1400
     if fd:
@@ -351,7 +335,7 @@ def test_zenoh_params_commands_are_validated_and_applied_on_the_loop(kit, serve_
     assert kit.wait_for(lambda: d.est.params.R_s == new_R_s)  # applied by the loop at its next tick
     assert d.est.params.L_s == L_s0 and d.params_overrides == {"R_s": new_R_s}
     assert s.svc._config_for(0)["params_overrides"] == {"R_s": new_R_s}
-    rec = _Recorder()
+    rec = kit.EstimateCollector()
     s.svc.publishers.append(rec)
     s.send(frames[200:])
     assert kit.wait_for(lambda: len(rec.estimates) >= 60)

@@ -19,7 +19,6 @@ import can
 import cantools
 import pytest
 
-from fluxtrack.runtime.publish.base import Publisher
 from fluxtrack.runtime.publish.schemas import ESTIMATE, PARAMS, STATUS
 from fluxtrack.runtime.supervision import may_publish_on_can
 from fluxtrack.tools.foxglove_client import FoxgloveClient
@@ -31,22 +30,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-class Collector(Publisher):
-    """Every estimate the service published, in order (the loop's thread)."""
-
-    def __init__(self) -> None:
-        self.estimates = []
-
-    def publish_estimate(self, drive_id, estimate):
-        self.estimates.append(estimate)
-
-    def publish_params(self, drive_id, estimate):
-        pass
-
-    def publish_status(self, status):
-        pass
 
 
 def start_bridge(zport: int, *extra: str) -> tuple[subprocess.Popen, int]:
@@ -96,7 +79,7 @@ def test_foxglove_client_sees_the_zenoh_estimates_and_est_state(kit, im_trajecto
     zport = free_port()
     cfg = _service_cfg("fox-e2e", zport)
     zpub = ZenohPublisher(cfg.zenoh, drives=[0])
-    coll = Collector()
+    coll = kit.EstimateCollector()
     svc = Service(cfg, bus=can.Bus(interface="virtual", channel="fox-e2e"), publishers=[zpub, coll])
     ecu = can.Bus(interface="virtual", channel="fox-e2e")
     # an independent zenoh subscriber: what the services publish

@@ -27,25 +27,6 @@ def test_a_txt_recording_is_print_only_and_refused_by_replay(kit, serve_virtual,
     assert not (tmp_path / "est.csv").exists()
 
 
-class _Estimates:
-    """A Publisher keeping every estimate serve produced (the zenoh publisher's view)."""
-
-    def __init__(self):
-        self.estimates = []
-
-    def publish_estimate(self, drive_id, estimate):
-        self.estimates.append(estimate)
-
-    def publish_params(self, drive_id, estimate):
-        pass
-
-    def publish_status(self, status):
-        pass
-
-    def close(self):
-        pass
-
-
 def _foreign_frames(tr, db, n, u_dc=560.0):
     """The foreign inverter of tests/data/foreign_inverter.dbc: currents in mA with inverted sign,
     duty cycles with U_DC, two messages per sample, E2E P01 (counter 0..14)."""
@@ -89,7 +70,7 @@ def test_a_recorded_foreign_session_replays_through_the_config_mapping(kit, serv
     n = 1500
     session = tmp_path / "session.log"
     s = serve_virtual(cfg, record=str(session))
-    pub = _Estimates()
+    pub = kit.EstimateCollector()
     s.svc.publishers.append(pub)
     frames = _foreign_frames(im_trajectory, load_dbc(cfg.drives[0].input.dbc), n)
     s.send(frames)

@@ -12,28 +12,14 @@ from fluxtrack.core.signals import EstimatorState
 from fluxtrack.tools.faults import e2e_injection as E
 
 
-def crc8_j1850(data: bytes) -> int:
-    """Independent bitwise CRC-8 SAE J1850 as P01 uses it (poly 0x1D, init 0, no final xor)."""
-    c = 0
-    for b in data:
-        c ^= b
-        for _ in range(8):
-            c = ((c << 1) ^ 0x1D) & 0xFF if c & 0x80 else (c << 1) & 0xFF
-    return c
-
-
-def p01_crc(frame_id: int, data: bytes) -> int:
-    return crc8_j1850(bytes([frame_id & 0xFF, frame_id >> 8]) + data[1:])
-
-
 @pytest.fixture(scope="module")
 def frames():
     return E.sample_frames(4, seed=21)
 
 
-def test_frames_are_real_p01(frames):
+def test_frames_are_real_p01(frames, kit):
     for fid, data in frames:
-        assert data[0] == p01_crc(fid, data)
+        assert data[0] == kit.p01_crc(fid, data)
         assert e2e_check(data, fid)
 
 
@@ -44,7 +30,7 @@ def test_every_1_and_2_bit_error_detected(frames, k):
     assert c.undetected_crc == 0 and c.undetected_rx == 0
 
 
-def test_3_bit_errors_hamming_distance_3(frames):
+def test_3_bit_errors_hamming_distance_3(frames, kit):
     """CRC-8 0x1D is primitive: HD 3 over the 80-bit codeword. The undetected 3-bit patterns
     found through the real receiver equal those of an independent CRC, and do not depend on the
     payload (linear code); the counter check can only reduce them."""
@@ -55,7 +41,7 @@ def test_3_bit_errors_hamming_distance_3(frames):
         und = {p for p in itertools.combinations(range(64), 3) if e2e_check(E.flip(data, p), fid)}
         undetected.append(und)
         own = {p for p in itertools.combinations(range(64), 3)
-               if (lambda b: b[0] == p01_crc(fid, b))(E.flip(data, p))}
+               if (lambda b: b[0] == kit.p01_crc(fid, b))(E.flip(data, p))}
         assert und == own
     assert undetected[0] == undetected[1] and len(undetected[0]) > 0
     n_syn, total = E.syndrome_undetected(3, frames[1])
