@@ -75,6 +75,14 @@ def test_jacobian_matches_central_differences(disc, tau_L_state):
             assert np.abs(F - Fe).max() > 1e-5
 
 
+def _fine_heun(pr, T, x, u, n, *args):
+    """Reference: one period T as n Heun sub-steps of T / n."""
+    fine, ref = ImModel(pr, T / n, "heun", *args), x.copy()
+    for _ in range(n):
+        ref = fine.discrete(ref, u)
+    return ref
+
+
 def test_heun_is_second_order():
     """Local error against a finely sub-stepped Heun run: Euler O(T^2), Heun O(T^3) per step."""
     x = np.array([5.0, -3.0, 0.6, 0.5, 300.0, 10.0])
@@ -83,11 +91,7 @@ def test_heun_is_second_order():
     for disc in ("euler", "heun"):
         e = []
         for T in (4e-4, 2e-4):
-            ref = x.copy()
-            fine = ImModel(PR, T / 200, "heun", True)
-            for _ in range(200):
-                ref = fine.discrete(ref, u)
-            e.append(np.abs(ImModel(PR, T, disc, True).discrete(x, u) - ref).max())
+            e.append(np.abs(ImModel(PR, T, disc, True).discrete(x, u) - _fine_heun(PR, T, x, u, 200, True)).max())
         errs[disc] = e
     assert 3.0 < errs["euler"][0] / errs["euler"][1] < 5.0  # ~4: second-order local error
     assert 6.0 < errs["heun"][0] / errs["heun"][1] < 10.0  # ~8: third-order local error
@@ -112,10 +116,7 @@ def test_exact_electrical_step_is_the_solution_at_held_speed():
     T = 1e-3
     x = np.array([5.0, -3.0, 0.6, 0.5, 300.0])  # w_m T = 0.3 rad
     u = np.array([250.0, -100.0])
-    ref = x.copy()
-    fine = ImModel(pr, T / 2000, "heun")
-    for _ in range(2000):
-        ref = fine.discrete(ref, u)
+    ref = _fine_heun(pr, T, x, u, 2000)
     err = {d: np.abs(ImModel(pr, T, d).discrete(x, u)[:4] - ref[:4]).max() for d in ("heun", "exact")}
     assert err["exact"] < 1e-6
     assert err["heun"] > 100 * err["exact"]
@@ -127,9 +128,5 @@ def test_exact_speed_row_is_second_order():
     u = np.array([250.0, -100.0])
     e = []
     for T in (4e-4, 2e-4):
-        ref = x.copy()
-        fine = ImModel(PR, T / 200, "heun", True)
-        for _ in range(200):
-            ref = fine.discrete(ref, u)
-        e.append(np.abs(ImModel(PR, T, "exact", True).discrete(x, u) - ref).max())
+        e.append(np.abs(ImModel(PR, T, "exact", True).discrete(x, u) - _fine_heun(PR, T, x, u, 200, True)).max())
     assert e[0] / e[1] > 6.0

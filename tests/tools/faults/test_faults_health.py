@@ -83,23 +83,25 @@ def test_fallback_policy_transitions():
     assert st["health"] == "ok" and st["resets"] == 4 and st["fallbacks"] == 1 and st["faults"] == 1
 
 
-def test_degraded_clears_when_the_reset_helped():
+def _reset_by_inconsistency(algorithm: str, w_M_n: float, seed: int):
+    """A monitor fed 4x the expected NIS until it acts: the first action is a reset (DEGRADED)."""
     s = HealthConfig()
-    mon = HealthMonitor(s, T_S, "stf", 150.0)
-    rng = np.random.default_rng(5)
+    mon = HealthMonitor(s, T_S, algorithm, w_M_n)
+    rng = np.random.default_rng(seed)
     _, a = _until_action(mon, lambda: 4.0 * rng.chisquare(2))
     assert a == RESET and mon.state == Health.DEGRADED
+    return s, mon, rng
+
+
+def test_degraded_clears_when_the_reset_helped():
+    s, mon, rng = _reset_by_inconsistency("stf", 150.0, 5)
     _feed(mon, [1.0] * 300, state=EstimatorState.CONVERGING)  # the reset filter converges
     acts = _feed(mon, rng.chisquare(2, int(1.5 * s.t_clear / T_S) + s.window))
     assert acts == [] and mon.state == Health.OK
 
 
 def test_not_converging_after_reset_escalates():
-    s = HealthConfig()
-    mon = HealthMonitor(s, T_S, "pmsm-ekf", 314.0)
-    rng = np.random.default_rng(3)
-    _, a = _until_action(mon, lambda: 4.0 * rng.chisquare(2))
-    assert a == RESET and mon.state == Health.DEGRADED
+    s, mon, rng = _reset_by_inconsistency("pmsm-ekf", 314.0, 3)
     k, a = _until_action(mon, lambda: 1.0, state=EstimatorState.CONVERGING)
     assert a == RESET and mon.state == Health.FAULT  # pmsm-ekf has no fallback
     assert "not converged" in mon.reason
