@@ -175,6 +175,32 @@ def p01_crc(frame_id: int, data: bytes) -> int:
     return crc
 
 
+def foreign_frames(tr, db, n: int, modulo: int = 15, u_dc: float = 560.0) -> list[tuple[int, bytes]]:
+    """The foreign inverter of tests/data/foreign_inverter.dbc (`db`, cantools) for the first n
+    samples of a trajectory: currents in mA with inverted sign, duty cycles with U_DC, two
+    messages per sample, E2E P01 with the counter k % modulo (15: AUTOSAR 0..14; 16: a 0..15
+    sender, encoded past the DBC's range on purpose)."""
+    from e2e.p01 import e2e_p01_protect
+
+    cur, pwm = db.get_message_by_name("INV_CURRENTS"), db.get_message_by_name("INV_PWM")
+    i_al, i_be = tr.i_s_ab[:, 0], tr.i_s_ab[:, 1]
+    i_b = 0.5 * (-i_al + SQRT3 * i_be)
+    u_al, u_be = tr.u_s_ab[:, 0], tr.u_s_ab[:, 1]
+    u_b = -0.5 * u_al + SQRT3 / 2 * u_be
+    out = []
+    for k in range(n):
+        c = k % modulo
+        d1 = bytearray(cur.encode({"CRC": 0, "CNT": c, "IA_MA": round(-1000 * i_al[k]), "IB_MA": round(-1000 * i_b[k])},
+                                  strict=False))
+        e2e_p01_protect(d1, cur.frame_id, increment_counter=False)
+        duty = [0.5 + u / u_dc for u in (u_al[k], u_b[k], -u_al[k] - u_b[k])]
+        d2 = bytearray(pwm.encode({"CRC": 0, "CNT": c, "DUTY_A": duty[0], "DUTY_B": duty[1], "DUTY_C": duty[2],
+                                   "UDC": u_dc}, strict=False))
+        e2e_p01_protect(d2, pwm.frame_id, increment_counter=False)
+        out += [(cur.frame_id, bytes(d1)), (pwm.frame_id, bytes(d2))]
+    return out
+
+
 class EstimateCollector(Publisher):
     """A Publisher that keeps every estimate the service gives it, in order (what a zenoh
     subscriber would see); params and status are dropped."""
@@ -199,4 +225,4 @@ def kit():
 
     return SimpleNamespace(ROOT=ROOT, msg=msg, sample_frames=sample_frames, wait_for=wait_for,
                            UDP_CHANNEL=UDP_CHANNEL, EstimateCollector=EstimateCollector,
-                           p01_crc=p01_crc)
+                           p01_crc=p01_crc, foreign_frames=foreign_frames)

@@ -9,7 +9,6 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from e2e.p01 import e2e_p01_protect
 
 from fluxtrack.dbc.codec import Codec
 from fluxtrack.runtime.config import DEFAULT_CONFIG, config_from_dict
@@ -61,26 +60,6 @@ def test_the_service_follows_the_configured_counter_rule_both_ways(kit, serve_vi
     assert (15 in got) == (rule == "nibble16")
 
 
-def _foreign_frames(tr, db, modulo, n=N, u_dc=560.0):
-    cur, pwm = db.get_message_by_name("INV_CURRENTS"), db.get_message_by_name("INV_PWM")
-    i_al, i_be = tr.i_s_ab[:, 0], tr.i_s_ab[:, 1]
-    i_b = 0.5 * (-i_al + math.sqrt(3) * i_be)
-    u_al, u_be = tr.u_s_ab[:, 0], tr.u_s_ab[:, 1]
-    u_b = -0.5 * u_al + math.sqrt(3) / 2 * u_be
-    out = []
-    for k in range(n):
-        c = k % modulo
-        d1 = bytearray(cur.encode({"CRC": 0, "CNT": c, "IA_MA": round(-1000 * i_al[k]), "IB_MA": round(-1000 * i_b[k])},
-                                  strict=False))
-        e2e_p01_protect(d1, cur.frame_id, increment_counter=False)
-        duty = [0.5 + x / u_dc for x in (u_al[k], u_b[k], -u_al[k] - u_b[k])]
-        d2 = bytearray(pwm.encode({"CRC": 0, "CNT": c, "DUTY_A": duty[0], "DUTY_B": duty[1], "DUTY_C": duty[2],
-                                   "UDC": u_dc}, strict=False))
-        e2e_p01_protect(d2, pwm.frame_id, increment_counter=False)
-        out += [(cur.frame_id, bytes(d1)), (pwm.frame_id, bytes(d2))]
-    return out
-
-
 @pytest.mark.parametrize("rule, sender, rejected", [
     (None, 15, 0),
     (None, 16, 2 * (N // 16)),   # both messages' counter-15 frames: WRONG_SEQUENCE, never BAD_CRC
@@ -91,7 +70,7 @@ def test_foreign_e2e_inputs_follow_the_configured_rule(kit, serve_virtual, im_tr
 
     cfg = _cfg(DATA / "foreign.toml", rule, counter_modulo=sender)  # alignment by the same counters
     s = serve_virtual(cfg)
-    s.send(_foreign_frames(im_trajectory, load_dbc(cfg.drives[0].input.dbc), sender))
+    s.send(kit.foreign_frames(im_trajectory, load_dbc(cfg.drives[0].input.dbc), N, sender))
     d = s.drive(0)
     assert d.sup.rejected == ({"WRONG_SEQUENCE": rejected} if rejected else {})
     assert d.sup.samples == N - rejected // 2 and "BAD_CRC" not in d.sup.rejected

@@ -27,31 +27,6 @@ def test_a_txt_recording_is_print_only_and_refused_by_replay(kit, serve_virtual,
     assert not (tmp_path / "est.csv").exists()
 
 
-def _foreign_frames(tr, db, n, u_dc=560.0):
-    """The foreign inverter of tests/data/foreign_inverter.dbc: currents in mA with inverted sign,
-    duty cycles with U_DC, two messages per sample, E2E P01 (counter 0..14)."""
-    import math
-
-    from e2e.p01 import e2e_p01_protect
-
-    cur, pwm = db.get_message_by_name("INV_CURRENTS"), db.get_message_by_name("INV_PWM")
-    i_al, i_be = tr.i_s_ab[:, 0], tr.i_s_ab[:, 1]
-    i_b = 0.5 * (-i_al + math.sqrt(3) * i_be)
-    u_al, u_be = tr.u_s_ab[:, 0], tr.u_s_ab[:, 1]
-    u_b = -0.5 * u_al + math.sqrt(3) / 2 * u_be
-    out = []
-    for k in range(n):
-        c = k % 15
-        d1 = bytearray(cur.encode({"CRC": 0, "CNT": c, "IA_MA": round(-1000 * i_al[k]), "IB_MA": round(-1000 * i_b[k])}))
-        e2e_p01_protect(d1, cur.frame_id, increment_counter=False)
-        duty = [0.5 + u / u_dc for u in (u_al[k], u_b[k], -u_al[k] - u_b[k])]
-        d2 = bytearray(pwm.encode({"CRC": 0, "CNT": c, "DUTY_A": duty[0], "DUTY_B": duty[1], "DUTY_C": duty[2],
-                                   "UDC": u_dc}))
-        e2e_p01_protect(d2, pwm.frame_id, increment_counter=False)
-        out += [(cur.frame_id, bytes(d1)), (pwm.frame_id, bytes(d2))]
-    return out
-
-
 def test_a_recorded_foreign_session_replays_through_the_config_mapping(kit, serve_virtual, im_trajectory,
                                                                        tmp_path, capsys):
     """serve with tests/data/foreign.toml records a foreign inverter's frames; `replay --config`
@@ -72,7 +47,7 @@ def test_a_recorded_foreign_session_replays_through_the_config_mapping(kit, serv
     s = serve_virtual(cfg, record=str(session))
     pub = kit.EstimateCollector()
     s.svc.publishers.append(pub)
-    frames = _foreign_frames(im_trajectory, load_dbc(cfg.drives[0].input.dbc), n)
+    frames = kit.foreign_frames(im_trajectory, load_dbc(cfg.drives[0].input.dbc), n)
     s.send(frames)
     assert kit.wait_for(lambda: s.drive(0).sup.samples == n)
     s.close()
