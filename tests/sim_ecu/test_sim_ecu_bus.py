@@ -148,25 +148,32 @@ class _Estimator(threading.Thread):
             self.k += 1
 
 
+def _lockstep_run(request, sc, answer, est_kw: dict, **ecu_kw):
+    """A lockstep sensorless SimEcu run on a virtual bus against an `_Estimator(answer, **est_kw)`
+    thread, both stopped (bounded) after; (ecu, summary)."""
+    ch = f"ecu-{request.node.name}"
+    ecu_bus, svc_bus = _bus(ch), _bus(ch)
+    est = _Estimator(svc_bus, answer, **est_kw)
+    est.start()
+    try:
+        ecu = SimEcu(sc, ecu_bus, EcuConfig(clock="lockstep", feedback="sensorless", record=True,
+                                            lockstep_timeout_s=5.0, **ecu_kw))
+        return ecu, ecu.run()
+    finally:
+        est.stop.set()
+        est.join(2)
+        ecu_bus.shutdown()
+        svc_bus.shutdown()
+
+
 def test_lockstep_sensorless_uses_est_state_and_rejects_bad_crc(request):
     """Feed the true speed/angle back as EST_STATE (quantised) with every 10th frame corrupted:
     the ECU must count 1 in 10 rejected, never use those, and hold the previous estimate; the
     EST_LOAD after it still answers the sample (no lockstep timeout)."""
     sc = load_scenario("pmsm-load-step").shortened(0.03)
     ref = run_sensored(sc)
-    ch = f"ecu-{request.node.name}"
-    ecu_bus, svc_bus = _bus(ch), _bus(ch)
-    est = _Estimator(svc_bus, lambda k: (ref.w_M[k], ref.theta_e[k], 0.1), corrupt=lambda k: k % 10 == 9)
-    est.start()
-    try:
-        ecu = SimEcu(sc, ecu_bus, EcuConfig(clock="lockstep", feedback="sensorless", record=True,
-                                            lockstep_timeout_s=5.0))
-        summ = ecu.run()
-    finally:
-        est.stop.set()
-        est.join(2)
-        ecu_bus.shutdown()
-        svc_bus.shutdown()
+    ecu, summ = _lockstep_run(request, sc, lambda k: (ref.w_M[k], ref.theta_e[k], 0.1),
+                              dict(corrupt=lambda k: k % 10 == 9))
     n = sc.n_samples
     assert summ.samples == n
     assert summ.est_rejected == n // 10 and summ.rejected_by_kind == {"BAD_CRC": n // 10}
@@ -194,20 +201,10 @@ def test_lockstep_est_load_answers_suppressed_samples_and_gates_the_feed_forward
     ref = run_sensored(sc)
     n = sc.n_samples
     suppressed = lambda k: k < 20 or 80 <= k < 120  # noqa: E731  (INIT, then a reset)
-    ch = f"ecu-{request.node.name}"
-    ecu_bus, svc_bus = _bus(ch), _bus(ch)
-    est = _Estimator(svc_bus, lambda k: None if suppressed(k) else (ref.w_M[k], ref.theta_e[k], 0.1),
-                     load=lambda k: (0 if k < 20 else 3, 99.0, 1.0) if suppressed(k) else (2, 0.001 * k, 1.0))
-    est.start()
-    try:
-        ecu = SimEcu(sc, ecu_bus, EcuConfig(clock="lockstep", feedback="sensorless", compensation=True,
-                                               record=True, lockstep_timeout_s=5.0, ready_timeout_s=5.0))
-        summ = ecu.run()
-    finally:
-        est.stop.set()
-        est.join(2)
-        ecu_bus.shutdown()
-        svc_bus.shutdown()
+    ecu, summ = _lockstep_run(
+        request, sc, lambda k: None if suppressed(k) else (ref.w_M[k], ref.theta_e[k], 0.1),
+        dict(load=lambda k: (0 if k < 20 else 3, 99.0, 1.0) if suppressed(k) else (2, 0.001 * k, 1.0)),
+        compensation=True, ready_timeout_s=5.0)
     assert summ.samples == n and summ.lockstep_timeouts == 0 and not summ.no_service
     assert summ.load_received == n and summ.wall_s < 5.0  # one 5 s wait would exceed it
     rec = ecu.record
@@ -226,19 +223,8 @@ def test_sensorless_start_up_feedback_before_any_estimate(request):
     """A service in INIT the whole time (EST_STATUS, then an EST_LOAD per sample, no EST_STATE):
     every sample is answered, and the drive holds its start-up assumption."""
     sc = load_scenario("im-load-step").shortened(0.005)
-    ch = f"ecu-{request.node.name}"
-    ecu_bus, svc_bus = _bus(ch), _bus(ch)
-    est = _Estimator(svc_bus, lambda k: None, load=lambda k: (0, 0.0, 0.0), status_state=0)
-    est.start()
-    try:
-        ecu = SimEcu(sc, ecu_bus, EcuConfig(clock="lockstep", feedback="sensorless", record=True,
-                                            lockstep_timeout_s=5.0, ready_timeout_s=5.0))
-        summ = ecu.run()
-    finally:
-        est.stop.set()
-        est.join(2)
-        ecu_bus.shutdown()
-        svc_bus.shutdown()
+    ecu, summ = _lockstep_run(request, sc, lambda k: None, dict(load=lambda k: (0, 0.0, 0.0), status_state=0),
+                              ready_timeout_s=5.0)
     assert summ.samples == sc.n_samples and summ.lockstep_timeouts == 0 and summ.est_received == 0
     assert summ.load_received == sc.n_samples and summ.service_state == 0
     # at rest, flux on alpha at psi_ref
