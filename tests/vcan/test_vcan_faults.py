@@ -24,15 +24,6 @@ CAN_ERR_FLAG = 0x20000000
 _FRAME = struct.Struct("=IB3x8s")
 
 
-def _wait(cond, timeout: float, step: float = 0.05) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step)
-    return cond()
-
-
 def _samples(n: int):
     from fluxtrack.dbc.codec import Codec
 
@@ -56,7 +47,7 @@ def _ip(*args: str) -> None:
     subprocess.run(["ip", "link", "set", *args], check=True, capture_output=True, timeout=10)
 
 
-def test_serve_survives_error_frames_and_interface_down_up(vcan_channel, time_scale, tmp_path):
+def test_serve_survives_error_frames_and_interface_down_up(kit, vcan_channel, time_scale, tmp_path):
     if os.geteuid() != 0:
         pytest.skip("needs root for ip link set down/up")
     ready, summary, log = tmp_path / "ready", tmp_path / "summary.json", tmp_path / "serve.log"
@@ -65,7 +56,7 @@ def test_serve_survives_error_frames_and_interface_down_up(vcan_channel, time_sc
     with open(log, "w") as logf:
         p = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=logf, start_new_session=True)
     try:
-        assert _wait(lambda: ready.exists() or p.poll() is not None, 120 * time_scale), "serve did not start"
+        assert kit.wait_for(lambda: ready.exists() or p.poll() is not None, 120 * time_scale, step=0.05), "serve did not start"
         assert p.poll() is None, log.read_text()[-3000:]
         import can
 
@@ -97,11 +88,11 @@ def test_serve_survives_error_frames_and_interface_down_up(vcan_channel, time_sc
             # the interface goes down and up
             _ip(vcan_channel, "down")
             try:
-                assert _wait(lambda: "bus_down" in log.read_text(), 30 * time_scale), log.read_text()[-3000:]
+                assert kit.wait_for(lambda: "bus_down" in log.read_text(), 30 * time_scale, step=0.05), log.read_text()[-3000:]
                 time.sleep(0.3)
             finally:
                 _ip(vcan_channel, "up")
-            assert _wait(lambda: "bus_up" in log.read_text(), 30 * time_scale), log.read_text()[-3000:]
+            assert kit.wait_for(lambda: "bus_up" in log.read_text(), 30 * time_scale, step=0.05), log.read_text()[-3000:]
             assert p.poll() is None, "serve died while the interface was down"
             listen.shutdown()
             listen = can.Bus(interface="socketcan", channel=vcan_channel,
