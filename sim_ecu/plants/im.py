@@ -97,8 +97,9 @@ def state_from_currents(
 
 
 @njit(cache=True)
-def magnetising_flux(x, p):
-    """|psi_m| (Wb) of the state (the saturated solution; module docstring)."""
+def _magnetising(x, p):
+    """(|psi_m|, v_a, v_b, |v|): the saturated solution for |psi_m| (Wb; module docstring) and
+    the flux sum v = psi_s / L_ls + psi_r / L_lr whose direction psi_m has."""
     L_m0 = p[P_L_M]
     L_ls = p[P_L_S] - L_m0
     L_lr = p[P_L_R] - L_m0
@@ -109,7 +110,7 @@ def magnetising_flux(x, p):
     m = v / c0
     a = p[P_SAT_A]
     if a <= 0.0 or v == 0.0:
-        return m
+        return m, va, vb, v
     b = p[P_SAT_B]
     k = a ** b / L_m0
     for _ in range(50):
@@ -119,20 +120,22 @@ def magnetising_flux(x, p):
         m -= dm
         if abs(dm) <= 1e-13 * m:
             break
-    return m
+    return m, va, vb, v
+
+
+@njit(cache=True)
+def magnetising_flux(x, p):
+    """|psi_m| (Wb) of the state (the saturated solution; module docstring)."""
+    return _magnetising(x, p)[0]
 
 
 @njit(cache=True)
 def _currents(x, p):
     """(i_s_alpha, i_s_beta, i_r_alpha, i_r_beta) from the fluxes (saturated when sat_a > 0)."""
     if p[P_SAT_A] > 0.0:
-        L_m0 = p[P_L_M]
-        L_ls = p[P_L_S] - L_m0
-        L_lr = p[P_L_R] - L_m0
-        va = x[X_PSI_S_A] / L_ls + x[X_PSI_R_A] / L_lr
-        vb = x[X_PSI_S_B] / L_ls + x[X_PSI_R_B] / L_lr
-        v = math.sqrt(va * va + vb * vb)
-        m = magnetising_flux(x, p)
+        L_ls = p[P_L_S] - p[P_L_M]
+        L_lr = p[P_L_R] - p[P_L_M]
+        m, va, vb, v = _magnetising(x, p)
         k = m / v if v > 0.0 else 0.0
         pma = k * va
         pmb = k * vb
