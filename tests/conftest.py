@@ -162,6 +162,13 @@ def netns_bus():
         ns.close()
 
 
+def write_file(dir_path: Path, text: str, name: str = "s.toml") -> Path:
+    """`text` written to dir_path / name (a scenario or config file for one test)."""
+    p = dir_path / name
+    p.write_text(text)
+    return p
+
+
 def p01_crc(frame_id: int, data: bytes) -> int:
     """Independent bitwise E2E P01 CRC of a frame (CRC-8 SAE J1850, polynomial 0x1D) over the data
     id low byte, high byte, then the payload after the CRC byte: AUTOSAR chains Crc_CalculateCRC8
@@ -225,4 +232,5 @@ def kit():
 
     return SimpleNamespace(ROOT=ROOT, msg=msg, sample_frames=sample_frames, wait_for=wait_for,
                            UDP_CHANNEL=UDP_CHANNEL, EstimateCollector=EstimateCollector,
-                           p01_crc=p01_crc, foreign_frames=foreign_frames)
+                           p01_crc=p01_crc, foreign_frames=foreign_frames,
+                           write_file=write_file)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -165,12 +164,6 @@ def test_compensated_dead_time_residual_volts_and_sign(angle):
     np.testing.assert_allclose(e2, want2 - want2.mean(), atol=1e-9)
 
 
-def _write(tmp_path: Path, text: str) -> Path:
-    p = tmp_path / "s.toml"
-    p.write_text(text)
-    return p
-
-
 BASE = """
 [scenario]
 machine = "{m}"
@@ -193,7 +186,7 @@ initial = 10.0
     ("pmsm-paper", '[[parameter_ramps]]\nparam = "R_s"\nt0 = 0.01\nt1 = 0.05\nfactor = 1.3\n'
                    '[[parameter_steps]]\nparam = "R_s"\nt = 0.03\nfactor = 1.4\n', "overlap"),
 ])
-def test_realism_tables_reject_bad_input_in_one_line(tmp_path, machine, extra, match):
+def test_realism_tables_reject_bad_input_in_one_line(kit, tmp_path, machine, extra, match):
     with pytest.raises(ConfigError, match=match) as e:
-        load_scenario(_write(tmp_path, BASE.format(m=machine) + extra))
+        load_scenario(kit.write_file(tmp_path, BASE.format(m=machine) + extra))
     assert "\n" not in str(e.value)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -52,12 +51,6 @@ def test_profile_steps_and_ramps():
     np.testing.assert_allclose(prof.sample(t), [1, 1, 5, 5, 5, 1, -3, -3])
 
 
-def write(tmp_path: Path, text: str) -> Path:
-    p = tmp_path / "s.toml"
-    p.write_text(text)
-    return p
-
-
 BASE = """
 [scenario]
 machine = "pmsm-paper"
@@ -75,9 +68,9 @@ def test_unknown_scenario_names_it_and_lists_the_known():
     assert "no-such-drive" in msg and "im-stf-paper" in msg and "\n" not in msg
 
 
-def test_malformed_toml(tmp_path):
+def test_malformed_toml(kit, tmp_path):
     with pytest.raises(ConfigError, match="malformed TOML") as e:
-        load_scenario(write(tmp_path, "[scenario\nduration = 1"))
+        load_scenario(kit.write_file(tmp_path, "[scenario\nduration = 1"))
     assert "\n" not in str(e.value)
 
 
@@ -86,17 +79,17 @@ def test_malformed_toml(tmp_path):
     ("[speed2]\nx = 1\n", "speed2", "top level"),
     ("[controller]\nKp = 1.0\n", "Kp", "controller"),
 ])
-def test_unknown_key_is_named_with_its_table(tmp_path, extra, key, table):
+def test_unknown_key_is_named_with_its_table(kit, tmp_path, extra, key, table):
     with pytest.raises(ConfigError) as e:
-        load_scenario(write(tmp_path, BASE + extra))
+        load_scenario(kit.write_file(tmp_path, BASE + extra))
     msg = str(e.value)
     where = f"unknown table {key!r}" if table == "top level" else f"{table}: unknown key {key!r}"
     assert where in msg and "\n" not in msg
 
 
-def test_unknown_key_in_scenario_table(tmp_path):
+def test_unknown_key_in_scenario_table(kit, tmp_path):
     with pytest.raises(ConfigError, match=r"scenario: unknown key 'durtion' \(expected one of"):
-        load_scenario(write(tmp_path, BASE.replace("duration", "durtion")))
+        load_scenario(kit.write_file(tmp_path, BASE.replace("duration", "durtion")))
 
 
 @pytest.mark.parametrize("edit, match", [
@@ -105,19 +98,19 @@ def test_unknown_key_in_scenario_table(tmp_path):
     (("U_DC = 310.0", "U_DC = -1"), "scenario.U_DC must be a positive number, got -1"),
     (("U_DC = 310.0", 'U_DC = 310.0\nfeedback = "magic"'), "feedback"),
 ])
-def test_invalid_values(tmp_path, edit, match):
+def test_invalid_values(kit, tmp_path, edit, match):
     with pytest.raises(ConfigError, match=match):
-        load_scenario(write(tmp_path, BASE.replace(*edit)))
+        load_scenario(kit.write_file(tmp_path, BASE.replace(*edit)))
 
 
-def test_parameter_step_and_segment_validation(tmp_path):
+def test_parameter_step_and_segment_validation(kit, tmp_path):
     with pytest.raises(ConfigError, match="param must be one of"):
-        load_scenario(write(tmp_path, BASE + '[[parameter_steps]]\nparam = "R_r"\nt = 0.01\nfactor = 1.2\n'))
+        load_scenario(kit.write_file(tmp_path, BASE + '[[parameter_steps]]\nparam = "R_r"\nt = 0.01\nfactor = 1.2\n'))
     with pytest.raises(ConfigError, match="duration"):
-        load_scenario(write(tmp_path, BASE + '[segments]\n"late" = [0.05, 0.2]\n'))
+        load_scenario(kit.write_file(tmp_path, BASE + '[segments]\n"late" = [0.05, 0.2]\n'))
 
 
-def test_inline_machine(tmp_path):
+def test_inline_machine(kit, tmp_path):
     text = """
 [scenario]
 T_s = 5e-5
@@ -133,7 +126,7 @@ J = 0.001
 [speed]
 initial = 5.0
 """
-    s = load_scenario(write(tmp_path, text))
+    s = load_scenario(kit.write_file(tmp_path, text))
     assert s.params.n_p == 3 and s.T_s == 5e-5 and s.n_samples == 2000
     with pytest.raises(ConfigError, match="T_s"):
-        load_scenario(write(tmp_path, text.replace("T_s = 5e-5\n", "")))
+        load_scenario(kit.write_file(tmp_path, text.replace("T_s = 5e-5\n", "")))
