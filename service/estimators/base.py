@@ -60,6 +60,16 @@ class Estimator(ABC):
         counted (state kept, reported at most DEGRADED). n < 0: ValueError."""
 
     @staticmethod
+    def step_args(sample: Sample) -> tuple[float, float, float, float]:
+        """`step`'s sample as (i_alpha, i_beta, u_alpha, u_beta); a current or voltage that is not
+        two numbers becomes NaN (the kernels reject and count it)."""
+        try:
+            return (float(sample.i_s_ab[0]), float(sample.i_s_ab[1]),
+                    float(sample.u_s_ab[0]), float(sample.u_s_ab[1]))
+        except (TypeError, ValueError, IndexError):
+            return math.nan, math.nan, math.nan, math.nan
+
+    @staticmethod
     def coast_args(n: int, u_s_ab: tuple[float, float]) -> tuple[int, float, float]:
         """`coast`'s arguments checked: (n, u_alpha, u_beta); ValueError for n < 0, a voltage
         that is not two numbers becomes NaN (the kernels reject and count it)."""

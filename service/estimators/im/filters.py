@@ -141,11 +141,7 @@ class ImFilter(Estimator):
         return w * self.params.n_p if math.isfinite(w) else math.nan
 
     def step(self, sample: Sample) -> Estimate:
-        try:
-            i_a, i_b = float(sample.i_s_ab[0]), float(sample.i_s_ab[1])
-            u_a, u_b = float(sample.u_s_ab[0]), float(sample.u_s_ab[1])
-        except (TypeError, ValueError, IndexError):
-            i_a = i_b = u_a = u_b = math.nan
+        i_a, i_b, u_a, u_b = self.step_args(sample)
         code = K.mem_step(self.mem, i_a, i_b, u_a, u_b, self._w_enc(sample.w_M_meas))
         if code == 0:
             self._after_accepted()

@@ -112,11 +112,7 @@ class _PmsmEkfBase(Estimator):
         return int(self.mem[kn.S_REJ])
 
     def step(self, sample: Sample) -> Estimate:
-        try:
-            i_a, i_b = float(sample.i_s_ab[0]), float(sample.i_s_ab[1])
-            u_a, u_b = float(sample.u_s_ab[0]), float(sample.u_s_ab[1])
-        except (TypeError, ValueError, IndexError):
-            i_a = i_b = u_a = u_b = math.nan
+        i_a, i_b, u_a, u_b = self.step_args(sample)
         rc = kn.pmsm_step(self.mem, i_a, i_b, u_a, u_b)
         health = int(self.mem[kn.S_HEALTH])
         if rc != 0:
