@@ -24,8 +24,12 @@ simulators and motors given only a machine TOML and T_s. The derivation (rating 
 - Magnet-flux state dpsi_f (our extension, ON by default): the parameter file's psi_f is off
   by the magnet tolerance and temperature (NdFeB about -0.1 %/K: -10 % over 100 K). Without
   it the back-EMF magnitude error goes into w_e (psi_f 8 % low: speed 4-5 % high while the
-  angle stays locked, measured on pmsm-real-thermal). P0_psi = (10 % psi_f)^2, random walk
-  q_psi = (5 % psi_f)^2 T_s / 1 s (thermal drift is slower still), psi_f + dpsi_f kept in
+  angle stays locked, measured on pmsm-real-thermal). P0_psi = (2 % psi_f)^2, random walk
+  q_psi = (5 % psi_f)^2 T_s / 1 s (thermal drift is slower still): the small start variance keeps
+  the flux out of the speed transient of a sensorless start-up ramp (w_e and psi_f trade off
+  while w_e is still uncertain; pmsm-load-step at T_s = 1 ms: max |w_M error| 3.95 rad/s with
+  (10 % psi_f)^2, 1.72 with (2 %)^2, 1.25 without the state), and the random walk opens it to
+  the magnet tolerance within a second, psi_f + dpsi_f kept in
   [0.5, 1.5] psi_f. Observable only where the back-EMF outweighs the resistive voltage
   uncertainty: |w_e| >= w_psi = R_s i_n / psi_f (paper machine: 99 rad/s electrical, 16 % of
   rated speed); below it dpsi_f is held (no process noise, no gain). With i_d = 0 the
@@ -175,7 +179,7 @@ def derive_tuning(params: PmsmParams, T_s: float) -> PmsmTuning:
         R_min=0.5 * params.R_s,
         R_max=3.0 * params.R_s,
         q_psi=(0.05 * params.psi_f) ** 2 * T_s / 1.0,
-        P0_psi=(0.1 * params.psi_f) ** 2,
+        P0_psi=(0.02 * params.psi_f) ** 2,
         psi_min=0.5 * params.psi_f,
         psi_max=1.5 * params.psi_f,
         w_psi=params.R_s * rating.i_n / params.psi_f,

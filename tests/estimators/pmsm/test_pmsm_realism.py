@@ -53,3 +53,21 @@ def test_angle_error_at_most_half_the_plain_ekf(runs):
     m = out["default"].t >= 0.8
     rms = {k: float(np.sqrt(np.mean(_angle_err(r)[m] ** 2))) for k, r in out.items()}
     assert rms["default"] <= 0.5 * rms["plain"], rms
+
+
+def test_flux_state_stays_out_of_a_sensorless_start_at_1khz():
+    """The HIL tier's PMSM drive offline (pmsm-load-step cut to 0.3 s at T_s = 1 ms, sensorless,
+    CAN path modelled): the 0 -> 100 rad/s ramp must not leak into dpsi_f and from there into the
+    speed (with P0_psi = (10 % psi_f)^2 the error after the ramp reached 3.95 rad/s)."""
+    import argparse
+
+    from fluxtrack.tools import demo
+
+    parser = argparse.ArgumentParser()
+    demo.add_arguments(parser)
+    plan = demo._plan(parser.parse_args(["--scenario", "pmsm-load-step", "--duration", "0.3", "--T-s", "0.001",
+                                         "--algorithm", "pmsm-ekf", "--clock", "lockstep", "--out", "unused"]))
+    r = demo.can_path_run(plan.scenario, "pmsm-ekf")
+    late = r.t >= 0.1
+    err = np.asarray(r.est.w_M)[late] - r.truth["w_M"][late]
+    assert np.all(np.isfinite(err)) and np.max(np.abs(err)) <= 2.0, np.max(np.abs(err))
