@@ -225,6 +225,66 @@ class EstimateCollector(Publisher):
         pass
 
 
+class ZenohFeed:
+    """A real ZenohPublisher on 127.0.0.1:`port` for `drives`, fed from a thread like the service
+    loop: estimates (w_M = w_M_of(drive), seq counting up), params (R_s = 1.5 + drive) and status."""
+
+    T_S = 1.0 / 8000.0
+
+    def __init__(self, drives=(0, 3)) -> None:
+        from fluxtrack.runtime.publish.zenoh_pub import ZenohPublisher
+        from fluxtrack.runtime.zenoh_config import zenoh_config_from_dict
+        from fluxtrack.tools.fleet import free_port
+
+        self.port, self.drives = free_port(), tuple(drives)
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.pub = ZenohPublisher(zenoh_config_from_dict({"listen": [self.endpoint], "batch_interval_s": 0.01}),
+                                  drives=self.drives)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._feed, daemon=True)
+        self._thread.start()
+
+    @staticmethod
+    def w_M_of(drive: int) -> float:
+        return 40.0 + 7.0 * drive
+
+    def _feed(self) -> None:
+        from fluxtrack.core.signals import Estimate, EstimatorState, SpeedReference
+        from fluxtrack.runtime.publish.base import StatusSnapshot
+
+        base = Estimate(t=0.0, seq=0, w_M=0.0, w_m=0.0, theta_e=-1.2, psi_r_ab=(0.3, 0.4), tau_L=3.5, R_s=1.54,
+                        L_s=0.1004, J=0.15, lam=1.0, nis=1.0, state=EstimatorState.VALID,
+                        speed_ref=SpeedReference.NONE)
+        k = 0
+        while not self._stop.is_set():
+            for _ in range(80):
+                for d in self.drives:
+                    w = self.w_M_of(d)
+                    self.pub.publish_estimate(d, replace(base, t=k * self.T_S, seq=k, w_M=w, w_m=2 * w))
+                k += 1
+            for d in self.drives:
+                self.pub.publish_params(d, replace(base, t=k * self.T_S, seq=k, R_s=1.5 + d))
+                self.pub.publish_status(StatusSnapshot(d, k * self.T_S, "valid", "pmsm-ekf" if d else "stf", "none",
+                                                       {"frames_in": k}, {"samples": 8000.0},
+                                                       {"p50": 9.0, "p99": 31.0}))
+            self._stop.wait(0.01)  # the feed's pace (sample time runs at most at wall speed)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.pub.close()
+
+
+@pytest.fixture
+def zenoh_feed():
+    """A ZenohFeed for drives 0 and 3 (see the class); closed at teardown."""
+    feed = ZenohFeed()
+    try:
+        yield feed
+    finally:
+        feed.close()
+
+
 @pytest.fixture(scope="session")
 def kit():
     """The helpers above for test modules (importlib import mode: conftest is not importable)."""

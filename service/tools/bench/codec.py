@@ -29,7 +29,7 @@ import numpy as np
 
 from fluxtrack.dbc.codec import Codec
 
-BATCH_FRAMES = 16 * 640  # a whole number of counter cycles: the array decodes in a loop, all OK
+BATCH_FRAMES = 15 * 16 * 40  # whole counter cycles (P01 0..14 or nibble 0..15): the array decodes in a loop, all OK
 
 
 def _time_us(fn: Callable[[], object], n: int) -> float:
@@ -57,7 +57,7 @@ def bench_codec(n: int = 10000, repeats: int = 9) -> dict[str, float]:
         fid, fd = codec.frame_id(name), codec.is_fd(name)
         # Frames with consecutive counters, decoded in order: every one is a real OK frame (a
         # repeated frame would be rejected early and flatter the figure).
-        frames = _frames(codec, name, 16 * 64)
+        frames = _frames(codec, name, 15 * 16 * 4)  # whole cycles too: itertools.cycle stays in sequence
         one = frames[1]
         rx = codec.receiver()
         receivers.append(rx)
