@@ -197,6 +197,7 @@ class DrivePipe:
             lost = sup.resolve_gap(lost, t_rx, self.svc.service_counters.get("rx_overflows", 0))
             if sup.is_stale(t_rx, time.time()):  # a backlog: skip to the newest samples
                 self.seq += 1 + lost
+                self.sample_counter = r[2]  # the degraded EST_LOAD answers the shed sample
                 if not sup.pending_shed:  # EST_LOAD says degraded once per shed run: shedding
                     self.send_load(shed=True)  # must cost far less than a step
                 sup.on_shed(lost, t_rx)
@@ -424,7 +425,7 @@ class DrivePipe:
         if self.enc_load is None or not self.svc.load_out:
             return
         if shed:
-            self.svc.send(self.id_load, self.enc_load.encode(int(EstimatorState.DEGRADED), 0.0, 0.0), False)
+            self.svc.send(self.id_load, self.enc_load.encode(int(EstimatorState.DEGRADED), 0.0, 0.0, self.sample_counter), False)
             return
         e = self.last
         if e is None or e.seq != self.seq:

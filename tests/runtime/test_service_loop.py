@@ -500,3 +500,45 @@ def test_serve_cli_with_pmsm_params_and_the_shipped_config(kit, tmp_path, capsys
         assert len(err) == 1 and err[0].startswith("fluxtrack serve: error:")
         assert "--algorithm (drive 0) 'stf' is not for pmsm machines" in err[0]
         assert not summary.exists()
+
+
+def test_a_shed_sample_is_answered_by_one_degraded_est_load(kit, im_trajectory):
+    """Realtime on a kernel-clock bus (udp_multicast, SocketCAN): samples older than max_age are
+    shed; the run's one EST_LOAD says DEGRADED, no torques, and names the first shed sample
+    (SAMPLE_COUNTER). It used to raise (the encoder's SAMPLE_COUNTER missing) and end serve --
+    seen in `fluxtrack demo --fleet 1` on a loaded host. The pipe is called directly (the loop
+    not running) with receive times 1 s old, as a backlog behind a stalled loop would give."""
+    import time
+
+    import can
+
+    from fluxtrack.core.signals import EstimatorState
+    from fluxtrack.dbc.codec import Codec
+    from fluxtrack.runtime.config import apply_overrides
+    from fluxtrack.runtime.loop import Service
+
+    cfg = apply_overrides(load_config(), bus={"interface": "virtual", "channel": "shed-load"})
+    cfg = replace(cfg, zenoh=replace(cfg.zenoh, enabled=False))
+    ecu = can.Bus(interface="virtual", channel="shed-load")
+    svc = Service(cfg, bus=can.Bus(interface="virtual", channel="shed-load"), publishers=[])
+    svc.open()
+    try:
+        pipe = next(d for d in svc.drives if d.id == 0)
+        pipe.sup.realtime = pipe.sup.kernel_clock = True  # what DRIVE_STATUS (realtime) on a fast bus sets
+        frames = kit.sample_frames(im_trajectory, stop=3)
+        now = time.time()
+        for fid, data in frames:
+            pipe.on_sample(fid, bytes(data), False, now - 1.0)
+        codec = Codec.load(0)
+        id_load = codec.frame_id("EST_LOAD")
+        loads = []
+        while (m := ecu.recv(0.05)) is not None:
+            if m.arbitration_id == id_load:
+                loads.append(codec.db.decode_message(id_load, m.data, decode_choices=False))
+        assert len(loads) == 1 and pipe.sup.samples_shed == 3 and pipe.sup.samples == 0
+        assert loads[0]["STATE"] == int(EstimatorState.DEGRADED)
+        assert loads[0]["TAU_L"] == 0 and loads[0]["TAU_M"] == 0
+        assert loads[0]["SAMPLE_COUNTER"] == frames[0][1][1] & 0x0F  # DRIVE_SAMPLE's COUNTER: byte 1 low nibble
+    finally:
+        svc.close()
+        ecu.shutdown()
