@@ -104,6 +104,27 @@ class _SessionProcess:
     lines go to its stdin, and kill ends the whole session."""
 
     proc: subprocess.Popen
+    lines: list[str]
+    _cv: threading.Condition
+    _readers: list[threading.Thread]
+
+    def wait_line(self, prefix: str, timeout: float) -> str:
+        """Wait (bounded) for an output line starting with ``prefix``; ends early once the
+        process has exited and its output is read to the end."""
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while True:
+                for line in self.lines:
+                    if line.startswith(prefix):
+                        return line
+                left = deadline - time.monotonic()
+                if left <= 0 or (self.proc.poll() is not None and not any(t.is_alive() for t in self._readers)):
+                    break
+                self._cv.wait(min(left, 0.2))
+        raise AssertionError(self._no_line(prefix, timeout))
+
+    def _no_line(self, prefix: str, timeout: float) -> str:
+        raise NotImplementedError
 
     def send(self, line: str) -> None:
         self.proc.stdin.write(line + "\n")
@@ -133,8 +154,10 @@ class CanProcess(_SessionProcess):
         self.lines: list[str] = []
         self._cv = threading.Condition()
         self._err: list[str] = []
-        threading.Thread(target=self._pump, args=(self.proc.stdout, self.lines), daemon=True).start()
-        threading.Thread(target=self._pump, args=(self.proc.stderr, self._err), daemon=True).start()
+        self._readers = [threading.Thread(target=self._pump, args=(stream, sink), daemon=True)
+                         for stream, sink in ((self.proc.stdout, self.lines), (self.proc.stderr, self._err))]
+        for t in self._readers:
+            t.start()
 
     def _pump(self, stream, sink) -> None:
         for line in stream:
@@ -146,25 +169,9 @@ class CanProcess(_SessionProcess):
     def stderr(self) -> str:
         return "\n".join(self._err)
 
-    def wait_line(self, prefix: str, timeout: float) -> str:
-        """Wait (bounded) for a stdout line starting with ``prefix``."""
-        deadline = time.monotonic() + timeout
-        with self._cv:
-            while True:
-                for line in self.lines:
-                    if line.startswith(prefix):
-                        return line
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    break
-                if self.proc.poll() is not None:
-                    if not self._cv.wait(0.2):  # exited and nothing more to read
-                        break
-                    continue
-                self._cv.wait(min(left, 0.5))
-        raise AssertionError(
-            f"helper did not print {prefix!r} within {timeout:.0f}s (rc={self.proc.poll()}); "
-            f"stdout={self.lines[-10:]!r}; stderr:\n{self.stderr[-3000:]}")
+    def _no_line(self, prefix: str, timeout: float) -> str:
+        return (f"helper did not print {prefix!r} within {timeout:.0f}s (rc={self.proc.poll()}); "
+                f"stdout={self.lines[-10:]!r}; stderr:\n{self.stderr[-3000:]}")
 
     def wait(self, timeout: float) -> int:
         try:
@@ -281,6 +288,7 @@ class FluxtrackProcess(_SessionProcess):
                                      stderr=subprocess.STDOUT, text=True, start_new_session=True,
                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
         self._pump_thread = threading.Thread(target=self._pump, daemon=True)
+        self._readers = [self._pump_thread]
         self._pump_thread.start()
 
     def _pump(self) -> None:
@@ -298,18 +306,8 @@ class FluxtrackProcess(_SessionProcess):
         with self._cv:
             return f"--- {self.name} (rc={self.proc.poll()}) {shlex_join(self.argv)}\n" + "\n".join(self.lines[-n:])
 
-    def wait_line(self, prefix: str, timeout: float) -> str:
-        deadline = time.monotonic() + timeout
-        with self._cv:
-            while True:
-                for line in self.lines:
-                    if line.startswith(prefix):
-                        return line
-                left = deadline - time.monotonic()
-                if left <= 0 or (self.proc.poll() is not None and not self._pump_thread.is_alive()):
-                    break
-                self._cv.wait(min(left, 0.2))
-        raise AssertionError(f"{self.name}: no line {prefix!r} within {timeout:.0f} s\n{self.tail()}")
+    def _no_line(self, prefix: str, timeout: float) -> str:
+        return f"{self.name}: no line {prefix!r} within {timeout:.0f} s\n{self.tail()}"
 
     def wait(self, timeout: float) -> int:
         try:
