@@ -17,9 +17,11 @@ Appended to make the runs short (options the commands have for that):
   --duration 0.1 --no-progress; demo --fleet --out <temp> (netns, root); scenario run --duration
   0.1 --no-progress; bench --only codec (every part the README names must exist); faults
   --only masquerade --no-progress.
-Inputs made by the test: run.csv from a 0.05 s sim run; session.log recorded by a real service
-(serve_virtual, the default config = my.toml) from that run's frames; FILE for `plot` is the
-MCAP the `replay run.csv` run writes (replay --out session.mcap).
+  The real-inverter serve line runs twice: on a virtual bus (--no-zenoh --duration 0.3), and as a
+  process on udp_multicast in a private netns (-i udp_multicast -c <group>, --no-zenoh
+  --ready-file, stopped by SIGTERM) recording the session that its replay line replays.
+Inputs made by the test: run.csv from a 0.05 s sim run, whose frames feed that netns serve; FILE
+for `plot` is the MCAP the `replay run.csv` line writes (with --out session.mcap).
 """
 
 from __future__ import annotations
@@ -174,14 +176,42 @@ def test_replay_csv_line_and_plot_line_run(tmp_path, sim_run):
     assert pngs and all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 10_000 for p in pngs)
 
 
-def test_replay_session_log_line_runs_on_a_recorded_session(tmp_path, sim_run, kit, serve_virtual):
-    """What the real-inverter serve line records (here: a real service with the default config,
-    i.e. my.toml, fed the sim run's frames on a virtual bus) replays through the README line."""
+@pytest.mark.netns
+def test_real_inverter_serve_line_records_and_the_replay_line_replays(tmp_path, sim_run, kit, netns_bus):
+    """Steps 5 and 6 of "Running against a real inverter": the serve line as a real process on a
+    udp_multicast bus in a private netns (for can0), fed the sim run's frames one by one (each
+    answered by its EST_LOAD), stopped by SIGTERM (the recording flushed); the replay line then
+    gives one estimate per recorded sample, at the samples' times."""
+    from fluxtrack.dbc.codec import Codec
     from fluxtrack.tools.samples_io import read_estimates_csv
 
-    svc = serve_virtual(record=str(tmp_path / "session.log"))
-    svc.send(kit.sample_frames(sim_run))
-    svc.close()
+    argv = substitute(_find("fluxtrack serve --config my.toml"), tmp_path, 7)
+    argv[argv.index("virtual")] = "udp_multicast"
+    argv[argv.index("readme-7")] = kit.UDP_CHANNEL
+    ready = tmp_path / "ready"
+    proc = netns_bus.popen([sys.executable, "-m", "fluxtrack.cli", *argv, "--no-zenoh", "--ready-file", str(ready)],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    ecu = netns_bus.bus()
+    try:
+        assert kit.wait_for(lambda: ready.exists() or proc.poll() is not None, 120), "serve was not ready in 120 s"
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        id_load = Codec.load(0).frame_id("EST_LOAD")
+        frames = kit.sample_frames(sim_run)
+        for k, (fid, data) in enumerate(frames):
+            ecu.send(kit.msg(fid, data))
+            while (m := ecu.recv(30.0)) is not None and m.arbitration_id != id_load:
+                pass
+            assert m is not None, f"no EST_LOAD for sample {k} within 30 s"
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err[-2000:]
+    finally:
+        ecu.shutdown()
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    samples = [ln for ln in (tmp_path / "session.log").read_text().splitlines() if f" {frames[0][0]:03X}#" in ln]
+    assert len(samples) == len(frames)  # candump lines of DRIVE_SAMPLE: every one recorded
     assert main(substitute(_find("fluxtrack replay session.log"), tmp_path, 7)) == 0
     est = read_estimates_csv(tmp_path / "est.csv")
     assert len(est["t"]) == len(sim_run.t)
