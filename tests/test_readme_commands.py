@@ -22,6 +22,7 @@ Appended to make the runs short (options the commands have for that):
   --ready-file, stopped by SIGTERM) recording the session that its replay line replays.
 Inputs made by the test: run.csv from a 0.05 s sim run, whose frames feed that netns serve; FILE
 for `plot` is the MCAP the `replay run.csv` line writes (with --out session.mcap).
+RUN_BY (below) names the test that runs each line: a README line that none runs fails here.
 """
 
 from __future__ import annotations
@@ -113,8 +114,42 @@ def test_every_readme_command_line_parses(cmd, tmp_path):
         pytest.fail(f"README command does not parse ({exc.code}): {cmd!r} -> {argv}")
 
 
+# Which test runs each README line (by the line's start; the longest key that fits owns it). A
+# README line that no key owns fails test_every_readme_command_line_is_run_by_a_test.
+RUN_BY = {
+    "fluxtrack sim-ecu": "test_scenario_list_sim_ecu_and_serve_lines_run",
+    "fluxtrack serve --config service/fluxtrack.toml": "test_scenario_list_sim_ecu_and_serve_lines_run",
+    "fluxtrack scenario list": "test_scenario_list_sim_ecu_and_serve_lines_run",
+    "fluxtrack serve --config my.toml": "test_real_inverter_serve_line_records_and_the_replay_line_replays",
+    "fluxtrack replay session.log": "test_real_inverter_serve_line_records_and_the_replay_line_replays",
+    "fluxtrack replay run.csv": "test_replay_csv_line_and_plot_line_run",
+    "fluxtrack plot FILE": "test_replay_csv_line_and_plot_line_run",
+    "fluxtrack monitor": "test_monitor_lines_run_against_a_zenoh_publisher",
+    "fluxtrack monitor --connect": "test_monitor_lines_run_against_a_zenoh_publisher",
+    "fluxtrack foxglove": "test_foxglove_line_runs_against_a_zenoh_publisher",
+    "fluxtrack demo --fleet": "test_demo_fleet_line_runs_on_netns_buses",
+    "fluxtrack demo [--scenario": "test_demo_line_runs_lockstep_fd_with_compensation",
+    "fluxtrack scenario run": "test_scenario_run_line_writes_the_report",
+    "fluxtrack bench": "test_bench_line_runs_one_small_part",
+    "fluxtrack faults": "test_faults_line_writes_its_report",
+}
+
+
+def _owner(line: str) -> str | None:
+    keys = [k for k in RUN_BY if line == k or line.startswith(k + " ")]
+    return max(keys, key=len) if keys else None
+
+
+def test_every_readme_command_line_is_run_by_a_test():
+    owners = {c: _owner(c) for c in COMMAND_LINES}
+    assert not [c for c, o in owners.items() if o is None], "README lines that no test runs (add to RUN_BY)"
+    assert sorted(owners.values()) == sorted(RUN_BY), "each RUN_BY key owns exactly one README line"
+    assert all(callable(globals().get(name)) for name in RUN_BY.values())
+
+
 def _find(prefix: str) -> str:
-    return next(c for c in COMMAND_LINES if c.startswith(prefix))
+    [line] = [c for c in COMMAND_LINES if _owner(c) == prefix]
+    return line
 
 
 def _run(argv: list[str], timeout: float) -> subprocess.CompletedProcess:
@@ -229,7 +264,7 @@ def test_monitor_lines_run_against_a_zenoh_publisher(tmp_path, zenoh_feed):
     assert est and {m["drive"] for m in est} == {0}
     assert all(m["w_M"] == pytest.approx(zenoh_feed.w_M_of(0)) for m in est)
     # the real-inverter section's bare `fluxtrack monitor` (default endpoint -> the feed's)
-    line = next(c for c in COMMAND_LINES if c == "fluxtrack monitor")
+    line = _find("fluxtrack monitor")
     r = _run(substitute(line, tmp_path, 9) + ["--connect", zenoh_feed.endpoint, "--duration", "1.5"], timeout=60)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "alive: 0 3" in r.stdout
@@ -248,7 +283,7 @@ def test_foxglove_line_runs_against_a_zenoh_publisher(tmp_path, zenoh_feed):
 
 
 def test_demo_line_runs_lockstep_fd_with_compensation(tmp_path):
-    line = next(c for c in COMMAND_LINES if c.startswith("fluxtrack demo [--scenario"))
+    line = _find("fluxtrack demo [--scenario")
     out = tmp_path / "demo"
     argv = substitute(line, tmp_path, 11) + ["--transport", "virtual", "--duration", "0.1", "--no-progress",
                                               "--out", str(out)]
