@@ -33,7 +33,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 DEFAULT_REPO = HERE.parents[1]
 DEFAULT_CACHE = "/var/cache/fluxtrack/vcan-vm"
-DEFAULT_TIMEOUT = 540.0
+DEFAULT_TIMEOUT = 1500.0  # s: a hang bound, not a pace: 31 tests under TCG on a loaded 2-core host took over 500 s
 
 EXIT_PASS, EXIT_FAIL, EXIT_INFRA, EXIT_PREREQ = 0, 1, 2, 3
 KEEP_RUNS = 10
