@@ -146,16 +146,14 @@ class DriveSimulation:
         self._out = np.zeros(2)
         self._obs = np.zeros(8)
 
-        # references for every sample (held after the end)
-        t = np.arange(self.n_samples + 1) * self.T_s
-        # true-parameter factors per sample (steps at or before t_k act from this period on)
-        self._p_prof = []
-        for name, idx in self._mod.PARAM_INDEX.items():
-            prof = scenario.parameter_profile(name)
-            if prof is not None:
-                self._p_prof.append((idx, (self._p_nom[idx] * prof.sample(t + 1e-12)).tolist()))
-        self._w_ref = scenario.speed.sample(t).tolist()
-        self._tau_prof = scenario.load.sample(t).tolist()
+        # references (held after the end), computed per block of _NOISE_BLOCK samples so memory
+        # stays bounded however long the run
+        self._profiles = [(idx, scenario.parameter_profile(name)) for name, idx in self._mod.PARAM_INDEX.items()]
+        self._profiles = [(idx, prof) for idx, prof in self._profiles if prof is not None]
+        self._ref_k0 = -_NOISE_BLOCK
+        self._w_ref: list = []
+        self._tau_prof: list = []
+        self._p_prof: list = []
         self._k_w = scenario.load_k_w
         self._u_dt = scenario.noise.dead_time_voltage
         self._i_band = scenario.noise.dead_time_band
@@ -201,7 +199,17 @@ class DriveSimulation:
         return self._noise[k - self._noise_k0]
 
     def _ref_index(self) -> int:
-        return self.k if self.k <= self.n_samples else self.n_samples
+        """Index of sample k's references in the current block (computed when k leaves it)."""
+        kr = self.k if self.k <= self.n_samples else self.n_samples
+        if not self._ref_k0 <= kr < self._ref_k0 + _NOISE_BLOCK:
+            k0 = (kr // _NOISE_BLOCK) * _NOISE_BLOCK
+            t = np.arange(k0, min(k0 + _NOISE_BLOCK, self.n_samples + 1)) * self.T_s
+            # true-parameter factors (steps at or before t_k act from this period on)
+            self._p_prof = [(idx, (self._p_nom[idx] * prof.sample(t + 1e-12)).tolist()) for idx, prof in self._profiles]
+            self._w_ref = self.scenario.speed.sample(t).tolist()
+            self._tau_prof = self.scenario.load.sample(t).tolist()
+            self._ref_k0 = k0
+        return kr - self._ref_k0
 
     def _measure_values(self) -> tuple:
         if self._meas_k == self.k:
@@ -353,6 +361,23 @@ class Trajectory:
 
         return SampleBatch(t=self.t.copy(), i_s_ab=self.i_s_ab.copy(), u_s_ab=self.u_s_ab.copy(),
                            w_M_meas=self.w_M_enc.copy())
+
+
+def measurement_blocks(scenario: Scenario | str, block: int = _NOISE_BLOCK, seed: int | None = None):
+    """The sensored run of a scenario as a generator of (rows, MEAS_FIELDS) blocks of up to
+    `block` samples: one continuous trajectory of any length in bounded memory (the same
+    samples as run(), block by block; a yielded array is reused for the next block)."""
+    if not isinstance(scenario, Scenario):
+        scenario = load_scenario(scenario)
+    sim = DriveSimulation(scenario, seed=seed)
+    buf = np.empty((block, N_MEAS))
+    n = sim.n_samples
+    for k0 in range(0, n, block):
+        m = min(block, n - k0)
+        for j in range(m):
+            buf[j] = sim._measure_values()
+            sim.actuate(None)
+        yield buf[:m]
 
 
 def run(scenario: Scenario | str, seed: int | None = None, progress: bool = False) -> Trajectory:
