@@ -1,11 +1,15 @@
 """Timeout supervision: the ECU stalls for N sample periods in the middle of a run.
 
-A real `Service` (shipped config: paper IM, stf, T_s = 100 us, supervision defaults) runs in a
-thread on a python-can `virtual` bus; a sim-ECU trajectory (im-load-step) is fed as codec-encoded
-DRIVE_SAMPLE frames in lockstep (each frame processed before the next is sent) with the wall
-time as its bus timestamp, so timestamps and wall time agree and a stall is real silence:
-after the frame at index k0 the feeder sleeps N T_s, then goes on with index k0 + N. Two kinds
-of stall:
+A real `Service` (shipped config: paper IM, stf, T_s = 100 us, supervision defaults) on a
+python-can `virtual` bus, driven on a reception clock of the harness's own: frame k of a sim-ECU
+trajectory (im-load-step), codec-encoded DRIVE_SAMPLE, goes into the loop's frame handler
+(`DrivePipe.on_sample(fid, data, is_fd, t_rx)`, what `Service.run` calls per received frame) with
+t_rx = t_start + (k + 1) T_s, and the status tick (EST_STATUS, EST_PARAMS) runs every status
+cycle of that clock, at t_start + m * status_T + T_s / 2 (between two receptions; a tick with no
+frame in hand judges silence on the bus clock "now", as the loop's does with an empty queue).
+A stall of N periods is thus exactly N T_s of silence, whatever the machine's load; the stall
+position k0 places it against the status ticks. Every frame the service sends goes through
+`Service.send` -> BusGuard -> python-can `send` and is stamped with the harness clock. Two kinds:
 
 - "lost": the ECU kept sampling but the N frames never arrived (its E2E counter advanced, so
   the service sees a counter gap as well as the silence);
@@ -27,14 +31,17 @@ estimate published (a `Publisher` on the service, as zenoh gets them):
 from __future__ import annotations
 
 import math
+import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
+import can
+from can.interfaces.virtual import VirtualBus
 import numpy as np
 
 from fluxtrack.core.signals import EstimatorState
-from fluxtrack.tools.faults.harness import Harness, sample_payloads, trajectory
+from fluxtrack.tools.faults.harness import RecordingPublisher, sample_payloads, trajectory
 
 VALIDISH = (int(EstimatorState.CONVERGING), int(EstimatorState.VALID))
 # how far from VALID a state is (for "state reached"): a reset estimator's INIT is further than CONVERGING
@@ -54,7 +61,20 @@ class StallResult:
     recovery_ms: float | None  # return -> first VALID estimate (0: never left VALID)
     speed_err: float           # rad/s, last 0.1 s
     frames_checked: int
-    max_lag_ms: float          # slowest lockstep round trip (a bound on the feeder's own jitter)
+    status_in_stall: int       # EST_STATUS frames sent inside the silence
+
+
+class ClockedBus(VirtualBus):
+    """The service's bus: every frame it sends, stamped with the harness clock (`now`)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.now = 0.0
+        self.sent: list[tuple[float, int, bytes]] = []
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.sent.append((self.now, msg.arbitration_id, bytes(msg.data)))
+        super().send(msg, timeout)
 
 
 def run_stall(n_stall: int, kind: str = "lost", k0: int = 3000, after: int = 2500,
@@ -70,37 +90,51 @@ def run_stall(n_stall: int, kind: str = "lost", k0: int = 3000, after: int = 250
         frames = sample_payloads(tr, idx)
     else:
         raise ValueError(f"kind must be 'lost' or 'frozen', got {kind!r}")
-    with Harness() as h:
-        from fluxtrack.dbc.codec import Codec
+    from fluxtrack.dbc.codec import Codec
+    from fluxtrack.runtime.config import apply_overrides, load_config
+    from fluxtrack.runtime.loop import Service
 
+    cfg = load_config()
+    cfg = apply_overrides(cfg, bus={"interface": "virtual", "channel": f"timeouts-{os.getpid()}-{time.monotonic_ns()}"})
+    cfg = replace(cfg, zenoh=replace(cfg.zenoh, enabled=False), log=replace(cfg.log, level="error"))
+    bus = ClockedBus(channel=cfg.bus["channel"])
+    pub = RecordingPublisher()
+    svc = Service(cfg, bus=bus, publishers=[pub])
+    svc.open()
+    try:
         codec = Codec.load(0)
-        d = h.drive
+        d = svc.drives[0]
         sup = d.sup
+        status_T = cfg.publish.status_period_s or codec.cycle_time_s("EST_STATUS") or 0.1
+        t_start = sup.last_rx  # the supervisor's start: the harness clock's origin
+        tick = 1  # status tick m at m * status_T + T_s / 2 (harness time; absolute: + t_start)
+        handler = svc._handlers[codec.frame_id("DRIVE_SAMPLE")]
         pairs: list[tuple[int, Any]] = []
-        t_last = t_ret = math.nan
-        before = {}
-        lag = 0.0
+        before: dict[str, int] = {}
         for k, fid, data in frames:
+            t_k = (k + 1) * T_s
+            while tick * status_T + 0.5 * T_s < t_k:  # the loop's status ticks before this reception (queue empty)
+                bus.now = tick * status_T + 0.5 * T_s
+                d.send_params()
+                d.send_status(d.status(t_start + bus.now, t_start + bus.now))
+                tick += 1
             if k == k1:
                 before = {c: getattr(sup, c) for c in ("coasted", "resets", "discontinuities", "samples_lost")}
                 before["hold_rejects"] = sum(sup.rejected.values())
-                # the stall: real silence of N periods after the last frame was processed
-                t_wake = t_last + n_stall * T_s
-                while time.time() < t_wake:
-                    time.sleep(max(0.0, min(0.0005, t_wake - time.time())))
-                t_ret = time.time()
-            n_est = len(h.pub.estimates)
-            t0 = time.time()
-            h.send(fid, data, timestamp=t0)
-            lag = max(lag, time.time() - t0)
-            if k == k0:
-                t_last = time.time()
-            if len(h.pub.estimates) > n_est:
-                pairs.append((k, h.pub.estimates[-1]))
-        outs = h.outputs()
+            bus.now = t_k
+            n_est = len(pub.estimates)
+            handler(fid, data, False, t_start + t_k)
+            if len(pub.estimates) > n_est:
+                pairs.append((k, pub.estimates[-1]))
+        t_last = (k0 + 1) * T_s  # harness time (s since t_start), as the frames' stamps
+        t_ret = (k1 + 1) * T_s
+        outs = bus.sent
         after_counts = {c: getattr(sup, c) for c in ("coasted", "resets", "discontinuities", "samples_lost")}
         rejected_after = sum(sup.rejected.values())
         coast_s = sup.coast_s
+    finally:
+        svc.close()
+        bus.shutdown()
     if n_stall == 0:
         action = "none"
     elif after_counts["resets"] > before.get("resets", 0):
@@ -119,18 +153,19 @@ def run_stall(n_stall: int, kind: str = "lost", k0: int = 3000, after: int = 250
     flag_state = 0
     worst = 0  # severity
     checked = 0
-    for m in outs:
-        name = names.get(m.arbitration_id)
+    in_stall = 0
+    for t, fid, data in outs:
+        name = names.get(fid)
         if name is None:
             continue
         checked += 1
-        t = m.timestamp
-        in_silence = t_last + 0.002 < t < t_ret
+        in_silence = t_last < t < t_ret
         if name in ("EST_STATE", "EST_LOAD"):
             if in_silence:
                 stale += 1
             continue
-        r = rx.decode(m.arbitration_id, bytes(m.data))
+        in_stall += in_silence
+        r = rx.decode(fid, data)
         if not r.ok:
             continue
         st = int(dict(zip(codec.signal_names("EST_STATUS"), r[1]))["STATE"])
@@ -140,7 +175,7 @@ def run_stall(n_stall: int, kind: str = "lost", k0: int = 3000, after: int = 250
                 flag_state = st
             if flag is not None and t <= t_ret:
                 flag_state = max(flag_state, st)
-            if t_last + coast_s + 0.001 < t < t_ret and st in VALIDISH:
+            if t_last + coast_s <= t < t_ret and st in VALIDISH:
                 stale += 1
     # published estimates after the return
     post = [(k, e) for k, e in pairs if k >= k1]
@@ -156,23 +191,8 @@ def run_stall(n_stall: int, kind: str = "lost", k0: int = 3000, after: int = 250
         worst = max(worst, _SEVERITY[EstimatorState(flag_state)])
     tail = [(k, e) for k, e in pairs if k >= end - int(round(0.1 / T_s))]
     err = float(np.mean([abs(e.w_M - tr.w_M[k]) for k, e in tail])) if tail else math.nan
-    return StallResult(n_stall, kind, action, _BY_SEVERITY[worst].name.lower(), None if flag is None else round(flag, 1),
-                       stale, None if rec is None else round(rec, 2), round(err, 3), checked, round(lag * 1e3, 2))
-
-
-def run_stall_steady(n_stall: int, kind: str, k0: int, after: int, retries: int = 2) -> StallResult:
-    """run_stall, repeated (up to `retries` times) when the feeder's own lockstep round trip
-    exceeded half of fault_cycles: on a shared machine that is a silence the ECU did not mean
-    (the supervisor would rightly reset), not the stall under test."""
-    from fluxtrack.runtime.config import SupervisionConfig
-
-    limit_ms = 0.5 * SupervisionConfig().fault_cycles * 0.1
-    r = run_stall(n_stall, kind, k0=k0, after=after)
-    for _ in range(retries):
-        if r.max_lag_ms <= limit_ms:
-            break
-        r = run_stall(n_stall, kind, k0=k0, after=after)
-    return r
+    return StallResult(n_stall, kind, action, _BY_SEVERITY[worst].name.lower(), None if flag is None else round(flag, 3),
+                       stale, None if rec is None else round(rec, 2), round(err, 3), checked, in_stall)
 
 
 def run_all(quick: bool) -> list[StallResult]:
@@ -182,8 +202,10 @@ def run_all(quick: bool) -> list[StallResult]:
         for kind in (("lost",) if n == 0 else ("lost", "frozen")):
             if quick and kind == "frozen" and n not in (10, 1000):
                 continue
-            k0 = 3000 if n <= 1000 else 2000
-            out.append(run_stall_steady(n, kind, k0=k0, after=2600 if quick else 8000))
+            # the last frame before the stall at t_start + 0.3 s (0.2 s for the longest), 0.5 T_s
+            # before a status tick; 10 periods: 10.5 T_s before one (a tick past coast_cycles)
+            k0 = (2999 if n != 10 else 2989) if n <= 1000 else 1999
+            out.append(run_stall(n, kind, k0=k0, after=2600 if quick else 8000))
     return out
 
 
@@ -197,12 +219,13 @@ def section(quick: bool):
              "state reached": r.state_reached, "time to flag (ms)": "-" if r.t_flag_ms is None else r.t_flag_ms,
              "stale valid frames": r.stale_valid, "time to VALID again (ms)": "-" if r.recovery_ms is None else r.recovery_ms,
              "speed error after (rad/s)": r.speed_err, "frames checked": r.frames_checked,
-             "max lockstep round trip (ms)": r.max_lag_ms} for r in res]
+             "EST_STATUS in the stall": r.status_in_stall} for r in res]
     status_T_ms = 100
     notes = [
         "A real Service (shipped config: paper IM, stf, T_s = 100 us) on a python-can virtual bus, fed real DRIVE_SAMPLE "
-        "frames of the im-load-step trajectory in lockstep, bus timestamp = wall time; the stall is real silence of N T_s "
-        "after the frame at 0.3 s (3000 periods). 'lost': the ECU's counter advanced over the missing frames; 'frozen': "
+        "frames of the im-load-step trajectory through the loop's frame handler on the harness's own reception clock "
+        "(frame k at (k + 1) T_s, status ticks every 100 ms at m * 100 ms + T_s / 2): the stall is exactly N T_s of silence "
+        "after the frame at 0.3 s (0.2 s for 3000 periods; 10 periods: 1.05 ms before a tick). 'lost': the ECU's counter advanced over the missing frames; 'frozen': "
         "its counter stopped (the motor did not).",
         f"Supervision defaults: coast {st.coast_cycles} periods ({st.coast_cycles * 0.1:.0f} ms), fault {st.fault_cycles} periods "
         f"({st.fault_cycles * 0.1:.0f} ms), recover {st.recover_samples} samples; EST_STATUS every {status_T_ms} ms "
