@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import signal
 import sys
 import threading
@@ -53,6 +54,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until SIGINT/SIGTERM)")
 
 
+def _t_ns(t: Any) -> int | None:
+    """A sample time (s) as a log time (ns, >= 0); None for what is not a finite number (null,
+    NaN, Infinity from a foreign publisher): such a record has no place on the timeline."""
+    if isinstance(t, bytes):
+        try:
+            t = float(t)
+        except ValueError:
+            return None
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
+        return None
+    return max(0, round(t * 1e9))
+
+
 class Relay:
     """zenoh samples -> Foxglove channels on one `foxglove.Context` (served and/or recorded).
 
@@ -73,6 +87,7 @@ class Relay:
         self.logged: dict[int, int] = {}
         self.bad = 0
         self._keys: dict[str, tuple[int, str] | None] = {}
+        self._heads: dict[int, bytes] = {}   # b'{"drive":d,"t":' per drive
         self._lock = threading.Lock()   # channel creation only
         self._sinks: list[Any] = []
 
@@ -136,16 +151,18 @@ class Relay:
                 return
             log = ch["estimate"].base.log
             t_ns = self.last_t.get(d)
+            logged = 0
             for s in samples:
-                t = s.get("t") if isinstance(s, dict) else None
-                if not isinstance(t, (int, float)):
+                t = _t_ns(s.get("t")) if isinstance(s, dict) else None
+                if t is None:
                     self.bad += 1
                     continue
-                t_ns = max(0, round(t * 1e9))
+                t_ns = t
                 s["drive"] = d
                 log(_dumps(s, separators=(",", ":")).encode(), t_ns)
+                logged += 1
             self.received[d] += len(samples)
-            self.logged[d] += len(samples)
+            self.logged[d] += logged
             if t_ns is not None:
                 self.last_t[d] = t_ns
             return
@@ -156,11 +173,10 @@ class Relay:
             if leaf == "params":
                 t_ns = self.last_t.get(d)
                 j = raw.find(b',"t":')
-                if j > 0:
-                    try:
-                        t_ns = max(0, round(float(raw[j + 5:raw.index(b",", j + 5)]) * 1e9))
-                    except ValueError:
-                        pass
+                k = raw.find(b",", j + 5) if j > 0 else -1
+                t_own = _t_ns(raw[j + 5:k]) if k > 0 else None
+                if t_own is not None:
+                    t_ns = t_own
                 ch["params"].base.log(raw, t_ns)
             else:
                 ch["status"].base.log(raw[:-1] + b',"alive":true}', self.last_t.get(d))
@@ -176,7 +192,9 @@ class Relay:
         ch = self._channels(d)
         if leaf == "params":
             t = body.get("t")
-            t_ns = max(0, round(t * 1e9)) if isinstance(t, (int, float)) else self.last_t.get(d)
+            t_ns = _t_ns(t)
+            if t_ns is None:
+                t_ns = self.last_t.get(d)
             ch["params"].base.log(_dumps(body, separators=(",", ":")).encode(), t_ns)
         else:
             body["alive"] = True
@@ -186,27 +204,33 @@ class Relay:
         """The service's own batches (`zenoh_payloads.estimate_batch`: compact JSON, flat sample
         records starting with "t") split into their samples without a JSON round trip (a parse
         and a dump per sample cost ~10x more); anything else: False, the general path."""
-        i = raw.find(b'"samples":[{')
+        i = raw.find(b'"samples":[{"t":')
         if not raw.startswith(b'{"v":1,') or i < 0 or not raw.endswith(b"}]}"):
             return False
-        pieces = raw[i + 12:-3].split(b"},{")
-        if not all(p.startswith(b'"t":') for p in pieces):
+        body = raw[i + 16:-3]
+        # every record boundary is followed by "t" (counted in C: no per-piece check in Python)
+        if body.count(b"},{") != body.count(b'},{"t":'):
             return False
-        ch = self._channels(d)
-        log = ch["estimate"].base.log
-        head = b'{"drive":%d,' % d
-        t_ns = None
+        pieces = body.split(b'},{"t":')
+        log = self._channels(d)["estimate"].base.log
+        head = self._heads.get(d)
+        if head is None:
+            head = self._heads[d] = b'{"drive":%d,"t":' % d
+        t_last = None
+        logged = 0
         for p in pieces:
-            try:
-                t_ns = max(0, round(float(p[4:p.index(b",")]) * 1e9))
-            except ValueError:  # "t":null -- a record without a time is not relayed
+            j = p.find(b",")
+            t_ns = _t_ns(p[:j]) if j > 0 else None
+            if t_ns is None:  # "t":null/NaN/Infinity -- a record without a time is not relayed
                 self.bad += 1
                 continue
             log(head + p + b"}", t_ns)
+            t_last = t_ns
+            logged += 1
         self.received[d] += len(pieces)
-        self.logged[d] += len(pieces)
-        if t_ns is not None:
-            self.last_t[d] = t_ns
+        self.logged[d] += logged
+        if t_last is not None:
+            self.last_t[d] = t_last
         return True
 
     def on_liveliness(self, sample: Any) -> None:

@@ -12,6 +12,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 import tomllib
 from pathlib import Path
 
@@ -220,3 +221,51 @@ def test_bridge_port_in_use_is_a_one_line_error():
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("fluxtrack foxglove: error: cannot serve on 127.0.0.1:"), r.stderr
+
+
+def test_records_without_a_finite_time_are_dropped_and_counted(tmp_path):
+    """A foreign publisher's estimates with "t" null / NaN / Infinity (fast and general path) and
+    params with a non-finite "t": the bridge survives them, relays every good record at its own
+    sample time, counts each bad one, and never logs a record it could not place."""
+    import zenoh
+
+    from fluxtrack.runtime.zenoh_config import to_zenoh_config, zenoh_config_from_dict
+    from fluxtrack.tools import zenoh_view
+    from fluxtrack.tools.foxglove_bridge import Relay
+    from fluxtrack.tools.mcap_io import read_messages
+
+    zport = free_port()
+    pub = zenoh.open(to_zenoh_config(zenoh_config_from_dict({"listen": [f"tcp/127.0.0.1:{zport}"]})))
+    relay = Relay("fluxtrack")
+    relay.add_mcap(tmp_path / "bad.mcap")
+    session = zenoh_view.open_session([f"tcp/127.0.0.1:{zport}"])
+    subs = zenoh_view.subscribe(session, "fluxtrack", None, relay.on_sample, relay.on_liveliness)
+    try:
+        # protocol, not sleeps: probe (drive 5) until the bridge's subscriber has it, then the payloads
+        deadline = time.monotonic() + 30
+        while not relay.received.get(5) and time.monotonic() < deadline:
+            pub.put("fluxtrack/5/estimate", b'{"v":1,"drive":5,"samples":[{"t":0.5,"w_M":0.0}]}')
+            time.sleep(0.05)
+        assert relay.received.get(5), "the bridge never received the probe"
+        pub.put("fluxtrack/6/estimate",   # the service's compact form: the fast path
+                b'{"v":1,"drive":6,"dropped":0,"samples":[{"t":1.0,"w_M":1.0},{"t":Infinity,"w_M":9.0},'
+                b'{"t":null,"w_M":9.0},{"t":2.0,"w_M":2.0}]}')
+        pub.put("fluxtrack/6/estimate",   # another layout: the general path (json.loads reads NaN)
+                b'{"samples": [{"w_M": 9.0, "t": NaN}, {"w_M": 3.0, "t": 3.0}, {"w_M": 9.0, "t": "4"}]}')
+        pub.put("fluxtrack/6/params", b'{"v":1,"drive":6,"t":Infinity,"R_s":1.0}')
+        pub.put("fluxtrack/6/params", b'{"drive": 6, "t": 1e999, "R_s": 2.0}')
+        pub.put("fluxtrack/6/estimate", b'{"v":1,"drive":6,"samples":[{"t":5.0,"w_M":5.0}]}')  # the last
+        while relay.last_t.get(6) != 5_000_000_000 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert relay.received[6] == 4 + 3 + 1
+        assert relay.logged[6] == 4 and relay.bad == 4
+    finally:
+        zenoh_view.close_session(session, subs)
+        relay.close()
+        pub.close()
+    got = [(tp, lt, m) for tp, _, lt, _, m in read_messages(tmp_path / "bad.mcap") if "/6/" in tp]
+    est = [(lt, m["w_M"]) for tp, lt, m in got if tp.endswith("/estimate")]
+    assert est == [(1_000_000_000, 1.0), (2_000_000_000, 2.0), (3_000_000_000, 3.0), (5_000_000_000, 5.0)]
+    # params whose own time is not finite are logged at the drive's latest sample time
+    par = [(lt, m["R_s"]) for tp, lt, m in got if tp.endswith("/params")]
+    assert par == [(3_000_000_000, 1.0), (3_000_000_000, 2.0)]

@@ -6,8 +6,9 @@ batched by its worker as in the service. The bridge runs as its own process (`fl
 foxglove --port 0`) with a Foxglove WebSocket client subscribed to all 48 channels. After a
 warm-up (every drive seen by the client), the bridge's CPU time (utime + stime from /proc) over
 the window divided by the wall time is `foxglove_bridge_cpu_16_drives_pct` (100 = one core);
-`foxglove_bridge_delivered` = estimate messages the client received / estimates published in the
-window (1.0: it keeps up).
+`foxglove_bridge_delivered` = estimate messages the client received whose sample time (their log
+time) lies in the window / estimates published in the window (exactly 1.0: it keeps up). Counting
+by sample time, not by arrival, keeps messages in flight at either edge of the window out of it.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from dataclasses import replace
 from typing import Any
 
@@ -71,12 +73,12 @@ def bench_foxglove(seconds: float = 10.0, warmup_timeout: float = 60.0) -> dict[
         if not first.startswith("foxglove: ws://"):
             raise RuntimeError(f"the bridge did not start: {first}{proc.stderr.read()}")
         client = FoxgloveClient(f"ws://127.0.0.1:{int(first.split(':')[3].split()[0])}")
-        got = [0]
+        per_step: Counter[int] = Counter()   # estimate messages received per sample step k (t = k / RATE_HZ)
         drives_seen: set[int] = set()
 
         def on_message(topic: str, log_time: int, payload: bytes) -> None:
             if topic.endswith("/estimate"):
-                got[0] += 1
+                per_step[round(log_time * RATE_HZ / 1e9)] += 1
                 drives_seen.add(int(topic.split("/")[2]))
 
         client.on_message = on_message
@@ -87,7 +89,8 @@ def bench_foxglove(seconds: float = 10.0, warmup_timeout: float = 60.0) -> dict[
             client.subscribe(list(client.channels))
         if len(drives_seen) < N_DRIVES:
             raise RuntimeError(f"the client saw {len(drives_seen)} of {N_DRIVES} drives")
-        cpu0, wall0, got0, sent0 = _cpu_s(proc.pid), time.monotonic(), got[0], sent[0]
+        # sent counts whole steps (16 estimates each): steps [sent0/16, sent1/16) are the window's
+        cpu0, wall0, sent0 = _cpu_s(proc.pid), time.monotonic(), sent[0]
         end = wall0 + seconds
         while time.monotonic() < end:
             client.pump(0.05)
@@ -96,12 +99,18 @@ def bench_foxglove(seconds: float = 10.0, warmup_timeout: float = 60.0) -> dict[
         feeder.join(2)
         pub.flush()
         # the window's estimates still in flight: read (bounded) until the client has them
+        steps = range(sent0 // N_DRIVES, sent1 // N_DRIVES)
+        expected = N_DRIVES * len(steps)
+
+        def received_in_window() -> int:
+            return sum(per_step[k] for k in steps)
+
         drain = time.monotonic() + 5.0
-        while got[0] - got0 < sent1 - sent0 and time.monotonic() < drain:
+        while received_in_window() < expected and time.monotonic() < drain:
             client.pump(0.05)
-        received = got[0] - got0
+        received = received_in_window()
         return {"foxglove_bridge_cpu_16_drives_pct": 100.0 * (cpu1 - cpu0) / (wall1 - wall0),
-                "foxglove_bridge_delivered": received / max(1, sent1 - sent0),
+                "foxglove_bridge_delivered": received / max(1, expected),
                 "foxglove_bridge_messages_per_s": received / (wall1 - wall0),
                 "foxglove_bench_loadavg": os.getloadavg()[0]}
     finally:
