@@ -4,18 +4,30 @@ replays offline (`fluxtrack replay`) to the estimates it published.
 The service's own estimates are those its ECU received: EST_STATE per sample in the ECU's
 record (`two_drive_run`, classic CAN, both machines), and EST_STATE_FD rows captured by the
 test (`fd_run`, CAN FD batches of 7). Replay and service must agree within the quantisation of
-the frame the estimate travelled in (half an LSB: EST_STATE W_M 0.002 rad/s, THETA_E 1e-4 rad,
-PSI_R 5e-5 Wb; EST_STATE_FD W_M 1e-6 rad/s), on exactly the samples the service published."""
+the frame the estimate travelled in (half an LSB, read from the DBC: EST_STATE W_M 0.002 rad/s,
+THETA_E 1e-4 rad, PSI_R 0.8 mWb since SAMPLE_COUNTER took its top nibble; EST_STATE_FD W_M
+1e-6 rad/s, PSI_R 0.05 mWb), on exactly the samples the service published."""
 from __future__ import annotations
 
 import math
 
+import cantools
 import numpy as np
 import pytest
 
+from fluxtrack.dbc import DBC_DIR
+
 pytestmark = pytest.mark.vcan
 
-LSB = {False: (0.002, 1e-4, 5e-5), True: (1e-6, 1e-4, 5e-5)}  # W_M, THETA_E, PSI_R per fd
+
+def _lsb(dbc: str, message: str) -> tuple[float, float, float]:
+    """(W_M, THETA_E, PSI_R) scale of a message in the shipped DBC (FD rows: the first row's)."""
+    msg = cantools.database.load_file(DBC_DIR / dbc).get_message_by_name(message)
+    scale = {s.name.rstrip("0123456789_"): s.scale for s in msg.signals}
+    return scale["W_M"], scale["THETA_E"], scale["PSI_R"]
+
+
+LSB = {False: _lsb("fluxtrack.dbc", "EST_STATE"), True: _lsb("fluxtrack_fd.dbc", "EST_STATE_FD")}  # per fd
 
 
 def _replay(log, machine_file, algorithm, out, drive_id):
