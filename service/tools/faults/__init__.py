@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
             bar.update(cost)
 
     try:
-        results = build(quick=args.quick, only=only or None, progress=progress)
+        results = build(quick=args.quick, only=only or None, progress=progress, bars=not args.no_progress)
     finally:
         if bar is not None:
             bar.close()

@@ -6,7 +6,8 @@
 
 A section function takes `quick: bool` and returns a `SectionResult` (title, rows: list of
 dicts with the same keys, notes: lines printed under the table). `cost` is a relative weight
-for the progress bar.
+for the progress bar. A long section with a progress bar of its own is registered with
+`own_bar=True`; its function then also takes `bars: bool` (False under `--no-progress`).
 """
 
 from __future__ import annotations
@@ -29,8 +30,9 @@ class SectionResult:
 @dataclass(frozen=True)
 class Section:
     key: str
-    fn: Callable[[bool], SectionResult]
+    fn: Callable[..., SectionResult]
     cost: float = 1.0
+    own_bar: bool = False   # fn(quick, bars=...) shows a bar of its own when bars is True
 
 
 SECTIONS: list[Section] = []
@@ -47,13 +49,13 @@ def register(section: Section) -> Section:
 
 
 def build(quick: bool = False, only: list[str] | None = None,
-          progress: Callable[[str, float], None] | None = None) -> list[SectionResult]:
+          progress: Callable[[str, float], None] | None = None, bars: bool = True) -> list[SectionResult]:
     out = []
     for s in SECTIONS:
         if only and s.key not in only:
             continue
         t0 = time.perf_counter()
-        r = s.fn(quick)
+        r = s.fn(quick, bars=bars) if s.own_bar else s.fn(quick)
         r.wall_s = round(time.perf_counter() - t0, 2)
         out.append(r)
         if progress is not None:

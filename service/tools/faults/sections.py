@@ -154,12 +154,12 @@ def _bus(quick: bool) -> SectionResult:
     return bus_faults.section(quick)
 
 
-def _soak(quick: bool) -> SectionResult:
+def _soak(quick: bool, bars: bool = True) -> SectionResult:
     from fluxtrack.tools.faults import soak
 
-    return soak.section(quick)
+    return soak.section(quick, bars=bars)
 
 
 register(Section("timeouts", _timeouts, 2.0))
 register(Section("bus", _bus, 1.0))
-register(Section("soak", _soak, 1.0))
+register(Section("soak", _soak, 1.0, own_bar=True))

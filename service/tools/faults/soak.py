@@ -211,12 +211,12 @@ def soak(n: int = 10_000_000, check_every: int = 10_000, rss_points: int = 10, w
         bus.shutdown()
 
 
-def section(quick: bool):
+def section(quick: bool, bars: bool = True):
     from fluxtrack.tools.faults.fault_report import SectionResult
 
     n = 200_000 if quick else 10_000_000
     bar = None
-    if not quick:
+    if bars and not quick:
         try:
             import sys
 

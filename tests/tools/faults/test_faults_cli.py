@@ -33,3 +33,24 @@ def test_faults_unknown_section_is_a_usage_error(tmp_path):
     p = _run("--out", str(tmp_path), "--only", "nope")
     assert p.returncode == 2
     assert "unknown section 'nope'" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+def test_no_progress_reaches_a_section_with_its_own_bar():
+    # the soak's 10^7-sample bar obeys --no-progress like the report's own bar
+    from fluxtrack.tools.faults import fault_report, sections  # noqa: F401  (registers the shipped sections)
+    from fluxtrack.tools.faults.fault_report import SECTIONS, Section, SectionResult, build, register
+
+    assert next(s for s in SECTIONS if s.key == "soak").own_bar
+    seen: list[bool] = []
+
+    def probe(quick: bool, bars: bool = True) -> SectionResult:
+        seen.append(bars)
+        return SectionResult("probe", [])
+
+    register(Section("probe-bars", probe, own_bar=True))
+    try:
+        build(quick=True, only=["probe-bars"], bars=False)
+        build(quick=True, only=["probe-bars"])
+    finally:
+        SECTIONS[:] = [s for s in SECTIONS if s.key != "probe-bars"]
+    assert seen == [False, True]
