@@ -551,6 +551,7 @@ class ImParamTracker:
         self.rounds_held = [0, 0, 0]  # rounds whose window did not excite R_s, L_s, J (held)
         self.log: list[dict] | None = None  # set to [] to record every round's decision
         self._proc: _ProcessWorker | None = None  # process mode: the worker holding the tracker
+        self._closed_status: dict[str, int] | None = None  # process mode: the worker's last counters, after close()
         self.round_cpu_s: list[float] = []  # CPU time of each finished round (worker thread/process)
 
     # --- the guarded round ---------------------------------------------------------------
@@ -779,8 +780,9 @@ class ImParamTracker:
     def status(self) -> dict[str, int]:
         """Counters of the rounds (for the tracker status); process mode: the worker's, as of
         its last finished round."""
-        if self.mode == "process" and self._proc is not None:
-            return {**self._proc.status, "rounds_dropped": self.dropped}
+        if self.mode == "process" and (self._proc is not None or self._closed_status is not None):
+            st = self._proc.status if self._proc is not None else self._closed_status
+            return {**st, "rounds_dropped": self.dropped}
         return {"rounds": self.swarm.rounds, "rounds_rejected": self.rounds_rejected,
                 "rounds_limited": self.rounds_limited, "rounds_deferred": self.rounds_deferred,
                 "changes": self.changes, "rounds_dropped": self.dropped,
@@ -889,6 +891,8 @@ class ImParamTracker:
 
     def close(self) -> None:
         if self._proc is not None:
+            # the worker's counters outlive it: serve writes its summary after closing
+            self._closed_status = dict(self._proc.status)
             self._proc.close()
             self._proc = None
         self._stop = True

@@ -61,9 +61,13 @@ def test_worker_process_runs_the_same_rounds_as_the_inline_tracker(traj, pso_win
         proc.submit(win, p, np.array([pr.R_s, pr.L_s, pr.J]), 1, 1)
         assert proc.wait_idle(120.0)
         assert np.array_equal(proc.poll().theta_pso, fresh.theta_pso)
+        done = proc.status()
+        assert done["rounds"] == 1
     finally:
         proc.close()
     assert proc._proc is None
+    # serve writes its summary after closing the estimator: the counters survive the worker
+    assert proc.status() == done
 
 
 def test_warm_rounds_run_iter_warm_iterations_and_the_paper_preset_iter_max(traj, pso_window):
