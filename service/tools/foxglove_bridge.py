@@ -136,13 +136,8 @@ class Relay:
             raw = sample.payload.to_bytes()
             if self._estimates_fast(d, raw):
                 return
-            try:
-                body = _loads(raw)
-            except ValueError:
-                self.bad += 1
-                return
-            if not isinstance(body, dict):
-                self.bad += 1
+            body = self._object(raw)
+            if body is None:
                 return
             ch = self._channels(d)
             samples = body.get("samples")
@@ -181,13 +176,8 @@ class Relay:
             else:
                 ch["status"].base.log(raw[:-1] + b',"alive":true}', self.last_t.get(d))
             return
-        try:
-            body = _loads(raw)
-        except ValueError:
-            self.bad += 1
-            return
-        if not isinstance(body, dict):
-            self.bad += 1
+        body = self._object(raw)
+        if body is None:
             return
         ch = self._channels(d)
         if leaf == "params":
@@ -199,6 +189,17 @@ class Relay:
         else:
             body["alive"] = True
             ch["status"].base.log(_dumps(body, separators=(",", ":")).encode(), self.last_t.get(d))
+
+    def _object(self, raw: bytes) -> dict[str, Any] | None:
+        """A payload's JSON object; None (counted in `bad`) for anything else."""
+        try:
+            body = _loads(raw)
+        except ValueError:
+            body = None
+        if not isinstance(body, dict):
+            self.bad += 1
+            return None
+        return body
 
     def _estimates_fast(self, d: int, raw: bytes) -> bool:
         """The service's own batches (`zenoh_payloads.estimate_batch`: compact JSON, flat sample
