@@ -29,11 +29,10 @@ def test_service_bench_on_vcan_writes_the_figures(vcan_channel, time_scale):
     r = bench_service(n=n, repeats=repeats, transport="socketcan", channel=vcan_channel,
                       parts=("minimal", "shipped", "echo"), open_loop_s=0.0)
     assert r["service_runs_failed"] == {} and r["samples_lost"] == 0, r
-    # estimates really went out -- not for every sample in the emulated VM (0.31 in one run): the
-    # feeder sends no DRIVE_STATUS, so supervision judges silence by wall time, and the VM's pauses
-    # of more than fault_cycles T_s (0.1 s) reset the filter, whose estimates are then withheld
-    # while it converges again (on the host: 0.99-1.0)
-    assert r["service_est_state_per_sample"] > 0.0
+    # an estimate for every sample: the feeder announces lockstep (DRIVE_STATUS), so no pause of
+    # the emulated VM is judged a silence of the drive (before, without it, such pauses reset the
+    # filter and a loaded run sent 0.0 EST_STATE per sample; on the host 0.99-1.0)
+    assert r["service_est_state_per_sample"] > 0.95
     for k in ("service_samples_per_s", "service_shipped_samples_per_s", "echo_samples_per_s",
               "fast_echo_samples_per_s", "throughput_vs_echo", "service_vs_fast_echo", "shipped_vs_fast_echo"):
         assert math.isfinite(r[k]) and r[k] > 0, (k, r[k])

@@ -35,7 +35,7 @@ from typing import Any
 
 import msgpack
 
-from fluxtrack.tools.bench.service import (UdpTransport, Feeder, _load_id, _start_serve, _stop_serve,
+from fluxtrack.tools.bench.service import (UdpTransport, Feeder, _drive_status, _load_id, _start_serve, _stop_serve,
                                            netns_usable)
 
 _VALID = 2  # EST_LOAD STATE value table
@@ -45,11 +45,7 @@ def bench_overload(capacity: float, factors: tuple[float, ...] = (2.0, 5.0), dur
                    tail_s: float = 0.3) -> dict[str, Any]:
     if not netns_usable():
         return {"overload": "skipped: needs root for a private netns"}
-    from fluxtrack.dbc.codec import Codec
-
-    codec = Codec.load(0)
-    st = codec.encoder("DRIVE_STATUS")
-    id_status, id_load = st.frame_id, _load_id()
+    id_load = _load_id()
     T_s = 1e-4
     res: dict[str, Any] = {"overload_capacity_per_s": round(capacity), "overload_duration_s": duration_s}
     tr = UdpTransport()
@@ -65,8 +61,7 @@ def bench_overload(capacity: float, factors: tuple[float, ...] = (2.0, 5.0), dur
                 # re-converge from, which is no part of an overload
                 n_max = int(1.0 / T_s * (0.1 + tail_s) + 1.2 * max(factors) * capacity * duration_s) + 1000
                 base = feeder.pack(_continuous_frames(n_max))
-                status = feeder.io.packed(id_status, st.encode_dict(
-                    {"T_S": T_s, "U_DC": 300.0, "MODE": "sensorless", "MACHINE": "induction"}), False)
+                status = _drive_status(feeder, "sensorless", T_s)
                 for f in factors:
                     key = f"overload_{f:g}x"
                     proc, summary = _start_serve(tr, tmp, False, key, None)

@@ -188,6 +188,18 @@ def _load_id() -> int:
     return Codec.load(0).frame_id("EST_LOAD")
 
 
+def _drive_status(feeder: Feeder, mode: str, T_s: float = 1e-4) -> Any:
+    """A packed DRIVE_STATUS announcing the drive's MODE. "lockstep" for the windowed runs: the
+    feeder waits for the replies (64 in flight), so a pause of either process is no silence of
+    the drive and the service judges none by wall time (in the emulated VM such pauses reset the
+    filter and no estimate went out); "sensorless" for the real-time feeds (the overload)."""
+    from fluxtrack.dbc.codec import Codec
+
+    st = Codec.load(0).encoder("DRIVE_STATUS")
+    return feeder.io.packed(st.frame_id, st.encode_dict({"T_S": T_s, "U_DC": 300.0, "MODE": mode,
+                                                         "MACHINE": "induction"}), False)
+
+
 def _frames(n: int, fd: bool, encoder: bool = False) -> list:
     """n samples of a running IM as DRIVE_SAMPLE(_FD) frames: one continuous sim ECU trajectory
     (im-load-step, up to its 4 s = 40000 samples; repeated beyond, which the estimator sees as a
@@ -533,11 +545,13 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
                 n_enc = max(n, latency_10khz_samples) if "latency" in parts else n
                 enc_all = feeder.pack(_frames(W + n_enc, False, encoder=True)) if need_enc else []
                 warm_enc, enc_frames = enc_all[:W], enc_all[W:]
+                lockstep = _drive_status(feeder, "lockstep")
 
                 def serve_run(tag: str, key: str, fd: bool = False, **kw: Any) -> float | None:
                     """One closed-loop run; the rate if it was clean, else None (counted)."""
                     nonlocal lost
                     proc, summary = _start_serve(tr, tmp, fd, tag, prefix, **kw)
+                    feeder.send(lockstep)
                     win, per = (fd_window, 7) if fd else (window, 1)
                     shipped = key == "shipped"
                     frames, n_s = (fd_frames, n_fd) if fd else ((enc_frames[:n], n) if shipped else (classic, n))
