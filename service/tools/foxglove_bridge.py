@@ -87,7 +87,6 @@ class Relay:
         self.logged: dict[int, int] = {}
         self.bad = 0
         self._keys: dict[str, tuple[int, str] | None] = {}
-        self._heads: dict[int, bytes] = {}   # b'{"drive":d,"t":' per drive
         self._lock = threading.Lock()   # channel creation only
         self._sinks: list[Any] = []
 
@@ -214,9 +213,7 @@ class Relay:
             return False
         pieces = body.split(b'},{"t":')
         log = self._channels(d)["estimate"].base.log
-        head = self._heads.get(d)
-        if head is None:
-            head = self._heads[d] = b'{"drive":%d,"t":' % d
+        head = b'{"drive":%d,"t":' % d
         t_last = None
         logged = 0
         for p in pieces:

@@ -86,6 +86,18 @@ class SoakResult:
 LOAD_PERIOD_S = 4.0  # the im-load-step load step (on at 1.5 s, off at 3.0 s), repeated with this period
 
 
+def sample_blocks(scenario):
+    """A scenario's sensored run, block by block (bounded memory), as DRIVE_SAMPLE's signals
+    (I_A, I_B, U_ALPHA, U_BETA as lists) and the true w_M (array) of each block."""
+    from fluxtrack.sim_ecu.drive import MEAS_FIELDS, measurement_blocks
+
+    col = {name: i for i, name in enumerate(MEAS_FIELDS)}
+    c_ia, c_ib, c_ua, c_ub, c_w = (col[k] for k in ("i_alpha", "i_beta", "u_alpha", "u_beta", "w_M"))
+    for rows in measurement_blocks(scenario):
+        yield (rows[:, c_ia].tolist(), inverse_clarke(rows[:, c_ia], rows[:, c_ib])[1].tolist(),
+               rows[:, c_ua].tolist(), rows[:, c_ub].tolist(), rows[:, c_w].copy())
+
+
 def soak_scenario(n: int):
     """im-load-step as one trajectory of n samples, its load step repeated every LOAD_PERIOD_S."""
     from fluxtrack.sim_ecu.scenario import Profile, load_scenario
@@ -106,7 +118,6 @@ def soak(n: int = 10_000_000, check_every: int = 10_000, rss_points: int = 10, w
     from fluxtrack.dbc.codec import Codec
     from fluxtrack.runtime.loop import Service
     from fluxtrack.runtime.config import apply_overrides, load_config
-    from fluxtrack.sim_ecu.drive import MEAS_FIELDS, measurement_blocks
 
     cfg = load_config()
     cfg = apply_overrides(cfg, bus={"interface": "virtual", "channel": f"soak-{os.getpid()}-{time.monotonic_ns()}"},
@@ -121,8 +132,6 @@ def soak(n: int = 10_000_000, check_every: int = 10_000, rss_points: int = 10, w
     encode = enc.encode
     sc = soak_scenario(n)
     T_s = sc.T_s
-    col = {name: i for i, name in enumerate(MEAS_FIELDS)}
-    c_ia, c_ib, c_ua, c_ub, c_w = (col[k] for k in ("i_alpha", "i_beta", "u_alpha", "u_beta", "w_M"))
     handler = svc._handlers[fid]
     from fluxtrack.runtime.health import check_covariance, covariance_of
 
@@ -143,11 +152,7 @@ def soak(n: int = 10_000_000, check_every: int = 10_000, rss_points: int = 10, w
     t0 = time.perf_counter()
     try:
         k = 0
-        for rows in measurement_blocks(sc):
-            i_al = rows[:, c_ia].tolist()
-            i_b = inverse_clarke(rows[:, c_ia], rows[:, c_ib])[1].tolist()
-            u_a, u_b = rows[:, c_ua].tolist(), rows[:, c_ub].tolist()
-            w_true = rows[:, c_w]
+        for i_al, i_b, u_a, u_b, w_true in sample_blocks(sc):
             for j in range(len(i_al)):
                 k += 1
                 t_rx = t_start + k * T_s
