@@ -316,8 +316,9 @@ def run_fleet(fleet: Fleet, viewer: Viewer, stop_after: int = 100, keep_flowing:
     # start seconds apart, and an early one may have finished its scenario) gets more estimates
     others = [d for s in fleet.services[1:] for d, e in zip(s.drives, s.ecus) if e.poll() is None]
     base = {d: viewer.count(d) for d in others}
-    flowing = bool(others) and viewer.wait(
-        lambda: all(len(viewer.seqs.get(d, ())) >= base[d] + keep_flowing for d in others), timeout)
+    # None: nothing to check (one service, or no other ECU still running)
+    flowing = viewer.wait(lambda: all(len(viewer.seqs.get(d, ())) >= base[d] + keep_flowing for d in others),
+                          timeout) if others else None
     summaries = {0: fleet.stop_service(0)}
     fleet.stop_ecus()
     for s in fleet.services[1:]:
@@ -344,8 +345,11 @@ def table(res: dict[str, Any]) -> str:
     lines.append("")
     lines.append(f"service 0 stopped: its drives' liveliness gone after {drop * 1e3:.0f} ms" if drop is not None
                  else "service 0 stopped: its drives' liveliness was NOT seen going")
-    lines.append(f"the other drives kept flowing: {'yes' if res['others_kept_flowing'] else 'NO'} "
-                 f"(drives {', '.join(map(str, res['flowing_checked']))}: +50 estimates each after the stop)")
+    if res["others_kept_flowing"] is None:
+        lines.append("the other drives kept flowing: not checked (no other service's drive still running)")
+    else:
+        lines.append(f"the other drives kept flowing: {'yes' if res['others_kept_flowing'] else 'NO'} "
+                     f"(drives {', '.join(map(str, res['flowing_checked']))}: +50 estimates each after the stop)")
     if "latency" in res:
         lat = res["latency"]
         lines.append(f"router: ping RTT {lat['rtt_router_us']:.0f} us via the router, {lat['rtt_direct_us']:.0f} us "

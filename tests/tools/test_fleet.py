@@ -97,7 +97,8 @@ def test_fleet_of_three_services_over_a_router(tmp_path):
         for d, r in res["drives"].items():
             assert r["sent"] >= 100, (d, r)                # at least the 100 waited for before the stop
             assert r["received"] == r["sent"] and r["duplicates"] == 0, (d, r)   # 100 % delivery, none twice
-        assert res["liveliness_drop_s"] is not None and res["others_kept_flowing"]
+        assert res["liveliness_drop_s"] is not None and res["others_kept_flowing"] is True
+        assert "the other drives kept flowing: yes (drives " in table(res)
         sent = {d: r["sent"] for d, r in res["drives"].items()}
         # the Foxglove bridge and the monitor received every one as well
         assert fleet_wait(lambda: ws.counts() == sent, 20), (ws.counts(), sent)
@@ -131,3 +132,16 @@ def fleet_wait(cond, timeout: float) -> bool:
             return False
         time.sleep(0.05)  # polling another thread's counters (bounded)
     return True
+
+
+def test_fleet_table_of_one_service_says_the_flow_check_had_nothing_to_check():
+    """`demo --fleet 1` stops the only service: no other drive exists, so "kept flowing" is
+    reported as not checked, neither "yes" nor a false "NO"."""
+    from fluxtrack.tools.fleet import table
+
+    res = {"drives": {0: {"service": 0, "sent": 120, "received": 120, "delivery_pct": 100.0, "duplicates": 0}},
+           "liveliness_drop_s": 0.31, "others_kept_flowing": None, "flowing_checked": []}
+    text = table(res)
+    assert "kept flowing: not checked" in text and "NO" not in text and "yes" not in text
+    res.update(others_kept_flowing=False, flowing_checked=[2, 3])
+    assert "the other drives kept flowing: NO (drives 2, 3:" in table(res)
