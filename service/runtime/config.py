@@ -85,9 +85,10 @@ class LogConfig:
 
 @dataclass(frozen=True)
 class SupervisionConfig:
-    """All in sample periods T_s. coast_cycles: a gap up to this long is bridged by predicting only;
-    fault_cycles: no good sample for this long -> fault (between the two: degraded, estimates not
-    valid); recover_samples: good samples after a degraded gap before the estimate is valid again;
+    """All in sample periods T_s. coast_cycles: a gap up to this long is bridged by predicting only
+    and stays valid; fault_cycles: no good sample for this long -> fault (between the two: also
+    predicted over, then degraded, estimates not valid); recover_samples: good samples after a
+    degraded gap before the estimate is valid again;
     late_cycles: a frame processed later than this after its reception is counted late;
     latency_window: size of the latency ring (samples); converge_cycles: an estimator still
     CONVERGING after this many samples is published DEGRADED (its estimates withheld), and after
@@ -189,9 +190,9 @@ LOG = Table("log", (
     Key("report_interval_s", "float", 5.0, "status line period (0: only at exit)", unit="s", ge=0),
 ))
 SUPERVISION = Table("supervision", (
-    Key("coast_cycles", "int", 10, "gaps up to this long are bridged by prediction", unit="T_s", ge=0),
+    Key("coast_cycles", "int", 10, "gaps up to this long are bridged by prediction and stay valid", unit="T_s", ge=0),
     Key("fault_cycles", "int", 1000, "no good sample this long: fault", unit="T_s", ge=1),
-    Key("recover_samples", "int", 20, "degraded for this many samples after a longer gap", unit="T_s", ge=0),
+    Key("recover_samples", "int", 20, "degraded for this many samples after a longer (coasted) gap", unit="T_s", ge=0),
     Key("late_cycles", "int", 10, "processed later than this after reception: late", unit="T_s", ge=1),
     Key("latency_window", "int", 4096, "latency percentiles over the last N samples", ge=16, le=1 << 20),
     Key("converge_cycles", "int", 5000, "CONVERGING longer than this: degraded; twice: reset", unit="T_s", ge=1),

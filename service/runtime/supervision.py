@@ -5,9 +5,16 @@ which health state an estimate may be published with:
 
 - gap of 1..coast_cycles samples: the estimator coasts (predicts only) over the missing samples,
   then takes the new one; the estimate keeps the estimator's own state;
-- longer gap (or a counter discontinuity whose length is unknown): the estimator continues with
-  the new sample, but every estimate is flagged DEGRADED until `recover_samples` good samples
-  have passed (stale or catching-up estimates are never published as valid);
+- longer gap (below fault_cycles): coasted over as well, and every estimate is flagged DEGRADED
+  until `recover_samples` good samples have passed (stale or catching-up estimates are never
+  published as valid). Stepping across the gap instead would hand the filter a sample many
+  periods ahead of its state with the covariance of one period: its angle and speed jump, and
+  it can settle wrong while its own health still says VALID (tests/runtime/test_supervision.py
+  shows wrong VALID estimates after 50..900-sample gaps that way, none when coasted; a long gap
+  that hides a load step can still mislead the coasted filter, README "Overload"). A coast
+  costs ~1 us per missing sample (compiled), so even a fault_cycles gap is ~1 ms;
+- a counter discontinuity (its length unknown): the estimator continues with the new sample,
+  flagged DEGRADED for `recover_samples`;
 - no good sample for fault_cycles sample periods (wall time), or a gap that long: FAULT; the
   estimator is reset when samples return and goes through INIT/CONVERGING again;
 - a non-finite estimate: FAULT for that sample, not published, the estimator is reset.
@@ -35,8 +42,8 @@ fast paths; a replayed log's timestamps are another clock):
 - overload: a sample older than max_age_cycles T_s when the loop gets to it is shed (`on_shed`:
   counted in `samples_shed`, not stepped, EST_STATE withheld, EST_LOAD says degraded -- once
   per run of shed samples, so that shedding costs a fraction of a step); the next
-  fresh sample bridges the whole gap as any gap (coast up to coast_cycles, else degraded for
-  recover_samples), so the service skips to the newest samples instead of working through a
+  fresh sample bridges the whole gap as any gap (coasted; beyond coast_cycles also degraded
+  for recover_samples), so the service skips to the newest samples instead of working through a
   backlog; an estimate that is older than max_age when it is ready is withheld too
   (`stale_withheld`). sent = samples + samples_lost + samples_shed.
 
@@ -205,9 +212,11 @@ class DriveSupervisor:
             self.resets += 1
             self.hold = 0
             return RESET
-        if discontinuity or gap > self.coast_cycles:
+        if discontinuity:  # its length is unknown: nothing to coast over
             self.hold = self.settings.recover_samples
             return STEP
+        if gap > self.coast_cycles:  # coasted too (see the module docstring), then degraded
+            self.hold = self.settings.recover_samples
         self.coasted += gap
         return COAST
 

@@ -1,5 +1,7 @@
-"""Supervision state machine: coast a short gap, degrade after a longer one, fault after the
-bound, recover when good samples return; the latency ring keeps a fixed size."""
+"""Supervision state machine: coast a short gap, coast and degrade after a longer one, fault after
+the bound, recover when good samples return; the latency ring keeps a fixed size. And what the
+long-gap rule is for: the filter bridged that way publishes no wrong VALID estimate, where
+stepping across the gap does."""
 
 from __future__ import annotations
 
@@ -27,9 +29,9 @@ def test_short_gap_coasts_and_keeps_the_state():
     assert sup.publish_state(S.VALID) is S.VALID
 
 
-def test_longer_gap_degrades_until_recovered():
+def test_longer_gap_is_coasted_and_degrades_until_recovered():
     sup = _sup()
-    assert sup.on_sample(50, False, 100.0 + 51 * T_s) == STEP
+    assert sup.on_sample(50, False, 100.0 + 51 * T_s) == COAST and sup.coasted == 50
     states = [sup.publish_state(S.VALID) for _ in range(7)]
     assert states == [S.DEGRADED] * 5 + [S.VALID] * 2
     # an unknown-length gap (counter resynchronised) is treated the same way
@@ -194,14 +196,15 @@ def test_stale_samples_are_shed_counted_and_bridged_by_the_next_fresh_one():
         sup.on_shed(1 if k in (3, 17) else 0, t + (k + 1) * T_s)
     assert sup.samples_shed == 30 and sup.samples_lost == 2 and sup.current_state is S.DEGRADED
     act = sup.on_sample(1, False, t + 34 * T_s)
-    # bridged as one gap of 33 samples (> coast_cycles): degraded for recover_samples
-    assert act == STEP and sup.samples_lost == 3 and sup.samples_shed == 30
+    # bridged as one gap of 33 samples (> coast_cycles): coasted, degraded for recover_samples
+    assert act == COAST and sup.coasted == 33 and sup.samples_lost == 3 and sup.samples_shed == 30
     assert [sup.publish_state(S.VALID) for _ in range(6)] == [S.DEGRADED] * 5 + [S.VALID]
     assert sup.samples == 2  # the shed ones were never stepped: sent = samples + lost + shed
     assert sup.samples + sup.samples_lost + sup.samples_shed == 1 + 1 + 30 + 3
     # a short shed run is coasted over, as any short gap
     sup.on_shed(0, t + 35 * T_s)
-    assert sup.on_sample(0, False, t + 36 * T_s) == COAST and sup.coasted == 1
+    assert sup.on_sample(0, False, t + 36 * T_s) == COAST and sup.coasted == 34
+    assert sup.publish_state(S.VALID) is S.VALID  # and stays valid
 
 
 def test_age_is_judged_only_in_realtime_mode_on_kernel_receive_times():
@@ -209,3 +212,64 @@ def test_age_is_judged_only_in_realtime_mode_on_kernel_receive_times():
         sup = _rt(kernel_clock=kernel)
         sup.realtime, sup.lockstep = realtime, lockstep
         assert not sup.is_stale(100.0, 200.0)
+
+
+def _im_load_step():
+    from fluxtrack.sim_ecu.drive import MEAS_FIELDS, measurement_blocks
+    from fluxtrack.sim_ecu.scenario import load_scenario
+
+    sc = load_scenario("im-load-step")
+    rows = np.concatenate([b.copy() for b in measurement_blocks(sc)])  # a yielded block is reused
+    col = {k: i for i, k in enumerate(MEAS_FIELDS)}
+    return sc, *(rows[:, col[k]] for k in ("i_alpha", "i_beta", "u_alpha", "u_beta", "w_M"))
+
+
+def _published_wrong(bridge_by_step: bool, k_gap: int, gap: int) -> tuple[int, int]:
+    """The service's default IM filter, sensorless, on im-load-step with `gap` samples missing
+    after sample k_gap, bridged as the supervisor says (or, for comparison, stepped across), with
+    the service's health monitor acting on it: (estimates published VALID whose speed is off by
+    more than the monitor's own plausibility bound, health actions)."""
+    from fluxtrack.core.signals import Sample
+    from fluxtrack.estimators.base import create
+    from fluxtrack.runtime.health import FALLBACK, RESET as H_RESET, HealthConfig, HealthMonitor, covariance_of
+
+    sc, i_a, i_b, u_a, u_b, w_M = _im_load_step()
+    p = sc.estimator_params
+    hc = HealthConfig()
+    w_M_n = p.nominal().w_M_n
+    tol = max(hc.speed_tol_abs, hc.speed_tol_frac * w_M_n)
+    est = create("stf", p, sc.T_s)
+    mon = HealthMonitor(hc, sc.T_s, "stf", w_M_n, covariance=covariance_of(est))
+    sup = DriveSupervisor(0, sc.T_s, SupervisionConfig())
+    wrong = actions = 0
+    k = 0
+    t_rx = 100.0
+    while k < len(i_a):
+        act = sup.on_sample(gap if k == k_gap + gap + 1 else 0, False, t_rx + k * sc.T_s)
+        if act == COAST and not bridge_by_step:
+            est.coast(gap, (u_a[k_gap], u_b[k_gap]))  # the last voltage, as the pipeline holds it
+        elif act == RESET:
+            est.reset()
+        e = est.step(Sample(k * sc.T_s, k, (i_a[k], i_b[k]), (u_a[k], u_b[k])))
+        h = mon.observe(e)
+        if h in (H_RESET, FALLBACK):
+            actions += 1
+            est.reset()
+        state = sup.publish_state(mon.publish_state(e.state))
+        if state is S.VALID and k > 5000 and abs(e.w_M - w_M[k]) > tol:
+            wrong += 1
+        k = k + 1 + gap if k == k_gap else k + 1
+    return wrong, actions
+
+
+def test_a_long_gap_bridged_by_the_supervisor_publishes_no_wrong_valid_estimate():
+    """Gaps of 50, 200 and 900 samples (5, 20, 90 ms at 10 kHz: a shed backlog, lost FD batches;
+    1000 = fault_cycles resets the filter)
+    at rated flux and speed: coasted over, no estimate goes out VALID with a wrong speed and the
+    health monitor never has to act. Stepping across the same gap (the rule before) gives the
+    filter a sample many periods ahead of its state with one period's covariance: wrong VALID
+    estimates go out until the health monitor resets the filter (~200 ms of re-convergence)."""
+    for gap in (50, 200, 900):
+        assert _published_wrong(False, 10_000, gap) == (0, 0), gap
+    stepped = [_published_wrong(True, 10_000, gap) for gap in (50, 200, 900)]
+    assert all(w > 0 and a > 0 for w, a in stepped), stepped
