@@ -39,6 +39,8 @@ from fluxtrack.tools import zenoh_view
 
 _loads = json.loads
 _dumps = json.dumps
+_NAN = float("nan")
+_INF = float("inf")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -87,6 +89,7 @@ class Relay:
         self.logged: dict[int, int] = {}
         self.bad = 0
         self._keys: dict[str, tuple[int, str] | None] = {}
+        self._fast: dict[int, tuple[Any, bytes]] = {}   # per drive: its estimate channel's log, record head
         self._lock = threading.Lock()   # channel creation only
         self._sinks: list[Any] = []
 
@@ -205,30 +208,36 @@ class Relay:
         records starting with "t") split into their samples without a JSON round trip (a parse
         and a dump per sample cost ~10x more); anything else: False, the general path."""
         i = raw.find(b'"samples":[{"t":')
-        if not raw.startswith(b'{"v":1,') or i < 0 or not raw.endswith(b"}]}"):
+        if i < 0 or not raw.startswith(b'{"v":1,') or not raw.endswith(b"}]}"):
             return False
         body = raw[i + 16:-3]
         # every record boundary is followed by "t" (counted in C: no per-piece check in Python)
         if body.count(b"},{") != body.count(b'},{"t":'):
             return False
+        fast = self._fast.get(d)
+        if fast is None:
+            fast = self._fast[d] = (self._channels(d)["estimate"].base.log, b'{"drive":%d,"t":' % d)
+        log, head = fast
+        t_ns = None
+        bad = 0
         pieces = body.split(b'},{"t":')
-        log = self._channels(d)["estimate"].base.log
-        head = b'{"drive":%d,"t":' % d
-        t_last = None
-        logged = 0
         for p in pieces:
+            # the record's "t" inline (this loop runs per estimate): a finite number, else not relayed
             j = p.find(b",")
-            t_ns = _t_ns(p[:j]) if j > 0 else None
-            if t_ns is None:  # "t":null/NaN/Infinity -- a record without a time is not relayed
-                self.bad += 1
-                continue
-            log(head + p + b"}", t_ns)
-            t_last = t_ns
-            logged += 1
+            try:
+                t = float(p[:j] if j >= 0 else p)   # no ",": the record is its "t" alone
+            except ValueError:   # null, true, a string ...
+                t = _NAN
+            if -_INF < t < _INF:
+                t_ns = round(t * 1e9) if t > 0.0 else 0
+                log(head + p + b"}", t_ns)
+            else:                # NaN, Infinity: a record without a time has no place on the timeline
+                bad += 1
+        self.bad += bad
         self.received[d] += len(pieces)
-        self.logged[d] += logged
-        if t_last is not None:
-            self.last_t[d] = t_last
+        self.logged[d] += len(pieces) - bad
+        if t_ns is not None:
+            self.last_t[d] = t_ns
         return True
 
     def on_liveliness(self, sample: Any) -> None:

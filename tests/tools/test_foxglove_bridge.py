@@ -254,18 +254,20 @@ def test_records_without_a_finite_time_are_dropped_and_counted(tmp_path):
                 b'{"samples": [{"w_M": 9.0, "t": NaN}, {"w_M": 3.0, "t": 3.0}, {"w_M": 9.0, "t": "4"}]}')
         pub.put("fluxtrack/6/params", b'{"v":1,"drive":6,"t":Infinity,"R_s":1.0}')
         pub.put("fluxtrack/6/params", b'{"drive": 6, "t": 1e999, "R_s": 2.0}')
+        pub.put("fluxtrack/6/estimate", b'{"v":1,"drive":6,"samples":[{"t":4.25}]}')  # a record of "t" alone
         pub.put("fluxtrack/6/estimate", b'{"v":1,"drive":6,"samples":[{"t":5.0,"w_M":5.0}]}')  # the last
         while relay.last_t.get(6) != 5_000_000_000 and time.monotonic() < deadline:
             time.sleep(0.02)
-        assert relay.received[6] == 4 + 3 + 1
-        assert relay.logged[6] == 4 and relay.bad == 4
+        assert relay.received[6] == 4 + 3 + 1 + 1
+        assert relay.logged[6] == 5 and relay.bad == 4
     finally:
         zenoh_view.close_session(session, subs)
         relay.close()
         pub.close()
     got = [(tp, lt, m) for tp, _, lt, _, m in read_messages(tmp_path / "bad.mcap") if "/6/" in tp]
-    est = [(lt, m["w_M"]) for tp, lt, m in got if tp.endswith("/estimate")]
-    assert est == [(1_000_000_000, 1.0), (2_000_000_000, 2.0), (3_000_000_000, 3.0), (5_000_000_000, 5.0)]
+    est = [(lt, m.get("w_M")) for tp, lt, m in got if tp.endswith("/estimate")]
+    assert est == [(1_000_000_000, 1.0), (2_000_000_000, 2.0), (3_000_000_000, 3.0), (4_250_000_000, None),
+                   (5_000_000_000, 5.0)]
     # params whose own time is not finite are logged at the drive's latest sample time
     par = [(lt, m["R_s"]) for tp, lt, m in got if tp.endswith("/params")]
     assert par == [(3_000_000_000, 1.0), (3_000_000_000, 2.0)]

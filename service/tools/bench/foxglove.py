@@ -5,15 +5,17 @@ drive every 10 ms (the default `max_rate_hz` = 100 in sample time), params and s
 batched by its worker as in the service. The bridge runs as its own process (`fluxtrack
 foxglove --port 0`) with a Foxglove WebSocket client subscribed to all 48 channels. After a
 warm-up (every drive seen by the client), the bridge's CPU time (utime + stime from /proc) over
-the window divided by the wall time is `foxglove_bridge_cpu_16_drives_pct` (100 = one core);
+a window divided by the wall time, in `windows` back-to-back windows: their median is
+`foxglove_bridge_cpu_16_drives_pct` (100 = one core), each is in `foxglove_bridge_cpu_windows_pct`;
 `foxglove_bridge_delivered` = estimate messages the client received whose sample time (their log
-time) lies in the window / estimates published in the window (exactly 1.0: it keeps up). Counting
+time) lies in the windows / estimates published in them (exactly 1.0: it keeps up). Counting
 by sample time, not by arrival, keeps messages in flight at either edge of the window out of it.
 """
 
 from __future__ import annotations
 
 import os
+import statistics
 import subprocess
 import sys
 import threading
@@ -34,7 +36,7 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def bench_foxglove(seconds: float = 10.0, warmup_timeout: float = 60.0) -> dict[str, Any]:
+def bench_foxglove(seconds: float = 10.0, windows: int = 3, warmup_timeout: float = 60.0) -> dict[str, Any]:
     from fluxtrack.runtime.publish.base import StatusSnapshot
     from fluxtrack.runtime.publish.zenoh_pub import ZenohPublisher
     from fluxtrack.runtime.zenoh_config import zenoh_config_from_dict
@@ -90,11 +92,15 @@ def bench_foxglove(seconds: float = 10.0, warmup_timeout: float = 60.0) -> dict[
         if len(drives_seen) < N_DRIVES:
             raise RuntimeError(f"the client saw {len(drives_seen)} of {N_DRIVES} drives")
         # sent counts whole steps (16 estimates each): steps [sent0/16, sent1/16) are the window's
-        cpu0, wall0, sent0 = _cpu_s(proc.pid), time.monotonic(), sent[0]
-        end = wall0 + seconds
-        while time.monotonic() < end:
-            client.pump(0.05)
-        cpu1, wall1, sent1 = _cpu_s(proc.pid), time.monotonic(), sent[0]
+        wall0, sent0 = time.monotonic(), sent[0]
+        cpu_pct = []   # one figure per window: the median is quoted (a shared machine is noisy)
+        for _ in range(windows):
+            cpu_a, wall_a = _cpu_s(proc.pid), time.monotonic()
+            end = wall_a + seconds
+            while time.monotonic() < end:
+                client.pump(0.05)
+            cpu_pct.append(100.0 * (_cpu_s(proc.pid) - cpu_a) / (time.monotonic() - wall_a))
+        wall1, sent1 = time.monotonic(), sent[0]
         stop.set()
         feeder.join(2)
         pub.flush()
@@ -109,7 +115,8 @@ def bench_foxglove(seconds: float = 10.0, warmup_timeout: float = 60.0) -> dict[
         while received_in_window() < expected and time.monotonic() < drain:
             client.pump(0.05)
         received = received_in_window()
-        return {"foxglove_bridge_cpu_16_drives_pct": 100.0 * (cpu1 - cpu0) / (wall1 - wall0),
+        return {"foxglove_bridge_cpu_16_drives_pct": statistics.median(cpu_pct),
+                "foxglove_bridge_cpu_windows_pct": [round(c, 2) for c in cpu_pct],
                 "foxglove_bridge_delivered": received / max(1, expected),
                 "foxglove_bridge_messages_per_s": received / (wall1 - wall0),
                 "foxglove_bench_loadavg": os.getloadavg()[0]}

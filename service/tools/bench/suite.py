@@ -118,7 +118,7 @@ PARTS: list[Part] = [
     Part("serve-pso", _serve_pso, "serve at 10 kHz for 20 s: stf vs stf-pso (rounds due/done, round CPU, p99)"),
     Part("zenoh", lambda quick: {}, "zenoh publishing cost (needs the service figure)"),
     Part("foxglove", lambda quick: __import__("fluxtrack.tools.bench.foxglove", fromlist=["bench_foxglove"]).bench_foxglove(
-        seconds=3.0 if quick else 10.0), "fluxtrack foxglove: CPU with 16 drives at 100 Hz and a subscribed client"),
+        seconds=3.0 if quick else 10.0, windows=1 if quick else 3), "fluxtrack foxglove: CPU with 16 drives at 100 Hz and a subscribed client"),
     Part("overload", lambda quick: {}, "floods at 2x and 5x the service's capacity (needs the service figure)"),
     Part("record", lambda quick: __import__("fluxtrack.tools.bench.record", fromlist=["bench_record"]).bench_record(
         n=3000 if quick else 8000, repeats=3 if quick else 5), "the loop's per-frame p99 with the CAN recording on vs off"),
