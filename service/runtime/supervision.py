@@ -13,6 +13,11 @@ which health state an estimate may be published with:
   shows wrong VALID estimates after 50..900-sample gaps that way, none when coasted; a long gap
   that hides a load step can still mislead the coasted filter, README "Overload"). A coast
   costs ~1 us per missing sample (compiled), so even a fault_cycles gap is ~1 ms;
+- the same longer gap while the estimator has not converged yet (its last state INIT or
+  CONVERGING): reset instead (counted in `resets`). There is no state worth predicting over yet, and
+  coasting such a filter across the long shed runs of a flood kept it converging (DEGRADED,
+  then reset by the converge_cycles rule) for ~0.8 s after the flood; reset, it is valid again
+  ~0.2 s after (README "Overload");
 - a counter discontinuity (its length unknown): the estimator continues with the new sample,
   flagged DEGRADED for `recover_samples`;
 - no good sample for fault_cycles sample periods (wall time), or a gap that long: FAULT; the
@@ -110,6 +115,8 @@ class DriveSupervisor:
         self.latency = LatencyRing(settings.latency_window)
         self.converge_cycles = settings.converge_cycles
         self.converging_run = self.stuck_converging = 0
+        self.unlocked = True                # the estimator's last state was INIT or CONVERGING
+        self.gap_resets = 0                 # of `resets`: long gaps met while not yet converged
         self.reset_requested = False
         # hot counters as plain attributes (an attribute add is the cheapest thing Python does)
         self.frames_in = self.decoded = self.samples = self.samples_lost = 0
@@ -212,6 +219,14 @@ class DriveSupervisor:
             self.resets += 1
             self.hold = 0
             return RESET
+        if gap > self.coast_cycles and self.unlocked:
+            # a filter that has not converged yet has no state worth predicting over a long gap
+            # (its covariance grows, its speed is open loop): it starts again on the fresh sample,
+            # instead of converging from the drift (under a flood: ~0.8 s to valid after it)
+            self.resets += 1
+            self.gap_resets += 1
+            self.hold = 0
+            return RESET
         if discontinuity:  # its length is unknown: nothing to coast over
             self.hold = self.settings.recover_samples
             return STEP
@@ -225,6 +240,7 @@ class DriveSupervisor:
         the estimator has been CONVERGING for longer than converge_cycles (a filter that settled
         on a wrong solution says CONVERGING, never VALID; its estimates must not go out);
         `reset_requested` is set after twice as long."""
+        self.unlocked = est_state <= EstimatorState.CONVERGING
         if est_state == EstimatorState.CONVERGING:
             self.converging_run += 1
             if self.converging_run > self.converge_cycles:

@@ -18,6 +18,7 @@ CFG = SupervisionConfig(coast_cycles=10, fault_cycles=1000, recover_samples=5)
 def _sup(t0=100.0):
     sup = DriveSupervisor(0, T_s, CFG)
     assert sup.on_sample(0, False, t0) == STEP
+    assert sup.publish_state(S.VALID) is S.VALID  # a converged filter (what the gap rules are about)
     return sup
 
 
@@ -37,6 +38,23 @@ def test_longer_gap_is_coasted_and_degrades_until_recovered():
     # an unknown-length gap (counter resynchronised) is treated the same way
     assert sup.on_sample(0, True, 100.0 + 60 * T_s) == STEP
     assert sup.publish_state(S.CONVERGING) is S.DEGRADED and sup.discontinuities == 1
+
+
+def test_a_long_gap_before_the_filter_converged_restarts_it_a_short_one_is_coasted():
+    """Not converged yet (INIT / CONVERGING): a gap above coast_cycles resets the filter (nothing
+    worth predicting over it; under a flood, coasting such a filter kept it from converging for
+    0.8 s after the flood); a short gap is still coasted; once VALID, a long gap is coasted."""
+    sup = DriveSupervisor(0, T_s, CFG)
+    assert sup.on_sample(0, False, 100.0) == STEP
+    assert sup.on_sample(11, False, 100.0 + 12 * T_s) == RESET   # before any state: not converged
+    assert sup.publish_state(S.INIT) is S.INIT
+    assert sup.on_sample(10, False, 100.0 + 23 * T_s) == COAST   # up to coast_cycles: coasted
+    assert sup.publish_state(S.CONVERGING) is S.CONVERGING
+    assert sup.on_sample(50, False, 100.0 + 74 * T_s) == RESET and sup.hold == 0
+    assert (sup.resets, sup.gap_resets) == (2, 2)
+    assert sup.publish_state(S.VALID) is S.VALID
+    assert sup.on_sample(50, False, 100.0 + 125 * T_s) == COAST and sup.resets == 2
+    assert sup.publish_state(S.VALID) is S.DEGRADED   # the long gap's hold
 
 
 def test_silence_degrades_then_faults_and_samples_after_it_reset_the_estimator():
@@ -159,6 +177,7 @@ def _rt(t0=100.0, kernel_clock=True):
                                                     max_age_cycles=5))
     sup.realtime, sup.kernel_clock = True, kernel_clock
     assert sup.on_sample(0, False, t0) == STEP
+    assert sup.publish_state(S.VALID) is S.VALID
     return sup
 
 

@@ -6,7 +6,8 @@
 The feeder announces realtime mode (DRIVE_STATUS, MODE sensorless, T_S 100 us: the drive samples
 on its own clock) and then sends DRIVE_SAMPLE frames with continuous counters, of one continuous
 trajectory (im-load-step lengthened, never wrapped back to standstill), at `factor` x
-capacity, in short bursts (every ~0.2 ms), for `duration_s`; then 0.3 s at the drive's own 10 kHz. From the
+capacity, in short bursts (every ~0.2 ms), for `duration_s`; then 1 s at the drive's own 10 kHz (long enough to time a recovery that misses the 100 ms
+target: a reset filter alone needs ~200 ms to report valid). From the
 service's summary and the frames it sends back:
   overload_<f>x_up               the service still ran and wrote its summary
   overload_<f>x_offered_per_s    the rate really offered
@@ -42,7 +43,7 @@ _VALID = 2  # EST_LOAD STATE value table
 
 
 def bench_overload(capacity: float, factors: tuple[float, ...] = (2.0, 5.0), duration_s: float = 10.0,
-                   tail_s: float = 0.3) -> dict[str, Any]:
+                   tail_s: float = 1.0) -> dict[str, Any]:
     if not netns_usable():
         return {"overload": "skipped: needs root for a private netns"}
     id_load = _load_id()
