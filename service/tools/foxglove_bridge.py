@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import signal
 import sys
 import threading
@@ -39,7 +38,6 @@ from fluxtrack.tools import zenoh_view
 
 _loads = json.loads
 _dumps = json.dumps
-_NAN = float("nan")
 _INF = float("inf")
 
 
@@ -57,16 +55,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _t_ns(t: Any) -> int | None:
-    """A sample time (s) as a log time (ns, >= 0); None for what is not a finite number (null,
-    NaN, Infinity from a foreign publisher): such a record has no place on the timeline."""
+    """A sample time (s, a number or its JSON bytes) as a log time (ns, >= 0); None for what is
+    not a finite number (null, NaN, Infinity, a string from a foreign publisher): such a record
+    has no place on the timeline. Bytes first: the fast split calls this once per estimate."""
     if isinstance(t, bytes):
         try:
             t = float(t)
         except ValueError:
             return None
-    if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
+    elif isinstance(t, bool) or not isinstance(t, (int, float)):
         return None
-    return max(0, round(t * 1e9))
+    if -_INF < t < _INF:
+        return round(t * 1e9) if t > 0 else 0
+    return None
 
 
 class Relay:
@@ -218,26 +219,22 @@ class Relay:
         if fast is None:
             fast = self._fast[d] = (self._channels(d)["estimate"].base.log, b'{"drive":%d,"t":' % d)
         log, head = fast
-        t_ns = None
         bad = 0
         pieces = body.split(b'},{"t":')
+        t_last = None
         for p in pieces:
-            # the record's "t" inline (this loop runs per estimate): a finite number, else not relayed
             j = p.find(b",")
-            try:
-                t = float(p[:j] if j >= 0 else p)   # no ",": the record is its "t" alone
-            except ValueError:   # null, true, a string ...
-                t = _NAN
-            if -_INF < t < _INF:
-                t_ns = round(t * 1e9) if t > 0.0 else 0
-                log(head + p + b"}", t_ns)
-            else:                # NaN, Infinity: a record without a time has no place on the timeline
+            t_ns = _t_ns(p[:j] if j >= 0 else p)   # no ",": the record is its "t" alone
+            if t_ns is None:   # null, NaN, Infinity: a record without a time is not relayed
                 bad += 1
+            else:
+                log(head + p + b"}", t_ns)
+                t_last = t_ns
         self.bad += bad
         self.received[d] += len(pieces)
         self.logged[d] += len(pieces) - bad
-        if t_ns is not None:
-            self.last_t[d] = t_ns
+        if t_last is not None:
+            self.last_t[d] = t_last
         return True
 
     def on_liveliness(self, sample: Any) -> None:
