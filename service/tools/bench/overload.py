@@ -23,6 +23,9 @@ service's summary and the frames it sends back:
                                  None when none came in the tail -- e.g. the drive's own 10 kHz
                                  is above the service's capacity on a loaded machine (it then
                                  keeps shedding, and every bridged gap holds it degraded)
+  overload_<f>x_tail_not_valid   EST_LOADs of the tail that were not valid (the re-convergence,
+                                 and samples shed in the tail when the service falls behind its
+                                 10 kHz)
 """
 
 from __future__ import annotations
@@ -84,7 +87,7 @@ def bench_overload(capacity: float, factors: tuple[float, ...] = (2.0, 5.0), dur
                     # the drive's own rate again: how soon are estimates valid?
                     feeder.send(status)
                     t_tail = time.perf_counter()
-                    valid_at = _paced(feeder, nxt, 1.0 / T_s, tail_s, watch_valid=id_load)
+                    valid_at, not_valid = _paced(feeder, nxt, 1.0 / T_s, tail_s, watch_valid=id_load)
                     sent = k
                     alive = proc.poll() is None
                     d = _stop_serve(proc, summary)
@@ -98,6 +101,7 @@ def bench_overload(capacity: float, factors: tuple[float, ...] = (2.0, 5.0), dur
                         f"{key}_published_age_max_us": d["published_age_max_us"],
                         f"{key}_stale_withheld": c["stale_withheld"],
                         f"{key}_recover_ms": round((valid_at - t_tail) * 1e3, 1) if valid_at else None,
+                        f"{key}_tail_not_valid": not_valid,
                         f"{key}_final_state": d["state"],
                         f"{key}_health": (d.get("health") or {}).get("health"),
                     })
@@ -122,12 +126,15 @@ def _continuous_frames(n: int) -> list[tuple[int, bytes, bool]]:
     return out
 
 
-def _paced(feeder: Feeder, nxt, rate_hz: float, duration_s: float, watch_valid: int | None = None) -> float | None:
-    """Send at rate_hz (bursts every ~0.2 ms) for duration_s; with watch_valid, the time the first
-    EST_LOAD with STATE = valid came back (None: none did)."""
+def _paced(feeder: Feeder, nxt, rate_hz: float, duration_s: float,
+           watch_valid: int | None = None) -> tuple[float | None, int]:
+    """Send at rate_hz (bursts every ~0.2 ms) for duration_s. With watch_valid (EST_LOAD's id):
+    (the time the first EST_LOAD with STATE = valid came back -- None: none did --, how many were
+    not valid); without: (None, 0)."""
     t0 = time.perf_counter()
     sent = 0
-    valid_at = None
+    first = None
+    not_valid = 0
     sock = feeder.sock
     while True:
         now = time.perf_counter()
@@ -137,7 +144,7 @@ def _paced(feeder: Feeder, nxt, rate_hz: float, duration_s: float, watch_valid: 
         while sent < due:
             feeder.send(nxt())
             sent += 1
-        if watch_valid is not None and valid_at is None:
+        if watch_valid is not None:
             while True:
                 try:
                     raw = sock.recv(4096, socket.MSG_DONTWAIT)
@@ -147,10 +154,13 @@ def _paced(feeder: Feeder, nxt, rate_hz: float, duration_s: float, watch_valid: 
                     m = msgpack.unpackb(raw, raw=False)
                 except Exception:
                     continue
-                if m.get("arbitration_id") == watch_valid and (m["data"][1] >> 4) == _VALID:
-                    valid_at = time.perf_counter()
-                    break
+                if m.get("arbitration_id") != watch_valid:
+                    continue
+                if (m["data"][1] >> 4) == _VALID:
+                    first = first or time.perf_counter()
+                else:
+                    not_valid += 1
         else:
             feeder.drain()
         time.sleep(0.0002)  # short bursts: a drive sends evenly
-    return valid_at
+    return first, not_valid

@@ -60,7 +60,13 @@ Measurements (medians over `repeats`, each repeat runs every part once, ratios p
   roundtrip_p50_10khz_us / roundtrip_p99_10khz_us  the shipped configuration fed at 10 kHz
                           (DRIVE_ENCODER + DRIVE_SAMPLE per period), round trip at the feeder;
                           serve under SCHED_FIFO 10 as the systemd unit ships it where the bench
-                          may (root: `roundtrip_10khz_sched`)
+                          may (root: `roundtrip_10khz_sched`). Round trips (here and at 1 kHz)
+                          run from just before the send to the reply's kernel receive time at
+                          the feeder's socket (SO_TIMESTAMPNS), as an ECU stamps reception in
+                          hardware: the feeder's own scheduling on the shared cores is not the
+                          service's latency
+  roundtrip_p50_10khz_read_us / _p99_read_us  the same run's round trips to the time the feeder
+                          read each reply (what the figure was before: feeder delays included)
   samples_lost            lost + rejected samples reported by the service over all runs
   service_cpu_us_per_sample / service_shipped_cpu_us_per_sample / service_fd_cpu_us_per_sample /
   echo_cpu_us_per_sample / fast_echo_cpu_us_per_sample / feeder_cpu_us_per_sample
@@ -94,7 +100,7 @@ from typing import Any
 
 import can
 
-from fluxtrack.runtime.frame_io import _ID_AT
+from fluxtrack.runtime.frame_io import _ANC_SIZE as _ANC, _ID_AT, _SO_TIMESTAMPNS, _TS
 from fluxtrack.tools.netns import PrivateNetns, netns_unavailable
 
 UDP_CHANNEL = "239.74.163.2"
@@ -264,6 +270,8 @@ class Feeder:
                 break
             except OSError:
                 continue
+        self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)  # reply times: the kernel's (paced)
+        self.rtt_read: list[float] = []
         self.watch = frozenset(watch)
         self.poll = select.poll()
         self.poll.register(self.sock.fileno(), select.POLLIN)
@@ -367,41 +375,72 @@ class Feeder:
         return {"offered": n * per_frame / (t_sent - t0), "achieved": acks * per_frame / (t_last - t0),
                 "acked": acks, "frames": n, "lag_ms": (t_last - t_sent) * 1e3}
 
+    def drain_stamped(self, reply_id: int, stamps: list[float], reads: list[float]) -> None:
+        """drain(), and for each `reply_id` frame its kernel receive time (SO_TIMESTAMPNS,
+        CLOCK_REALTIME: when it reached this socket) appended to `stamps` and the time this
+        process read it to `reads` (both time.time()'s clock)."""
+        recvmsg, count, id_of = self.sock.recvmsg, self.count, self._id_of
+        while True:
+            try:
+                raw, anc, _flags, _addr = recvmsg(4096, _ANC, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                return
+            fid = id_of(raw)
+            if fid in count:
+                count[fid] += 1
+                if fid == reply_id:
+                    now = time.time()
+                    reads.append(now)
+                    stamps.append(_kernel_time(anc) or now)
+
     def paced(self, dgrams: list[bytes], rate_hz: float, reply_id: int) -> list[float]:
         """One frame per period, sleeping on the socket meanwhile (not spinning: the machine has
         2 cores); the k-th `reply_id` frame answers the k-th frame (EST_LOAD: one per sample, in
         order), so late replies are matched too, not censored at the period. Returns the round
-        trips (us) of the answered frames."""
-        count, drain, sock = self.count, self.drain, self.sock
+        trips (us) of the answered frames: from just before the send to the reply's kernel
+        receive time at this socket, as an ECU timestamps reception in hardware -- so that a
+        feeder descheduled on the shared 2 cores (or behind its own schedule, when it sends
+        without waiting) does not add its own delay to the service's. The round trips to the
+        time this process read each reply are kept in `rtt_read` (same run, for comparison)."""
+        drain = self.drain
         drain()
-        c0 = count[reply_id]
         sends: list[float] = []
-        arrivals: list[float] = []
+        stamps: list[float] = []
+        reads: list[float] = []
+        sock = self.sock
 
         def collect(until: float) -> None:
             while True:
+                self.drain_stamped(reply_id, stamps, reads)
                 left = until - time.perf_counter()
                 if left <= 0 or not select.select([sock], [], [], left)[0]:
                     return
-                drain()
-                now = time.perf_counter()
-                arrivals.extend([now] * (count[reply_id] - c0 - len(arrivals)))
 
         period = 1.0 / rate_hz
         t_next = time.perf_counter()
         for g in dgrams:
             collect(t_next)
             t_next += period
-            sends.append(time.perf_counter())
+            sends.append(time.time())
             if isinstance(g, tuple):  # one sample in several frames (DRIVE_SAMPLE + DRIVE_ENCODER)
                 for d in g:
                     self.send(d)
             else:
                 self.send(g)
         deadline = time.perf_counter() + 0.5
-        while len(arrivals) < len(sends) and time.perf_counter() < deadline:
+        while len(stamps) < len(sends) and time.perf_counter() < deadline:
             collect(min(deadline, time.perf_counter() + 0.05))
-        return [(a - t) * 1e6 for t, a in zip(sends, arrivals)]
+        self.rtt_read = [(a - t) * 1e6 for t, a in zip(sends, reads)]
+        return [(a - t) * 1e6 for t, a in zip(sends, stamps)]
+
+
+def _kernel_time(ancdata: list) -> float:
+    """The SO_TIMESTAMPNS receive time (s, CLOCK_REALTIME) in a recvmsg's ancillary data; 0 if none."""
+    for level, kind, data in ancdata:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TS.size:
+            sec, nsec = _TS.unpack_from(data)
+            return sec + nsec * 1e-9
+    return 0.0
 
 
 def _cpu_s(pid: int) -> float:
@@ -647,6 +686,8 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
                         if len(rtt) == k and d["counters"]["samples_lost"] == 0:
                             put("rtt50_10k", _pct(rtt, 0.5))
                             put("rtt99_10k", _pct(rtt, 0.99))
+                            put("rtt50_10k_read", _pct(feeder.rtt_read, 0.5))
+                            put("rtt99_10k_read", _pct(feeder.rtt_read, 0.99))
                         else:
                             unclean.setdefault("latency_10khz", []).append(
                                 run_counts(k, len(rtt), d["counters"]["samples_lost"]))
@@ -666,7 +707,7 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
 
     fails = {"minimal": ("minimal", "cpu_feed", "state_per_sample", "ol_offered", "ol_achieved", "ol_lag"),
              "fd": ("fd",), "shipped": ("shipped",), "zenoh_on": ("zenoh_ratio",), "echo": ("echo",),
-             "fast_echo": ("fast_echo",), "latency_1khz": ("rtt50", "rtt99"), "latency_10khz": ("rtt50_10k", "rtt99_10k")}
+             "fast_echo": ("fast_echo",), "latency_1khz": ("rtt50", "rtt99"), "latency_10khz": ("rtt50_10k", "rtt99_10k", "rtt50_10k_read", "rtt99_10k_read")}
     dead = {k for part in unclean for k in fails.get(part, ())}
     dead |= {"ratio"} if {"minimal", "echo"} & set(unclean) else set()
     dead |= {"ratio_fast"} if {"minimal", "fast_echo"} & set(unclean) else set()
@@ -707,6 +748,8 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
         res.update({"service_latency_p50_us": m("p50", 1), "service_latency_p99_us": m("p99", 1),
                     "roundtrip_p50_us": m("rtt50", 1), "roundtrip_p99_us": m("rtt99", 1),
                     "roundtrip_p50_10khz_us": m("rtt50_10k", 1), "roundtrip_p99_10khz_us": m("rtt99_10k", 1),
+                    "roundtrip_p50_10khz_read_us": m("rtt50_10k_read", 1),
+                    "roundtrip_p99_10khz_read_us": m("rtt99_10k_read", 1),
                     "roundtrip_10khz_sched": f"SCHED_FIFO {rt_latency}" if rt_ok else "SCHED_OTHER"})
     if "echo" in parts:
         res.update({"echo_samples_per_s": m("echo"), "fast_echo_samples_per_s": m("fast_echo"),

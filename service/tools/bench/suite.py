@@ -52,6 +52,7 @@ TARGETS: list[tuple[str, float, str, str, str]] = [
     ("overload_5x_accounted", 0.99, "min", "x", "5x flood: (processed + lost + shed) / sent"),
     ("overload_5x_published_age_max_us", 500.0, "max", "us", "5x flood: oldest estimate published (max_age 5 T_s)"),
     ("overload_5x_recover_ms", 100.0, "max", "ms", "after the 5x flood: first valid EST_LOAD"),
+    ("overload_2x_recover_ms", 100.0, "max", "ms", "after the 2x flood: first valid EST_LOAD"),
 ]
 
 
