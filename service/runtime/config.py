@@ -27,6 +27,7 @@ from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.schema import Key, Table
 from fluxtrack.core.signals import ALGORITHM_IDS
 from fluxtrack.core.machines import MachineSpec, load_machine, read_toml, spec_from_dict
+from fluxtrack.core.cpus import LOOP_CPU_CHOICES
 from fluxtrack.dbc.e2e import COUNTER_RULES
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "fluxtrack.toml"  # the package root (service/)
@@ -122,6 +123,15 @@ class E2EConfig:
 
 
 @dataclass(frozen=True)
+class RealtimeConfig:
+    """loop_cpu: the sample loop's CPU -- "auto" (under a real-time policy with >= 2 CPUs: the
+    highest allowed one, the service's other threads and workers on the rest), "off", or a CPU
+    number (fluxtrack.core.cpus)."""
+
+    loop_cpu: str | int = "auto"
+
+
+@dataclass(frozen=True)
 class ServiceConfig:
     """Everything `serve` runs with. bus: python-can kwargs; zenoh: the validated ZenohConfig."""
 
@@ -134,6 +144,7 @@ class ServiceConfig:
     supervision: SupervisionConfig
     warnings: tuple[str, ...] = ()  # one line each, logged by the service once it has a logger
     e2e: E2EConfig = field(default_factory=E2EConfig)  # [e2e]: the counter rule, both directions
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)  # [realtime]: CPU placement
 
 
 def fit_algorithm(algorithm: str | None, spec: MachineSpec, where: str, from_params: bool) -> tuple[str | None, str | None]:
@@ -164,6 +175,7 @@ CONFIG = Table("config", (
     Key("log", "table", {}, "logs and CAN recording"),
     Key("supervision", "table", {}, "gap and timeout limits"),
     Key("e2e", "table", {}, "the E2E counter rule"),
+    Key("realtime", "table", {}, "CPU placement of the sample loop"),
 ), doc_keys=False, document=True)
 DRIVE = Table("drive", (
     Key("id", "int", None, "drive id, added to every frame id", ge=0, le=MAX_DRIVES - 1, doc_default="position"),
@@ -221,7 +233,11 @@ E2E = Table("e2e", (
     Key("counter", "str", "p01", "E2E alive counter of every protected frame, both directions: p01 (AUTOSAR "
         "Profile 1, 0..14, 15 invalid) or nibble16 (0..15, wrapping 15 -> 0)", choices=tuple(COUNTER_RULES)),
 ))
-TABLES = (CONFIG, DRIVE, PUBLISH, LOG, SUPERVISION, HEALTH, E2E)
+REALTIME = Table("realtime", (
+    Key("loop_cpu", ("str", "int"), "auto", "the sample loop's CPU: auto, off or a CPU number",
+        expect='"auto", "off" or a CPU number'),
+))
+TABLES = (CONFIG, DRIVE, PUBLISH, LOG, SUPERVISION, HEALTH, E2E, REALTIME)
 """The service config's own tables ([input] and [zenoh]: fluxtrack.runtime.inputs / zenoh_config)."""
 
 
@@ -326,10 +342,16 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
             raise ConfigError(f"supervision.fault_cycles ({sup.fault_cycles}) must be larger than coast_cycles ({sup.coast_cycles})")
         zenoh = zenoh_config_from_dict(top["zenoh"])
         e2e = E2EConfig(**E2E.check(top["e2e"], "e2e"))
+        rt = RealtimeConfig(**REALTIME.check(top["realtime"], "realtime"))
+        if isinstance(rt.loop_cpu, str) and rt.loop_cpu not in LOOP_CPU_CHOICES:
+            raise ConfigError(f"realtime.loop_cpu must be \"auto\", \"off\" or a CPU number, got {rt.loop_cpu!r}")
+        if isinstance(rt.loop_cpu, int) and rt.loop_cpu < 0:
+            raise ConfigError(f"realtime.loop_cpu must be \"auto\", \"off\" or a CPU number >= 0, got {rt.loop_cpu}")
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
     return ServiceConfig(source=source, bus=MappingProxyType(dict(bus)), drives=tuple(drives),
-                         publish=publish, zenoh=zenoh, log=log, supervision=sup, warnings=tuple(warnings), e2e=e2e)
+                         publish=publish, zenoh=zenoh, log=log, supervision=sup, warnings=tuple(warnings), e2e=e2e,
+                         realtime=rt)
 
 
 def load_config(path: str | Path | None = None, params: str | Path | None = None) -> ServiceConfig:

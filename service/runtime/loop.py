@@ -43,6 +43,7 @@ class Service:
     def __init__(self, cfg: ServiceConfig, bus: can.BusABC | None = None,
                  publishers: Sequence[Publisher] | None = None) -> None:
         self.cfg = cfg
+        self.loop_cpu: int | None = None  # the CPU `serve` pinned the loop to (fluxtrack.core.cpus)
         check_fd_output(cfg, bus)
         self.log = setup_logging(cfg.log.level, cfg.log.format, cfg.log.file)
         for w in cfg.warnings:
@@ -109,7 +110,7 @@ class Service:
         event(self.log, "started", drives=",".join(f"{d.id}:{d.algorithm}" for d in self.drives),
               bus=_describe_bus(self.cfg.bus), record=cfg.log.record or "-",
               zenoh=bool(self.publishers), can_out=self.can_out, fast_io=self.io.fast,
-              transport=self.io.transport)
+              transport=self.io.transport, loop_cpu="-" if self.loop_cpu is None else self.loop_cpu)
 
     def manage_gc(self) -> None:
         """For a process that is this service (`fluxtrack serve`): the start-up heap (numba,
@@ -289,7 +290,7 @@ class Service:
         return {"drives": drives, "service": dict(self.service_counters), "zenoh_published": zpub,
                 "recorded": self.recorder.written if self.recorder is not None else None,
                 "record_dropped": getattr(self.recorder, "dropped", 0) if self.recorder is not None else None,
-                "duration_s": round((self.stopped or time.time()) - self.started, 3)}
+                "duration_s": round((self.stopped or time.time()) - self.started, 3), "loop_cpu": self.loop_cpu}
 
     def close(self) -> None:
         """Write the recording, close publishers (zenoh token withdrawn), shut the bus; idempotent."""

@@ -16,6 +16,7 @@ import threading
 from dataclasses import replace
 from typing import Any
 
+from fluxtrack.core import cpus
 from fluxtrack.core.bus import add_bus_arguments, bus_kwargs_from_args
 from fluxtrack.core.signals import ALGORITHM_IDS
 from fluxtrack.runtime.config import apply_overrides, load_config
@@ -41,9 +42,16 @@ def run(args: argparse.Namespace) -> int:
                           algorithm=args.algorithm)
     if args.no_zenoh:
         cfg = replace(cfg, zenoh=replace(cfg.zenoh, enabled=False))
+    # a real-time loop gets a CPU of its own: everything started from here on stays off it
+    loop_cpu, others = cpus.plan(cfg.realtime.loop_cpu)
+    if loop_cpu is not None:
+        cpus.keep_off(others)
     svc = Service(cfg)
+    svc.loop_cpu = loop_cpu
     svc.open()
     svc.manage_gc()
+    if loop_cpu is not None:
+        cpus.pin_loop(loop_cpu)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: Any) -> None:

@@ -62,6 +62,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from fluxtrack.core.cpus import worker_placement
 from fluxtrack.estimators.im import kernels as K
 from fluxtrack.estimators.im import model as M
 from fluxtrack.estimators.im.model import P_B, P_J, P_LM, P_LR, P_LS, P_NP, P_RR, P_RS, P_TS
@@ -908,6 +909,7 @@ def _lowest_priority() -> None:
     privilege needed to lower it). A round then takes longer when the machine is busy, never a
     sample."""
     tid = threading.get_native_id()
+    worker_placement()  # off the sample loop's CPU, where serve gave the loop one (fluxtrack.core.cpus)
     try:
         # a real-time service (systemd CPUSchedulingPolicy=fifo, chrt) hands its policy to new
         # threads and processes, and nice means nothing under SCHED_FIFO: back to the normal policy

@@ -60,7 +60,9 @@ Measurements (medians over `repeats`, each repeat runs every part once, ratios p
   roundtrip_p50_10khz_us / roundtrip_p99_10khz_us  the shipped configuration fed at 10 kHz
                           (DRIVE_ENCODER + DRIVE_SAMPLE per period), round trip at the feeder;
                           serve under SCHED_FIFO 10 as the systemd unit ships it where the bench
-                          may (root: `roundtrip_10khz_sched`). Round trips (here and at 1 kHz)
+                          may (root: `roundtrip_10khz_sched`): its loop alone on a CPU
+                          (`[realtime] loop_cpu`), the feeder kept off that CPU as the drive's
+                          ECU, another machine, would be (`feeder_off_loop_cpu`). Round trips (here and at 1 kHz)
                           run from just before the send to the reply's kernel receive time at
                           the feeder's socket (SO_TIMESTAMPNS), as an ECU stamps reception in
                           hardware: the feeder's own scheduling on the shared cores is not the
@@ -83,6 +85,7 @@ scheduler contributes to the latency tail on a loaded machine.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -100,6 +103,7 @@ from typing import Any
 
 import can
 
+from fluxtrack.core import cpus
 from fluxtrack.runtime.frame_io import _ANC_SIZE as _ANC, _ID_AT, _SO_TIMESTAMPNS, _TS
 from fluxtrack.tools.netns import PrivateNetns, netns_unavailable
 
@@ -443,6 +447,26 @@ def _kernel_time(ancdata: list) -> float:
     return 0.0
 
 
+@contextlib.contextmanager
+def feeder_off_loop_cpu(realtime: bool):
+    """This thread (the feeder) off the CPU that a real-time `serve` started from this process
+    gives its loop (fluxtrack.core.cpus, loop_cpu = "auto": the same plan on the same allowed
+    CPUs), for the time of a measurement; yields that CPU (None: no placement). The feeder stands
+    in for the drive's ECU, another machine on a real bench: here a normal task, it would otherwise
+    share the loop's CPU, which no normal task of a deployment should (Linux lends it up to 50 ms
+    of every second there). Enter it after the service has started: serve inherits the affinity."""
+    loop_cpu, others = cpus.plan("auto", realtime=realtime)
+    if loop_cpu is None:
+        yield None
+        return
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, others)
+    try:
+        yield loop_cpu
+    finally:
+        os.sched_setaffinity(0, before)
+
+
 def _cpu_s(pid: int) -> float:
     """CPU time (user + system, s) of a process so far."""
     f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -679,9 +703,10 @@ def bench_service(n: int = 20000, repeats: int = 3, window: int = 64, latency_sa
                         # the shipped configuration at 10 kHz, SCHED_FIFO as the systemd unit
                         proc, summary = _start_serve(tr, tmp, False, f"k{r}", prefix_lat,
                                                      algorithm="stf-pso", zenoh=True)
-                        feeder.paced(warm_enc, 2000.0, id_load)
                         k = latency_10khz_samples
-                        rtt = feeder.paced(enc_frames[:k], 10000.0, id_load)
+                        with feeder_off_loop_cpu(bool(rt_ok)):
+                            feeder.paced(warm_enc, 2000.0, id_load)
+                            rtt = feeder.paced(enc_frames[:k], 10000.0, id_load)
                         d = _stop_serve(proc, summary)
                         if len(rtt) == k and d["counters"]["samples_lost"] == 0:
                             put("rtt50_10k", _pct(rtt, 0.5))
@@ -845,7 +870,10 @@ def bench_serve_pso(seconds: float = 20.0, quick: bool = False) -> dict[str, Any
     rounds due and done over the run (``stf_pso_serve_rounds_due`` / ``_done``), the median CPU
     time of a round in the worker (``stf_pso_round_cpu_ms``), and the loop's latency percentiles
     (frame reception -> EST_STATE, the service's own ring over its last 4096 samples) for both,
-    with ``stf_pso_serve_p99_vs_stf`` their ratio. Needs the private netns (root)."""
+    with ``stf_pso_serve_p99_vs_stf`` their ratio. serve runs as the systemd unit ships it where
+    the bench may (root): SCHED_FIFO 10, its loop alone on a CPU (``[realtime] loop_cpu``), the
+    feeder kept off that CPU (`feeder_off_loop_cpu`); ``stf_pso_serve_sched`` says which. Needs
+    the private netns (root)."""
     if not netns_usable():
         return {"stf_pso_serve": f"skipped: {netns_unavailable()}"}
     from fluxtrack.core.machines import load_machine
@@ -858,6 +886,9 @@ def bench_serve_pso(seconds: float = 20.0, quick: bool = False) -> dict[str, Any
     id_load = _load_id()
     load0 = os.getloadavg()[0]
     res: dict[str, Any] = {}
+    # as the systemd unit ships it (SCHED_FIFO 10, the loop on a CPU of its own) where root may
+    rt = ["chrt", "-f", "10"] if os.geteuid() == 0 and shutil.which("chrt") else None
+    res["stf_pso_serve_sched"] = "SCHED_FIFO 10" if rt else "SCHED_OTHER"
     ns = PrivateNetns()
     try:
         with tempfile.TemporaryDirectory(prefix="fluxtrack-bench-pso-") as td:
@@ -870,9 +901,10 @@ def bench_serve_pso(seconds: float = 20.0, quick: bool = False) -> dict[str, Any
                 dgrams = [tuple(feeder.pack(list(p))) for p in pairs]
                 for alg in ("stf", "stf-pso"):
                     key = alg.replace("-", "_")
-                    proc, summary = _start_serve(ns, tmp, False, f"pso-{key}", algorithm=alg)
-                    feeder.paced(dgrams[:W], 1.0 / T_s, id_load)
-                    rtt = feeder.paced(dgrams[W:], 1.0 / T_s, id_load)
+                    proc, summary = _start_serve(ns, tmp, False, f"pso-{key}", rt, algorithm=alg)
+                    with feeder_off_loop_cpu(bool(rt)):
+                        feeder.paced(dgrams[:W], 1.0 / T_s, id_load)
+                        rtt = feeder.paced(dgrams[W:], 1.0 / T_s, id_load)
                     d = _stop_serve(proc, summary)
                     lat = d["latency_us"]
                     res[f"{key}_serve_p50_us"] = lat.get("p50")
