@@ -17,7 +17,8 @@ which health state an estimate may be published with:
   CONVERGING): reset instead (counted in `resets`). There is no state worth predicting over yet, and
   coasting such a filter across the long shed runs of a flood kept it converging (DEGRADED,
   then reset by the converge_cycles rule) for ~0.8 s after the flood; reset, it is valid again
-  ~0.2 s after (README "Overload");
+  ~0.2 s after, or ~55 ms at speed where the IM filter's flying start takes the machine's
+  steady state from its first consecutive samples (README "Overload");
 - a counter discontinuity (its length unknown): the estimator continues with the new sample,
   flagged DEGRADED for `recover_samples`;
 - no good sample for fault_cycles sample periods (wall time), or a gap that long: FAULT; the

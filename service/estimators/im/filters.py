@@ -27,6 +27,7 @@ from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.machines import ImParams
 
 _HEALTH = tuple(EstimatorState)
+FLY_TRIES = 4  # windows a flying start may look at after a reset (tuning.fly_window each)
 _torque = M.torque.py_func  # the model's torque equation, on floats and numpy arrays
 _SPEED_REF = {0: SpeedReference.NONE, 1: SpeedReference.ENCODER, 2: SpeedReference.ESTIMATE}
 
@@ -65,6 +66,9 @@ class ImFilter(Estimator):
         self.cfg[:] = self._build_cfg(tuning)
         self.tracker: ImParamTracker | None = None
         self.reset()
+        # no flying start from construction: a filter started with the machine (at standstill,
+        # magnetising, then accelerating) may find a window that looks steady and is not
+        self._fly_buf = None
 
     def _build_cfg(self, t: ImTuning) -> np.ndarray:
         c = np.zeros(K.N_CF)
@@ -96,7 +100,42 @@ class ImFilter(Estimator):
 
     # --- Estimator API ------------------------------------------------------------------
     def reset(self, x0: tuple[float, ...] | np.ndarray | None = None) -> None:
-        """Back to the initial state (tuning.x0, or x0 given here) and P0."""
+        """Back to the initial state (tuning.x0, or x0 given here) and P0. Without x0 a flying
+        start is armed (tuning.fly_window: the steady state of the next consecutive samples)."""
+        self._reset_state(x0)
+        t = self.tuning
+        m = max(8, int(round(t.fly_window / self.T_s))) if t.fly_window > 0.0 and x0 is None else 0
+        self._fly_buf = np.zeros((m + 1, 4)) if m else None
+        self._fly_n = 0
+        self._fly_tries = 0
+        self._fly_w_min = t.fly_w_frac * self.params.nominal().w_M_n * self.params.n_p
+        self._psi_n = M.rated_flux(self.params)
+        self.flying_starts = getattr(self, "flying_starts", 0)
+
+    def _fly(self, i_a: float, i_b: float, u_a: float, u_b: float) -> None:
+        """One consecutive sample towards the armed flying start (after it has been stepped)."""
+        buf = self._fly_buf
+        buf[self._fly_n] = (i_a, i_b, u_a, u_b)
+        self._fly_n += 1
+        if self._fly_n < buf.shape[0]:
+            return
+        x = M.steady_state(buf[:, 0:2], buf[:, 2:4], self.T_s, self.p, self._fly_w_min, self._psi_n)
+        if x is not None and all(math.isfinite(v) for v in x):
+            self._fly_buf = None  # once per reset
+            t_seq = self._t_last, self._seq_last
+            self._reset_state(x)
+            self._t_last, self._seq_last = t_seq
+            self.flying_starts += 1
+            return
+        # no steady state in this window (a step, a transient after a flood): the next one may
+        # show it, while the filter is still in INIT (a start from standstill is past INIT before
+        # it could look steady: magnetising, then accelerating) -- FLY_TRIES windows at most
+        self._fly_tries += 1
+        self._fly_n = 0
+        if self._fly_tries >= FLY_TRIES or self.st[K.ST_HEALTH] != K.INIT:
+            self._fly_buf = None
+
+    def _reset_state(self, x0) -> None:
         self.st[:] = 0.0
         x = self.tuning.x0 if x0 is None else x0
         for i in range(self.nx):
@@ -146,7 +185,10 @@ class ImFilter(Estimator):
         if code == 0:
             self._after_accepted()
         self._t_last, self._seq_last = sample.t, sample.seq
-        return self._estimate(sample.t, sample.seq)
+        e = self._estimate(sample.t, sample.seq)
+        if self._fly_buf is not None:  # the estimate of this sample is the filter's own (INIT)
+            self._fly(i_a, i_b, u_a, u_b)
+        return e
 
     def coast(self, n: int, u_s_ab: tuple[float, float]) -> Estimate:
         """Prediction only over n missing samples with u_s_ab held (see `Estimator.coast`).
@@ -155,6 +197,7 @@ class ImFilter(Estimator):
         that spans it)."""
         n, u_a, u_b = self.coast_args(n, u_s_ab)
         K.mem_coast(self.mem, n, u_a, u_b)
+        self._fly_n = 0  # a flying start needs consecutive samples: collect afresh
         self._t_last += n * self.T_s
         self._seq_last += n
         return self._estimate(self._t_last, self._seq_last)
@@ -199,7 +242,16 @@ class ImFilter(Estimator):
         R_s = np.empty(n)
         L_s = np.empty(n)
         J = np.empty(n)
-        self._run_chunks(i_s, u_s, w_enc, out, R_s, L_s, J)
+        k = 0
+        while self._fly_buf is not None and k < n:  # as step(): the flying start after its samples
+            j = min(n, k + self._fly_buf.shape[0] - self._fly_n)
+            self._run_chunks(i_s[k:j], u_s[k:j], w_enc[k:j], out[k:j], R_s[k:j], L_s[k:j], J[k:j])
+            for r in range(k, j):
+                if self._fly_buf is not None:
+                    self._fly(i_s[r, 0], i_s[r, 1], u_s[r, 0], u_s[r, 1])
+            k = j
+        if k < n:
+            self._run_chunks(i_s[k:], u_s[k:], w_enc[k:], out[k:], R_s[k:], L_s[k:], J[k:])
         if n:
             self._t_last, self._seq_last = float(batch.t[-1]), self._seq_last + n
         return self._batch_result(np.asarray(batch.t, dtype=np.float64), out, R_s, L_s, J)

@@ -169,6 +169,59 @@ def torque(ia, ib, pa, pb, n_p, L_m, L_r):
     return 1.5 * n_p * L_m / L_r * (pa * ib - pb * ia)
 
 
+STEADY_SPREAD = 0.1
+"""`steady_state`: the largest relative spread (std / mean) of the current magnitude that still
+counts as steady state; the two halves of the window must turn the current alike within it."""
+STEADY_FLUX = 0.25
+"""`steady_state`: the largest relative mismatch of |psi_r| and L_m i_d (the rotor circuit's own
+steady state) -- room for a parameter file's L_m and saturation, not for a flux building up."""
+
+
+def steady_state(i_s: np.ndarray, u_s: np.ndarray, T_s: float, p: np.ndarray, w_min: float,
+                 psi_n: float) -> tuple[float, ...] | None:
+    """The state of a machine running in steady state, from m + 1 consecutive samples (rows of
+    i_s, u_s: A, V, stator frame; p: the packed parameters) -- a flying start, as a drive catches
+    a spinning motor. The stator frequency w_s is the mean turn of the current vector over the
+    window; the stator flux follows from the voltage equation with d/dt = j w_s,
+    psi_s = (u_s - R_s i_s) / (j w_s); the rotor flux psi_r = L_r/L_m (psi_s - sigma L_s i_s); the
+    speed w_m = w_s - the slip R_r L_m/L_r i_q/|psi_r| (i_q: the current normal to psi_r); the
+    load torque the air-gap torque. [i_a, i_b, psi_a, psi_b, w_m, tau_L] at the last sample, or
+    None when the window is no steady state: |w_s| < w_min (electrical rad/s: at low frequency
+    the voltage equation says nothing), the current's magnitude spread by more than
+    STEADY_SPREAD or the window's two halves turning it differently (beyond that and the noise
+    of the turn: a start, a step -- d/dt is not j w_s), a rotor flux outside 0.25..2 x psi_n
+    (Wb, the rated flux), or one that is not L_m i_d within STEADY_FLUX (building up)."""
+    i = i_s[:, 0] + 1j * i_s[:, 1]
+    mag_i = np.abs(i)
+    if np.any(mag_i <= 0.0) or np.std(mag_i) > STEADY_SPREAD * np.mean(mag_i):
+        return None
+    turn = np.angle(i[1:] / i[:-1])  # per sample, each well inside (-pi, pi) at w_s T_s < pi
+    w_s = float(np.sum(turn)) / (T_s * (len(i) - 1))
+    h = len(turn) // 2
+    first, second = float(np.sum(turn[:h])) / h, float(np.sum(turn[h:])) / (len(turn) - h)
+    if not (abs(w_s) >= w_min) or abs(first - second) > 2.0 * STEADY_SPREAD * abs(w_s * T_s) + 2.0 * np.std(turn) / np.sqrt(h):
+        return None
+    # the window's phasors at its last sample: each sample turned on by w_s to that time and
+    # averaged (the noise of one sample, ~10 % of the flux here, falls by sqrt(m + 1))
+    back = np.exp(1j * w_s * T_s * np.arange(len(i) - 1, -1, -1))
+    i_k = complex(np.mean(i * back))
+    u_k = complex(np.mean((u_s[:, 0] + 1j * u_s[:, 1]) * back))
+    R_s, L_s, R_r, L_r, L_m, n_p = p[P_RS], p[P_LS], p[P_RR], p[P_LR], p[P_LM], p[P_NP]
+    psi_s = (u_k - R_s * i_k) / (1j * w_s)
+    psi_r = (L_r / L_m) * (psi_s - (L_s - L_m * L_m / L_r) * i_k)
+    mag = abs(psi_r)
+    if not (0.25 * psi_n <= mag <= 2.0 * psi_n):
+        return None
+    # steady rotor flux is L_m i_d (its derivative in its own frame is 0): not while it builds up
+    i_d = (psi_r.real * i_k.real + psi_r.imag * i_k.imag) / mag
+    if abs(mag - L_m * i_d) > STEADY_FLUX * mag:
+        return None
+    cross = psi_r.real * i_k.imag - psi_r.imag * i_k.real  # |psi_r| i_q
+    w_m = w_s - R_r * L_m / L_r * cross / (mag * mag)
+    return (i_k.real, i_k.imag, psi_r.real, psi_r.imag, w_m, torque.py_func(i_k.real, i_k.imag, psi_r.real,
+                                                                                  psi_r.imag, n_p, L_m, L_r))
+
+
 @_inline
 def jacobian(x0, x1, x2, x3, x4, A, xi, etr, eta, lmtr, itr, zeta, bj, npj):
     """Continuous Jacobian A = df/dx (6x6, the tau_L column/row included) into A."""

@@ -46,6 +46,15 @@ class ImTuning:
     Coasting (``Estimator.coast``, prediction only over missing samples): the coasted estimate
     stays VALID only while sigma(w_m) <= coast_w_frac * w_m_n (the rated electrical speed) and
     sigma(theta_e) <= coast_theta_sigma (rad, rotor-flux angle); beyond either it is DEGRADED.
+    Flying start (after every reset that names no state; not at construction, where the filter
+    may start with the machine itself, magnetising and accelerating): once fly_window
+    seconds of consecutive samples (at least 8) have come in, the filter starts afresh from the
+    steady state they show (``model.steady_state``: the current vector's turn gives the stator
+    frequency, the voltage equation the flux) when that frequency is at least fly_w_frac x the
+    rated electrical speed (windows are tried while the filter is in INIT, four at most);
+    otherwise, or with fly_window = 0, it keeps converging from x0. A
+    reset at speed is valid again after t_init + t_valid instead of ~0.2 s from a standstill
+    state (README "Overload").
     """
 
     P0: tuple[float, ...]
@@ -68,6 +77,8 @@ class ImTuning:
     t_degraded: float = 0.05
     coast_w_frac: float = 0.02
     coast_theta_sigma: float = 0.2
+    fly_window: float = 0.005
+    fly_w_frac: float = 0.05
     pso: PsoTuning = field(default_factory=PsoTuning)
 
     @property
@@ -103,6 +114,10 @@ class ImTuning:
             raise ConfigError(f"tuning.lam_max must be >= 1, got {self.lam_max}")
         if len(self.x0) < nx:
             raise ConfigError(f"tuning.x0 needs {nx} values")
+        for name in ("fly_window", "fly_w_frac"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
+                raise ConfigError(f"tuning.{name} must be a non-negative number, got {v!r}")
         for name in ("coast_w_frac", "coast_theta_sigma"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):

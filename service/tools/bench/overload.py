@@ -6,8 +6,9 @@
 The feeder announces realtime mode (DRIVE_STATUS, MODE sensorless, T_S 100 us: the drive samples
 on its own clock) and then sends DRIVE_SAMPLE frames with continuous counters, of one continuous
 trajectory (im-load-step lengthened, never wrapped back to standstill), at `factor` x
-capacity, in short bursts (every ~0.2 ms), for `duration_s`; then 1 s at the drive's own 10 kHz (long enough to time a recovery that misses the 100 ms
-target: a reset filter alone needs ~200 ms to report valid). From the
+capacity, in short bursts (every ~0.2 ms), for `duration_s`; then 1 s at the drive's own 10 kHz
+(long enough to time a recovery that misses the 100 ms target: a filter reset at low speed,
+where no flying start applies, needs ~200 ms to report valid). From the
 service's summary and the frames it sends back:
   overload_<f>x_up               the service still ran and wrote its summary
   overload_<f>x_offered_per_s    the rate really offered
