@@ -33,6 +33,13 @@ ENV = "FLUXTRACK_WORKER_CPUS"
 LOOP_CPU_CHOICES = ("auto", "off")
 
 
+def check_setting(setting: object) -> str | int:
+    """`setting` if it is a valid loop_cpu ("auto", "off" or a CPU number >= 0), else ConfigError."""
+    if setting in LOOP_CPU_CHOICES or (isinstance(setting, int) and not isinstance(setting, bool) and setting >= 0):
+        return setting  # type: ignore[return-value]
+    raise ConfigError(f"realtime.loop_cpu must be \"auto\", \"off\" or a CPU number >= 0, got {setting!r}")
+
+
 def _allowed() -> frozenset[int]:
     try:
         return frozenset(os.sched_getaffinity(0))
@@ -54,6 +61,7 @@ def plan(setting: str | int, allowed: frozenset[int] | None = None,
     (the highest allowed CPU, under a real-time policy with >= 2 allowed CPUs), "off", or a CPU
     number (always, if allowed and another CPU is left). ConfigError (one line) for a CPU this
     process may not use."""
+    check_setting(setting)
     allowed = _allowed() if allowed is None else frozenset(allowed)
     if setting == "off":
         return None, allowed
@@ -61,15 +69,13 @@ def plan(setting: str | int, allowed: frozenset[int] | None = None,
         if len(allowed) < 2 or not (is_realtime() if realtime is None else realtime):
             return None, allowed
         cpu = max(allowed)
-    elif isinstance(setting, int) and not isinstance(setting, bool):
+    else:
         if setting not in allowed:
             raise ConfigError(f"realtime.loop_cpu {setting} is not one of the CPUs this process may use "
                               f"({', '.join(map(str, sorted(allowed))) or 'none known'})")
         if len(allowed) < 2:
             return None, allowed
-        cpu = setting
-    else:
-        raise ConfigError(f"realtime.loop_cpu must be \"auto\", \"off\" or a CPU number, got {setting!r}")
+        cpu = int(setting)
     return cpu, allowed - {cpu}
 
 

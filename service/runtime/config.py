@@ -27,7 +27,7 @@ from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.schema import Key, Table
 from fluxtrack.core.signals import ALGORITHM_IDS
 from fluxtrack.core.machines import MachineSpec, load_machine, read_toml, spec_from_dict
-from fluxtrack.core.cpus import LOOP_CPU_CHOICES
+from fluxtrack.core.cpus import check_setting as check_loop_cpu
 from fluxtrack.dbc.e2e import COUNTER_RULES
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "fluxtrack.toml"  # the package root (service/)
@@ -343,10 +343,7 @@ def config_from_dict(data: Mapping[str, Any], source: str = "<dict>", base_dir: 
         zenoh = zenoh_config_from_dict(top["zenoh"])
         e2e = E2EConfig(**E2E.check(top["e2e"], "e2e"))
         rt = RealtimeConfig(**REALTIME.check(top["realtime"], "realtime"))
-        if isinstance(rt.loop_cpu, str) and rt.loop_cpu not in LOOP_CPU_CHOICES:
-            raise ConfigError(f"realtime.loop_cpu must be \"auto\", \"off\" or a CPU number, got {rt.loop_cpu!r}")
-        if isinstance(rt.loop_cpu, int) and rt.loop_cpu < 0:
-            raise ConfigError(f"realtime.loop_cpu must be \"auto\", \"off\" or a CPU number >= 0, got {rt.loop_cpu}")
+        check_loop_cpu(rt.loop_cpu)
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
     return ServiceConfig(source=source, bus=MappingProxyType(dict(bus)), drives=tuple(drives),

@@ -65,6 +65,7 @@ class ImFilter(Estimator):
         self.p[:] = pack_params(params, self.T_s)
         self.cfg[:] = self._build_cfg(tuning)
         self.tracker: ImParamTracker | None = None
+        self.flying_starts = 0  # resets that took up a steady state (over the filter's life)
         self.reset()
         # no flying start from construction: a filter started with the machine (at standstill,
         # magnetising, then accelerating) may find a window that looks steady and is not
@@ -110,7 +111,6 @@ class ImFilter(Estimator):
         self._fly_tries = 0
         self._fly_w_min = t.fly_w_frac * self.params.nominal().w_M_n * self.params.n_p
         self._psi_n = M.rated_flux(self.params)
-        self.flying_starts = getattr(self, "flying_starts", 0)
 
     def _fly(self, i_a: float, i_b: float, u_a: float, u_b: float) -> None:
         """One consecutive sample towards the armed flying start (after it has been stepped)."""

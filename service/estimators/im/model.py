@@ -206,9 +206,11 @@ def steady_state(i_s: np.ndarray, u_s: np.ndarray, T_s: float, p: np.ndarray, w_
     back = np.exp(1j * w_s * T_s * np.arange(len(i) - 1, -1, -1))
     i_k = complex(np.mean(i * back))
     u_k = complex(np.mean((u_s[:, 0] + 1j * u_s[:, 1]) * back))
-    R_s, L_s, R_r, L_r, L_m, n_p = p[P_RS], p[P_LS], p[P_RR], p[P_LR], p[P_LM], p[P_NP]
+    R_s, L_r, L_m, n_p = p[P_RS], p[P_LR], p[P_LM], p[P_NP]
+    c = coefficients.py_func(R_s, p[P_LS], p[P_RR], L_r, L_m, n_p, p[P_J], p[P_B])
+    lmtr, isl = c[3], c[5]  # L_m / T_r, 1 / (sigma L_s)
     psi_s = (u_k - R_s * i_k) / (1j * w_s)
-    psi_r = (L_r / L_m) * (psi_s - (L_s - L_m * L_m / L_r) * i_k)
+    psi_r = (L_r / L_m) * (psi_s - i_k / isl)
     mag = abs(psi_r)
     if not (0.25 * psi_n <= mag <= 2.0 * psi_n):
         return None
@@ -217,7 +219,7 @@ def steady_state(i_s: np.ndarray, u_s: np.ndarray, T_s: float, p: np.ndarray, w_
     if abs(mag - L_m * i_d) > STEADY_FLUX * mag:
         return None
     cross = psi_r.real * i_k.imag - psi_r.imag * i_k.real  # |psi_r| i_q
-    w_m = w_s - R_r * L_m / L_r * cross / (mag * mag)
+    w_m = w_s - lmtr * cross / (mag * mag)  # slip: (L_m / T_r) i_q / |psi_r|
     return (i_k.real, i_k.imag, psi_r.real, psi_r.imag, w_m, torque.py_func(i_k.real, i_k.imag, psi_r.real,
                                                                                   psi_r.imag, n_p, L_m, L_r))
 
