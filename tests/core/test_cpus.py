@@ -83,7 +83,9 @@ def test_serve_under_sched_fifo_runs_its_loop_alone_on_one_cpu(kit, tmp_path):
          "--summary", str(summary), "--ready-file", str(ready)],
         cwd=kit.ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        assert kit.wait_for(lambda: ready.exists() or proc.poll() is not None, 60.0), "serve did not start"
+        # the first test of a clean clone: serve (and its worker) may compile every numba kernel
+        # cold, under SCHED_FIFO on a busy machine -- the ready file is the protocol, the bound generous
+        assert kit.wait_for(lambda: ready.exists() or proc.poll() is not None, 300.0), "serve did not start"
         assert proc.poll() is None, proc.communicate()[1]
         loop_cpu = allowed[-1]
         # the loop pins itself right after the ready file: wait for that, by its own mask
@@ -111,6 +113,6 @@ def test_serve_at_normal_priority_moves_nothing(kit, tmp_path):
     out = subprocess.run(
         [sys.executable, "-m", "fluxtrack.cli", "serve", "--config", str(DEFAULT_CONFIG), "-i", "virtual",
          "-c", "cpus-test-2", "--no-zenoh", "--duration", "0.2", "--summary", str(summary)],
-        cwd=kit.ROOT, capture_output=True, text=True, timeout=120)
+        cwd=kit.ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert json.loads(summary.read_text())["loop_cpu"] is None
