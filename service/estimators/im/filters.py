@@ -97,6 +97,9 @@ class ImFilter(Estimator):
         w_m_n = self.params.nominal().w_M_n * self.params.n_p
         c[K.CF_COAST_W2] = (t.coast_w_frac * w_m_n) ** 2
         c[K.CF_COAST_TH2] = t.coast_theta_sigma**2
+        # the machine's physical range (tuning.plaus_frac); the speed also below the rotation
+        # of a quarter turn per sample, where the discretised model starts to alias
+        c[K.CF_W_LIM] = min(t.plaus_frac * w_m_n, 0.5 * math.pi / self.T_s)
         return c
 
     # --- Estimator API ------------------------------------------------------------------

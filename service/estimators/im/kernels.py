@@ -21,6 +21,7 @@ The step implements, for sample k (voltage u_k over [t_{k-1}, t_k), current i_k 
   5. EKF gain K = P H^T (H P H^T + R)^-1, x += K gamma, Joseph form
      P = (I - KH) P (I - KH)^T + K R K^T, then symmetrise;
   6. if x or P went non-finite (or a variance <= 0): restore the pre-step state, count it;
+     past INIT, a speed outside the machine's physical range (|w_m| > CF_W_LIM) is counted (ST_IMPLAUSIBLE) and makes the health DEGRADED (never VALID);
   7. health from the NIS gamma^T S^-1 gamma (chi-square, 2 dof), averaged exponentially.
 """
 
@@ -57,6 +58,7 @@ ST_GAP_AT = 30  # ST_HCNT at the last coast: history rows before it are not cont
 ST_COAST_PHI = 31  # flux angle advanced by coasting since the last measurement (voltage hold frame)
 ST_U_PREV = 32  # 32, 33: voltage of the last accepted sample
 ST_DU2 = 34  # average |u_k - u_{k-1}|^2 (V^2): how far a held voltage is off per sample
+ST_IMPLAUSIBLE = 35  # samples whose state left the machine's physical range (code 3)
 N_ST = 40
 
 # --- cfg: filter settings ----------------------------------------------------------------
@@ -70,7 +72,8 @@ CF_HIST = 28
 CF_FADE = 29  # 0: the paper's (Lambda on F P F^T, N = V - H Q H^T - beta R); 1: on F P F^T + Q (N = V - beta R)
 CF_COAST_W2 = 30  # VALID bound of a coasted estimate: var(w_m) ((electrical rad/s)^2)
 CF_COAST_TH2 = 31  # ... and var(theta_e) of the rotor-flux angle (rad^2)
-N_CF = 32
+CF_W_LIM = 32  # physical range of |w_m| (electrical rad/s); 0: unchecked
+N_CF = 33
 
 # --- hist: one row per accepted sample (the PSO window) ---------------------------------------
 H_U = 0  # u_a, u_b
@@ -424,6 +427,12 @@ def _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc):
         st[ST_OUT_STATE] = DEGRADED if st[ST_HEALTH] >= VALID else st[ST_HEALTH]
         return 2
     st[ST_V00], st[ST_V01], st[ST_V11] = v00, v01, v11
+    # past INIT, a speed outside the machine's physical range: the filter has diverged with its
+    # currents still tracked (the flux collapsed, the speed no longer shows in them, the NIS in
+    # band): DEGRADED while it lasts, and VALID again only after t_valid in band
+    implausible = st[ST_HEALTH] != INIT and cfg[CF_W_LIM] > 0.0 and abs(x[4]) > cfg[CF_W_LIM]
+    if implausible:
+        st[ST_IMPLAUSIBLE] += 1.0
     if st[ST_K] > 0.0:
         dua = u_a - st[ST_U_PREV]
         dub = u_b - st[ST_U_PREV + 1]
@@ -461,6 +470,11 @@ def _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc):
     elif h == VALID:
         if st[ST_OUT] >= cfg[CF_N_DEGR]:
             h = DEGRADED
+    if implausible and h != INIT:
+        # DEGRADED, not CONVERGING: the tracker keeps running (its next take-up re-filters the
+        # window from a state before the divergence), as for any out-of-band spell
+        h = DEGRADED
+        st[ST_IN] = 0.0
     st[ST_HEALTH] = h
     st[ST_OUT_STATE] = h
 

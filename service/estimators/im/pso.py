@@ -527,6 +527,7 @@ class ImParamTracker:
         self.dropped = 0
         self.last_fitness = math.nan
         self.rounds_rejected = 0
+        self.rounds_implausible = 0  # rounds whose re-filter left the machine's range: not taken up
         self.rounds_limited = 0
         self.rounds_deferred = 0
         self.changes = 0
@@ -703,6 +704,14 @@ class ImParamTracker:
         if mem is not None and np.any(out != anchor):
             x_new, P_new = self._refilter(mem, win, n0, out)
             x_old = win[N - 1, K.H_X:K.H_X + 6].copy()
+            if x_new is None:
+                # with these parameters the filter leaves the machine's range over the window
+                # (im_kernels ST_IMPLAUSIBLE): nothing of this round is taken up
+                self.rounds_implausible += 1
+                out = anchor.copy()
+                accepted = False
+                self._pending = None
+                x_old = None
         return RoundResult(theta=out, theta_pso=theta_pso, fitness=float(gf), accepted=accepted, limited=limited,
                            rows=int(w.shape[0]), change_at=None if r is None else first + r, hcnt=hcnt,
                            x_old=x_old, x_new=x_new, P_new=P_new)
@@ -758,6 +767,8 @@ class ImParamTracker:
         w_ref = np.ascontiguousarray(win[:, K.H_WREF])
         out = np.empty((n, K.N_O))
         K.mem_run(m, i_s, u_s, w_ref, j0 + 1, n, out)
+        if st[K.ST_IMPLAUSIBLE] > mem[K.M_ST + K.ST_IMPLAUSIBLE]:
+            return None, None  # the state left the machine's range on the way
         return st[K.ST_X:K.ST_X + 6].copy(), P.copy()
 
     def _lr_stat(self, th_a, th_b, pfix, w, disc, cfg) -> float:
@@ -787,6 +798,7 @@ class ImParamTracker:
         return {"rounds": self.swarm.rounds, "rounds_rejected": self.rounds_rejected,
                 "rounds_limited": self.rounds_limited, "rounds_deferred": self.rounds_deferred,
                 "changes": self.changes, "rounds_dropped": self.dropped,
+                "rounds_implausible": self.rounds_implausible,
                 "held_R_s": self.rounds_held[0], "held_L_s": self.rounds_held[1], "held_J": self.rounds_held[2]}
 
     @property
@@ -990,6 +1002,7 @@ def _process_main(conn, shm_name: str, n_rows: int, s: PsoTuning) -> None:
 
 
 _ZERO_STATUS = {"rounds": 0, "rounds_rejected": 0, "rounds_limited": 0, "rounds_deferred": 0, "changes": 0,
+                "rounds_implausible": 0,
                 "held_R_s": 0, "held_L_s": 0, "held_J": 0}
 
 

@@ -55,6 +55,14 @@ class ImTuning:
     otherwise, or with fly_window = 0, it keeps converging from x0. A
     reset at speed is valid again after t_init + t_valid instead of ~0.2 s from a standstill
     state (README "Overload").
+    Plausibility: past INIT, a speed state |w_m| above plaus_frac x the rated electrical speed
+    (at most pi / (2 T_s), where the discretised rotation aliases) is no machine's (4x: beyond
+    any field-weakening range; the load-torque state is not bounded: it swings far while the
+    filter pulls a speed error back, measured > 4x rated torque within 5 samples): the filter has diverged with its currents still tracked (measured:
+    the flux collapsed after a parameter step at zero speed, the speed ran to -2 pi / T_s
+    electrical, the NIS in band, VALID). Such a state is DEGRADED, never VALID, and VALID
+    again only after t_valid in band once back in range; a PSO round whose re-filter leaves the
+    range is not taken up.
     """
 
     P0: tuple[float, ...]
@@ -79,6 +87,7 @@ class ImTuning:
     coast_theta_sigma: float = 0.2
     fly_window: float = 0.005
     fly_w_frac: float = 0.05
+    plaus_frac: float = 4.0
     pso: PsoTuning = field(default_factory=PsoTuning)
 
     @property
@@ -118,7 +127,7 @@ class ImTuning:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
                 raise ConfigError(f"tuning.{name} must be a non-negative number, got {v!r}")
-        for name in ("coast_w_frac", "coast_theta_sigma"):
+        for name in ("coast_w_frac", "coast_theta_sigma", "plaus_frac"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
                 raise ConfigError(f"tuning.{name} must be a positive number, got {v!r}")
