@@ -96,7 +96,10 @@ def test_im_coast_bridges_a_gap_and_reconverges(im_traj, cls, nx, t_gap):
     er = ref.step(_S(tr, k0 + GAP))
     th = _im_angle(tr, k0 + GAP)
     if t_gap > 2.0:  # at 80 rad/s the flux turns 0.16 rad over the gap
-        assert abs(wrap_angle(ef.theta_e - th)) < 0.2 * abs(wrap_angle(es.theta_e - th))
+        # against the truth, and against the filter that saw the samples (without its own bias:
+        # stf-pso's tracked parameters leave ~0.03 rad here, coasted or not)
+        assert abs(wrap_angle(ef.theta_e - th)) < 0.25 * abs(wrap_angle(es.theta_e - th))
+        assert abs(wrap_angle(ef.theta_e - er.theta_e)) < 0.2 * abs(wrap_angle(es.theta_e - er.theta_e))
     # the updates re-converge onto the uninterrupted filter
     for k in range(k0 + GAP + 1, k0 + GAP + 500):
         er, ef = ref.step(_S(tr, k)), f.step(_S(tr, k))

@@ -20,7 +20,7 @@ from fluxtrack.core.signals import (Estimate, EstimateBatch, EstimatorState, Sam
                                     SpeedReference)
 from fluxtrack.estimators.base import Estimator, register, set_default
 from fluxtrack.estimators.im import model as M
-from fluxtrack.estimators.im.model import DISCRETISATIONS, P_J, P_LS, P_RS, pack_params
+from fluxtrack.estimators.im.model import DISCRETISATIONS, P_IBAND, P_J, P_LS, P_RS, P_VDT, pack_params
 from fluxtrack.estimators.im.tuning import ImTuning, default_im_tuning
 from fluxtrack.estimators.im.pso import ImParamTracker
 from fluxtrack.core.errors import ConfigError
@@ -63,6 +63,7 @@ class ImFilter(Estimator):
         self.p = m[K.M_PAR:K.M_HIST]
         self.hist = m[K.M_HIST:].reshape(n_hist, K.N_H)
         self.p[:] = pack_params(params, self.T_s)
+        self.p[P_IBAND] = 3.0 * math.sqrt(tuning.R[0])  # a current sign is unsure within 3 sensor sigmas
         self.cfg[:] = self._build_cfg(tuning)
         self.tracker: ImParamTracker | None = None
         self.flying_starts = 0  # resets that took up a steady state (over the filter's life)
@@ -155,7 +156,15 @@ class ImFilter(Estimator):
         if not isinstance(params, ImParams):
             raise ConfigError(f"{self.name}: expected induction-machine parameters")
         self.params = params
+        v_dt, i_band = self.p[P_VDT], self.p[P_IBAND]  # the inverter's, not the machine's: kept
         self.p[:] = pack_params(params, self.T_s)
+        self.p[P_VDT], self.p[P_IBAND] = v_dt, i_band
+
+    @property
+    def v_dt(self) -> float:
+        """The inverter voltage error the model subtracts along the current (V per phase; tracked
+        by ``stf-pso``'s rounds, 0 for the others)."""
+        return float(self.p[P_VDT])
 
     def set_tracked(self, R_s: float, L_s: float, J: float) -> None:
         """Take up tracked parameters (ohm, H, kg m^2) for the next sample."""
@@ -414,6 +423,8 @@ class ImStfPso(ImStf):
         moved on since the snapshot): the correction carried over, the rotor flux by the complex
         ratio new/old (it turns with the field), the other states by their difference."""
         self.set_tracked(*res.theta)
+        if math.isfinite(res.v_dt):
+            self.p[P_VDT] = res.v_dt
         if res.x_new is None or int(self.st[K.ST_GAP_AT]) > res.hcnt:
             return
         x = self.st[K.ST_X:K.ST_X + 6]
@@ -467,8 +478,10 @@ class ImStfPso(ImStf):
             k = stop
             if self._round_due() and out[stop - 1, K.O_CODE] == 0:
                 self._start_round(sync=True)
-                # step() reports the parameters taken up after this sample's round
+                # step() reports the parameters and the re-filtered state taken up after this
+                # sample's round
                 R_s[stop - 1], L_s[stop - 1], J[stop - 1] = self.p[P_RS], self.p[P_LS], self.p[P_J]
+                out[stop - 1, K.O_X:K.O_X + 6] = self.st[K.ST_X:K.ST_X + 6]
 
     def close(self) -> None:
         if self.tracker is not None:

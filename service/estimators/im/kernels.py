@@ -33,7 +33,8 @@ import numpy as np
 from numba import njit
 
 from fluxtrack.estimators.im import model as M
-from fluxtrack.estimators.im.model import P_B, P_J, P_LM, P_LR, P_LS, P_NP, P_RR, P_RS, P_TS
+from fluxtrack.estimators.im.model import (P_B, P_IBAND, P_J, P_LM, P_LR, P_LS, P_NP, P_RR, P_RS, P_TS,
+                                           P_VDT)
 
 # --- st: filter state vector -------------------------------------------------------------
 ST_X = 0  # 0..5 state
@@ -303,8 +304,13 @@ def _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc):
     v00, v01, v11 = st[ST_V00], st[ST_V01], st[ST_V11]
     x = st[ST_X:ST_X + 6]
 
-    # 1. predict
-    _predict(x, u_a, u_b, p, nx, int(cfg[CF_DISC]), xp, F, scr[S_A1], scr[S_A2], scr[S_G], x1, True)
+    # 1. predict (with the inverter's voltage error along the current, V_dt tracked by the PSO)
+    ue_a, ue_b = u_a, u_b
+    if p[P_VDT] != 0.0:
+        sa, sb = M.dead_time_shape(x[0], x[1], p[P_IBAND])
+        ue_a -= p[P_VDT] * sa
+        ue_b -= p[P_VDT] * sb
+    _predict(x, ue_a, ue_b, p, nx, int(cfg[CF_DISC]), xp, F, scr[S_A1], scr[S_A2], scr[S_G], x1, True)
     _propagate(F, P, FP, Pp, nx)
     g0 = i_a - xp[0]
     g1 = i_b - xp[1]
@@ -511,7 +517,7 @@ M_P = M_ST + N_ST
 M_SCR = M_P + 36
 M_CF = M_SCR + N_SCR * 36
 M_PAR = M_CF + N_CF
-M_HIST = M_PAR + 9
+M_HIST = M_PAR + M.N_P
 
 
 def mem_size(hist_rows: int) -> int:
@@ -578,6 +584,10 @@ def _coast(st, P, scr, cfg, p, n, u_a, u_b):
         c, sn = math.cos(phi), math.sin(phi)
         ua = c * u_a - sn * u_b
         ub = sn * u_a + c * u_b
+        if p[P_VDT] != 0.0:
+            sa, sb = M.dead_time_shape(x[0], x[1], p[P_IBAND])
+            ua -= p[P_VDT] * sa
+            ub -= p[P_VDT] * sb
         # prediction only: x = f(x, u), P = F P F^T + Q (no fading: there is no residual)
         _predict(x, ua, ub, p, nx, disc, xp, F, scr[S_A1], scr[S_A2], scr[S_G], x1, True)
         _propagate(F, P, FP, P, nx)  # in place: FP holds F P before P is overwritten

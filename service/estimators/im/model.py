@@ -44,6 +44,10 @@ end-of-period torque.
 
 Runtime parameters R_s, L_s, J (tracked by the PSO) live in a small float64 vector (see
 ``pack_params``) that the compiled kernels read every step; R_r, L_r, L_m, n_p, B are fixed.
+The inverter's voltage error left after its own compensation (dead time, device drops) is the
+vector's V_dt (V per phase, fitted by the PSO rounds): the machine sees the reported voltage
+minus V_dt ``dead_time_shape(i_s_ab)``, each phase pulled against its current (a sign with a
+linear zone of i_band A, so that a noisy current near zero does not flip it).
 
 This module is the one source of these equations: ``coefficients``, ``electrical``, ``speed_rate``
 and ``jacobian`` below are written once, compiled by numba and inlined (``inline="always"``) into
@@ -62,7 +66,8 @@ from fluxtrack.core.machines import ImParams
 
 # Layout of the parameter vector read by the kernels.
 P_RS, P_LS, P_RR, P_LR, P_LM, P_NP, P_J, P_B, P_TS = range(9)
-N_P = 9
+P_VDT, P_IBAND = 9, 10  # inverter voltage error (V per phase) and its linear zone (A)
+N_P = 11
 
 EULER = 0
 HEUN = 1
@@ -72,8 +77,9 @@ DISCRETISATIONS: dict[str, int] = {"euler": EULER, "heun": HEUN, "exact": EXACT}
 
 
 def pack_params(params: ImParams, T_s: float) -> np.ndarray:
-    """The kernels' parameter vector [R_s, L_s, R_r, L_r, L_m, n_p, J, B, T_s] (SI)."""
-    p = np.empty(N_P)
+    """The kernels' parameter vector [R_s, L_s, R_r, L_r, L_m, n_p, J, B, T_s, V_dt, i_band]
+    (SI); V_dt = 0 (no voltage error known yet), i_band = 0 (the filter sets it from its tuning)."""
+    p = np.zeros(N_P)
     p[P_RS], p[P_LS], p[P_RR] = params.R_s, params.L_s, params.R_r
     p[P_LR], p[P_LM], p[P_NP] = params.L_r, params.L_m, float(params.n_p)
     p[P_J], p[P_B], p[P_TS] = params.J, params.B, float(T_s)
@@ -161,6 +167,25 @@ def electrical_step(ia, ib, pa, pb, ua, ub, p00, p01, p10, p11, g0, g1):
 def speed_rate(ia, ib, pa, pb, w, tl, zeta, bj, npj):
     """d w_m/dt = n_p/J (tau_M - tau_L - B w_M), tau_M = 1.5 n_p L_m/L_r (psi_a i_b - psi_b i_a)."""
     return zeta * (pa * ib - pb * ia) - bj * w - npj * tl
+
+
+@_inline
+def dead_time_shape(ia, ib, i_band):
+    """Alpha/beta shape (s_a, s_b) of the inverter's voltage error, u_machine = u - V_dt s:
+    each phase's sat(i_x / i_band) (its sign, linear for |i_x| < i_band) for the phase currents
+    of i_s_ab (amplitude-invariant Clarke both ways; the common mode drops out)."""
+    h = 0.8660254037844386  # sqrt(3) / 2
+    s1 = _sat(ia, i_band)
+    s2 = _sat(-0.5 * ia + h * ib, i_band)
+    s3 = _sat(-0.5 * ia - h * ib, i_band)
+    return (2.0 * s1 - s2 - s3) / 3.0, (s2 - s3) / (2.0 * h)
+
+
+@_inline
+def _sat(i, band):
+    if band > 0.0 and -band < i < band:
+        return i / band
+    return 1.0 if i > 0.0 else (-1.0 if i < 0.0 else 0.0)
 
 
 @_inline

@@ -65,7 +65,8 @@ from numba import njit, prange
 from fluxtrack.core.cpus import worker_placement
 from fluxtrack.estimators.im import kernels as K
 from fluxtrack.estimators.im import model as M
-from fluxtrack.estimators.im.model import P_B, P_J, P_LM, P_LR, P_LS, P_NP, P_RR, P_RS, P_TS
+from fluxtrack.estimators.im.model import (P_B, P_IBAND, P_J, P_LM, P_LR, P_LS, P_NP, P_RR, P_RS, P_TS,
+                                           P_VDT)
 from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.machines import ImParams
 
@@ -99,6 +100,16 @@ class PsoTuning:
     positions, velocities and personal bests carried over, the current parameters as particle
     0's memory; measured: the same tracking on im-stf-paper, but 3.2x the paper preset's speed
     error through the loaded reversal of im-low-speed-reversal, so not the default).
+
+    fit_vdt: fit the inverter's voltage error V_dt in closed form in every fitness evaluation
+    (profiled out, so that R_s does not absorb it) and hand the round's V_dt to the filter, which
+    subtracts V_dt ``model.dead_time_shape(i)`` from the reported voltage; vdt_max (V): the largest
+    |V_dt| taken up (default_pso_tuning: 5x the voltage-error scale of the filter's Q, 5 % of the
+    rated peak voltage); vdt_prior (V): the width of the ridge that ties a round's V_dt to the
+    filter's (``_fit``; default_pso_tuning: prior_std x that scale; 0: none). V_dt is held (not
+    fitted: the ridge made stiff) in a round whose window turns the current vector by less than
+    one 60 degree sector: there each phase keeps its sign, the error is a constant vector like an
+    R_s i of a near-DC current, and the two cannot be told apart (``held_V_dt``).
 
     Adoption guard (``ImParamTracker.run_round``; all three derived, none per scenario):
     scale: the parameters' own scales (R_s, sigma L_s, J): L_s enters the model only through the
@@ -142,6 +153,9 @@ class PsoTuning:
     change_alpha: float = 1e-6
     preset: str = "paper"
     iter_warm: int = 10
+    fit_vdt: bool = True
+    vdt_max: float = math.inf
+    vdt_prior: float = 0.0
 
     @property
     def chi(self) -> float:
@@ -161,6 +175,10 @@ class PsoTuning:
             raise ConfigError(f"pso.mode must be 'auto', 'sync', 'thread' or 'process', got {self.mode!r}")
         if not (isinstance(self.iter_warm, int) and self.iter_warm >= 1):
             raise ConfigError(f"pso.iter_warm must be a positive integer, got {self.iter_warm!r}")
+        for name in ("vdt_max", "vdt_prior"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v >= 0.0 and not math.isnan(v)):
+                raise ConfigError(f"pso.{name} must be a non-negative number of volts, got {v!r}")
         if self.preset not in PSO_PRESETS:
             raise ConfigError(f"pso.preset must be one of {', '.join(PSO_PRESETS)}, got {self.preset!r}")
         for a, b in zip(self.lo, self.hi):
@@ -207,6 +225,8 @@ def default_pso_tuning(params: ImParams | None, T_s: float, sig_i: float) -> Pso
     return PsoTuning(
         lo=tuple(lo), hi=tuple(2.0 * v for v in nom), nominal=nom,
         i_scale=float(sig_i), w_scale=0.01 * w_m_n, j_min_dw=float(j_min_dw),
+        # the voltage-error scale of the filter's Q (tuning.DEAD_TIME_VOLT_FRAC: 1 % of u_n)
+        vdt_max=5.0 * 0.01 * r.u_n, vdt_prior=s.prior_std * 0.01 * r.u_n,
         scale=(params.R_s, params.sigma * params.L_s, params.J),
     )
 
@@ -216,22 +236,34 @@ def default_pso_tuning(params: ImParams | None, T_s: float, sig_i: float) -> Pso
 C_GAMMA, C_IS2, C_WS2, C_PRIOR, C_DISC, C_CHI, C_WMAX, C_WMIN, C_C1, C_C2 = range(10)
 C_PSI0 = 10  # 1: fit the window's initial rotor flux (closed form, see fitness)
 C_IT0, C_ITN = 11, 12  # first iteration of this call, iterations of the whole round (inertia schedule)
-N_C = 13
+C_VDT = 13  # 1: fit the inverter's voltage error V_dt (closed form, see fitness)
+C_VLAM = 14  # ridge weight of V_dt - V_dt(now) in the current residual (A^2 / V^2; 0: none)
+N_C = 15
 
 
-@njit(cache=True, nogil=True)
-def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarray, n: int,
-            cfg: np.ndarray, anchor: np.ndarray, nom: np.ndarray) -> float:
-    """Fitness of (R_s, L_s, J) = (th0, th1, th2) on the window rows win[0:n] (im_kernels.H_*
+@njit(cache=True, nogil=True, inline="always")
+def _fit(th0, th1, th2, pfix, win, n, cfg, anchor, nom):
+    """(fitness, V_dt) of (R_s, L_s, J) = (th0, th1, th2) on the window rows win[0:n] (im_kernels.H_*
     columns: u_a u_b i_a i_b w_ref x0..x5). Allocation-free.
 
-    With cfg[C_PSI0] the window's initial rotor flux is fitted too, in closed form: with the
-    speed sequence given the electrical model is linear in (i, psi), so the simulated current is
-    i_hat(k) + G(k) d for a start-flux correction d, G(k) = d i_hat(k) / d psi_r_ab(0) propagated
-    beside the model (forward Euler: a sensitivity needs no second-order accuracy). The best d
-    leaves the residual sum |e|^2 - b^T A^-1 b, A = sum G^T G, b = sum G^T e."""
+    With the speed sequence given, the electrical model is linear in (i, psi) and in its voltage,
+    so two corrections are fitted in closed form beside the simulation: with cfg[C_PSI0] the
+    window's initial rotor flux d (the simulated current is i_hat(k) + G(k) d, G(k) = d i_hat(k) /
+    d psi_r_ab(0) propagated beside the model), with cfg[C_VDT] the inverter's voltage error V_dt
+    (the machine sees u - V_dt s(i), s = ``model.dead_time_shape`` of the filter's current, so
+    i_hat(k) + g(k) V_dt with g = d i_hat / d V_dt); forward Euler for the sensitivities (they
+    need no second-order accuracy). The best corrections leave the residual sum |e|^2 - b^T A^-1 b,
+    A = sum G^T G, b = sum G^T e over the stacked columns. V_dt is NaN where it is not fitted or
+    the window does not tell it apart from the flux correction (A singular). V_dt carries a ridge
+    lam (V_dt - V_now)^2 (cfg[C_VLAM] = s_i^2 / vdt_prior^2, V_now the filter's): it is the
+    inverter's and drifts slowly, so where a window cannot tell it from R_s (near-DC currents, low
+    speed), a change of the currents is R_s's (measured without: a 20 % R_s jump at 2 rad/s was
+    half taken for a voltage error, the speed error after it 1.7x).
+    Profiling V_dt out keeps R_s from absorbing it (measured before: R_s 1.2x with a 3 V dead time,
+    and a sensorless reversal that diverged at the zero crossing)."""
     R_s, L_s, J = th0, th1, th2
     L_r, L_m, n_p, B, T = pfix[P_LR], pfix[P_LM], pfix[P_NP], pfix[P_B], pfix[P_TS]
+    i_band = pfix[P_IBAND]
     xi, etr, eta, lmtr, itr, isl, _, _, _ = M.coefficients(R_s, L_s, pfix[P_RR], L_r, L_m, n_p, J, B)
     heun = cfg[C_DISC] != 0.0
     ia, ib, pa, pb = win[0, 5], win[0, 6], win[0, 7], win[0, 8]
@@ -244,14 +276,21 @@ def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarra
     g = T * n_p / J
     h = 0.5 * T
     fit_psi0 = cfg[C_PSI0] != 0.0
-    b0 = 0.0  # b = sum_k G_k^T e_k, A = sum_k G_k^T G_k (initial-flux projection)
+    fit_v = cfg[C_VDT] != 0.0
+    # b = sum_k G_k^T e_k, A = sum_k G_k^T G_k over the columns (psi_a(0), psi_b(0), V_dt)
+    b0 = 0.0
     b1 = 0.0
+    b2 = 0.0
     a00 = 0.0
     a01 = 0.0
     a11 = 0.0
-    # sensitivity states to psi_a(0) (x*) and psi_b(0) (y*)
+    a02 = 0.0
+    a12 = 0.0
+    a22 = 0.0
+    # sensitivity states to psi_a(0) (x*), psi_b(0) (y*) and V_dt (v*)
     xia, xib, xpa, xpb = 0.0, 0.0, 1.0, 0.0
     yia, yib, ypa, ypb = 0.0, 0.0, 0.0, 1.0
+    via, vib, vpa, vpb = 0.0, 0.0, 0.0, 0.0
     for k in range(1, n):
         w = win[k - 1, 4]
         S += M.torque(ia, ib, pa, pb, n_p, L_m, L_r) - B * w / n_p
@@ -273,13 +312,12 @@ def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarra
         eb = win[k, 3] - ib
         e_i += ea * ea + eb * eb
         if fit_psi0:
-            wp = win[k - 1, 4]
-            q0, q1, q2, q3 = M.electrical(xia, xib, xpa, xpb, wp, 0.0, 0.0, xi, etr, eta, lmtr, itr, isl)
+            q0, q1, q2, q3 = M.electrical(xia, xib, xpa, xpb, w, 0.0, 0.0, xi, etr, eta, lmtr, itr, isl)
             xia += T * q0
             xib += T * q1
             xpa += T * q2
             xpb += T * q3
-            q0, q1, q2, q3 = M.electrical(yia, yib, ypa, ypb, wp, 0.0, 0.0, xi, etr, eta, lmtr, itr, isl)
+            q0, q1, q2, q3 = M.electrical(yia, yib, ypa, ypb, w, 0.0, 0.0, xi, etr, eta, lmtr, itr, isl)
             yia += T * q0
             yib += T * q1
             ypa += T * q2
@@ -289,19 +327,57 @@ def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarra
             a00 += xia * xia + xib * xib
             a01 += xia * yia + xib * yib
             a11 += yia * yia + yib * yib
+        if fit_v:
+            # the voltage error over [t_{k-1}, t_k) follows the filter's current at t_{k-1}
+            sa, sb = M.dead_time_shape(win[k - 1, 5], win[k - 1, 6], i_band)
+            q0, q1, q2, q3 = M.electrical(via, vib, vpa, vpb, w, -sa, -sb, xi, etr, eta, lmtr, itr, isl)
+            via += T * q0
+            vib += T * q1
+            vpa += T * q2
+            vpb += T * q3
+            b2 += via * ea + vib * eb
+            a22 += via * via + vib * vib
+            a02 += xia * via + xib * vib
+            a12 += yia * via + yib * vib
         r = win[k, 4] - (w0 + g * S)
         b = g * k
         srr += r * r
         srb += r * b
         sbb += b * b
     e_w = srr - srb * srb / sbb if sbb > 0.0 else srr
-    if fit_psi0:
+    v_dt = math.nan
+    solved = False
+    if fit_v:
+        lam = cfg[C_VLAM]
+        v0 = pfix[P_VDT]
+        a22 += lam
+        b2 += lam * v0
+        e_i += lam * v0 * v0
+    if fit_psi0 and fit_v:
+        c00 = a11 * a22 - a12 * a12
+        c01 = a02 * a12 - a01 * a22
+        c02 = a01 * a12 - a02 * a11
+        c11 = a00 * a22 - a02 * a02
+        c12 = a01 * a02 - a00 * a12
+        c22 = a00 * a11 - a01 * a01
+        det = a00 * c00 + a01 * c01 + a02 * c02
+        if det > 1e-9 * a00 * a11 * a22:
+            d0_ = (c00 * b0 + c01 * b1 + c02 * b2) / det
+            d1_ = (c01 * b0 + c11 * b1 + c12 * b2) / det
+            v_dt = (c02 * b0 + c12 * b1 + c22 * b2) / det
+            e_i -= b0 * d0_ + b1 * d1_ + b2 * v_dt
+            solved = True
+    elif fit_v and a22 > 0.0:
+        v_dt = b2 / a22
+        e_i -= b2 * v_dt
+        solved = True
+    if fit_psi0 and not solved:
         det = a00 * a11 - a01 * a01
         if det > 1e-12 * a00 * a11:
             # least-squares initial-flux correction: the residual left after the best psi_r(0)
             e_i -= (a11 * b0 * b0 - 2.0 * a01 * b0 * b1 + a00 * b1 * b1) / det
     if not math.isfinite(e_i) or not math.isfinite(e_w):
-        return 1e300
+        return 1e300, math.nan
     f = e_i / cfg[C_IS2] + cfg[C_GAMMA] * e_w / cfg[C_WS2]
     ps = cfg[C_PRIOR]
     if ps > 0.0:
@@ -311,7 +387,23 @@ def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarra
         f += d * d
         d = (th2 - anchor[2]) / (ps * nom[2])
         f += d * d
-    return f
+    return f, v_dt
+
+
+@njit(cache=True, nogil=True)
+def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarray, n: int,
+            cfg: np.ndarray, anchor: np.ndarray, nom: np.ndarray) -> float:
+    """The swarm's fitness of (R_s, L_s, J) on win[0:n] (``_fit``: with the window's initial flux
+    and the inverter's voltage error fitted in closed form where cfg says so)."""
+    return _fit(th0, th1, th2, pfix, win, n, cfg, anchor, nom)[0]
+
+
+@njit(cache=True, nogil=True)
+def fitted_vdt(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarray, n: int,
+               cfg: np.ndarray, anchor: np.ndarray, nom: np.ndarray) -> float:
+    """The inverter voltage error V_dt (V per phase) that best explains win[0:n] with (R_s, L_s,
+    J) = (th0, th1, th2) (``_fit``); NaN where it is not fitted or not told apart."""
+    return _fit(th0, th1, th2, pfix, win, n, cfg, anchor, nom)[1]
 
 
 def _pso_round_impl(pos, vel, pbest, pbest_f, gbest, fbuf, r1, r2, lo, hi, vmax, cfg, pfix, win, n,
@@ -395,6 +487,8 @@ class Swarm:
         self.cfg[C_WMAX], self.cfg[C_WMIN] = s.w_max, s.w_min
         self.cfg[C_C1], self.cfg[C_C2] = s.c1, s.c2
         self.cfg[C_PSI0] = 1.0 if s.fit_psi0 else 0.0
+        self.cfg[C_VDT] = 1.0 if s.fit_vdt else 0.0
+        self.cfg[C_VLAM] = (s.i_scale / s.vdt_prior) ** 2 if s.vdt_prior > 0.0 else 0.0
         self.started = False
         self.rounds = 0
 
@@ -441,6 +535,17 @@ class Swarm:
         return theta, float(gf)
 
 
+VDT_HELD = 1e12  # ridge weight (A^2 / V^2) that holds V_dt at the filter's value
+
+
+def _current_turn(w: np.ndarray) -> float:
+    """How far (rad) the filter's current vector turns over the window rows w (H_X columns)."""
+    ang = np.arctan2(w[:, K.H_X + 1], w[:, K.H_X])
+    d = np.diff(ang)
+    d = (d + math.pi) % (2.0 * math.pi) - math.pi
+    return abs(float(np.sum(d)))
+
+
 RATIO_HISTORY = 8  # rounds whose residual ratios calibrate the change test (~ window / period x 2)
 CHANGE_SIGMAS = 3.0  # a change is a ratio this many robust sigmas beyond the recent ones
 
@@ -463,7 +568,8 @@ class RoundResult:
     of a change point found by this round (None: none). Where theta differs from the current
     parameters and the filter's memory came with the snapshot: x_new, P_new are the state and
     covariance at the window's last row (absolute count hcnt - 1) of the filter re-run with
-    theta from the last change point (else the window start), x_old the recorded state there."""
+    theta (and v_dt) from the last change point (else the window start), x_old the recorded
+    state there. v_dt: the voltage error fitted with theta on the window (``fitted_vdt``)."""
 
     theta: np.ndarray
     theta_pso: np.ndarray
@@ -476,6 +582,7 @@ class RoundResult:
     x_old: np.ndarray | None = None
     x_new: np.ndarray | None = None
     P_new: np.ndarray | None = None
+    v_dt: float = math.nan  # the inverter voltage error to take up (V per phase); NaN: keep
 
 
 class ImParamTracker:
@@ -551,6 +658,8 @@ class ImParamTracker:
         self._cfg_w[C_PRIOR] = 0.0
         self._pending: np.ndarray | None = None  # the last round's candidate, judged next round
         self.rounds_held = [0, 0, 0]  # rounds whose window did not excite R_s, L_s, J (held)
+        self.vdt_held = 0  # rounds whose window turned the current by less than a sector: V_dt held
+        self._vlam = self.swarm.cfg[C_VLAM]
         self.log: list[dict] | None = None  # set to [] to record every round's decision
         self._proc: _ProcessWorker | None = None  # process mode: the worker holding the tracker
         self._closed_status: dict[str, int] | None = None  # process mode: the worker's last counters, after close()
@@ -654,6 +763,14 @@ class ImParamTracker:
                 self.log.append({**entry, "deferred": True})
             return None
         w = win[n0:]
+        sector = False
+        if s.fit_vdt:
+            # V_dt only where the window tells it from R_s: a turn of the current of a sector or more
+            sector = _current_turn(w) >= math.pi / 3.0
+            if not sector:
+                self.vdt_held += 1
+            lam = self._vlam if sector else VDT_HELD
+            self.swarm.cfg[C_VLAM] = self._cfg_i[C_VLAM] = self._cfg_w[C_VLAM] = lam
         # 1. the candidate of the previous round, judged on the samples it has not seen (the
         # newest period): taken up only if it explains them significantly better
         out = anchor.copy()
@@ -700,9 +817,20 @@ class ImParamTracker:
         if self.log is not None:
             self.log.append({**entry, "deferred": False, "theta_pso": theta_pso, "theta": out.copy(), "excited": excited,
                              "limited": limited, "accepted": accepted, "stat": stat, "rows": w.shape[0]})
+        # the inverter's voltage error with the parameters taken up (closed form, every round)
+        v_dt = math.nan
+        v_now = float(pfix[P_VDT])
+        if s.fit_vdt and sector:
+            self._cfg_i[C_DISC] = float(disc)
+            v = fitted_vdt(out[0], out[1], out[2], pfix, w, w.shape[0], self._cfg_i, out, self.swarm.nom)
+            if math.isfinite(v) and abs(v) <= s.vdt_max:
+                v_dt = v
+        # a voltage step worth re-filtering for: 1 % of the ridge's width (below, the state
+        # taken up would differ from the running one by the re-filter's start only)
+        v_moved = math.isfinite(v_dt) and abs(v_dt - v_now) > 0.01 * s.vdt_prior
         x_new = P_new = x_old = None
-        if mem is not None and np.any(out != anchor):
-            x_new, P_new = self._refilter(mem, win, n0, out)
+        if mem is not None and (np.any(out != anchor) or v_moved):
+            x_new, P_new = self._refilter(mem, win, n0, out, v_now if math.isnan(v_dt) else v_dt)
             x_old = win[N - 1, K.H_X:K.H_X + 6].copy()
             if x_new is None:
                 # with these parameters the filter leaves the machine's range over the window
@@ -712,9 +840,10 @@ class ImParamTracker:
                 accepted = False
                 self._pending = None
                 x_old = None
+                v_dt = math.nan
         return RoundResult(theta=out, theta_pso=theta_pso, fitness=float(gf), accepted=accepted, limited=limited,
                            rows=int(w.shape[0]), change_at=None if r is None else first + r, hcnt=hcnt,
-                           x_old=x_old, x_new=x_new, P_new=P_new)
+                           x_old=x_old, x_new=x_new, P_new=P_new, v_dt=v_dt)
 
     def excitation(self, th: np.ndarray, pfix: np.ndarray, w: np.ndarray, disc: int) -> tuple[bool, bool, bool]:
         """Which of (R_s, L_s, J) the window ``w`` informs, at the parameters th.
@@ -752,13 +881,15 @@ class ImParamTracker:
             out.append(bool(math.isfinite(info) and info * h[j] ** 2 >= self._chi2_accept_j))
         return tuple(out)
 
-    def _refilter(self, mem: np.ndarray, win: np.ndarray, j0: int, theta: np.ndarray):
-        """The filter (its settings and covariance from ``mem``) re-run over win[j0+1:] with theta,
-        from the recorded state at row j0: its state and covariance at the last row."""
+    def _refilter(self, mem: np.ndarray, win: np.ndarray, j0: int, theta: np.ndarray, v_dt: float):
+        """The filter (its settings and covariance from ``mem``) re-run over win[j0+1:] with theta
+        and the voltage error v_dt, from the recorded state at row j0: its state and covariance
+        at the last row (None, None: the state left the machine's range on the way)."""
         m = np.zeros(K.mem_size(1))  # a one-row history: the window comes from win
         m[:K.M_HIST] = mem[:K.M_HIST]
         st, P, _, _, p, _ = _mem_views(m)
         p[P_RS], p[P_LS], p[P_J] = theta
+        p[P_VDT] = v_dt
         st[K.ST_X:K.ST_X + 6] = win[j0, K.H_X:K.H_X + 6]
         st[K.ST_HIDX] = 0.0  # the ring write index of the one-row history
         n = win.shape[0]
@@ -799,7 +930,8 @@ class ImParamTracker:
                 "rounds_limited": self.rounds_limited, "rounds_deferred": self.rounds_deferred,
                 "changes": self.changes, "rounds_dropped": self.dropped,
                 "rounds_implausible": self.rounds_implausible,
-                "held_R_s": self.rounds_held[0], "held_L_s": self.rounds_held[1], "held_J": self.rounds_held[2]}
+                "held_R_s": self.rounds_held[0], "held_L_s": self.rounds_held[1], "held_J": self.rounds_held[2],
+                "held_V_dt": self.vdt_held}
 
     @property
     def rounds(self) -> int:
@@ -1003,7 +1135,7 @@ def _process_main(conn, shm_name: str, n_rows: int, s: PsoTuning) -> None:
 
 _ZERO_STATUS = {"rounds": 0, "rounds_rejected": 0, "rounds_limited": 0, "rounds_deferred": 0, "changes": 0,
                 "rounds_implausible": 0,
-                "held_R_s": 0, "held_L_s": 0, "held_J": 0}
+                "held_R_s": 0, "held_L_s": 0, "held_J": 0, "held_V_dt": 0}
 
 
 class _ProcessWorker:

@@ -116,7 +116,9 @@ def test_stator_parameters_from_a_window_recorded_with_the_wrong_R_s(traj, pso_w
     k0 = int(2.7 / traj.T_s)
     win, p = pso_window(traj, k0, 1000)
     anchor = np.array([pr.R_s, pr.L_s, traj.J[k0]])
-    est = {fit: Swarm(_settings(traj, n_particles=30, iter_max=60, prior_std=0.0, fit_psi0=fit)).round(
+    # the initial-flux fit alone (no voltage-error fit: an ideal inverter here; with both, this one
+    # window gives R_s 2.3 % high, the tracker's rounds within 5 %: test_stf_pso_follows_...)
+    est = {fit: Swarm(_settings(traj, n_particles=30, iter_max=60, prior_std=0.0, fit_psi0=fit, fit_vdt=False)).round(
         win, p, anchor, 1)[0] for fit in (True, False)}
     assert est[True][0] == pytest.approx(traj.R_s[k0], rel=0.02)
     assert abs(est[False][0] / traj.R_s[k0] - 1.0) > 0.05
