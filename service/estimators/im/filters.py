@@ -456,6 +456,7 @@ class ImStfPso(ImStf):
         cpu = self.tracker.round_cpu_s
         st["round_cpu_ms_median"] = round(1e3 * float(np.median(cpu[1:] if len(cpu) > 1 else cpu)), 3) if cpu else None
         st["speed_ref"] = _SPEED_REF[int(self.st[K.ST_SPEED_REF])].value
+        st["v_dt"] = round(self.v_dt, 4)
         return st
 
     def _after_accepted(self) -> None:

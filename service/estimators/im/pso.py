@@ -71,9 +71,9 @@ from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.machines import ImParams
 
 
-# named settings of the swarm's effort: "paper" (default) = the paper's 50 x 200 in every round;
-# "realtime" = 50 x 200 in the first round, then 50 x iter_warm from the warm swarm (a round's CPU
-# time ~1/20th: it fits the period between rounds at 10 kHz, see README "Real time")
+# named settings of the swarm's effort: "realtime" (default) = 50 x 200 in the first round, then
+# 50 x iter_warm from the warm swarm (a round's CPU time ~1/17th: it fits the period between
+# rounds at 10 kHz, see README "Real time"); "paper" = the paper's 50 x 200 in every round
 PSO_PRESETS = ("realtime", "paper")
 
 
@@ -94,12 +94,14 @@ class PsoTuning:
     loop ~0.17 s per round), "thread" (a worker thread), "process" (a worker process on the other
     core, the window handed over in shared memory: no GIL shared with the sample loop; the
     real-time choice) or "auto" (process for an estimator created for real time, sync otherwise:
-    ``base.create(..., realtime=)``); parallel: prange over the particles; preset: "paper"
-    (default: iter_max every round, the paper's 50 x 200) or "realtime" (the first round runs
-    iter_max iterations, every later one iter_warm, the swarm warm-started from the last round:
-    positions, velocities and personal bests carried over, the current parameters as particle
-    0's memory; measured: the same tracking on im-stf-paper, but 3.2x the paper preset's speed
-    error through the loaded reversal of im-low-speed-reversal, so not the default).
+    ``base.create(..., realtime=)``); parallel: prange over the particles; preset: "realtime"
+    (default: the first round runs iter_max iterations, every later one iter_warm, the swarm
+    warm-started from the last round: positions, velocities and personal bests carried over, the
+    current parameters as particle 0's memory) or "paper" (iter_max every round, the paper's
+    50 x 200). Measured with the voltage-error fit, seeds 1-3: the two agree to 3-4 digits on
+    im-stf-paper, im-load-step and im-low-speed-reversal, at 1/17th of the CPU (22 vs 360 ms a
+    round). Before it, one seed had made "paper" look 3.2x better through the loaded reversal;
+    over five seeds both diverged there in some (R_s absorbing the dead time).
 
     fit_vdt: fit the inverter's voltage error V_dt in closed form in every fitness evaluation
     (profiled out, so that R_s does not absorb it) and hand the round's V_dt to the filter, which
@@ -151,7 +153,7 @@ class PsoTuning:
     step_frac: float = 0.1
     accept_alpha: float = 0.01
     change_alpha: float = 1e-6
-    preset: str = "paper"
+    preset: str = "realtime"
     iter_warm: int = 10
     fit_vdt: bool = True
     vdt_max: float = math.inf

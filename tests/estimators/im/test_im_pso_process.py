@@ -76,7 +76,7 @@ def test_warm_rounds_run_iter_warm_iterations_and_the_paper_preset_iter_max(traj
     through the random numbers drawn); the paper preset draws iter_max every round."""
     pr, T_s = traj.scenario.params, traj.T_s
     base = default_im_tuning(pr, T_s).pso
-    assert (base.preset, base.n_particles, base.iter_max) == ("paper", 50, 200) and base.iter_warm < 20
+    assert (base.preset, base.n_particles, base.iter_max) == ("realtime", 50, 200) and base.iter_warm < 20
     win, p = pso_window(traj, int(1.4 / T_s), base.window)
     anchor = np.array([pr.R_s, pr.L_s, pr.J])
     draws = {}
