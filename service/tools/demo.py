@@ -349,6 +349,9 @@ def _service_config(plan: DemoPlan, bus: dict[str, Any]) -> str:
     lines += [f"{k} = {val(v)}" for k, v in bus.items()]
     lines += [f"fd = {val(plan.fd)}", "", "[[drive]]", "id = 0", f"machine = {val(str(plan.machine_path))}",
               f"algorithm = {val(plan.algorithm)}", "", "[input]", f"T_s = {plan.scenario.T_s!r}", "",
+              # as the shipped config: the sim ECU's encoder is the PSO's speed reference (stf-pso
+              # holds its rounds without one) and the health monitor's plausibility check
+              "[input.speed]", 'w_M = { message = "DRIVE_ENCODER", signal = "W_M" }', "",
               "[zenoh]", "enabled = false", "", "[log]", "level = \"warning\"", "report_interval_s = 0.0", ""]
     return "\n".join(lines)
 

@@ -107,6 +107,8 @@ def test_demo_without_algorithm_runs_the_machines_default(tmp_path, scenario, de
     assert plan.algorithm == default
     cfg = tomllib.loads(demo._service_config(plan, {"interface": "virtual", "channel": "x"}))
     assert cfg["drive"][0]["algorithm"] == default
+    # the ECU's encoder reaches the estimator, as in the shipped config
+    assert cfg["input"]["speed"]["w_M"] == {"message": "DRIVE_ENCODER", "signal": "W_M"}
 
 
 def test_demo_deadline_stops_the_run_reports_it_and_exits_1(tmp_path):

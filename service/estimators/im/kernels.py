@@ -21,7 +21,8 @@ The step implements, for sample k (voltage u_k over [t_{k-1}, t_k), current i_k 
   5. EKF gain K = P H^T (H P H^T + R)^-1, x += K gamma, Joseph form
      P = (I - KH) P (I - KH)^T + K R K^T, then symmetrise;
   6. if x or P went non-finite (or a variance <= 0): restore the pre-step state, count it;
-     past INIT, a speed outside the machine's physical range (|w_m| > CF_W_LIM) is counted (ST_IMPLAUSIBLE) and makes the health DEGRADED (never VALID);
+     past INIT, a speed outside the machine's physical range (|w_m| > CF_W_LIM) is counted
+     (ST_IMPLAUSIBLE) and makes the health DEGRADED (never VALID);
   7. health from the NIS gamma^T S^-1 gamma (chi-square, 2 dof), averaged exponentially.
 """
 
@@ -59,7 +60,7 @@ ST_GAP_AT = 30  # ST_HCNT at the last coast: history rows before it are not cont
 ST_COAST_PHI = 31  # flux angle advanced by coasting since the last measurement (voltage hold frame)
 ST_U_PREV = 32  # 32, 33: voltage of the last accepted sample
 ST_DU2 = 34  # average |u_k - u_{k-1}|^2 (V^2): how far a held voltage is off per sample
-ST_IMPLAUSIBLE = 35  # samples whose state left the machine's physical range (code 3)
+ST_IMPLAUSIBLE = 35  # samples whose speed state left the machine's physical range (CF_W_LIM)
 N_ST = 40
 
 # --- cfg: filter settings ----------------------------------------------------------------

@@ -244,6 +244,13 @@ N_C = 15
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _euler(ia, ib, pa, pb, w, ua, ub, T, xi, etr, eta, lmtr, itr, isl):
+    """One forward-Euler step of the electrical model (the fitness's sensitivities)."""
+    d0, d1, d2, d3 = M.electrical(ia, ib, pa, pb, w, ua, ub, xi, etr, eta, lmtr, itr, isl)
+    return ia + T * d0, ib + T * d1, pa + T * d2, pb + T * d3
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _fit(th0, th1, th2, pfix, win, n, cfg, anchor, nom):
     """(fitness, V_dt) of (R_s, L_s, J) = (th0, th1, th2) on the window rows win[0:n] (im_kernels.H_*
     columns: u_a u_b i_a i_b w_ref x0..x5). Allocation-free.
@@ -314,16 +321,8 @@ def _fit(th0, th1, th2, pfix, win, n, cfg, anchor, nom):
         eb = win[k, 3] - ib
         e_i += ea * ea + eb * eb
         if fit_psi0:
-            q0, q1, q2, q3 = M.electrical(xia, xib, xpa, xpb, w, 0.0, 0.0, xi, etr, eta, lmtr, itr, isl)
-            xia += T * q0
-            xib += T * q1
-            xpa += T * q2
-            xpb += T * q3
-            q0, q1, q2, q3 = M.electrical(yia, yib, ypa, ypb, w, 0.0, 0.0, xi, etr, eta, lmtr, itr, isl)
-            yia += T * q0
-            yib += T * q1
-            ypa += T * q2
-            ypb += T * q3
+            xia, xib, xpa, xpb = _euler(xia, xib, xpa, xpb, w, 0.0, 0.0, T, xi, etr, eta, lmtr, itr, isl)
+            yia, yib, ypa, ypb = _euler(yia, yib, ypa, ypb, w, 0.0, 0.0, T, xi, etr, eta, lmtr, itr, isl)
             b0 += xia * ea + xib * eb
             b1 += yia * ea + yib * eb
             a00 += xia * xia + xib * xib
@@ -332,11 +331,7 @@ def _fit(th0, th1, th2, pfix, win, n, cfg, anchor, nom):
         if fit_v:
             # the voltage error over [t_{k-1}, t_k) follows the filter's current at t_{k-1}
             sa, sb = M.dead_time_shape(win[k - 1, 5], win[k - 1, 6], i_band)
-            q0, q1, q2, q3 = M.electrical(via, vib, vpa, vpb, w, -sa, -sb, xi, etr, eta, lmtr, itr, isl)
-            via += T * q0
-            vib += T * q1
-            vpa += T * q2
-            vpb += T * q3
+            via, vib, vpa, vpb = _euler(via, vib, vpa, vpb, w, -sa, -sb, T, xi, etr, eta, lmtr, itr, isl)
             b2 += via * ea + vib * eb
             a22 += via * via + vib * vib
             a02 += xia * via + xib * vib
