@@ -6,7 +6,9 @@ Outputs: theta_e is the rotor-flux angle atan2(psi_beta, psi_alpha); w_M = w_m /
 tau_L is the load-torque state (6-state tuning) or, in the 5-state form, the quasi-static
 load tau_M_hat - B w_M_hat. Health: INIT for t_init, CONVERGING until the averaged NIS has
 stayed in band for t_valid, VALID, DEGRADED once it has stayed out of band for t_degraded
-(and for any sample that was rejected or undone).
+(and for any sample that was rejected or undone, and while the speed state is beyond the
+machine's range: tuning.plaus_frac). stf-pso's model also carries the inverter's voltage error
+V_dt that its rounds fit (``v_dt``; 0 for the others).
 """
 
 from __future__ import annotations

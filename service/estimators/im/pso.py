@@ -1,4 +1,5 @@
-"""Dynamic particle-swarm tracking of R_s, L_s, J for the induction-machine STF (``stf-pso``).
+"""Dynamic particle-swarm tracking of R_s, L_s, J (and the inverter's voltage error V_dt) for the
+induction-machine STF (``stf-pso``).
 
 The swarm (the paper's: 50 particles, 200 iterations, inertia w 0.9 -> 0.4, c1 = c2 = 2.05,
 constriction chi = 2/|2 - phi - sqrt(phi^2 - 4 phi)| = 0.7298, penalty gamma = 0.2) searches
@@ -24,6 +25,10 @@ measured current, speed reference, the filter's posterior state)::
   load tau over the window is estimated jointly in closed form (linear least squares), so J is
   judged only on how the speed follows *changes* of the torque (acceleration against a known
   load is the only place J shows; a constant-torque ramp fits any J with a matching tau).
+- the window's initial rotor flux and the inverter's voltage error V_dt are fitted in closed
+  form inside every evaluation (``_fit``): the simulated currents are linear in both, so R_s, L_s
+  are judged with them profiled out (V_dt held where the current turns less than a 60 degree
+  sector, and tied to the filter's by a ridge); each round hands its V_dt to the filter.
 - s_i (the current-sensor noise std) and s_w (speed-reference scale) make both terms
   dimensionless, so gamma keeps the paper's meaning of a relative weight.
 - The prior keeps the estimate where it is when the window does not inform a parameter (J at
