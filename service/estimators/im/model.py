@@ -63,6 +63,7 @@ import numpy as np
 from numba import njit
 
 from fluxtrack.core.machines import ImParams
+from fluxtrack.core.transforms import clarke3_jit, inverse_clarke3_jit
 
 # Layout of the parameter vector read by the kernels.
 P_RS, P_LS, P_RR, P_LR, P_LM, P_NP, P_J, P_B, P_TS = range(9)
@@ -174,11 +175,8 @@ def dead_time_shape(ia, ib, i_band):
     """Alpha/beta shape (s_a, s_b) of the inverter's voltage error, u_machine = u - V_dt s:
     each phase's sat(i_x / i_band) (its sign, linear for |i_x| < i_band) for the phase currents
     of i_s_ab (amplitude-invariant Clarke both ways; the common mode drops out)."""
-    h = 0.8660254037844386  # sqrt(3) / 2
-    s1 = _sat(ia, i_band)
-    s2 = _sat(-0.5 * ia + h * ib, i_band)
-    s3 = _sat(-0.5 * ia - h * ib, i_band)
-    return (2.0 * s1 - s2 - s3) / 3.0, (s2 - s3) / (2.0 * h)
+    i1, i2, i3 = inverse_clarke3_jit(ia, ib)
+    return clarke3_jit(_sat(i1, i_band), _sat(i2, i_band), _sat(i3, i_band))
 
 
 @_inline
@@ -202,6 +200,12 @@ STEADY_FLUX = 0.25
 steady state) -- room for a parameter file's L_m and saturation, not for a flux building up."""
 
 
+def vector_turns(z: np.ndarray) -> np.ndarray:
+    """Per-sample turn (rad, each in (-pi, pi]) of a complex space-vector sequence z (no zero
+    entries): the angle of z[k] / z[k-1]."""
+    return np.angle(z[1:] / z[:-1])
+
+
 def steady_state(i_s: np.ndarray, u_s: np.ndarray, T_s: float, p: np.ndarray, w_min: float,
                  psi_n: float) -> tuple[float, ...] | None:
     """The state of a machine running in steady state, from m + 1 consecutive samples (rows of
@@ -220,7 +224,7 @@ def steady_state(i_s: np.ndarray, u_s: np.ndarray, T_s: float, p: np.ndarray, w_
     mag_i = np.abs(i)
     if np.any(mag_i <= 0.0) or np.std(mag_i) > STEADY_SPREAD * np.mean(mag_i):
         return None
-    turn = np.angle(i[1:] / i[:-1])  # per sample, each well inside (-pi, pi) at w_s T_s < pi
+    turn = vector_turns(i)  # per sample, each well inside (-pi, pi) at w_s T_s < pi
     w_s = float(np.sum(turn)) / (T_s * (len(i) - 1))
     h = len(turn) // 2
     first, second = float(np.sum(turn[:h])) / h, float(np.sum(turn[h:])) / (len(turn) - h)

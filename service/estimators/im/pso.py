@@ -542,10 +542,7 @@ VDT_HELD = 1e12  # ridge weight (A^2 / V^2) that holds V_dt at the filter's valu
 
 def _current_turn(w: np.ndarray) -> float:
     """How far (rad) the filter's current vector turns over the window rows w (H_X columns)."""
-    ang = np.arctan2(w[:, K.H_X + 1], w[:, K.H_X])
-    d = np.diff(ang)
-    d = (d + math.pi) % (2.0 * math.pi) - math.pi
-    return abs(float(np.sum(d)))
+    return abs(float(np.sum(M.vector_turns(w[:, K.H_X] + 1j * w[:, K.H_X + 1]))))
 
 
 RATIO_HISTORY = 8  # rounds whose residual ratios calibrate the change test (~ window / period x 2)

@@ -58,9 +58,10 @@ class ImTuning:
     Plausibility: past INIT, a speed state |w_m| above plaus_frac x the rated electrical speed
     (at most pi / (2 T_s), where the discretised rotation aliases) is no machine's (4x: beyond
     any field-weakening range; the load-torque state is not bounded: it swings far while the
-    filter pulls a speed error back, measured > 4x rated torque within 5 samples): the filter has diverged with its currents still tracked (measured:
-    the flux collapsed after a parameter step at zero speed, the speed ran to -2 pi / T_s
-    electrical, the NIS in band, VALID). Such a state is DEGRADED, never VALID, and VALID
+    filter pulls a speed error back, measured > 4x rated torque within 5 samples): the filter
+    has diverged with its currents still tracked (measured: the flux collapsed after a
+    parameter step at zero speed, the speed ran to -2 pi / T_s electrical, the NIS in band,
+    VALID). Such a state is DEGRADED, never VALID, and VALID
     again only after t_valid in band once back in range; a PSO round whose re-filter leaves the
     range is not taken up.
     """
