@@ -64,6 +64,7 @@ import threading
 import time
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -76,8 +77,8 @@ from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.machines import ImParams
 
 
-# named settings of the swarm's effort: "realtime" (default) = 50 x 200 in the first round, then
-# 50 x iter_warm from the warm swarm (a round's CPU time ~1/17th: it fits the period between
+# named settings of the swarm's effort: "realtime" (default) = 50 x iter_cold in the first round,
+# then 50 x iter_warm from the warm swarm (a round's CPU time ~1/20th: it fits the period between
 # rounds at 10 kHz, see README "Real time"); "paper" = the paper's 50 x 200 in every round
 PSO_PRESETS = ("realtime", "paper")
 
@@ -100,13 +101,18 @@ class PsoTuning:
     core, the window handed over in shared memory: no GIL shared with the sample loop; the
     real-time choice) or "auto" (process for an estimator created for real time, sync otherwise:
     ``base.create(..., realtime=)``); parallel: prange over the particles; preset: "realtime"
-    (default: the first round runs iter_max iterations, every later one iter_warm, the swarm
-    warm-started from the last round: positions, velocities and personal bests carried over, the
-    current parameters as particle 0's memory) or "paper" (iter_max every round, the paper's
-    50 x 200). Measured with the voltage-error fit, seeds 1-3: the two agree to 3-4 digits on
-    im-stf-paper, im-load-step and im-low-speed-reversal, at 1/17th of the CPU (22 vs 360 ms a
-    round). Before it, one seed had made "paper" look 3.2x better through the loaded reversal;
-    over five seeds both diverged there in some (R_s absorbing the dead time).
+    (default: the first round runs iter_cold iterations, every later one iter_warm (each at most
+    iter_max), the swarm warm-started from the last round: positions, velocities and personal bests
+    carried over, the current parameters as particle 0's memory) or "paper" (iter_max every round,
+    the paper's 50 x 200). The first round needs no more than a few warm rounds' work: the trust
+    region takes at most step_frac of a scale per round whatever the swarm found, and the later
+    rounds go on from its swarm (measured: iter_cold 40 and 200 agree to 3 digits on im-stf-paper,
+    im-load-step and im-low-speed-reversal, seeds 1-3; 40 costs 1/5th, so a real-time service loses
+    ~2 rounds to the cold start instead of ~10). Measured with the voltage-error fit, seeds 1-3: the
+    two presets agree to 3-4 digits on im-stf-paper, im-load-step and im-low-speed-reversal, at
+    1/17th of the CPU (22 vs 360 ms a round). Before it, one seed had made "paper" look 3.2x better
+    through the loaded reversal; over five seeds both diverged there in some (R_s absorbing the dead
+    time).
 
     fit_vdt: fit the inverter's voltage error V_dt in closed form in every fitness evaluation
     (profiled out, so that R_s does not absorb it) and hand the round's V_dt to the filter, which
@@ -160,6 +166,7 @@ class PsoTuning:
     change_alpha: float = 1e-6
     preset: str = "realtime"
     iter_warm: int = 10
+    iter_cold: int = 40
     fit_vdt: bool = True
     vdt_max: float = math.inf
     vdt_prior: float = 0.0
@@ -180,8 +187,10 @@ class PsoTuning:
             raise ConfigError(f"pso.estimate_ref must be 'hold' or 'track', got {self.estimate_ref!r}")
         if self.mode not in ("auto", "sync", "thread", "process"):
             raise ConfigError(f"pso.mode must be 'auto', 'sync', 'thread' or 'process', got {self.mode!r}")
-        if not (isinstance(self.iter_warm, int) and self.iter_warm >= 1):
-            raise ConfigError(f"pso.iter_warm must be a positive integer, got {self.iter_warm!r}")
+        for name in ("iter_warm", "iter_cold"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+                raise ConfigError(f"pso.{name} must be a positive integer, got {v!r}")
         for name in ("vdt_max", "vdt_prior"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0.0 and not math.isnan(v)):
@@ -255,10 +264,66 @@ def _euler(ia, ib, pa, pb, w, ua, ub, T, xi, etr, eta, lmtr, itr, isl):
     return ia + T * d0, ib + T * d1, pa + T * d2, pb + T * d3
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _fit(th0, th1, th2, pfix, win, n, cfg, anchor, nom):
-    """(fitness, V_dt) of (R_s, L_s, J) = (th0, th1, th2) on the window rows win[0:n] (im_kernels.H_*
-    columns: u_a u_b i_a i_b w_ref x0..x5). Allocation-free.
+# rows of the batch fitness's scratch (N_Z x particles, one row per quantity: the particle loop
+# runs over contiguous rows, which the compiler vectorises)
+(Z_XI, Z_ETR, Z_ETA, Z_LMTR, Z_ITR, Z_ISL, Z_G,  # model coefficients, T n_p / J
+ Z_IA, Z_IB, Z_PA, Z_PB,  # simulated current and rotor flux
+ Z_XIA, Z_XIB, Z_XPA, Z_XPB,  # sensitivity to psi_a(0) (to psi_b(0): its quarter turn)
+ Z_VIA, Z_VIB, Z_VPA, Z_VPB,  # sensitivity to V_dt
+ Z_S, Z_EI, Z_B0, Z_B1, Z_B2, Z_A00, Z_A02, Z_A12, Z_A22, Z_SRR, Z_SRK) = range(30)
+N_Z = 30
+
+
+@njit(cache=True, nogil=True, inline="always", fastmath={'contract'})
+def _advance(z, s, heun, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, kt):
+    """Particle s of ``fit_batch`` one sample on: its model, sensitivities and sums (z rows Z_*)."""
+    xi, etr, eta, lmtr, itr, isl = z[Z_XI, s], z[Z_ETR, s], z[Z_ETA, s], z[Z_LMTR, s], z[Z_ITR, s], z[Z_ISL, s]
+    ia, ib, pa, pb = z[Z_IA, s], z[Z_IB, s], z[Z_PA, s], z[Z_PB, s]
+    S = z[Z_S, s] + kt * (pa * ib - pb * ia) - bw  # torque integral (M.torque)
+    d0, d1, d2, d3 = M.electrical(ia, ib, pa, pb, w, ua, ub, xi, etr, eta, lmtr, itr, isl)
+    if heun:
+        e0, e1, e2, e3 = M.electrical(ia + T * d0, ib + T * d1, pa + T * d2, pb + T * d3, w, ua, ub,
+                                      xi, etr, eta, lmtr, itr, isl)
+        ia += h * (d0 + e0)
+        ib += h * (d1 + e1)
+        pa += h * (d2 + e2)
+        pb += h * (d3 + e3)
+    else:
+        ia += T * d0
+        ib += T * d1
+        pa += T * d2
+        pb += T * d3
+    z[Z_IA, s], z[Z_IB, s], z[Z_PA, s], z[Z_PB, s] = ia, ib, pa, pb
+    z[Z_S, s] = S
+    ea = ma - ia
+    eb = mb - ib
+    z[Z_EI, s] += ea * ea + eb * eb
+    xa, xb, xc, xd = _euler(z[Z_XIA, s], z[Z_XIB, s], z[Z_XPA, s], z[Z_XPB, s], w, 0.0, 0.0, T,
+                            xi, etr, eta, lmtr, itr, isl)
+    va, vb, vc, vd = _euler(z[Z_VIA, s], z[Z_VIB, s], z[Z_VPA, s], z[Z_VPB, s], w, -sa, -sb, T,
+                            xi, etr, eta, lmtr, itr, isl)
+    z[Z_XIA, s], z[Z_XIB, s], z[Z_XPA, s], z[Z_XPB, s] = xa, xb, xc, xd
+    z[Z_VIA, s], z[Z_VIB, s], z[Z_VPA, s], z[Z_VPB, s] = va, vb, vc, vd
+    # the psi_b(0) column is (-xb, xa): orthogonal to (xa, xb), of the same norm
+    z[Z_B0, s] += xa * ea + xb * eb
+    z[Z_B1, s] += xa * eb - xb * ea
+    z[Z_A00, s] += xa * xa + xb * xb
+    z[Z_B2, s] += va * ea + vb * eb
+    z[Z_A22, s] += va * va + vb * vb
+    z[Z_A02, s] += xa * va + xb * vb
+    z[Z_A12, s] += xa * vb - xb * va
+    r = wr - z[Z_G, s] * S
+    z[Z_SRR, s] += r * r
+    z[Z_SRK, s] += r * k
+
+
+@njit(cache=True, nogil=True, fastmath={'contract'})
+def fit_batch(th: np.ndarray, m: int, pfix: np.ndarray, win: np.ndarray, n: int, cfg: np.ndarray,
+              anchor: np.ndarray, nom: np.ndarray, f_out: np.ndarray, v_out: np.ndarray, z: np.ndarray) -> None:
+    """(fitness, V_dt) of the first m rows of th ((R_s, L_s, J) each) on the window rows win[0:n]
+    (im_kernels.H_* columns: u_a u_b i_a i_b w_ref x0..x5) into f_out[:m], v_out[:m]; z: scratch
+    (N_Z x >= m). Allocation-free. The particles advance together sample by sample (the window's
+    reads and the dead-time shape once per sample, the particle loop vectorised).
 
     With the speed sequence given, the electrical model is linear in (i, psi) and in its voltage,
     so two corrections are fitted in closed form beside the simulation: with cfg[C_PSI0] the
@@ -266,137 +331,110 @@ def _fit(th0, th1, th2, pfix, win, n, cfg, anchor, nom):
     d psi_r_ab(0) propagated beside the model), with cfg[C_VDT] the inverter's voltage error V_dt
     (the machine sees u - V_dt s(i), s = ``model.dead_time_shape`` of the filter's current, so
     i_hat(k) + g(k) V_dt with g = d i_hat / d V_dt); forward Euler for the sensitivities (they
-    need no second-order accuracy). The best corrections leave the residual sum |e|^2 - b^T A^-1 b,
-    A = sum G^T G, b = sum G^T e over the stacked columns. V_dt is NaN where it is not fitted or
-    the window does not tell it apart from the flux correction (A singular). V_dt carries a ridge
-    lam (V_dt - V_now)^2 (cfg[C_VLAM] = s_i^2 / vdt_prior^2, V_now the filter's): it is the
-    inverter's and drifts slowly, so where a window cannot tell it from R_s (near-DC currents, low
-    speed), a change of the currents is R_s's (measured without: a 20 % R_s jump at 2 rad/s was
-    half taken for a voltage error, the speed error after it 1.7x).
-    Profiling V_dt out keeps R_s from absorbing it (measured before: R_s 1.2x with a 3 V dead time,
-    and a sensorless reversal that diverged at the zero crossing)."""
-    R_s, L_s, J = th0, th1, th2
+    need no second-order accuracy). The model commutes with a quarter turn of the stator frame
+    (an isotropic machine), so the sensitivity to psi_b(0) is that to psi_a(0) turned by 90
+    degrees: G's columns are orthogonal and of equal norm, and only one is propagated. The best
+    corrections leave the residual sum |e|^2 - b^T A^-1 b, A = sum G^T G, b = sum G^T e over the
+    stacked columns. V_dt is NaN where it is not fitted or the window does not tell it apart from
+    the flux correction (A singular). V_dt carries a ridge lam (V_dt - V_now)^2 (cfg[C_VLAM] =
+    s_i^2 / vdt_prior^2, V_now the filter's): it is the inverter's and drifts slowly, so where a
+    window cannot tell it from R_s (near-DC currents, low speed), a change of the currents is
+    R_s's (measured without: a 20 % R_s jump at 2 rad/s was half taken for a voltage error, the
+    speed error after it 1.7x). Profiling V_dt out keeps R_s from absorbing it (measured before:
+    R_s 1.2x with a 3 V dead time, and a sensorless reversal that diverged at the zero crossing)."""
     L_r, L_m, n_p, B, T = pfix[P_LR], pfix[P_LM], pfix[P_NP], pfix[P_B], pfix[P_TS]
-    i_band = pfix[P_IBAND]
-    xi, etr, eta, lmtr, itr, isl, _, _, _ = M.coefficients(R_s, L_s, pfix[P_RR], L_r, L_m, n_p, J, B)
+    R_r, i_band = pfix[P_RR], pfix[P_IBAND]
     heun = cfg[C_DISC] != 0.0
-    ia, ib, pa, pb = win[0, 5], win[0, 6], win[0, 7], win[0, 8]
-    w0 = win[0, 4]
-    e_i = 0.0
-    S = 0.0  # torque integral
-    srr = 0.0
-    srb = 0.0
-    sbb = 0.0
-    g = T * n_p / J
     h = 0.5 * T
-    fit_psi0 = cfg[C_PSI0] != 0.0
-    fit_v = cfg[C_VDT] != 0.0
-    # b = sum_k G_k^T e_k, A = sum_k G_k^T G_k over the columns (psi_a(0), psi_b(0), V_dt)
-    b0 = 0.0
-    b1 = 0.0
-    b2 = 0.0
-    a00 = 0.0
-    a01 = 0.0
-    a11 = 0.0
-    a02 = 0.0
-    a12 = 0.0
-    a22 = 0.0
-    # sensitivity states to psi_a(0) (x*), psi_b(0) (y*) and V_dt (v*)
-    xia, xib, xpa, xpb = 0.0, 0.0, 1.0, 0.0
-    yia, yib, ypa, ypb = 0.0, 0.0, 0.0, 1.0
-    via, vib, vpa, vpb = 0.0, 0.0, 0.0, 0.0
+    kt = 1.5 * n_p * L_m / L_r
+    for s in range(m):
+        xi, etr, eta, lmtr, itr, isl, _, _, _ = M.coefficients(th[s, 0], th[s, 1], R_r, L_r, L_m, n_p, th[s, 2], B)
+        z[Z_XI, s], z[Z_ETR, s], z[Z_ETA, s], z[Z_LMTR, s], z[Z_ITR, s], z[Z_ISL, s] = xi, etr, eta, lmtr, itr, isl
+        z[Z_G, s] = T * n_p / th[s, 2]
+        z[Z_IA, s], z[Z_IB, s], z[Z_PA, s], z[Z_PB, s] = win[0, 5], win[0, 6], win[0, 7], win[0, 8]
+        z[Z_XIA, s], z[Z_XIB, s], z[Z_XPA, s], z[Z_XPB, s] = 0.0, 0.0, 1.0, 0.0
+        for j in range(Z_VIA, N_Z):
+            z[j, s] = 0.0
+    w0 = win[0, 4]
     for k in range(1, n):
         w = win[k - 1, 4]
-        S += M.torque(ia, ib, pa, pb, n_p, L_m, L_r) - B * w / n_p
+        bw = B * w / n_p
         ua, ub = win[k, 0], win[k, 1]
-        d0, d1, d2, d3 = M.electrical(ia, ib, pa, pb, w, ua, ub, xi, etr, eta, lmtr, itr, isl)
+        ma, mb = win[k, 2], win[k, 3]
+        # the voltage error over [t_{k-1}, t_k) follows the filter's current at t_{k-1}
+        sa, sb = M.dead_time_shape(win[k - 1, 5], win[k - 1, 6], i_band)
+        wr = win[k, 4] - w0
+        # the discretisation's branch outside the particle loop (it vectorises without it)
         if heun:
-            ja, jb, qa, qb = ia + T * d0, ib + T * d1, pa + T * d2, pb + T * d3
-            e0, e1, e2, e3 = M.electrical(ja, jb, qa, qb, w, ua, ub, xi, etr, eta, lmtr, itr, isl)
-            ia += h * (d0 + e0)
-            ib += h * (d1 + e1)
-            pa += h * (d2 + e2)
-            pb += h * (d3 + e3)
+            for s in range(m):
+                _advance(z, s, True, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, kt)
         else:
-            ia += T * d0
-            ib += T * d1
-            pa += T * d2
-            pb += T * d3
-        ea = win[k, 2] - ia
-        eb = win[k, 3] - ib
-        e_i += ea * ea + eb * eb
-        if fit_psi0:
-            xia, xib, xpa, xpb = _euler(xia, xib, xpa, xpb, w, 0.0, 0.0, T, xi, etr, eta, lmtr, itr, isl)
-            yia, yib, ypa, ypb = _euler(yia, yib, ypa, ypb, w, 0.0, 0.0, T, xi, etr, eta, lmtr, itr, isl)
-            b0 += xia * ea + xib * eb
-            b1 += yia * ea + yib * eb
-            a00 += xia * xia + xib * xib
-            a01 += xia * yia + xib * yib
-            a11 += yia * yia + yib * yib
-        if fit_v:
-            # the voltage error over [t_{k-1}, t_k) follows the filter's current at t_{k-1}
-            sa, sb = M.dead_time_shape(win[k - 1, 5], win[k - 1, 6], i_band)
-            via, vib, vpa, vpb = _euler(via, vib, vpa, vpb, w, -sa, -sb, T, xi, etr, eta, lmtr, itr, isl)
-            b2 += via * ea + vib * eb
-            a22 += via * via + vib * vib
-            a02 += xia * via + xib * vib
-            a12 += yia * via + yib * vib
-        r = win[k, 4] - (w0 + g * S)
-        b = g * k
-        srr += r * r
-        srb += r * b
-        sbb += b * b
-    e_w = srr - srb * srb / sbb if sbb > 0.0 else srr
-    v_dt = math.nan
-    solved = False
-    if fit_v:
-        lam = cfg[C_VLAM]
-        v0 = pfix[P_VDT]
-        a22 += lam
-        b2 += lam * v0
-        e_i += lam * v0 * v0
-    if fit_psi0 and fit_v:
-        c00 = a11 * a22 - a12 * a12
-        c01 = a02 * a12 - a01 * a22
-        c02 = a01 * a12 - a02 * a11
-        c11 = a00 * a22 - a02 * a02
-        c12 = a01 * a02 - a00 * a12
-        c22 = a00 * a11 - a01 * a01
-        det = a00 * c00 + a01 * c01 + a02 * c02
-        if det > 1e-9 * a00 * a11 * a22:
-            d0_ = (c00 * b0 + c01 * b1 + c02 * b2) / det
-            d1_ = (c01 * b0 + c11 * b1 + c12 * b2) / det
-            v_dt = (c02 * b0 + c12 * b1 + c22 * b2) / det
-            e_i -= b0 * d0_ + b1 * d1_ + b2 * v_dt
-            solved = True
-    elif fit_v and a22 > 0.0:
-        v_dt = b2 / a22
-        e_i -= b2 * v_dt
-        solved = True
-    if fit_psi0 and not solved:
-        det = a00 * a11 - a01 * a01
-        if det > 1e-12 * a00 * a11:
-            # least-squares initial-flux correction: the residual left after the best psi_r(0)
-            e_i -= (a11 * b0 * b0 - 2.0 * a01 * b0 * b1 + a00 * b1 * b1) / det
-    if not math.isfinite(e_i) or not math.isfinite(e_w):
-        return 1e300, math.nan
-    f = e_i / cfg[C_IS2] + cfg[C_GAMMA] * e_w / cfg[C_WS2]
+            for s in range(m):
+                _advance(z, s, False, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, kt)
+    # sum of k^2 for k = 1 .. n-1: the speed term's regressor of the constant load, over g^2
+    skk = (n - 1) * n * (2 * n - 1) / 6.0
+    fit_psi0 = cfg[C_PSI0] != 0.0
+    fit_v = cfg[C_VDT] != 0.0
+    lam = cfg[C_VLAM]
+    v0 = pfix[P_VDT]
     ps = cfg[C_PRIOR]
-    if ps > 0.0:
-        d = (th0 - anchor[0]) / (ps * nom[0])
-        f += d * d
-        d = (th1 - anchor[1]) / (ps * nom[1])
-        f += d * d
-        d = (th2 - anchor[2]) / (ps * nom[2])
-        f += d * d
-    return f, v_dt
+    for s in range(m):
+        e_i = z[Z_EI, s]
+        srk = z[Z_SRK, s]
+        e_w = z[Z_SRR, s] - srk * srk / skk if skk > 0.0 else z[Z_SRR, s]
+        b0, b1, b2 = z[Z_B0, s], z[Z_B1, s], z[Z_B2, s]
+        a00, a02, a12, a22 = z[Z_A00, s], z[Z_A02, s], z[Z_A12, s], z[Z_A22, s]
+        v_dt = math.nan
+        solved = False
+        if fit_v:
+            a22 += lam
+            b2 += lam * v0
+            e_i += lam * v0 * v0
+        if fit_psi0 and fit_v:
+            # A = [[a00, 0, a02], [0, a00, a12], [a02, a12, a22]]: its Schur complement in V_dt
+            sc = a22 - (a02 * a02 + a12 * a12) / a00 if a00 > 0.0 else 0.0
+            if a00 > 0.0 and sc > 1e-9 * a22:
+                v_dt = (b2 - (a02 * b0 + a12 * b1) / a00) / sc
+                d0_ = (b0 - a02 * v_dt) / a00
+                d1_ = (b1 - a12 * v_dt) / a00
+                e_i -= b0 * d0_ + b1 * d1_ + b2 * v_dt
+                solved = True
+        elif fit_v and a22 > 0.0:
+            v_dt = b2 / a22
+            e_i -= b2 * v_dt
+            solved = True
+        if fit_psi0 and not solved and a00 > 0.0:
+            # least-squares initial-flux correction: the residual left after the best psi_r(0)
+            e_i -= (b0 * b0 + b1 * b1) / a00
+        if not math.isfinite(e_i) or not math.isfinite(e_w):
+            f_out[s] = 1e300
+            v_out[s] = math.nan
+            continue
+        f = e_i / cfg[C_IS2] + cfg[C_GAMMA] * e_w / cfg[C_WS2]
+        if ps > 0.0:
+            for j in range(3):
+                d = (th[s, j] - anchor[j]) / (ps * nom[j])
+                f += d * d
+        f_out[s] = f
+        v_out[s] = v_dt
+
+
+@njit(cache=True, nogil=True)
+def _fit(th0, th1, th2, pfix, win, n, cfg, anchor, nom):
+    """(fitness, V_dt) of one parameter set (``fit_batch`` with one particle)."""
+    th = np.empty((1, 3))
+    th[0, 0], th[0, 1], th[0, 2] = th0, th1, th2
+    f = np.empty(1)
+    v = np.empty(1)
+    fit_batch(th, 1, pfix, win, n, cfg, anchor, nom, f, v, np.empty((N_Z, 1)))
+    return f[0], v[0]
 
 
 @njit(cache=True, nogil=True)
 def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarray, n: int,
             cfg: np.ndarray, anchor: np.ndarray, nom: np.ndarray) -> float:
-    """The swarm's fitness of (R_s, L_s, J) on win[0:n] (``_fit``: with the window's initial flux
-    and the inverter's voltage error fitted in closed form where cfg says so)."""
+    """The swarm's fitness of (R_s, L_s, J) on win[0:n] (``fit_batch``: with the window's initial
+    flux and the inverter's voltage error fitted in closed form where cfg says so)."""
     return _fit(th0, th1, th2, pfix, win, n, cfg, anchor, nom)[0]
 
 
@@ -404,17 +442,24 @@ def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarra
 def fitted_vdt(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarray, n: int,
                cfg: np.ndarray, anchor: np.ndarray, nom: np.ndarray) -> float:
     """The inverter voltage error V_dt (V per phase) that best explains win[0:n] with (R_s, L_s,
-    J) = (th0, th1, th2) (``_fit``); NaN where it is not fitted or not told apart."""
+    J) = (th0, th1, th2) (``fit_batch``); NaN where it is not fitted or not told apart."""
     return _fit(th0, th1, th2, pfix, win, n, cfg, anchor, nom)[1]
 
 
-def _pso_round_impl(pos, vel, pbest, pbest_f, gbest, fbuf, r1, r2, lo, hi, vmax, cfg, pfix, win, n,
+def _pso_round_impl(pos, vel, pbest, pbest_f, gbest, fbuf, vbuf, zc, r1, r2, lo, hi, vmax, cfg, pfix, win, n,
                     anchor, nom):
+    """Re-evaluate the personal bests on the window, then r1.shape[0] iterations; the global best's
+    fitness. The particles are evaluated in zc.shape[0] chunks of zc.shape[2] (``fit_batch``; one
+    chunk serially, one per thread with prange)."""
     S = pos.shape[0]
     iters = r1.shape[0]
+    nc, _, cs = zc.shape
     # re-evaluate the remembered bests on the new window (dynamic optimisation)
-    for i in prange(S):
-        pbest_f[i] = fitness(pbest[i, 0], pbest[i, 1], pbest[i, 2], pfix, win, n, cfg, anchor, nom)
+    for c in prange(nc):
+        c0 = c * cs
+        c1 = min(S, c0 + cs)
+        if c1 > c0:
+            fit_batch(pbest[c0:c1], c1 - c0, pfix, win, n, cfg, anchor, nom, pbest_f[c0:c1], vbuf[c0:c1], zc[c])
     gi = 0
     for i in range(S):
         if pbest_f[i] < pbest_f[gi]:
@@ -422,15 +467,15 @@ def _pso_round_impl(pos, vel, pbest, pbest_f, gbest, fbuf, r1, r2, lo, hi, vmax,
     gf = pbest_f[gi]
     for d in range(3):
         gbest[d] = pbest[gi, d]
-    chi, c1, c2 = cfg[C_CHI], cfg[C_C1], cfg[C_C2]
+    chi, c1_, c2_ = cfg[C_CHI], cfg[C_C1], cfg[C_C2]
     wmax, wmin = cfg[C_WMAX], cfg[C_WMIN]
     it0, itn = cfg[C_IT0], cfg[C_ITN]
     for it in range(iters):
         w = wmax - (wmax - wmin) * (it0 + it) / itn
-        for i in prange(S):
+        for i in range(S):
             for d in range(3):
-                v = chi * (w * vel[i, d] + c1 * r1[it, i, d] * (pbest[i, d] - pos[i, d])
-                           + c2 * r2[it, i, d] * (gbest[d] - pos[i, d]))
+                v = chi * (w * vel[i, d] + c1_ * r1[it, i, d] * (pbest[i, d] - pos[i, d])
+                           + c2_ * r2[it, i, d] * (gbest[d] - pos[i, d]))
                 if v > vmax[d]:
                     v = vmax[d]
                 elif v < -vmax[d]:
@@ -442,7 +487,11 @@ def _pso_round_impl(pos, vel, pbest, pbest_f, gbest, fbuf, r1, r2, lo, hi, vmax,
                 elif x < lo[d]:
                     x = lo[d]
                 pos[i, d] = x
-            fbuf[i] = fitness(pos[i, 0], pos[i, 1], pos[i, 2], pfix, win, n, cfg, anchor, nom)
+        for c in prange(nc):
+            c0 = c * cs
+            c1 = min(S, c0 + cs)
+            if c1 > c0:
+                fit_batch(pos[c0:c1], c1 - c0, pfix, win, n, cfg, anchor, nom, fbuf[c0:c1], vbuf[c0:c1], zc[c])
         # synchronous best update after the particle loop: deterministic with prange
         for i in range(S):
             if fbuf[i] < pbest_f[i]:
@@ -478,6 +527,10 @@ class Swarm:
         self.pbest_f = np.full(S, np.inf)
         self.gbest = np.empty(3)
         self.fbuf = np.empty(S)
+        self.vbuf = np.empty(S)
+        # fitness scratch per chunk of particles: one chunk serially, one per numba thread with prange
+        nc = max(1, min(S, numba.get_num_threads())) if s.parallel else 1
+        self.zc = np.empty((nc, N_Z, -(-S // nc)))
         self.r1 = np.empty((s.iter_max, S, 3))
         self.r2 = np.empty((s.iter_max, S, 3))
         self.cfg = np.zeros(N_C)
@@ -519,8 +572,12 @@ class Swarm:
             self.pos[idx] = self.lo + (self.hi - self.lo) * self.rng.random((n_imm, 3))
             self.vel[idx] = 0.0
             self.pbest[idx] = self.pos[idx]
-        # warm rounds (the swarm carried over from the last round) run iter_warm iterations
-        iters = self.s.iter_max if (self.rounds == 0 or self.s.preset == "paper") else min(self.s.iter_warm, self.s.iter_max)
+        # "realtime": the cold first round iter_cold iterations, the warm ones (the swarm carried
+        # over from the last round) iter_warm; "paper": iter_max every round
+        if self.s.preset == "paper":
+            iters = self.s.iter_max
+        else:
+            iters = min(self.s.iter_cold if self.rounds == 0 else self.s.iter_warm, self.s.iter_max)
         r1, r2 = self.r1[:iters], self.r2[:iters]
         self.rng.random(out=r1)
         self.rng.random(out=r2)
@@ -528,7 +585,7 @@ class Swarm:
         n = win.shape[0]
         fn = pso_round_parallel if self.s.parallel else pso_round
         self.cfg[C_IT0], self.cfg[C_ITN] = 0.0, float(iters)
-        gf = fn(self.pos, self.vel, self.pbest, self.pbest_f, self.gbest, self.fbuf, r1, r2,
+        gf = fn(self.pos, self.vel, self.pbest, self.pbest_f, self.gbest, self.fbuf, self.vbuf, self.zc, r1, r2,
                 self.lo, self.hi, self.vmax, self.cfg, pfix, win, n, anchor, self.nom)
         self.rounds += 1
         theta = self.gbest.copy()

@@ -6,7 +6,8 @@ with the six arrays passed separately), ``stf_api_step_us`` (``Estimator.step(Sa
 default 6-state STF, as the service calls it, the ``Estimate`` included) beside ``stf6_step_us``
 (the kernel call of that same 6-state filter),
 ``replay_samples_per_s`` (``filter_run`` over a batch), ``pso_round_s`` (one 50 x 200 round on
-a 1000-sample window, serial and ``pso_round_parallel_s`` with prange), and the reference
+a 1000-sample window, the "paper" preset's, serial and ``pso_round_parallel_s`` with prange),
+``pso_round_warm_s`` (a warm round of the default "realtime" preset, 50 x iter_warm), and the reference
 points ``numpy_ekf_step_us`` (a plain numpy EKF step on the same model, ``NumpyImEkf``) and
 ``filterpy_ekf_step_us`` (filterpy's ExtendedKalmanFilter on the same model), with ratios.
 """
@@ -210,12 +211,15 @@ def bench_im(quick: bool = False) -> dict[str, float]:
     win[:, 5:7] = i_s[:N]
     win[:, 7] = 0.8
     s = tun5.pso
-    for key, par in (("pso_round_s", False), ("pso_round_parallel_s", True)):
-        sw = Swarm(PsoTuning(**{**s.__dict__, "parallel": par}))
+    # the paper's round (50 x 200, every round of the "paper" preset) serially and with prange,
+    # and a warm round of the default "realtime" preset (50 x iter_warm from the last round's swarm)
+    for key, par, preset in (("pso_round_s", False, "paper"), ("pso_round_parallel_s", True, "paper"),
+                             ("pso_round_warm_s", False, "realtime")):
+        sw = Swarm(PsoTuning(**{**s.__dict__, "parallel": par, "preset": preset}))
         anchor = np.array(s.nominal)
-        sw.round(win, p, anchor, 1)  # compile / warm
+        sw.round(win, p, anchor, 1)  # compile / warm; realtime: the cold first round
         times = []
-        for _ in range(1 if quick else 3):
+        for _ in range(1 if quick else (15 if preset == "realtime" else 3)):
             t0 = time.perf_counter()
             sw.round(win, p, anchor, 1)
             times.append(time.perf_counter() - t0)

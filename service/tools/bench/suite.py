@@ -36,6 +36,7 @@ TARGETS: list[tuple[str, float, str, str, str]] = [
     ("ekf_pmsm_step_us", 2.0, "max", "us", "one PMSM EKF step from Python"),
     ("replay_samples_per_s", 1e6, "min", "1/s", "batch replay, kernel only"),
     ("pso_round_s", 0.5, "max", "s", "one PSO round, 50 x 200 on a 1000-sample window"),
+    ("pso_round_warm_s", 0.025, "max", "s", "warm PSO round, realtime preset (50 x 10): within the 25 ms between rounds at 10 kHz"),
     ("service_samples_per_s", 8000.0, "min", "1/s", "service minimal (STF, no zenoh), udp_multicast"),
     ("service_shipped_samples_per_s", 10000.0, "min", "1/s",
      "service shipped (stf-pso, health, zenoh, ENCODER + SAMPLE), udp_multicast"),

@@ -9,6 +9,7 @@ import pytest
 from fluxtrack.core.signals import Sample, SampleBatch, SpeedReference
 from fluxtrack.estimators.im.filters import ImStfPso
 from fluxtrack.estimators.im.tuning import default_im_tuning, with_changes
+from fluxtrack.estimators.im.model import P_VDT
 from fluxtrack.estimators.im.pso import Swarm
 from fluxtrack.sim_ecu.drive import run
 from fluxtrack.sim_ecu.scenario import load_scenario
@@ -107,6 +108,35 @@ def test_initial_flux_fit_makes_the_fitness_blind_to_a_wrong_start_flux(traj, ps
     assert f[True, 0.05] == pytest.approx(f[True, 0.0], rel=0.02)
     assert f[False, 0.05] > 10.0 * f[False, 0.0]
     assert f[True, 0.0] <= f[False, 0.0]
+
+
+def test_batch_fitness_equals_each_particle_alone_and_profiles_out_either_flux_axis(traj, pso_window):
+    """The swarm evaluates its particles together (``fit_batch``): each gets what it gets alone,
+    whatever the others are. The flux correction propagates one sensitivity and turns it by 90
+    degrees for the other axis (the model is isotropic): a start flux off along beta only is
+    profiled out as well as one along alpha (a wrong second column would leave it in)."""
+    from fluxtrack.estimators.im.pso import C_DISC, N_Z, fit_batch, fitness, fitted_vdt
+
+    pr = traj.scenario.params
+    win, p = pso_window(traj, int(2.7 / traj.T_s), 1000)
+    p[P_VDT] = 0.5  # the ridge pulls V_dt towards it: a non-trivial fit
+    sw = Swarm(_settings(traj))
+    sw.cfg[C_DISC] = 1.0
+    rng = np.random.default_rng(4)
+    th = np.array(sw.lo) + (np.array(sw.hi) - np.array(sw.lo)) * rng.random((23, 3))
+    anchor = np.array([pr.R_s, pr.L_s, pr.J])
+    f, v = np.empty(23), np.empty(23)
+    fit_batch(th, 23, p, win, win.shape[0], sw.cfg, anchor, sw.nom, f, v, np.empty((N_Z, 23)))
+    for j in (0, 7, 22):
+        assert f[j] == pytest.approx(fitness(th[j, 0], th[j, 1], th[j, 2], p, win, win.shape[0], sw.cfg, anchor, sw.nom), rel=1e-12)
+        assert v[j] == pytest.approx(fitted_vdt(th[j, 0], th[j, 1], th[j, 2], p, win, win.shape[0], sw.cfg, anchor, sw.nom), rel=1e-9)
+    assert len(set(np.round(f, 6))) == 23  # different particles, different fitness
+    th0 = np.array([traj.R_s[-1], pr.L_s, traj.J[-1]])
+    base = fitness(th0[0], th0[1], th0[2], p, win, win.shape[0], sw.cfg, th0, sw.nom)
+    for col in (7, 8):
+        w = win.copy()
+        w[0, col] += 0.05
+        assert fitness(th0[0], th0[1], th0[2], p, w, w.shape[0], sw.cfg, th0, sw.nom) == pytest.approx(base, rel=0.02)
 
 
 def test_stator_parameters_from_a_window_recorded_with_the_wrong_R_s(traj, pso_window):

@@ -71,17 +71,19 @@ def test_worker_process_runs_the_same_rounds_as_the_inline_tracker(traj, pso_win
 
 
 def test_warm_rounds_run_iter_warm_iterations_and_the_paper_preset_iter_max(traj, pso_window):
-    """After the first (cold) round the realtime preset iterates iter_warm times: its rounds
-    evaluate (1 + iter_warm) x particles candidates instead of (1 + iter_max) x particles (counted
-    through the random numbers drawn); the paper preset draws iter_max every round."""
+    """The realtime preset's first (cold) round iterates iter_cold times (at most iter_max), every
+    later one iter_warm times: (1 + iter_warm) x particles candidates instead of (1 + iter_max) x
+    particles (counted through the random numbers drawn); the paper preset draws iter_max every
+    round."""
     pr, T_s = traj.scenario.params, traj.T_s
     base = default_im_tuning(pr, T_s).pso
     assert (base.preset, base.n_particles, base.iter_max) == ("realtime", 50, 200) and base.iter_warm < 20
+    assert base.iter_warm < base.iter_cold < base.iter_max
     win, p = pso_window(traj, int(1.4 / T_s), base.window)
     anchor = np.array([pr.R_s, pr.L_s, pr.J])
     draws = {}
-    for preset in ("realtime", "paper"):
-        s = dataclasses.replace(base, n_particles=8, iter_max=40, iter_warm=4, preset=preset)
+    for preset, cold in (("realtime", 40), ("realtime", 12), ("paper", 12)):
+        s = dataclasses.replace(base, n_particles=8, iter_max=40, iter_warm=4, iter_cold=cold, preset=preset)
         tr = ImParamTracker(s, "sync")
         n = []
         for _ in range(3):
@@ -97,15 +99,18 @@ def test_warm_rounds_run_iter_warm_iterations_and_the_paper_preset_iter_max(traj
                 g.random()
                 k += 1
             sizes.append(k)
-        draws[preset] = sizes
+        draws[preset, cold] = sizes
     # per round: 2 x iterations x particles x 3 uniforms (+ the start / immigrant draws)
-    rt, paper = draws["realtime"], draws["paper"]
-    assert rt[1] - 2 * 4 * 8 * 3 == paper[1] - 2 * 40 * 8 * 3
-    assert rt[0] == paper[0]  # the first round is cold in both: iter_max
+    rt, rt12, paper = draws["realtime", 40], draws["realtime", 12], draws["paper", 12]
+    assert rt[1] - 2 * 4 * 8 * 3 == paper[1] - 2 * 40 * 8 * 3 and rt12[2] == rt[2]
+    assert rt[0] == paper[0]  # iter_cold 40 = iter_max: the same cold round
+    assert rt12[0] - 2 * 12 * 8 * 3 == paper[0] - 2 * 40 * 8 * 3  # iter_cold 12: a cheaper one
     with pytest.raises(ConfigError, match="pso.preset"):
         with_changes(default_im_tuning(pr, T_s), pso={"preset": "fast"})
     with pytest.raises(ConfigError, match="pso.iter_warm"):
         with_changes(default_im_tuning(pr, T_s), pso={"iter_warm": 0})
+    with pytest.raises(ConfigError, match="pso.iter_cold"):
+        with_changes(default_im_tuning(pr, T_s), pso={"iter_cold": 2.5})
 
 
 def test_realtime_estimator_defaults_to_the_worker_process(traj):
