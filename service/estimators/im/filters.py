@@ -319,7 +319,10 @@ class ImStfPso(ImStf):
     no GIL shared with the sample loop), the result applied at the first sample after it
     finishes; ``mode="thread"``: a worker thread (the numba round runs without the GIL), the result
     applied at the first sample after it finishes; a round due while the worker is still busy
-    is dropped and counted (``dropped_rounds``). run_batch always runs rounds inline, like sync.
+    waits for it (``round_waiting``) and starts on the newest window at the first sample the
+    worker is idle; a round still waiting when the next is due is dropped and counted
+    (``dropped_rounds``): the rounds keep their schedule, so rounds done against rounds due says
+    whether the worker keeps up. run_batch always runs rounds inline, like sync.
     ``tuning.pso.mode = "auto"`` (default): process when created for real time (``create``'s
     default), sync otherwise. ``set_tracking(False)`` stops the rounds (the parameters stay at
     their last tracked values); tracking is on after construction and kept over ``reset``.
@@ -340,9 +343,13 @@ class ImStfPso(ImStf):
         self._win = np.zeros_like(self.hist)
         self.skipped_rounds = 0
         self.rounds_due = 0  # rounds started or dropped (not the skipped ones)
+        # a due round that found the worker busy waits for it until the next round is due (then
+        # it is dropped): a round overrunning its period by a little is late, not lost
+        self._waiting = False
 
     def reset(self, x0=None) -> None:
         super().reset(x0)
+        self._waiting = False
         if self.tracker is not None:
             self.tracker.reset()
 
@@ -358,8 +365,13 @@ class ImStfPso(ImStf):
 
     @property
     def dropped_rounds(self) -> int:
-        """Thread mode: rounds due while the worker was still busy (snapshot dropped)."""
+        """Thread/process mode: due rounds the worker never started (still busy when the next was due)."""
         return self.tracker.dropped if self.tracker is not None else 0
+
+    @property
+    def round_waiting(self) -> bool:
+        """Thread/process mode: a due round is waiting for the worker to finish the last one."""
+        return self._waiting
 
     @property
     def mode(self) -> str:
@@ -399,22 +411,44 @@ class ImStfPso(ImStf):
         # exactly then the tracker must keep running (gating on VALID would lock it out)
         return self.st[K.ST_HEALTH] in (K.VALID, K.DEGRADED)
 
+    def _round_allowed(self) -> bool:
+        return self._filter_ok() and not (self.st[K.ST_SPEED_REF] == 2.0 and self.tuning.pso.estimate_ref == "hold")
+
     def _start_round(self, sync: bool) -> None:
         self._rounds_at = int(self.st[K.ST_HCNT])
-        if not self._filter_ok() or (self.st[K.ST_SPEED_REF] == 2.0 and self.tuning.pso.estimate_ref == "hold"):
+        if not self._round_allowed():
             self.skipped_rounds += 1
             return
         self.rounds_due += 1
-        anchor = np.array([self.p[P_RS], self.p[P_LS], self.p[P_J]])
-        disc = int(self.cfg[K.CF_DISC])
-        hcnt = int(self.st[K.ST_HCNT])
         if sync:
+            anchor, disc, hcnt = self._round_args()
             res = self.tracker.run_round(self._window(), self.p, anchor, disc, hcnt, self.mem)
             if res is not None:
                 self.tracker.last_fitness = res.fitness
                 self._adopt(res)
-        else:
-            self.tracker.submit(self._window(), self.p, anchor, disc, hcnt, self.mem)
+            return
+        if self._waiting:
+            self.tracker.dropped += 1  # the round still waiting for the worker: superseded by this one
+        self._waiting = True
+        self._submit_waiting()
+
+    def _round_args(self) -> tuple[np.ndarray, int, int]:
+        return (np.array([self.p[P_RS], self.p[P_LS], self.p[P_J]]), int(self.cfg[K.CF_DISC]),
+                int(self.st[K.ST_HCNT]))
+
+    def _submit_waiting(self) -> None:
+        """Hand the waiting round to the worker once it is idle, on the newest window."""
+        if self.tracker.busy:
+            return
+        self._waiting = False
+        # the reason to skip it came up while it waited, or a coast gap: the ring no longer holds
+        # one contiguous window
+        gap = int(self.st[K.ST_GAP_AT]) + self.tuning.pso.window > int(self.st[K.ST_HCNT])
+        if gap or not self._round_allowed():
+            self.tracker.dropped += 1
+            return
+        anchor, disc, hcnt = self._round_args()
+        self.tracker.submit(self._window(), self.p, anchor, disc, hcnt, self.mem)
 
     def _adopt(self, res) -> None:
         """Take up a round's parameters, and with them the state the filter would have now had
@@ -447,8 +481,8 @@ class ImStfPso(ImStf):
         """The tracker's counters: rounds due (started or dropped), done (finished in the worker:
         run or deferred), rounds run, rejected (R_s, L_s kept: no significant improvement
         on the newest samples), limited (trust region), deferred (too few samples since a change
-        point), changes (parameter changes detected), dropped (thread mode, worker busy), skipped
-        (filter not converged or no encoder reference), the speed reference in use, and the median
+        point), changes (parameter changes detected), dropped (the worker busy until the next round
+        was due), skipped (filter not converged or no encoder reference), the speed reference in use, and the median
         CPU time of a round in the worker after the first (cold) one (ms; None in sync mode)."""
         st = self.tracker.status()
         st["rounds_skipped"] = self.skipped_rounds
@@ -467,6 +501,8 @@ class ImStfPso(ImStf):
             res = tr.poll()
             if res is not None and self._tracking_on:
                 self._adopt(res)
+            if self._waiting:
+                self._submit_waiting()
         if self._round_due():
             self._start_round(sync=tr.mode == "sync")
 

@@ -12,6 +12,7 @@ import pytest
 
 from fluxtrack.core.signals import SampleBatch, Sample, SpeedReference
 from fluxtrack.estimators.base import create, names
+from fluxtrack.estimators.im import kernels as K
 from fluxtrack.estimators.im.filters import ImStfPso
 from fluxtrack.estimators.im.tuning import default_im_tuning, with_changes
 from fluxtrack.core.errors import ConfigError
@@ -101,9 +102,64 @@ def test_create_chooses_process_for_real_time_and_sync_offline(traj):
         with_changes(default_im_tuning(pr, T_s), pso={"mode": "fast"})
 
 
+def test_a_round_due_while_the_worker_is_busy_waits_for_it_until_the_next_is_due(traj):
+    """Rounds keep their schedule: a round due while the worker is busy waits, starts at the first
+    sample the worker is idle (on the newest window), and is dropped only when the next round
+    comes due first. The worker is held at a gate, so nothing here depends on how fast it is."""
+    import threading
+
+    pr, T_s = traj.scenario.params, traj.T_s
+    tun = with_changes(default_im_tuning(pr, T_s), pso={"mode": "thread", "n_particles": 10, "iter_max": 10})
+    f = create("stf-pso", dataclasses.replace(pr, R_s=1.25 * pr.R_s), T_s, tun)
+    gate = threading.Event()
+    run_round = f.tracker.run_round
+    started: list[int] = []
+
+    def gated(*a, **kw):
+        gate.wait(60.0)
+        started.append(int(a[4]))  # hcnt: the window the round was handed
+        return run_round(*a, **kw)
+
+    f.tracker.run_round = gated
+    try:
+        k0 = int(0.9 / T_s)
+        f.set_tracking(False)
+        f.run_batch(_batch(traj, slice(0, k0)))
+        f.set_tracking(True)
+        period = f.tuning.pso.period
+        k = k0
+        while f.rounds_due < 1:
+            f.step(_S(traj, k))
+            k += 1
+        assert f.tracker.busy and not f.round_waiting
+        for _ in range(period):  # the second round comes due: it waits
+            f.step(_S(traj, k))
+            k += 1
+        assert f.rounds_due == 2 and f.round_waiting and f.dropped_rounds == 0
+        for _ in range(period):  # the third: the second, still waiting, is dropped
+            f.step(_S(traj, k))
+            k += 1
+        assert f.rounds_due == 3 and f.round_waiting and f.dropped_rounds == 1
+        gate.set()
+        assert f.tracker.wait_idle(60.0)
+        f.step(_S(traj, k))  # the worker is idle: the waiting round starts now, on this window
+        hcnt_now = int(f.st[K.ST_HCNT])
+        k += 1
+        assert not f.round_waiting
+        assert f.tracker.wait_idle(60.0)
+        f.step(_S(traj, k))
+        assert f.tracker.swarm.rounds == 2 and f.dropped_rounds == 1 and f.rounds_due == 3
+        assert started[-1] == hcnt_now  # the newest window, not the one of its due sample
+        assert f.tracker_status["rounds_done"] + f.tracker_status["rounds_dropped"] == f.tracker_status["rounds_due"]
+    finally:
+        gate.set()
+        f.close()
+
+
 def test_thread_mode_drops_and_counts_rounds_it_cannot_keep_up_with(traj):
-    """The paper's swarm (50 x 200, ~0.2 s a round) fed at full speed: one round in flight, the
-    rounds due meanwhile dropped and counted; the result is taken up once it is there."""
+    """The paper's swarm (50 x 200, ~0.2 s a round) fed at full speed: one round in flight, one
+    waiting for it, the rounds due meanwhile dropped and counted; the result is taken up once it
+    is there."""
     pr, T_s = traj.scenario.params, traj.T_s
     # R_s 25 % off: the rounds have something to correct (a right R_s is kept: no significant gain)
     tun = with_changes(default_im_tuning(pr, T_s), pso={"mode": "thread"})
@@ -120,7 +176,7 @@ def test_thread_mode_drops_and_counts_rounds_it_cannot_keep_up_with(traj):
         due = n // period
         busy = f.tracker.busy
         assert f.dropped_rounds == f.tracker.dropped >= 1
-        assert f.tracker.swarm.rounds + f.dropped_rounds + int(busy) == due
+        assert f.tracker.swarm.rounds + f.dropped_rounds + int(busy) + int(f.round_waiting) == due
         assert f.tracker.wait_idle(60.0)
         # a round's candidate is taken up after the next round has judged it on new samples
         before = (f.p[0], f.p[1], f.p[2])
