@@ -272,14 +272,16 @@ def _euler(ia, ib, pa, pb, w, ua, ub, T, xi, etr, eta, lmtr, itr, isl):
  Z_VIA, Z_VIB, Z_VPA, Z_VPB,  # sensitivity to V_dt
  Z_S, Z_EI, Z_B0, Z_B1, Z_B2, Z_A00, Z_A02, Z_A12, Z_A22, Z_SRR, Z_SRK) = range(30)
 N_Z = 30
+ZW = 64  # particles per chunk: the scratch's row length, a compile-time constant (the compiler
+# then proves the rows apart and vectorises the particle loop)
 
 
 @njit(cache=True, nogil=True, inline="always", fastmath={'contract'})
 def _advance(z, s, heun, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, kt):
     """Particle s of ``fit_batch`` one sample on: its model, sensitivities and sums (z rows Z_*)."""
-    xi, etr, eta, lmtr, itr, isl = z[Z_XI, s], z[Z_ETR, s], z[Z_ETA, s], z[Z_LMTR, s], z[Z_ITR, s], z[Z_ISL, s]
-    ia, ib, pa, pb = z[Z_IA, s], z[Z_IB, s], z[Z_PA, s], z[Z_PB, s]
-    S = z[Z_S, s] + kt * (pa * ib - pb * ia) - bw  # torque integral (M.torque)
+    xi, etr, eta, lmtr, itr, isl = z[Z_XI * ZW + s], z[Z_ETR * ZW + s], z[Z_ETA * ZW + s], z[Z_LMTR * ZW + s], z[Z_ITR * ZW + s], z[Z_ISL * ZW + s]
+    ia, ib, pa, pb = z[Z_IA * ZW + s], z[Z_IB * ZW + s], z[Z_PA * ZW + s], z[Z_PB * ZW + s]
+    S = z[Z_S * ZW + s] + kt * (pa * ib - pb * ia) - bw  # torque integral (M.torque)
     d0, d1, d2, d3 = M.electrical(ia, ib, pa, pb, w, ua, ub, xi, etr, eta, lmtr, itr, isl)
     if heun:
         e0, e1, e2, e3 = M.electrical(ia + T * d0, ib + T * d1, pa + T * d2, pb + T * d3, w, ua, ub,
@@ -293,68 +295,47 @@ def _advance(z, s, heun, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, kt):
         ib += T * d1
         pa += T * d2
         pb += T * d3
-    z[Z_IA, s], z[Z_IB, s], z[Z_PA, s], z[Z_PB, s] = ia, ib, pa, pb
-    z[Z_S, s] = S
+    z[Z_IA * ZW + s], z[Z_IB * ZW + s], z[Z_PA * ZW + s], z[Z_PB * ZW + s] = ia, ib, pa, pb
+    z[Z_S * ZW + s] = S
     ea = ma - ia
     eb = mb - ib
-    z[Z_EI, s] += ea * ea + eb * eb
-    xa, xb, xc, xd = _euler(z[Z_XIA, s], z[Z_XIB, s], z[Z_XPA, s], z[Z_XPB, s], w, 0.0, 0.0, T,
+    z[Z_EI * ZW + s] += ea * ea + eb * eb
+    xa, xb, xc, xd = _euler(z[Z_XIA * ZW + s], z[Z_XIB * ZW + s], z[Z_XPA * ZW + s], z[Z_XPB * ZW + s], w, 0.0, 0.0, T,
                             xi, etr, eta, lmtr, itr, isl)
-    va, vb, vc, vd = _euler(z[Z_VIA, s], z[Z_VIB, s], z[Z_VPA, s], z[Z_VPB, s], w, -sa, -sb, T,
+    va, vb, vc, vd = _euler(z[Z_VIA * ZW + s], z[Z_VIB * ZW + s], z[Z_VPA * ZW + s], z[Z_VPB * ZW + s], w, -sa, -sb, T,
                             xi, etr, eta, lmtr, itr, isl)
-    z[Z_XIA, s], z[Z_XIB, s], z[Z_XPA, s], z[Z_XPB, s] = xa, xb, xc, xd
-    z[Z_VIA, s], z[Z_VIB, s], z[Z_VPA, s], z[Z_VPB, s] = va, vb, vc, vd
+    z[Z_XIA * ZW + s], z[Z_XIB * ZW + s], z[Z_XPA * ZW + s], z[Z_XPB * ZW + s] = xa, xb, xc, xd
+    z[Z_VIA * ZW + s], z[Z_VIB * ZW + s], z[Z_VPA * ZW + s], z[Z_VPB * ZW + s] = va, vb, vc, vd
     # the psi_b(0) column is (-xb, xa): orthogonal to (xa, xb), of the same norm
-    z[Z_B0, s] += xa * ea + xb * eb
-    z[Z_B1, s] += xa * eb - xb * ea
-    z[Z_A00, s] += xa * xa + xb * xb
-    z[Z_B2, s] += va * ea + vb * eb
-    z[Z_A22, s] += va * va + vb * vb
-    z[Z_A02, s] += xa * va + xb * vb
-    z[Z_A12, s] += xa * vb - xb * va
-    r = wr - z[Z_G, s] * S
-    z[Z_SRR, s] += r * r
-    z[Z_SRK, s] += r * k
+    z[Z_B0 * ZW + s] += xa * ea + xb * eb
+    z[Z_B1 * ZW + s] += xa * eb - xb * ea
+    z[Z_A00 * ZW + s] += xa * xa + xb * xb
+    z[Z_B2 * ZW + s] += va * ea + vb * eb
+    z[Z_A22 * ZW + s] += va * va + vb * vb
+    z[Z_A02 * ZW + s] += xa * va + xb * vb
+    z[Z_A12 * ZW + s] += xa * vb - xb * va
+    r = wr - z[Z_G * ZW + s] * S
+    z[Z_SRR * ZW + s] += r * r
+    z[Z_SRK * ZW + s] += r * k
 
 
 @njit(cache=True, nogil=True, fastmath={'contract'})
-def fit_batch(th: np.ndarray, m: int, pfix: np.ndarray, win: np.ndarray, n: int, cfg: np.ndarray,
+def _fit_chunk(th: np.ndarray, c0: int, m: int, pfix: np.ndarray, win: np.ndarray, n: int, cfg: np.ndarray,
               anchor: np.ndarray, nom: np.ndarray, f_out: np.ndarray, v_out: np.ndarray, z: np.ndarray) -> None:
-    """(fitness, V_dt) of the first m rows of th ((R_s, L_s, J) each) on the window rows win[0:n]
-    (im_kernels.H_* columns: u_a u_b i_a i_b w_ref x0..x5) into f_out[:m], v_out[:m]; z: scratch
-    (N_Z x >= m). Allocation-free. The particles advance together sample by sample (the window's
-    reads and the dead-time shape once per sample, the particle loop vectorised).
-
-    With the speed sequence given, the electrical model is linear in (i, psi) and in its voltage,
-    so two corrections are fitted in closed form beside the simulation: with cfg[C_PSI0] the
-    window's initial rotor flux d (the simulated current is i_hat(k) + G(k) d, G(k) = d i_hat(k) /
-    d psi_r_ab(0) propagated beside the model), with cfg[C_VDT] the inverter's voltage error V_dt
-    (the machine sees u - V_dt s(i), s = ``model.dead_time_shape`` of the filter's current, so
-    i_hat(k) + g(k) V_dt with g = d i_hat / d V_dt); forward Euler for the sensitivities (they
-    need no second-order accuracy). The model commutes with a quarter turn of the stator frame
-    (an isotropic machine), so the sensitivity to psi_b(0) is that to psi_a(0) turned by 90
-    degrees: G's columns are orthogonal and of equal norm, and only one is propagated. The best
-    corrections leave the residual sum |e|^2 - b^T A^-1 b, A = sum G^T G, b = sum G^T e over the
-    stacked columns. V_dt is NaN where it is not fitted or the window does not tell it apart from
-    the flux correction (A singular). V_dt carries a ridge lam (V_dt - V_now)^2 (cfg[C_VLAM] =
-    s_i^2 / vdt_prior^2, V_now the filter's): it is the inverter's and drifts slowly, so where a
-    window cannot tell it from R_s (near-DC currents, low speed), a change of the currents is
-    R_s's (measured without: a 20 % R_s jump at 2 rad/s was half taken for a voltage error, the
-    speed error after it 1.7x). Profiling V_dt out keeps R_s from absorbing it (measured before:
-    R_s 1.2x with a 3 V dead time, and a sensorless reversal that diverged at the zero crossing)."""
+    """``fit_batch`` for the particles c0 .. c0 + m - 1 (m <= ZW)."""
     L_r, L_m, n_p, B, T = pfix[P_LR], pfix[P_LM], pfix[P_NP], pfix[P_B], pfix[P_TS]
     R_r, i_band = pfix[P_RR], pfix[P_IBAND]
     heun = cfg[C_DISC] != 0.0
     h = 0.5 * T
     kt = 1.5 * n_p * L_m / L_r
     for s in range(m):
-        xi, etr, eta, lmtr, itr, isl, _, _, _ = M.coefficients(th[s, 0], th[s, 1], R_r, L_r, L_m, n_p, th[s, 2], B)
-        z[Z_XI, s], z[Z_ETR, s], z[Z_ETA, s], z[Z_LMTR, s], z[Z_ITR, s], z[Z_ISL, s] = xi, etr, eta, lmtr, itr, isl
-        z[Z_G, s] = T * n_p / th[s, 2]
-        z[Z_IA, s], z[Z_IB, s], z[Z_PA, s], z[Z_PB, s] = win[0, 5], win[0, 6], win[0, 7], win[0, 8]
-        z[Z_XIA, s], z[Z_XIB, s], z[Z_XPA, s], z[Z_XPB, s] = 0.0, 0.0, 1.0, 0.0
+        xi, etr, eta, lmtr, itr, isl, _, _, _ = M.coefficients(th[c0 + s, 0], th[c0 + s, 1], R_r, L_r, L_m, n_p, th[c0 + s, 2], B)
+        z[Z_XI * ZW + s], z[Z_ETR * ZW + s], z[Z_ETA * ZW + s], z[Z_LMTR * ZW + s], z[Z_ITR * ZW + s], z[Z_ISL * ZW + s] = xi, etr, eta, lmtr, itr, isl
+        z[Z_G * ZW + s] = T * n_p / th[c0 + s, 2]
+        z[Z_IA * ZW + s], z[Z_IB * ZW + s], z[Z_PA * ZW + s], z[Z_PB * ZW + s] = win[0, 5], win[0, 6], win[0, 7], win[0, 8]
+        z[Z_XIA * ZW + s], z[Z_XIB * ZW + s], z[Z_XPA * ZW + s], z[Z_XPB * ZW + s] = 0.0, 0.0, 1.0, 0.0
         for j in range(Z_VIA, N_Z):
-            z[j, s] = 0.0
+            z[j * ZW + s] = 0.0
     w0 = win[0, 4]
     for k in range(1, n):
         w = win[k - 1, 4]
@@ -379,11 +360,11 @@ def fit_batch(th: np.ndarray, m: int, pfix: np.ndarray, win: np.ndarray, n: int,
     v0 = pfix[P_VDT]
     ps = cfg[C_PRIOR]
     for s in range(m):
-        e_i = z[Z_EI, s]
-        srk = z[Z_SRK, s]
-        e_w = z[Z_SRR, s] - srk * srk / skk if skk > 0.0 else z[Z_SRR, s]
-        b0, b1, b2 = z[Z_B0, s], z[Z_B1, s], z[Z_B2, s]
-        a00, a02, a12, a22 = z[Z_A00, s], z[Z_A02, s], z[Z_A12, s], z[Z_A22, s]
+        e_i = z[Z_EI * ZW + s]
+        srk = z[Z_SRK * ZW + s]
+        e_w = z[Z_SRR * ZW + s] - srk * srk / skk if skk > 0.0 else z[Z_SRR * ZW + s]
+        b0, b1, b2 = z[Z_B0 * ZW + s], z[Z_B1 * ZW + s], z[Z_B2 * ZW + s]
+        a00, a02, a12, a22 = z[Z_A00 * ZW + s], z[Z_A02 * ZW + s], z[Z_A12 * ZW + s], z[Z_A22 * ZW + s]
         v_dt = math.nan
         solved = False
         if fit_v:
@@ -407,16 +388,45 @@ def fit_batch(th: np.ndarray, m: int, pfix: np.ndarray, win: np.ndarray, n: int,
             # least-squares initial-flux correction: the residual left after the best psi_r(0)
             e_i -= (b0 * b0 + b1 * b1) / a00
         if not math.isfinite(e_i) or not math.isfinite(e_w):
-            f_out[s] = 1e300
-            v_out[s] = math.nan
+            f_out[c0 + s] = 1e300
+            v_out[c0 + s] = math.nan
             continue
         f = e_i / cfg[C_IS2] + cfg[C_GAMMA] * e_w / cfg[C_WS2]
         if ps > 0.0:
             for j in range(3):
-                d = (th[s, j] - anchor[j]) / (ps * nom[j])
+                d = (th[c0 + s, j] - anchor[j]) / (ps * nom[j])
                 f += d * d
-        f_out[s] = f
-        v_out[s] = v_dt
+        f_out[c0 + s] = f
+        v_out[c0 + s] = v_dt
+
+
+@njit(cache=True, nogil=True)
+def fit_batch(th: np.ndarray, m: int, pfix: np.ndarray, win: np.ndarray, n: int, cfg: np.ndarray,
+              anchor: np.ndarray, nom: np.ndarray, f_out: np.ndarray, v_out: np.ndarray, z: np.ndarray) -> None:
+    """(fitness, V_dt) of the first m rows of th ((R_s, L_s, J) each) on the window rows win[0:n]
+    (im_kernels.H_* columns: u_a u_b i_a i_b w_ref x0..x5) into f_out[:m], v_out[:m]; z: scratch
+    (N_Z * ZW). Allocation-free. The particles advance together sample by sample (the window's
+    reads and the dead-time shape once per sample, the particle loop vectorised).
+
+    With the speed sequence given, the electrical model is linear in (i, psi) and in its voltage,
+    so two corrections are fitted in closed form beside the simulation: with cfg[C_PSI0] the
+    window's initial rotor flux d (the simulated current is i_hat(k) + G(k) d, G(k) = d i_hat(k) /
+    d psi_r_ab(0) propagated beside the model), with cfg[C_VDT] the inverter's voltage error V_dt
+    (the machine sees u - V_dt s(i), s = ``model.dead_time_shape`` of the filter's current, so
+    i_hat(k) + g(k) V_dt with g = d i_hat / d V_dt); forward Euler for the sensitivities (they
+    need no second-order accuracy). The model commutes with a quarter turn of the stator frame
+    (an isotropic machine), so the sensitivity to psi_b(0) is that to psi_a(0) turned by 90
+    degrees: G's columns are orthogonal and of equal norm, and only one is propagated. The best
+    corrections leave the residual sum |e|^2 - b^T A^-1 b, A = sum G^T G, b = sum G^T e over the
+    stacked columns. V_dt is NaN where it is not fitted or the window does not tell it apart from
+    the flux correction (A singular). V_dt carries a ridge lam (V_dt - V_now)^2 (cfg[C_VLAM] =
+    s_i^2 / vdt_prior^2, V_now the filter's): it is the inverter's and drifts slowly, so where a
+    window cannot tell it from R_s (near-DC currents, low speed), a change of the currents is
+    R_s's (measured without: a 20 % R_s jump at 2 rad/s was half taken for a voltage error, the
+    speed error after it 1.7x). Profiling V_dt out keeps R_s from absorbing it (measured before:
+    R_s 1.2x with a 3 V dead time, and a sensorless reversal that diverged at the zero crossing)."""
+    for c0 in range(0, m, ZW):
+        _fit_chunk(th, c0, min(ZW, m - c0), pfix, win, n, cfg, anchor, nom, f_out, v_out, z)
 
 
 @njit(cache=True, nogil=True)
@@ -426,7 +436,7 @@ def _fit(th0, th1, th2, pfix, win, n, cfg, anchor, nom):
     th[0, 0], th[0, 1], th[0, 2] = th0, th1, th2
     f = np.empty(1)
     v = np.empty(1)
-    fit_batch(th, 1, pfix, win, n, cfg, anchor, nom, f, v, np.empty((N_Z, 1)))
+    fit_batch(th, 1, pfix, win, n, cfg, anchor, nom, f, v, np.empty(N_Z * ZW))
     return f[0], v[0]
 
 
@@ -449,11 +459,12 @@ def fitted_vdt(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.nda
 def _pso_round_impl(pos, vel, pbest, pbest_f, gbest, fbuf, vbuf, zc, r1, r2, lo, hi, vmax, cfg, pfix, win, n,
                     anchor, nom):
     """Re-evaluate the personal bests on the window, then r1.shape[0] iterations; the global best's
-    fitness. The particles are evaluated in zc.shape[0] chunks of zc.shape[2] (``fit_batch``; one
+    fitness. The particles are evaluated in zc.shape[0] equal chunks (``fit_batch``, a scratch row each; one
     chunk serially, one per thread with prange)."""
     S = pos.shape[0]
     iters = r1.shape[0]
-    nc, _, cs = zc.shape
+    nc = zc.shape[0]
+    cs = (S + nc - 1) // nc
     # re-evaluate the remembered bests on the new window (dynamic optimisation)
     for c in prange(nc):
         c0 = c * cs
@@ -530,7 +541,7 @@ class Swarm:
         self.vbuf = np.empty(S)
         # fitness scratch per chunk of particles: one chunk serially, one per numba thread with prange
         nc = max(1, min(S, numba.get_num_threads())) if s.parallel else 1
-        self.zc = np.empty((nc, N_Z, -(-S // nc)))
+        self.zc = np.empty((nc, N_Z * ZW))
         self.r1 = np.empty((s.iter_max, S, 3))
         self.r2 = np.empty((s.iter_max, S, 3))
         self.cfg = np.zeros(N_C)

@@ -115,7 +115,7 @@ def test_batch_fitness_equals_each_particle_alone_and_profiles_out_either_flux_a
     whatever the others are. The flux correction propagates one sensitivity and turns it by 90
     degrees for the other axis (the model is isotropic): a start flux off along beta only is
     profiled out as well as one along alpha (a wrong second column would leave it in)."""
-    from fluxtrack.estimators.im.pso import C_DISC, N_Z, fit_batch, fitness, fitted_vdt
+    from fluxtrack.estimators.im.pso import C_DISC, N_Z, ZW, fit_batch, fitness, fitted_vdt
 
     pr = traj.scenario.params
     win, p = pso_window(traj, int(2.7 / traj.T_s), 1000)
@@ -123,14 +123,15 @@ def test_batch_fitness_equals_each_particle_alone_and_profiles_out_either_flux_a
     sw = Swarm(_settings(traj))
     sw.cfg[C_DISC] = 1.0
     rng = np.random.default_rng(4)
-    th = np.array(sw.lo) + (np.array(sw.hi) - np.array(sw.lo)) * rng.random((23, 3))
+    m = ZW + 9  # more particles than one chunk of the scratch holds
+    th = np.array(sw.lo) + (np.array(sw.hi) - np.array(sw.lo)) * rng.random((m, 3))
     anchor = np.array([pr.R_s, pr.L_s, pr.J])
-    f, v = np.empty(23), np.empty(23)
-    fit_batch(th, 23, p, win, win.shape[0], sw.cfg, anchor, sw.nom, f, v, np.empty((N_Z, 23)))
-    for j in (0, 7, 22):
+    f, v = np.empty(m), np.empty(m)
+    fit_batch(th, m, p, win, win.shape[0], sw.cfg, anchor, sw.nom, f, v, np.empty(N_Z * ZW))
+    for j in (0, 7, ZW - 1, ZW, m - 1):
         assert f[j] == pytest.approx(fitness(th[j, 0], th[j, 1], th[j, 2], p, win, win.shape[0], sw.cfg, anchor, sw.nom), rel=1e-12)
         assert v[j] == pytest.approx(fitted_vdt(th[j, 0], th[j, 1], th[j, 2], p, win, win.shape[0], sw.cfg, anchor, sw.nom), rel=1e-9)
-    assert len(set(np.round(f, 6))) == 23  # different particles, different fitness
+    assert len(set(np.round(f, 6))) == m  # different particles, different fitness
     th0 = np.array([traj.R_s[-1], pr.L_s, traj.J[-1]])
     base = fitness(th0[0], th0[1], th0[2], p, win, win.shape[0], sw.cfg, th0, sw.nom)
     for col in (7, 8):
@@ -212,3 +213,18 @@ def test_thread_mode_runs_beside_the_filter(traj):
         assert abs(e.R_s / pr.R_s - 1.0) <= 0.12
     finally:
         f.close()
+
+
+def test_the_parallel_round_equals_the_serial_one(traj, pso_window):
+    """``parallel = true`` splits the swarm into one chunk per numba thread (prange); the best
+    update after each iteration is synchronous, so the rounds are the same, number for number."""
+    pr = traj.scenario.params
+    win, p = pso_window(traj, int(2.7 / traj.T_s), 1000)
+    anchor = np.array([pr.R_s, pr.L_s, pr.J])
+    out = {}
+    for par in (False, True):
+        sw = Swarm(_settings(traj, n_particles=13, iter_max=8, iter_cold=8, iter_warm=3, parallel=par))
+        out[par] = [sw.round(win, p, anchor, 1) for _ in range(3)]
+    for (ta, fa), (tb, fb) in zip(out[False], out[True]):
+        assert np.array_equal(ta, tb) and fa == fb
+    assert not np.array_equal(out[False][0][0], out[False][2][0]) or out[False][0][1] != out[False][2][1]
