@@ -147,11 +147,11 @@ def test_an_algorithm_for_another_machine_in_the_file_itself_is_an_error():
     a machine from --params replaces the file's algorithm, see test_service_loop)."""
     data = _default()
     data["drive"][0]["machine"] = PMSM
-    with pytest.raises(ConfigError, match=r"t\.toml: drive\[0\]\.algorithm 'stf' is not for pmsm machines "
+    with pytest.raises(ConfigError, match=r"t\.toml: drive\[0\]\.algorithm 'stf-pso' is not for pmsm machines "
                                           r"\(choose from pmsm-ekf, pmsm-ekf-mech\)"):
         _cfg(data)
     del data["drive"][0]["algorithm"]
     assert _cfg(data).drives[0].algorithm is None and _cfg(data).warnings == ()  # the machine's default
     # --params of the same type keeps the file's algorithm, without a warning
     cfg = load_config(params=IM)
-    assert cfg.drives[0].algorithm == "stf" and cfg.warnings == ()
+    assert cfg.drives[0].algorithm == "stf-pso" and cfg.warnings == ()

@@ -129,7 +129,7 @@ def test_wrong_pole_pairs_detected_reset_fallback_never_valid_after(kit, serve_v
     s = serve_virtual(cfg)
     d = s.drive(0)
     mon = d.health
-    assert mon is not None and d.algorithm == "stf"
+    assert mon is not None and d.algorithm == "stf-pso"  # the shipped config's
     tol = mon.speed_tol
     s.send(_frames(im_trajectory, N, fd))
     s.drain()
@@ -163,20 +163,22 @@ def test_wrong_pole_pairs_detected_reset_fallback_never_valid_after(kit, serve_v
         wrong = [k for k, (_, w) in enumerate(per_sample) if w is not None and abs(w - w_true[k]) > tol]
     assert wrong and len(wrong) <= bound, (len(wrong), bound)
 
-    # the policy: reset (degraded), then the fallback stf -> ekf, then fault on ekf
+    # the policy: reset (degraded), then the fallback (the shipped stf-pso -> stf), then fault there
     mon = d.health
-    assert mon.resets >= 1 and mon.fallbacks == 1 and d.algorithm == "ekf" == mon.algorithm
+    fb = hs.fallback["stf-pso"]
+    assert fb == "stf"
+    assert mon.resets >= 1 and mon.fallbacks == 1 and d.algorithm == fb == mon.algorithm
     assert mon.state.name in ("FALLBACK", "FAULT") and mon.speed_mismatch >= 2
     assert d.sup.commands == 0  # health's switch is not an operator command
     st = d.status(0.0)
     h = st.extra["health"]
-    assert h["health"] == mon.state.name.lower() and "encoder" in h["reason"] and h["algorithm"] == "ekf"
-    assert h["fallbacks"] == 1 and h["resets"] == mon.resets and st.algorithm == "ekf"
+    assert h["health"] == mon.state.name.lower() and "encoder" in h["reason"] and h["algorithm"] == fb
+    assert h["fallbacks"] == 1 and h["resets"] == mon.resets and st.algorithm == fb
     assert st.state in ("degraded", "fault")
     state, algo = _last_status(kit, s)  # EST_STATUS on the bus says so too
-    assert state >= EstimatorState.DEGRADED and algo == ALGORITHM_IDS["ekf"]
+    assert state >= EstimatorState.DEGRADED and algo == ALGORITHM_IDS[fb]
     events = _log_events(log, "health")
-    assert any("action=reset" in e for e in events) and any("action=fallback" in e and "to=ekf" in e for e in events)
+    assert any("action=reset" in e for e in events) and any("action=fallback" in e and f"to={fb}" in e for e in events)
 
     # an operator's reset (EST_COMMAND) restarts the monitor cleanly, on the running algorithm
     from fluxtrack.dbc.codec import Codec
@@ -185,11 +187,11 @@ def test_wrong_pole_pairs_detected_reset_fallback_never_valid_after(kit, serve_v
     s.send([(cmd.frame_id, cmd.encode(0, 1, 0))])
     assert kit.wait_for(lambda: d.health is not mon and d.sup.commands == 1)
     assert d.health.state.name == "OK" and d.health.alarms == d.health.resets == 0
-    assert d.health.algorithm == "ekf" and d.sup.commands == 1
+    assert d.health.algorithm == fb and d.sup.commands == 1
     # and an operator's switch likewise, for the new algorithm
-    s.send([(cmd.frame_id, cmd.encode(ALGORITHM_IDS["stf"], 0, 0))])
-    assert kit.wait_for(lambda: d.health.algorithm == "stf")  # the loop thread switches, then restarts
-    assert d.algorithm == "stf" and d.health.state.name == "OK" and d.health.fallbacks == 0
+    s.send([(cmd.frame_id, cmd.encode(ALGORITHM_IDS["ekf"], 0, 0))])
+    assert kit.wait_for(lambda: d.health.algorithm == "ekf")  # the loop thread switches, then restarts
+    assert d.algorithm == "ekf" and d.health.state.name == "OK" and d.health.fallbacks == 0
 
 
 def test_pmsm_wrong_flux_seen_in_the_nis_no_fallback_ends_in_fault(kit, serve_virtual, pmsm_trajectory):
@@ -220,7 +222,7 @@ def test_pmsm_wrong_flux_seen_in_the_nis_no_fallback_ends_in_fault(kit, serve_vi
 @pytest.mark.parametrize("machine", ["im", "pmsm"])
 def test_healthy_drive_raises_no_alarm(kit, serve_virtual, im_trajectory, pmsm_trajectory, machine):
     if machine == "im":
-        cfg, tr, algo = _config(), im_trajectory, "stf"
+        cfg, tr, algo = _config(), im_trajectory, "stf-pso"  # the shipped config's
     else:
         cfg = _config(machine_file="pmsm-paper", algorithm="pmsm-ekf")
         tr, algo = pmsm_trajectory, "pmsm-ekf"
@@ -261,7 +263,7 @@ def test_health_disabled_is_the_old_behaviour(kit, serve_virtual, im_trajectory)
     states = [st for st, _ in per_sample]
     first_valid = states.index(EstimatorState.VALID)
     # nothing withheld, nothing switched: the wrong speed goes out as valid (what health prevents)
-    assert all(st == EstimatorState.VALID for st in states[first_valid:]) and d.algorithm == "stf"
+    assert all(st == EstimatorState.VALID for st in states[first_valid:]) and d.algorithm == "stf-pso"
     w_true = im_trajectory.w_M
     wrong = [k for k, (_, w) in enumerate(per_sample) if w is not None and abs(w - w_true[k]) > 7.5]
     assert len(wrong) > 1000

@@ -75,7 +75,7 @@ def test_serve_records_frames_and_estimates_in_mcap(kit, im_trajectory, tmp_path
     assert lts == sorted(lts)
     status = [m for tp, _, _, _, m in msgs if tp == "/fluxtrack/0/status"]
     params = [m for tp, _, _, _, m in msgs if tp == "/fluxtrack/0/params"]
-    assert status and status[-1]["algorithm"] == "stf" and params and params[-1]["R_s"] == pytest.approx(1.54)
+    assert status and status[-1]["algorithm"] == "stf-pso" and params and params[-1]["R_s"] == pytest.approx(1.54)
 
 
 def test_serve_records_mf4_that_replays_through_python_can(kit, im_trajectory, tmp_path):

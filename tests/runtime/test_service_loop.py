@@ -157,7 +157,7 @@ def test_commands_can_be_switched_off(kit, serve_virtual):
     cmd = Codec.load(0).encoder("EST_COMMAND")
     s.send([(cmd.frame_id, cmd.encode(1, 1, 0))])
     assert kit.wait_for(lambda: s.svc.service_counters["ignored"] == 1)
-    assert s.drive(0).algorithm == "stf" and s.drive(0).sup.commands == 0
+    assert s.drive(0).algorithm == "stf-pso" and s.drive(0).sup.commands == 0  # the shipped config's
 
 
 @pytest.mark.parametrize("line, bad_line, message", [
@@ -462,7 +462,7 @@ def test_params_of_another_machine_type_replaces_the_config_algorithm(kit, serve
 
     cfg = load_config(params=str(kit.ROOT / "sim_ecu/machines/pmsm-paper.toml"))
     assert cfg.drives[0].algorithm == "pmsm-ekf"
-    assert len(cfg.warnings) == 1 and "'stf' does not fit the pmsm machine" in cfg.warnings[0]
+    assert len(cfg.warnings) == 1 and "'stf-pso' does not fit the pmsm machine" in cfg.warnings[0]
     cfg = replace(cfg, supervision=replace(cfg.supervision, fault_cycles=10**6))  # a stalled test host is no fault
     s = serve_virtual(cfg)
     n = 4000
@@ -493,7 +493,7 @@ def test_serve_cli_with_pmsm_params_and_the_shipped_config(kit, tmp_path, capsys
     warnings = [ln for ln in err if "config_warning" in ln]
     assert len(warnings) == (1 if warned else 0), err
     if warned:
-        assert "'stf' does not fit the pmsm machine of --params: using 'pmsm-ekf'" in warnings[0]
+        assert "'stf-pso' does not fit the pmsm machine of --params: using 'pmsm-ekf'" in warnings[0]
     if rc == 0:
         assert json.loads(summary.read_text())["drives"]["0"]["algorithm"] == algorithm
     else:

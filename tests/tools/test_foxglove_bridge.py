@@ -169,10 +169,10 @@ def test_foxglove_client_sees_the_zenoh_estimates_and_est_state(kit, im_trajecto
     w_true = {e.seq: e for e in coll.estimates}
     assert all(w_true[m["seq"]].w_M == m["w_M"] for _, m in fox)  # and the service's own floats
     params = [m for _, m in got["/fluxtrack/0/params"]]
-    assert params[-1]["R_s"] == pytest.approx(d.settings.spec.params.R_s)  # stf: the machine's own R_s
+    assert params[-1]["R_s"] == pytest.approx(d.settings.spec.params.R_s)  # no encoder frames: the rounds held, the machine's own R_s
     status = [m for _, m in got["/fluxtrack/0/status"]]
     assert status[-1] == {"v": 1, "drive": 0, "state": "down", "alive": False}
-    assert all(s["alive"] is True for s in status[:-1]) and status[0]["algorithm"] == "stf"
+    assert all(s["alive"] is True for s in status[:-1]) and status[0]["algorithm"] == "stf-pso"
     assert counters["drives"]["0"]["received"] == n_pub and counters["drives"]["0"]["alive"] is False
     # --mcap: the SDK's writer recorded what was served, message by message (read with the mcap reader)
     from fluxtrack.tools.mcap_io import read_messages

@@ -292,7 +292,7 @@ def test_cli_config_with_pmsm_params_replaces_its_algorithm_with_one_warning(pms
     assert main([*argv, "--out", str(tmp_path / "e.csv")]) == 0
     cap = capsys.readouterr()
     warn = [ln for ln in cap.err.splitlines() if "warning" in ln]
-    assert len(warn) == 1 and "'stf' does not fit the pmsm machine of --params: using 'pmsm-ekf'" in warn[0]
+    assert len(warn) == 1 and "'stf-pso' does not fit the pmsm machine of --params: using 'pmsm-ekf'" in warn[0]
     assert "pmsm-ekf" in cap.out
     est = samples_io.read_estimates_csv(tmp_path / "e.csv")
     assert np.max(np.abs(est["w_M_hat"] - r.est.w_M)) < 1e-9  # the PMSM EKF's own estimates
