@@ -101,6 +101,11 @@ class Estimator(ABC):
     def close(self) -> None:
         """Release workers (the PSO tracker); a no-op for most estimators."""
 
+    def wait_ready(self, timeout: float = 30.0) -> bool:
+        """Wait (bounded, s) until the estimator's workers can take their first job (stf-pso: its
+        worker process started and its kernels loaded); True at once for most estimators."""
+        return True
+
     @property
     def tracking(self) -> bool:
         """Online parameter tracking (stf-pso's PSO rounds) currently on."""

@@ -272,6 +272,19 @@ class Service:
               p50_us=s.latency_us.get("p50", 0.0), p99_us=s.latency_us.get("p99", 0.0),
               health=s.extra["health"]["health"] if "health" in s.extra else "off")
 
+    def wait_ready(self, timeout: float = 30.0) -> bool:
+        """Wait (bounded, s, for all drives together) until every drive's estimator can take its
+        first job (`Estimator.wait_ready`: stf-pso's worker process started and warmed up), so
+        that the first PSO round due finds its worker ready. False: one was not (logged)."""
+        deadline = time.monotonic() + timeout
+        ok = True
+        for d in self.drives:
+            if not d.est.wait_ready(max(0.0, deadline - time.monotonic())):
+                ok = False
+                event(self.log, "estimator_not_ready", 30, drive=d.id, algorithm=d.algorithm,
+                      message="its worker was not ready in time; the first rounds may be dropped")
+        return ok
+
     def summary(self) -> dict[str, Any]:
         now = time.monotonic()
         drives = {}

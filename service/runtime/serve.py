@@ -32,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-zenoh", action="store_true", help="no zenoh session")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     parser.add_argument("--summary", metavar="FILE", help="write the final counters as JSON ('-' = stdout)")
-    parser.add_argument("--ready-file", metavar="FILE", help="create FILE once the bus is open and the loop runs")
+    parser.add_argument("--ready-file", metavar="FILE", help="create FILE once the bus is open, the estimators' workers are ready and the loop runs")
     add_bus_arguments(parser)
 
 
@@ -49,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
     svc = Service(cfg)
     svc.loop_cpu = loop_cpu
     svc.open()
+    svc.wait_ready()  # stf-pso: its worker process started and warmed up before the first frame
     svc.manage_gc()
     if loop_cpu is not None:
         cpus.pin_loop(loop_cpu)

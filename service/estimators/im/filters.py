@@ -339,17 +339,20 @@ class ImStfPso(ImStf):
         self._mode = ("process" if self.realtime else "sync") if m == "auto" else m
         self._tracking_on = True
         self.tracker = ImParamTracker(self.tuning.pso, self._mode)
-        self.tracker.start()  # process mode: the worker starts with the estimator, not at a sample
+        # process mode: the worker starts (and loads its kernels) with the estimator, not at a sample
+        self.tracker.start(self.p, int(self.cfg[K.CF_DISC]), self.mem)
         self._win = np.zeros_like(self.hist)
         self.skipped_rounds = 0
         self.rounds_due = 0  # rounds started or dropped (not the skipped ones)
         # a due round that found the worker busy waits for it until the next round is due (then
         # it is dropped): a round overrunning its period by a little is late, not lost
         self._waiting = False
+        self._due_at = 0  # a lower bound of the sample count of the next round (`_after_accepted`)
 
     def reset(self, x0=None) -> None:
         super().reset(x0)
         self._waiting = False
+        self._due_at = 0
         if self.tracker is not None:
             self.tracker.reset()
 
@@ -368,6 +371,10 @@ class ImStfPso(ImStf):
         """Thread/process mode: due rounds the worker never started (still busy when the next was due)."""
         return self.tracker.dropped if self.tracker is not None else 0
 
+    def wait_ready(self, timeout: float = 30.0) -> bool:
+        """Process mode: until the worker has started and loaded its kernels (bounded)."""
+        return self.tracker.wait_ready(timeout)
+
     @property
     def round_waiting(self) -> bool:
         """Thread/process mode: a due round is waiting for the worker to finish the last one."""
@@ -384,7 +391,7 @@ class ImStfPso(ImStf):
         if "process" in (value, self.tracker.mode) and value != self.tracker.mode:
             self.tracker.close()  # the rounds' state lives in the worker process: start afresh
             self.tracker = ImParamTracker(self.tuning.pso, value)
-            self.tracker.start()
+            self.tracker.start(self.p, int(self.cfg[K.CF_DISC]), self.mem)
         else:
             self.tracker.mode = value
         self._mode = value
@@ -503,8 +510,14 @@ class ImStfPso(ImStf):
                 self._adopt(res)
             if self._waiting:
                 self._submit_waiting()
-        if self._round_due():
-            self._start_round(sync=tr.mode == "sync")
+        # per sample only a comparison with a lower bound of the next round's sample count (it
+        # only moves on with rounds and coast gaps; a reset sets it back): the exact rule runs
+        # when the bound is reached
+        if self._tracking_on and self.st[K.ST_HCNT] >= self._due_at:
+            self._due_at = self._next_round()
+            if self.st[K.ST_HCNT] >= self._due_at:
+                self._start_round(sync=tr.mode == "sync")
+                self._due_at = self._next_round()
 
     def _run_chunks(self, i_s, u_s, w_enc, out, R_s, L_s, J) -> None:
         n = i_s.shape[0]

@@ -1082,11 +1082,21 @@ class ImParamTracker:
             time.sleep(0.001)
         return True
 
-    def start(self) -> None:
+    def wait_ready(self, timeout: float = 30.0) -> bool:
+        """Process mode: wait (bounded) until the worker has started and loaded its kernels, so
+        that the first round due finds it ready; True at once in the other modes."""
+        if self.mode != "process" or self._proc is None:
+            return True
+        return self._proc.wait_warm(timeout)
+
+    def start(self, pfix: np.ndarray | None = None, disc: int = 0, mem: np.ndarray | None = None) -> None:
         """Process mode: start the worker now (a fresh interpreter takes ~1 s to be ready), not at
-        the first round's sample; the other modes need nothing."""
+        the first round's sample; with the filter's pfix, discretisation and memory it also warms
+        up (`_warm_up`). The other modes need nothing."""
         if self.mode == "process" and self._proc is None:
             self._proc = _ProcessWorker(self.s, self.s.window)
+            if pfix is not None:
+                self._proc.warm_up(pfix, disc, mem)
 
     def reset(self) -> None:
         """Forget every round (a filter reset): a fresh tracker; process mode keeps its worker
@@ -1135,7 +1145,7 @@ def _lowest_priority() -> None:
 
 
 # --- process mode: the tracker in a worker process, the window in shared memory --------------
-_HDR = 2  # shared header: [rounds submitted (parent), rounds finished (worker)]
+_HDR = 3  # shared header: [rounds submitted (parent), rounds finished (worker), warmed up (worker: 1)]
 
 
 def _shm_arrays(buf, n_rows: int):
@@ -1149,6 +1159,40 @@ def _shm_arrays(buf, n_rows: int):
 
 def _shm_size(n_rows: int) -> int:
     return 8 * (_HDR + n_rows * K.N_H + K.M_HIST)
+
+
+def _synthetic_window(n_rows: int, pfix: np.ndarray) -> np.ndarray:
+    """A window of a current vector turning at 10 Hz (H_* columns), for `_warm_up`: its values
+    only have to keep every step of a round finite."""
+    k = np.arange(n_rows)
+    th = 2.0 * math.pi * 10.0 * pfix[P_TS] * k
+    c, sn = np.cos(th), np.sin(th)
+    win = np.zeros((n_rows, K.N_H))
+    win[:, K.H_U], win[:, K.H_U + 1] = 10.0 * c, 10.0 * sn
+    win[:, K.H_I], win[:, K.H_I + 1] = c, sn
+    win[:, K.H_WREF] = 2.0 * math.pi * 10.0
+    win[:, K.H_X], win[:, K.H_X + 1] = c, sn
+    win[:, K.H_X + 2], win[:, K.H_X + 3] = 0.5 * sn, -0.5 * c
+    return win
+
+
+def _warm_up(s: PsoTuning, pfix: np.ndarray, disc: int, mem: np.ndarray | None, n_rows: int) -> None:
+    """Load (or compile) every kernel of a round before the first one is due: a throwaway round of
+    a two-particle swarm on a synthetic window, with a parameter change so that the re-filter runs
+    too. Measured in the worker without it: the first round took 525 ms of CPU (the kernels'
+    caches loaded on first use) against ~15 ms, and 20 due rounds at 10 kHz waited behind it."""
+    import dataclasses
+    import warnings
+
+    tiny = dataclasses.replace(s, n_particles=2, iter_max=1, iter_cold=1, iter_warm=1, mode="sync")
+    tr = ImParamTracker(tiny, "sync")
+    win = _synthetic_window(n_rows, pfix)
+    anchor = np.array(s.nominal, float)
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore")
+        tr.run_round(win, pfix, anchor, disc, n_rows, mem)
+        if mem is not None:
+            tr._refilter(mem, win, 0, 1.05 * anchor, float(pfix[P_VDT]))  # noqa: SLF001
 
 
 def worker_main(argv: list[str] | None = None) -> None:
@@ -1188,6 +1232,14 @@ def _process_main(conn, shm_name: str, n_rows: int, s: PsoTuning) -> None:
                 return
             if msg[0] == "reset":
                 tr = ImParamTracker(s, "sync")
+                continue
+            if msg[0] == "warm":
+                _, pfix, disc, has_mem = msg
+                try:
+                    _warm_up(s, pfix, disc, mem.copy() if has_mem else None, n_rows)
+                except Exception:  # pragma: no cover - a warm-up is an optimisation, never a failure
+                    pass
+                hdr[2] = 1.0
                 continue
             _, pfix, anchor, disc, hcnt, has_mem = msg
             c0 = time.thread_time()
@@ -1232,6 +1284,7 @@ class _ProcessWorker:
         self.status = dict(_ZERO_STATUS)
         self.last_cpu_s = math.nan
         self._received = 0
+        self._warming = False  # a warm-up asked for (hdr[2] says when it is done)
 
     @property
     def busy(self) -> bool:
@@ -1244,6 +1297,23 @@ class _ProcessWorker:
         self.hdr[0] += 1.0
         self.conn.send(("round", np.array(pfix, float), np.array(anchor, float), int(disc), hcnt,
                         mem is not None))
+
+    def warm_up(self, pfix, disc, mem) -> None:
+        """Let the worker load its kernels now (`_warm_up`), not in the first round."""
+        if mem is not None:
+            self.mem[:] = mem[:K.M_HIST]
+        self._warming = True
+        self.conn.send(("warm", np.array(pfix, float), int(disc), mem is not None))
+
+    def wait_warm(self, timeout: float) -> bool:
+        """Wait (bounded) until the worker has finished its warm-up (the shared header says so);
+        True at once when none was asked for. False: timed out, or the worker is gone."""
+        deadline = time.monotonic() + timeout
+        while self._warming and self.hdr[2] < 1.0:
+            if self.proc.poll() is not None or time.monotonic() >= deadline:
+                return False
+            time.sleep(0.01)
+        return True
 
     def poll(self) -> RoundResult | None:
         if self._received >= self.hdr[1]:

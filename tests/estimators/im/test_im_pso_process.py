@@ -124,6 +124,30 @@ def test_realtime_estimator_defaults_to_the_worker_process(traj):
         est.close()
 
 
+def test_the_worker_warms_up_before_its_first_round_and_says_so(traj):
+    """Created for real time, stf-pso's worker process loads its kernels at once (a throwaway
+    round on a synthetic window, not counted) and marks the shared header when done;
+    ``wait_ready`` waits for that (serve does, before its ready file), so the first round due
+    finds the worker ready. A tracker with no warm-up asked for is ready at once."""
+    pr, T_s = traj.scenario.params, traj.T_s
+    est = create("stf-pso", pr, T_s)
+    try:
+        assert est.mode == "process"
+        assert est.wait_ready(120.0)
+        assert est.tracker._proc.hdr[2] == 1.0  # noqa: SLF001 - the worker's own mark
+        st = est.tracker_status
+        assert st["rounds"] == st["rounds_due"] == st["rounds_dropped"] == 0  # no round counted
+    finally:
+        est.close()
+    bare = ImParamTracker(default_im_tuning(pr, T_s).pso, "process")
+    try:
+        bare.start()  # no filter to warm up with
+        assert bare.wait_ready(0.0)
+    finally:
+        bare.close()
+    assert create("stf", pr, T_s).wait_ready(0.0)
+
+
 def test_excitation_test_holds_what_the_window_does_not_inform(pso_window):
     """The Fisher information per parameter (the fitness's curvature over one trust-region step)
     decides what a round may move: J only in windows where the drive accelerates the rotor (the
