@@ -78,7 +78,7 @@ from fluxtrack.core.machines import ImParams
 
 
 # named settings of the swarm's effort: "realtime" (default) = 50 x iter_cold in the first round,
-# then 50 x iter_warm from the warm swarm (a round's CPU time ~1/20th: it fits the period between
+# then 50 x iter_warm from the warm swarm (a round's CPU time ~1/18th: it fits the period between
 # rounds at 10 kHz, see README "Real time"); "paper" = the paper's 50 x 200 in every round
 PSO_PRESETS = ("realtime", "paper")
 
@@ -107,12 +107,12 @@ class PsoTuning:
     the paper's 50 x 200). The first round needs no more than a few warm rounds' work: the trust
     region takes at most step_frac of a scale per round whatever the swarm found, and the later
     rounds go on from its swarm (measured: iter_cold 40 and 200 agree to 3 digits on im-stf-paper,
-    im-load-step and im-low-speed-reversal, seeds 1-3; 40 costs 1/5th, so a real-time service loses
-    ~2 rounds to the cold start instead of ~10). Measured with the voltage-error fit, seeds 1-3: the
+    im-load-step and im-low-speed-reversal, seeds 1-3; 40 costs 1/5th, and the worker loads its
+    kernels before the first round: `_warm_up`). Measured with the voltage-error fit, seeds 1-3: the
     two presets agree to 3-4 digits on im-stf-paper, im-load-step and im-low-speed-reversal, at
-    1/17th of the CPU (22 vs 360 ms a round). Before it, one seed had made "paper" look 3.2x better
-    through the loaded reversal; over five seeds both diverged there in some (R_s absorbing the dead
-    time).
+    1/17th of the CPU (22 vs 360 ms a round then; 6.5 vs 116 ms with the batch fitness). Before it,
+    one seed had made "paper" look 3.2x better through the loaded reversal; over five seeds both
+    diverged there in some (R_s absorbing the dead time).
 
     fit_vdt: fit the inverter's voltage error V_dt in closed form in every fitness evaluation
     (profiled out, so that R_s does not absorb it) and hand the round's V_dt to the filter, which
