@@ -30,6 +30,16 @@ def _batch(tr, sl):
     return SampleBatch(t=tr.t[sl], i_s_ab=tr.i_s_ab[sl], u_s_ab=tr.u_s_ab[sl], w_M_meas=tr.w_M_enc[sl])
 
 
+def _converged_untracked(f, tr) -> int:
+    """The first 0.9 s through f with its tracking off (the filter converged on nominal
+    parameters), then tracking on: the index of the next sample to step."""
+    k0 = int(0.9 / tr.T_s)
+    f.set_tracking(False)
+    f.run_batch(_batch(tr, slice(0, k0)))
+    f.set_tracking(True)
+    return k0
+
+
 def _S(tr, k):
     return Sample(float(tr.t[k]), k, tuple(tr.i_s_ab[k]), tuple(tr.u_s_ab[k]), float(tr.w_M_enc[k]))
 
@@ -122,10 +132,7 @@ def test_a_round_due_while_the_worker_is_busy_waits_for_it_until_the_next_is_due
 
     f.tracker.run_round = gated
     try:
-        k0 = int(0.9 / T_s)
-        f.set_tracking(False)
-        f.run_batch(_batch(traj, slice(0, k0)))
-        f.set_tracking(True)
+        k0 = _converged_untracked(f, traj)
         period = f.tuning.pso.period
         k = k0
         while f.rounds_due < 1:
@@ -165,19 +172,19 @@ def test_thread_mode_drops_and_counts_rounds_it_cannot_keep_up_with(traj):
     tun = with_changes(default_im_tuning(pr, T_s), pso={"mode": "thread"})
     f = create("stf-pso", dataclasses.replace(pr, R_s=1.25 * pr.R_s), T_s, tun)
     try:
-        k0 = int(0.9 / T_s)
-        f.set_tracking(False)
-        f.run_batch(_batch(traj, slice(0, k0)))
-        f.set_tracking(True)
+        k0 = _converged_untracked(f, traj)
         period = f.tuning.pso.period
         n = 10 * period
         for k in range(k0, k0 + n):
             f.step(_S(traj, k))
         due = n // period
-        busy = f.tracker.busy
         assert f.dropped_rounds == f.tracker.dropped >= 1
-        assert f.tracker.swarm.rounds + f.dropped_rounds + int(busy) + int(f.round_waiting) == due
+        # the round in flight finishes (no sample meanwhile: nothing new starts); then every due
+        # round is run, dropped or the one still waiting (swarm.rounds counts a round before its
+        # re-filter is done, so it is read with the worker idle)
+        waiting = f.round_waiting
         assert f.tracker.wait_idle(60.0)
+        assert f.tracker.swarm.rounds + f.dropped_rounds + int(waiting) == due
         # a round's candidate is taken up after the next round has judged it on new samples
         before = (f.p[0], f.p[1], f.p[2])
         k = k0 + n
