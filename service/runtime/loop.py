@@ -293,8 +293,9 @@ class Service:
             drives[str(d.id)] = {"state": s.state, "algorithm": s.algorithm, "counters": s.counters,
                                  "latency_us": s.latency_us, "rates": s.rates, "health": s.extra.get("health")}
             drives[str(d.id)]["published_age_max_us"] = d.sup.published_age_max_us
-            if hasattr(d.est, "tracker_status"):  # stf-pso: its rounds (run, rejected, ...)
-                drives[str(d.id)]["pso"] = d.est.tracker_status
+            pso = d.pso_status()  # stf-pso: its rounds (run, rejected, ...), also after a switch away
+            if pso is not None:
+                drives[str(d.id)]["pso"] = pso
         zpub: dict[str, int] = {}
         for p in self.publishers:
             by_drive = getattr(p, "published_by_drive", None)

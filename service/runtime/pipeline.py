@@ -114,6 +114,7 @@ class DrivePipe:
         self.sup = DriveSupervisor(d.id, self.T_s, svc.cfg.supervision)
         self.algorithm = d.algorithm or _default_algorithm(d)
         self.est = make_estimator(self.algorithm, d)
+        self._pso_retired: dict[str, Any] | None = None  # the counters of a replaced stf-pso
         _warm_up(self.est, self.T_s)
         self.tracking = bool(getattr(self.est, "_tracking", False))
         self.health_settings = svc.cfg.supervision.health  # None: [supervision.health] enabled = false
@@ -520,6 +521,14 @@ class DrivePipe:
         data = self.enc_state_fd.encode_batch(run[0].seq, [(e.w_M, e.theta_e, _hypot(*e.psi_r_ab)) for e in run])
         self.svc.send(self.id_state_fd, data, True)
 
+    def pso_status(self) -> dict[str, Any] | None:
+        """The PSO tracker's counters (rounds due, done, ...): the running estimator's, else those
+        of the last stf-pso it replaced, with ``replaced_by`` (the algorithm that took over) and
+        ``replaced_source`` (can, zenoh, health); None when no stf-pso ran."""
+        if hasattr(self.est, "tracker_status"):
+            return self.est.tracker_status
+        return self._pso_retired
+
     # ---- commands (CAN or zenoh, always on the loop thread) ----------------------------------
     def command(self, algorithm: str | None = None, bad_algorithm: bool = False, reset: bool = False,
                 tracking: bool | None = None, source: str = "can") -> None:
@@ -542,6 +551,8 @@ class DrivePipe:
                     sup.commands_rejected += 1
                 event(log, "command_rejected", 30, drive=self.id, source=source, reason=str(exc))
                 return
+            if hasattr(self.est, "tracker_status"):  # its rounds stay in the summary after the switch
+                self._pso_retired = {**self.est.tracker_status, "replaced_by": algorithm, "replaced_source": source}
             self.est.close()
             self.est, self.algorithm = new, algorithm
             self.tracking = bool(getattr(new, "_tracking", False))

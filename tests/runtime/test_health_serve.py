@@ -13,7 +13,7 @@ import pytest
 
 from fluxtrack.core.machines import machine_path
 from fluxtrack.runtime.config import DEFAULT_CONFIG, config_from_dict
-from fluxtrack.core.signals import ALGORITHM_IDS, EstimatorState
+from fluxtrack.core.signals import ALGORITHM_IDS, EstimatorState, SpeedReference
 from fluxtrack.core.errors import ConfigError
 
 N = 8000  # 0.8 s: the conftest trajectory (im-load-step: 0 -> 50 rad/s mechanical in 0.5 s)
@@ -168,6 +168,10 @@ def test_wrong_pole_pairs_detected_reset_fallback_never_valid_after(kit, serve_v
     fb = hs.fallback["stf-pso"]
     assert fb == "stf"
     assert mon.resets >= 1 and mon.fallbacks == 1 and d.algorithm == fb == mon.algorithm
+    # the summary keeps the replaced stf-pso's rounds, and says who replaced it
+    pso = s.svc.summary()["drives"]["0"]["pso"]
+    assert pso["replaced_by"] == fb and pso["replaced_source"] == "health"
+    assert 0 <= pso["rounds_done"] <= pso["rounds_due"] and pso["speed_ref"] == SpeedReference.ENCODER.value
     assert mon.state.name in ("FALLBACK", "FAULT") and mon.speed_mismatch >= 2
     assert d.sup.commands == 0  # health's switch is not an operator command
     st = d.status(0.0)

@@ -917,6 +917,8 @@ def bench_serve_pso(seconds: float = 20.0, quick: bool = False) -> dict[str, Any
                         res["stf_pso_serve_rounds_done"] = tr["rounds_done"]
                         res["stf_pso_serve_rounds_dropped"] = tr["rounds_dropped"]
                         res["stf_pso_round_cpu_ms"] = tr["round_cpu_ms_median"]
+                        # the rounds until health (or a command) switched stf-pso away, if it did
+                        res["stf_pso_serve_replaced_by"] = tr.get("replaced_by")
             finally:
                 bus.shutdown()
     finally:
