@@ -407,8 +407,12 @@ class ImStfPso(ImStf):
         s = self.tuning.pso
         # warm-up: the whole window after the flux has converged (5 T_r) and the filter is VALID
         warm = s.window + int(round(5.0 * self.params.T_r / self.T_s))
-        # after a coast gap the ring holds non-contiguous samples until a whole window has passed
-        return max(warm, self._rounds_at + s.period, int(self.st[K.ST_GAP_AT]) + s.window)
+        return max(warm, self._rounds_at + s.period, self._contiguous_at())
+
+    def _contiguous_at(self) -> int:
+        """The sample count from which the ring holds one contiguous window again: after a coast
+        gap its rows are not contiguous until a whole window has passed."""
+        return int(self.st[K.ST_GAP_AT]) + self.tuning.pso.window
 
     def _round_due(self) -> bool:
         return self._tracking_on and int(self.st[K.ST_HCNT]) >= self._next_round()
@@ -450,8 +454,7 @@ class ImStfPso(ImStf):
         self._waiting = False
         # the reason to skip it came up while it waited, or a coast gap: the ring no longer holds
         # one contiguous window
-        gap = int(self.st[K.ST_GAP_AT]) + self.tuning.pso.window > int(self.st[K.ST_HCNT])
-        if gap or not self._round_allowed():
+        if self._contiguous_at() > int(self.st[K.ST_HCNT]) or not self._round_allowed():
             self.tracker.dropped += 1
             return
         anchor, disc, hcnt = self._round_args()

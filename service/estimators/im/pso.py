@@ -26,7 +26,7 @@ measured current, speed reference, the filter's posterior state)::
   judged only on how the speed follows *changes* of the torque (acceleration against a known
   load is the only place J shows; a constant-torque ramp fits any J with a matching tau).
 - the window's initial rotor flux and the inverter's voltage error V_dt are fitted in closed
-  form inside every evaluation (``_fit``): the simulated currents are linear in both, so R_s, L_s
+  form inside every evaluation (``fit_batch``): the simulated currents are linear in both, so R_s, L_s
   are judged with them profiled out (V_dt held where the current turns less than a 60 degree
   sector, and tied to the filter's by a ridge); each round hands its V_dt to the filter.
 - s_i (the current-sensor noise std) and s_w (speed-reference scale) make both terms
@@ -277,11 +277,12 @@ ZW = 64  # particles per chunk: the scratch's row length, a compile-time constan
 
 
 @njit(cache=True, nogil=True, inline="always", fastmath={'contract'})
-def _advance(z, s, heun, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, kt):
+def _advance(z, s, heun, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, n_p, L_m, L_r):
     """Particle s of ``fit_batch`` one sample on: its model, sensitivities and sums (z rows Z_*)."""
-    xi, etr, eta, lmtr, itr, isl = z[Z_XI * ZW + s], z[Z_ETR * ZW + s], z[Z_ETA * ZW + s], z[Z_LMTR * ZW + s], z[Z_ITR * ZW + s], z[Z_ISL * ZW + s]
+    xi, etr, eta = z[Z_XI * ZW + s], z[Z_ETR * ZW + s], z[Z_ETA * ZW + s]
+    lmtr, itr, isl = z[Z_LMTR * ZW + s], z[Z_ITR * ZW + s], z[Z_ISL * ZW + s]
     ia, ib, pa, pb = z[Z_IA * ZW + s], z[Z_IB * ZW + s], z[Z_PA * ZW + s], z[Z_PB * ZW + s]
-    S = z[Z_S * ZW + s] + kt * (pa * ib - pb * ia) - bw  # torque integral (M.torque)
+    S = z[Z_S * ZW + s] + M.torque(ia, ib, pa, pb, n_p, L_m, L_r) - bw  # the torque integral
     d0, d1, d2, d3 = M.electrical(ia, ib, pa, pb, w, ua, ub, xi, etr, eta, lmtr, itr, isl)
     if heun:
         e0, e1, e2, e3 = M.electrical(ia + T * d0, ib + T * d1, pa + T * d2, pb + T * d3, w, ua, ub,
@@ -300,10 +301,10 @@ def _advance(z, s, heun, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, kt):
     ea = ma - ia
     eb = mb - ib
     z[Z_EI * ZW + s] += ea * ea + eb * eb
-    xa, xb, xc, xd = _euler(z[Z_XIA * ZW + s], z[Z_XIB * ZW + s], z[Z_XPA * ZW + s], z[Z_XPB * ZW + s], w, 0.0, 0.0, T,
-                            xi, etr, eta, lmtr, itr, isl)
-    va, vb, vc, vd = _euler(z[Z_VIA * ZW + s], z[Z_VIB * ZW + s], z[Z_VPA * ZW + s], z[Z_VPB * ZW + s], w, -sa, -sb, T,
-                            xi, etr, eta, lmtr, itr, isl)
+    xa, xb, xc, xd = _euler(z[Z_XIA * ZW + s], z[Z_XIB * ZW + s], z[Z_XPA * ZW + s], z[Z_XPB * ZW + s],
+                            w, 0.0, 0.0, T, xi, etr, eta, lmtr, itr, isl)
+    va, vb, vc, vd = _euler(z[Z_VIA * ZW + s], z[Z_VIB * ZW + s], z[Z_VPA * ZW + s], z[Z_VPB * ZW + s],
+                            w, -sa, -sb, T, xi, etr, eta, lmtr, itr, isl)
     z[Z_XIA * ZW + s], z[Z_XIB * ZW + s], z[Z_XPA * ZW + s], z[Z_XPB * ZW + s] = xa, xb, xc, xd
     z[Z_VIA * ZW + s], z[Z_VIB * ZW + s], z[Z_VPA * ZW + s], z[Z_VPB * ZW + s] = va, vb, vc, vd
     # the psi_b(0) column is (-xb, xa): orthogonal to (xa, xb), of the same norm
@@ -321,19 +322,21 @@ def _advance(z, s, heun, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, kt):
 
 @njit(cache=True, nogil=True, fastmath={'contract'})
 def _fit_chunk(th: np.ndarray, c0: int, m: int, pfix: np.ndarray, win: np.ndarray, n: int, cfg: np.ndarray,
-              anchor: np.ndarray, nom: np.ndarray, f_out: np.ndarray, v_out: np.ndarray, z: np.ndarray) -> None:
+               anchor: np.ndarray, nom: np.ndarray, f_out: np.ndarray, v_out: np.ndarray, z: np.ndarray) -> None:
     """``fit_batch`` for the particles c0 .. c0 + m - 1 (m <= ZW)."""
     L_r, L_m, n_p, B, T = pfix[P_LR], pfix[P_LM], pfix[P_NP], pfix[P_B], pfix[P_TS]
     R_r, i_band = pfix[P_RR], pfix[P_IBAND]
     heun = cfg[C_DISC] != 0.0
     h = 0.5 * T
-    kt = 1.5 * n_p * L_m / L_r
     for s in range(m):
-        xi, etr, eta, lmtr, itr, isl, _, _, _ = M.coefficients(th[c0 + s, 0], th[c0 + s, 1], R_r, L_r, L_m, n_p, th[c0 + s, 2], B)
-        z[Z_XI * ZW + s], z[Z_ETR * ZW + s], z[Z_ETA * ZW + s], z[Z_LMTR * ZW + s], z[Z_ITR * ZW + s], z[Z_ISL * ZW + s] = xi, etr, eta, lmtr, itr, isl
-        z[Z_G * ZW + s] = T * n_p / th[c0 + s, 2]
-        z[Z_IA * ZW + s], z[Z_IB * ZW + s], z[Z_PA * ZW + s], z[Z_PB * ZW + s] = win[0, 5], win[0, 6], win[0, 7], win[0, 8]
-        z[Z_XIA * ZW + s], z[Z_XIB * ZW + s], z[Z_XPA * ZW + s], z[Z_XPB * ZW + s] = 0.0, 0.0, 1.0, 0.0
+        R_s, L_s, J = th[c0 + s, 0], th[c0 + s, 1], th[c0 + s, 2]
+        coef = M.coefficients(R_s, L_s, R_r, L_r, L_m, n_p, J, B)
+        for j in range(6):  # xi, eta/T_r, eta, L_m/T_r, 1/T_r, 1/(sigma L_s): rows Z_XI .. Z_ISL
+            z[(Z_XI + j) * ZW + s] = coef[j]
+        z[Z_G * ZW + s] = T * n_p / J
+        for j in range(4):  # the window's first posterior current and flux; psi_a(0)'s sensitivity
+            z[(Z_IA + j) * ZW + s] = win[0, 5 + j]
+            z[(Z_XIA + j) * ZW + s] = 1.0 if j == 2 else 0.0
         for j in range(Z_VIA, N_Z):
             z[j * ZW + s] = 0.0
     w0 = win[0, 4]
@@ -348,10 +351,10 @@ def _fit_chunk(th: np.ndarray, c0: int, m: int, pfix: np.ndarray, win: np.ndarra
         # the discretisation's branch outside the particle loop (it vectorises without it)
         if heun:
             for s in range(m):
-                _advance(z, s, True, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, kt)
+                _advance(z, s, True, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, n_p, L_m, L_r)
         else:
             for s in range(m):
-                _advance(z, s, False, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, kt)
+                _advance(z, s, False, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, n_p, L_m, L_r)
     # sum of k^2 for k = 1 .. n-1: the speed term's regressor of the constant load, over g^2
     skk = (n - 1) * n * (2 * n - 1) / 6.0
     fit_psi0 = cfg[C_PSI0] != 0.0
