@@ -17,7 +17,9 @@ serves the Foxglove WebSocket protocol (foxglove-sdk 0.30: `foxglove.sdk.v1`, th
 A drive gets its channels when its liveliness token (or first message) appears; a drive that
 disappears keeps them, and is shown as down. `--mcap FILE` records every message logged (the
 SDK's MCAP writer on the same context). `--port 0` picks a free port; the first line on stdout
-names the address ("foxglove: ws://127.0.0.1:PORT").
+names the address ("foxglove: ws://127.0.0.1:PORT"); then one line per subscription change
+("foxglove: client 1 subscribed to /fluxtrack/0/estimate", "... unsubscribed from ..."), printed
+once the server has it in force; the last line is the relay's counters (JSON).
 Layout for Foxglove's app: deploy/foxglove/fluxtrack-layout.json.
 """
 
@@ -266,6 +268,21 @@ class Relay:
         self._sinks.clear()
 
 
+def _announcer() -> Any:
+    """A server listener that prints each subscription change on stdout, so a person (or a test)
+    sees when a client's subscription is in force instead of guessing with a sleep."""
+    from foxglove.websocket import ServerListener
+
+    class Announce(ServerListener):
+        def on_subscribe(self, client: Any, channel: Any) -> None:
+            print(f"foxglove: client {client.id} subscribed to {channel.topic}", flush=True)
+
+        def on_unsubscribe(self, client: Any, channel: Any) -> None:
+            print(f"foxglove: client {client.id} unsubscribed from {channel.topic}", flush=True)
+
+    return Announce()
+
+
 class Bridge:
     """The zenoh session, the relay and the WebSocket server; `close()` ends all three."""
 
@@ -285,7 +302,8 @@ class Bridge:
                 self.relay.add_mcap(mcap)
             try:
                 self.server = foxglove.start_server(name="fluxtrack", host=host, port=port,
-                                                    context=self.relay.context)
+                                                    context=self.relay.context,
+                                                    server_listener=_announcer())
             except Exception as exc:
                 raise ConfigError(f"cannot serve on {host}:{port}: {' '.join(str(exc).split())}") from None
             self.session = zenoh_view.open_session(connect, mode, zenoh_config)

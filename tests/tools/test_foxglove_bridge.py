@@ -50,6 +50,20 @@ def start_bridge(zport: int, *extra: str) -> tuple[subprocess.Popen, int]:
     return proc, int(first.split(":")[3].split()[0])
 
 
+def wait_subscribed(proc: subprocess.Popen, topics: list[str], timeout: float = 20) -> None:
+    """Until the bridge's stdout says each topic's subscription is in force (the server takes a
+    client's subscribe asynchronously: a message logged before that is not sent to the client)."""
+    want = set(topics)
+    deadline = time.monotonic() + timeout
+    while want:
+        try:
+            line = proc.lines.get(timeout=max(0.0, deadline - time.monotonic()))  # type: ignore[attr-defined]
+        except queue.Empty:
+            raise AssertionError(f"the bridge did not report subscriptions to {sorted(want)}") from None
+        if " subscribed to " in line:
+            want.discard(line.split(" subscribed to ", 1)[1].strip())
+
+
 def stop_bridge(proc: subprocess.Popen) -> dict:
     proc.terminate()
     proc.wait(timeout=10)
@@ -115,6 +129,7 @@ def test_foxglove_client_sees_the_zenoh_estimates_and_est_state(kit, im_trajecto
             assert ch["encoding"] == "json" and ch["schemaEncoding"] == "jsonschema"
             assert ch["schemaName"] == schema["title"] and json.loads(ch["schema"]) == schema
         client.subscribe(topics)
+        wait_subscribed(bridge, topics)
         n = 6000
         for fid, data in kit.sample_frames(im_trajectory, stop=n):
             ecu.send(kit.msg(fid, data))
@@ -199,6 +214,7 @@ def test_a_drive_appearing_later_gets_its_channels():
         assert client.pump_until(lambda: {f"/fluxtrack/7/{k}" for k in ("estimate", "params", "status")}
                                  <= set(client.channels), 20), client.channels
         client.subscribe(["/fluxtrack/7/status", "/fluxtrack/1/status"])
+        wait_subscribed(bridge, ["/fluxtrack/7/status", "/fluxtrack/1/status"])
         later.close()
         assert client.pump_until(lambda: client.messages.get("/fluxtrack/7/status"), 10)
         assert client.messages["/fluxtrack/7/status"][-1][1]["state"] == "down"
