@@ -266,9 +266,11 @@ class Fleet:
                     err = e.stderr.read().decode(errors="replace").strip().splitlines() if e.stderr else []
                     raise ConfigError(f"a sim ECU of service {s.index} failed (status {rc}): {' | '.join(err[-2:])}")
 
-    def stop_service(self, i: int, timeout: float = 20.0) -> dict[str, Any]:
-        """SIGTERM, wait (bounded), return its summary."""
+    def stop_service(self, i: int, timeout: float = 60.0) -> dict[str, Any]:
+        """SIGTERM, wait (bounded), return its summary; a service that wrote none (it had failed,
+        or did not stop in time) is an error naming its status and its log's last line."""
         s = self.services[i]
+        killed = False
         if s.proc.poll() is None:
             s.proc.send_signal(signal.SIGTERM)
             try:
@@ -276,7 +278,13 @@ class Fleet:
             except subprocess.TimeoutExpired:
                 s.proc.kill()
                 s.proc.wait(5)
-        return json.loads(s.summary.read_text(encoding="utf-8")) if s.summary.exists() else {}
+                killed = True
+        if not s.summary.exists():
+            log = self.out / f"serve{i}.log"
+            last = log.read_text(encoding="utf-8", errors="replace").strip().splitlines()[-1:] if log.exists() else []
+            why = f"did not stop within {timeout:g} s of SIGTERM" if killed else f"exited with status {s.proc.returncode}"
+            raise ConfigError(f"service {i} wrote no summary: it {why} (log {log}: {' '.join(last) or 'empty'})")
+        return json.loads(s.summary.read_text(encoding="utf-8"))
 
     def close(self) -> None:
         for s in self.services:
@@ -288,7 +296,10 @@ class Fleet:
                     except subprocess.TimeoutExpired:
                         e.kill()
             if s.proc.poll() is None:
-                self.stop_service(s.index)
+                try:
+                    self.stop_service(s.index)
+                except ConfigError:
+                    pass  # cleanup after a failed run: its first error is the one reported
             s.netns.close()
         if self.router is not None:
             self.router.close()

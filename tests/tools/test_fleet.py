@@ -91,6 +91,14 @@ def test_fleet_of_three_services_over_a_router(tmp_path):
             snap = json.loads(mon_lines.get(timeout=60))
         assert ws.client and viewer.wait(lambda: all(viewer.alive.get(d) for d in range(6)), 60)
         assert fleet_wait(lambda: sum(t.endswith("/estimate") for t in ws.client.channels) == 6, 60)
+        # the client's subscriptions in force (the bridge says so) before any estimate is logged
+        br_lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=lambda: [br_lines.put(x) for x in bridge.stdout], daemon=True).start()
+        want = {f"/fluxtrack/{d}/{k}" for d in range(6) for k in ("estimate", "status")}
+        while want:
+            line = br_lines.get(timeout=60)
+            if " subscribed to " in line:
+                want.discard(line.split(" subscribed to ", 1)[1].strip())
 
         res = run_fleet(fleet, viewer, stop_after=100, keep_flowing=50)
         print(table(res))
@@ -145,3 +153,26 @@ def test_fleet_table_of_one_service_says_the_flow_check_had_nothing_to_check():
     assert "kept flowing: not checked" in text and "NO" not in text and "yes" not in text
     res.update(others_kept_flowing=False, flowing_checked=[2, 3])
     assert "the other drives kept flowing: NO (drives 2, 3:" in table(res)
+
+
+def test_a_service_that_died_is_named_not_counted_as_sent_minus_one(tmp_path):
+    """A service that exits without its summary (here: killed) makes the fleet run fail with the
+    service, its status and its log named, not a table row with "sent -1"."""
+    why = netns_unavailable()
+    if why:
+        pytest.skip(why)
+    import signal
+
+    from fluxtrack.core.errors import ConfigError
+    from fluxtrack.tools.fleet import Fleet
+
+    fleet = Fleet(1, 1, tmp_path)
+    try:
+        fleet.start()
+        p = fleet.services[0].proc
+        p.send_signal(signal.SIGKILL)
+        p.wait(10)
+        with pytest.raises(ConfigError, match=r"^service 0 wrote no summary: it exited with status -9 \(log .*serve0\.log"):
+            fleet.stop_service(0)
+    finally:
+        fleet.close()
