@@ -464,12 +464,15 @@ class SimEcu:
             self._on_frame(msg, pc())
 
     def _wait_until(self, t_due: float) -> None:
-        """Receive (and use) frames until perf_counter() >= t_due."""
+        """Receive (and use) frames until perf_counter() >= t_due; already past it: what is
+        queued (an ECU behind its schedule still hears the service, or it would run its loop on
+        the last estimate it got while the replies pile up unread)."""
         recv = self.bus.recv
         pc = time.perf_counter
         while True:
             rem = t_due - pc()
             if rem <= 0:
+                self._drain()
                 return
             msg = recv(rem)
             if msg is not None:

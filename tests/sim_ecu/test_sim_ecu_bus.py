@@ -349,3 +349,30 @@ def test_cli_bad_input_sends_nothing(request, bad):
         assert listener.recv(0.05) is None
     finally:
         listener.shutdown()
+
+
+def test_realtime_ecu_behind_its_schedule_still_hears_the_service(request):
+    """A realtime ECU that cannot keep its schedule (here T_s = 2 us: every sample is late) still
+    reads the replies between its samples: each EST_STATE is received and used, none left to pile
+    up unread (before, a late ECU never received: its loop ran on no estimate at all)."""
+    from dataclasses import replace
+
+    sc = replace(load_scenario("pmsm-load-step"), T_s=2e-6).shortened(0.002)
+    ref = run_sensored(sc)
+    n = sc.n_samples
+    ch = f"ecu-{request.node.name}"
+    ecu_bus, svc_bus = _bus(ch), _bus(ch)
+    est = _Estimator(svc_bus, lambda k: (ref.w_M[min(k, n - 1)], ref.theta_e[min(k, n - 1)], 0.1))
+    est.start()
+    try:
+        ecu = SimEcu(sc, ecu_bus, EcuConfig(clock="realtime", feedback="sensorless", record=True))
+        summ = ecu.run()
+    finally:
+        est.stop.set()
+        est.join(2)
+        ecu_bus.shutdown()
+        svc_bus.shutdown()
+    assert summ.samples == n and summ.deadline_misses >= n // 2  # behind its schedule, as meant
+    # every answer the stand-in service sent was read, and its estimates were fed back
+    assert summ.est_received == est.k and est.k >= n // 2 and summ.est_rejected == 0
+    assert summ.est_used >= n // 2  # the feedback of most samples came from a received estimate
