@@ -77,6 +77,7 @@ import numpy as np
 
 from fluxtrack.core.errors import ConfigError
 from fluxtrack.core.transforms import inverse_clarke
+from fluxtrack.dbc.frame_io import frame_io
 from fluxtrack.sim_ecu.drive import MEAS_FIELDS, N_MEAS, DriveSimulation
 from fluxtrack.sim_ecu.foc import Feedback
 from fluxtrack.sim_ecu.scenario import Scenario
@@ -300,11 +301,12 @@ class SimEcu:
         c = self.codec
         self._enc = {name: c.encoder(name) for name in
                      ("DRIVE_SAMPLE", "DRIVE_SAMPLE_FD", "DRIVE_ENCODER", "SIM_TRUTH", "DRIVE_STATUS")}
-        # one reusable Message per id: python-can copies or serialises on send
-        self._msg = {name: can.Message(arbitration_id=c.frame_id(name), is_extended_id=False,
-                                       is_fd=c.is_fd(name), bitrate_switch=c.is_fd(name),
-                                       data=bytes(c.length(name)))
-                     for name in self._enc}
+        # (frame id, is FD) per output; the ECU's own frames never come back to it: the fast path
+        # of socketcan / udp_multicast drops them in the kernel (on udp_multicast reading them back
+        # through the multicast loop cost ~40 % of the ECU's time), other buses skip them
+        self._out = {name: (c.frame_id(name), c.is_fd(name)) for name in self._enc}
+        self.io_counters: dict[str, int] = {}
+        self.io = frame_io(bus, {fid for fid, _ in self._out.values()}, self.io_counters, kernel_filter=True)
         self.id_state = c.frame_id("EST_STATE")
         self.id_state_fd = c.frame_id("EST_STATE_FD")
         self.id_params = c.frame_id("EST_PARAMS")
@@ -344,11 +346,9 @@ class SimEcu:
 
     # ------------------------------------------------------------------ sending
     def _send(self, name: str, data: bytes) -> None:
-        msg = self._msg[name]
-        msg.data = data
-        msg.dlc = len(data)
+        fid, is_fd = self._out[name]
         try:
-            self.bus.send(msg)
+            self.io.send(fid, data, is_fd)
             self.summary.frames += 1
         except (can.CanError, OSError):
             self.summary.send_errors += 1
@@ -361,11 +361,14 @@ class SimEcu:
         self._send("DRIVE_STATUS", data)
 
     # ------------------------------------------------------------------ receiving
-    def _on_frame(self, msg: can.Message, now: float) -> bool:
-        """Handle one received frame; True when it was an accepted estimate or EST_LOAD."""
-        fid = msg.arbitration_id
+    def _on_frame(self, rx: tuple, now: float) -> bool:
+        """Handle one received frame (`frame_io`'s tuple: id, data, is_fd, ...); True when it was
+        an accepted estimate or EST_LOAD."""
+        fid = rx[0]
+        if rx[5] or rx[4] is not None and (rx[4].is_remote_frame or rx[4].is_error_frame):
+            return False  # extended ids, remote and error frames carry nothing for the ECU
         if fid == self.id_state or fid == self.id_state_fd:
-            r = self.rx.decode(fid, msg.data, msg.is_fd)
+            r = self.rx.decode(fid, rx[1], rx[2])
             sm = self.summary
             if not r.ok:
                 sm.est_rejected += 1
@@ -407,7 +410,7 @@ class SimEcu:
                     rec.t_rx[seq] = now
             return True
         if fid == self.id_load:
-            r = self.rx.decode(fid, msg.data, msg.is_fd)
+            r = self.rx.decode(fid, rx[1], rx[2])
             if not r.ok:
                 sm = self.summary
                 sm.est_rejected += 1
@@ -432,12 +435,12 @@ class SimEcu:
                 rec.load[seq] = (vals[self._load_state_i], vals[self._load_tau_i])
             return True
         if fid == self.id_params and self.s.compensation and not self._load_seen:
-            r = self.rx.decode(fid, msg.data, msg.is_fd)
+            r = self.rx.decode(fid, rx[1], rx[2])
             if r.ok and r[1][3] is not None:
                 self._tau_ff = r[1][3]
             return False
         if fid == self.id_status:
-            r = self.rx.decode(fid, msg.data, msg.is_fd)
+            r = self.rx.decode(fid, rx[1], rx[2])
             if r.ok:
                 self._service_seen = True
                 self.summary.service_state = int(r[1][0])
@@ -455,7 +458,7 @@ class SimEcu:
         return self._k_sent - (self._c_sent - c) % self._modulo
 
     def _drain(self) -> None:
-        recv = self.bus.recv
+        recv = self.io.recv
         pc = time.perf_counter
         while True:
             msg = recv(0.0)
@@ -467,7 +470,7 @@ class SimEcu:
         """Receive (and use) frames until perf_counter() >= t_due; already past it: what is
         queued (an ECU behind its schedule still hears the service, or it would run its loop on
         the last estimate it got while the replies pile up unread)."""
-        recv = self.bus.recv
+        recv = self.io.recv
         pc = time.perf_counter
         while True:
             rem = t_due - pc()
@@ -480,7 +483,7 @@ class SimEcu:
 
     def _wait_service(self) -> bool:
         """Lockstep, before sample 0: receive until the service's first EST_STATUS (bounded)."""
-        recv = self.bus.recv
+        recv = self.io.recv
         pc = time.perf_counter
         t0 = pc()
         t_end = t0 + self.s.ready_timeout_s
@@ -500,7 +503,7 @@ class SimEcu:
 
     def _wait_estimate(self, k: int) -> None:
         """Lockstep: receive until the service's answer to sample k is in, bounded."""
-        recv = self.bus.recv
+        recv = self.io.recv
         pc = time.perf_counter
         t_end = pc() + self.s.lockstep_timeout_s
         while self._ack_seq < k:

@@ -23,7 +23,7 @@ import can
 from fluxtrack.core.bus import enlarge_udp_buffer, open_bus
 from fluxtrack.core.errors import ConfigError
 from fluxtrack.runtime.config import ServiceConfig
-from fluxtrack.runtime.frame_io import frame_io
+from fluxtrack.dbc.frame_io import frame_io
 from fluxtrack.runtime.logs import event, flush as flush_logs, setup_logging
 from fluxtrack.runtime.pipeline import DrivePipe, Handler, override_params
 from fluxtrack.runtime.publish.base import Publisher, StatusSnapshot

@@ -1,4 +1,4 @@
-"""The SocketCAN fast path (`fluxtrack.runtime.frame_io.SocketcanIO`) against python-can's own
+"""The SocketCAN fast path (`fluxtrack.dbc.frame_io.SocketcanIO`) against python-can's own
 view of the same traffic on a real vcan interface: frames (11/29-bit, every classic length),
 CAN FD (every FD length, BRS), kernel timestamps, filters (the bus's own and the joined inverted
 set for skipped ids), own frames not looped back, error frames and bus-off through the bus guard,
@@ -50,7 +50,7 @@ def _msg_view(m) -> tuple:
 
 
 def test_classic_frames_and_timestamps_equal_python_cans(vcan_channel, time_scale):
-    from fluxtrack.runtime.frame_io import SocketcanIO, frame_io
+    from fluxtrack.dbc.frame_io import SocketcanIO, frame_io
 
     with _bus(vcan_channel) as tx, _bus(vcan_channel) as ref, _bus(vcan_channel) as rx:
         counters = {"ignored": 0}
@@ -71,7 +71,7 @@ def test_classic_frames_and_timestamps_equal_python_cans(vcan_channel, time_scal
 
 
 def test_fd_frames_equal_python_cans_and_stay_off_a_classic_socket(vcan_fd_channel, time_scale):
-    from fluxtrack.runtime.frame_io import frame_io
+    from fluxtrack.dbc.frame_io import frame_io
 
     ch = vcan_fd_channel
     with _bus(ch, fd=True) as tx, _bus(ch, fd=True) as ref, _bus(ch, fd=True) as rx, _bus(ch) as rx_classic:
@@ -98,7 +98,7 @@ def test_fd_frames_equal_python_cans_and_stay_off_a_classic_socket(vcan_fd_chann
 
 
 def test_own_frames_are_not_looped_back_and_others_see_them(vcan_channel, time_scale):
-    from fluxtrack.runtime.frame_io import frame_io
+    from fluxtrack.dbc.frame_io import frame_io
 
     with _bus(vcan_channel, receive_own_messages=True) as rx, _bus(vcan_channel) as ref:
         io = frame_io(rx, set(), {"ignored": 0})  # CAN_RAW_RECV_OWN_MSGS off, whatever python-can set
@@ -114,7 +114,7 @@ def test_skipped_ids_are_dropped_in_the_kernel(vcan_channel, time_scale):
     ids before user space (not even counted as ignored); a 29-bit id with the same low bits, and
     remote frames, still pass (the guard counts the remote one)."""
     from fluxtrack.runtime.bus_guard import BusGuard
-    from fluxtrack.runtime.frame_io import frame_io
+    from fluxtrack.dbc.frame_io import frame_io
 
     skip = {0x140, 0x150, 0x160}
     with _bus(vcan_channel) as tx, _bus(vcan_channel) as ref, _bus(vcan_channel) as rx:
@@ -138,7 +138,7 @@ def test_the_bus_own_kernel_filters_stay(vcan_channel, time_scale):
     """The service installs its accept list through python-can (can_filters); the fast path keeps
     it and adds nothing: what passes equals what python-can's own recv delivers with the same
     filters."""
-    from fluxtrack.runtime.frame_io import frame_io
+    from fluxtrack.dbc.frame_io import frame_io
 
     flt = [{"can_id": 0x100, "can_mask": 0x7F0 | 0x40000000, "extended": False}]
     with _bus(vcan_channel) as tx, _bus(vcan_channel, can_filters=flt) as ref, \
@@ -159,7 +159,7 @@ def test_error_frames_and_bus_off_go_through_the_guard(vcan_channel, time_scale)
     them, sets bus_off on CAN_ERR_BUSOFF and back on CAN_ERR_RESTARTED, counts an RX overflow of
     the controller; data frames between them arrive unchanged."""
     from fluxtrack.runtime.bus_guard import BUS_OFF, UP, BusGuard
-    from fluxtrack.runtime.frame_io import frame_io
+    from fluxtrack.dbc.frame_io import frame_io
 
     CAN_ERR_CRTL, CAN_ERR_BUSOFF, CAN_ERR_RESTARTED = 0x004, 0x040, 0x100
     with _bus(vcan_channel) as tx, _bus(vcan_channel) as ref, _bus(vcan_channel) as rx:
@@ -192,7 +192,7 @@ def test_error_frames_and_bus_off_go_through_the_guard(vcan_channel, time_scale)
 def test_kernel_drops_are_counted(vcan_channel, time_scale):
     """SO_RXQ_OVFL: a receive queue too small for a burst drops frames in the kernel; received +
     rx_overflows = sent, exactly, and what arrives is what python-can's socket saw (in order)."""
-    from fluxtrack.runtime.frame_io import frame_io
+    from fluxtrack.dbc.frame_io import frame_io
 
     n = 300
     with _bus(vcan_channel) as tx, _bus(vcan_channel) as rx:
@@ -215,7 +215,7 @@ def test_service_on_socketcan_uses_the_fast_path(vcan_channel):
     from dataclasses import replace
 
     from fluxtrack.runtime.config import apply_overrides, load_config
-    from fluxtrack.runtime.frame_io import SocketcanIO
+    from fluxtrack.dbc.frame_io import SocketcanIO
     from fluxtrack.runtime.loop import Service
 
     cfg = apply_overrides(load_config(None), bus={"interface": "socketcan", "channel": vcan_channel})

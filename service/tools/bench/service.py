@@ -104,7 +104,7 @@ from typing import Any
 import can
 
 from fluxtrack.core import cpus
-from fluxtrack.runtime.frame_io import _ANC_SIZE as _ANC, _ID_AT, _SO_TIMESTAMPNS, _TS
+from fluxtrack.dbc.frame_io import _ANC_SIZE as _ANC, _ID_AT, _SO_TIMESTAMPNS, _TS
 from fluxtrack.tools.netns import PrivateNetns, netns_unavailable
 
 UDP_CHANNEL = "239.74.163.2"
@@ -129,7 +129,7 @@ print(n, flush=True)
 # the same echo on the service's own I/O path (frame_io's fast path and kernel filter)
 _FAST_ECHO = r"""
 import sys, can
-from fluxtrack.runtime.frame_io import frame_io
+from fluxtrack.dbc.frame_io import frame_io
 bus = can.Bus(interface=sys.argv[1], channel=sys.argv[2], fd=True)
 io = frame_io(bus, {0x140}, {"ignored": 0}, kernel_filter=True)
 assert io.fast, "no fast path for this bus"
@@ -254,7 +254,7 @@ class Feeder:
     of the shipped configuration: DRIVE_ENCODER, DRIVE_SAMPLE)."""
 
     def __init__(self, bus: can.BusABC, watch: set[int]) -> None:
-        from fluxtrack.runtime.frame_io import SocketcanIO, UdpMulticastIO, attach_id_filter
+        from fluxtrack.dbc.frame_io import SocketcanIO, UdpMulticastIO, attach_id_filter
 
         if type(bus).__name__ == "SocketcanBus":
             bus.set_filters([{"can_id": i, "can_mask": 0x7FF | 0x40000000 | 0x80000000, "extended": False}

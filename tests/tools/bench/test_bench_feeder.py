@@ -6,7 +6,7 @@ import socket
 import time
 
 from fluxtrack.tools.bench.service import Feeder, _kernel_time
-from fluxtrack.runtime.frame_io import _ANC_SIZE as _ANC, _SO_TIMESTAMPNS
+from fluxtrack.dbc.frame_io import _ANC_SIZE as _ANC, _SO_TIMESTAMPNS
 
 
 def test_a_reply_read_late_keeps_its_arrival_time() -> None:

@@ -53,7 +53,7 @@ class _Clock:
 def test_backoff_doubles_to_the_ceiling_and_resets_on_success():
     clock = _Clock()
     fb = B.FaultyBus("backoff-test")
-    from fluxtrack.runtime.frame_io import frame_io
+    from fluxtrack.dbc.frame_io import frame_io
 
     g = BusGuard(fb, lambda b: frame_io(b, set(), {}), counters={}, clock=clock, sleep=clock.sleep)
     try:
@@ -86,7 +86,7 @@ def test_backoff_doubles_to_the_ceiling_and_resets_on_success():
 
 def test_send_errors_classified():
     fb = B.FaultyBus("send-test")
-    from fluxtrack.runtime.frame_io import frame_io
+    from fluxtrack.dbc.frame_io import frame_io
 
     c: dict = {}
     g = BusGuard(fb, lambda b: frame_io(b, set(), c), counters=c)
@@ -109,7 +109,7 @@ def test_other_send_errors_reach_the_service():
             raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
 
     fb = Odd("odd-test")
-    from fluxtrack.runtime.frame_io import frame_io
+    from fluxtrack.dbc.frame_io import frame_io
 
     g = BusGuard(fb, lambda b: frame_io(b, set(), {}), counters={})
     try:

@@ -16,7 +16,7 @@ _FD_LENGTHS = (0, 1, 8, 12, 16, 20, 24, 32, 48, 64)
 class _Templates:
     """UdpMulticastIO's datagram builder without a socket."""
 
-    from fluxtrack.runtime.frame_io import UdpMulticastIO as _IO
+    from fluxtrack.dbc.frame_io import UdpMulticastIO as _IO
 
     def __init__(self) -> None:
         self._templates = {}
@@ -42,7 +42,7 @@ def test_datagrams_are_byte_identical_to_python_cans(fid, fd, data):
 
 @pytest.mark.netns
 def test_fast_receive_matches_python_can_and_skips_own_ids(netns_bus):
-    from fluxtrack.runtime.frame_io import UdpMulticastIO, frame_io
+    from fluxtrack.dbc.frame_io import UdpMulticastIO, frame_io
 
     tx = netns_bus.bus(fd=True)
     ref = netns_bus.bus(fd=True)      # python-can's own recv, for comparison
@@ -102,7 +102,7 @@ def test_kernel_filter_drops_skipped_ids_before_user_space(netns_bus):
     a skipped id, and a datagram that is not python-can's still arrive."""
     import socket
 
-    from fluxtrack.runtime.frame_io import UdpMulticastIO, attach_id_filter, frame_io
+    from fluxtrack.dbc.frame_io import UdpMulticastIO, attach_id_filter, frame_io
 
     tx = netns_bus.bus(fd=True)
     rx = netns_bus.bus(fd=True)
@@ -134,7 +134,7 @@ def test_kernel_filter_drops_skipped_ids_before_user_space(netns_bus):
 def test_kernel_filter_is_off_for_a_recorder(netns_bus):
     """A recorder wants every received frame: with want_msg the filter is not attached and own ids
     are handed on as python-can messages."""
-    from fluxtrack.runtime.frame_io import frame_io
+    from fluxtrack.dbc.frame_io import frame_io
 
     tx = netns_bus.bus(fd=True)
     rx = netns_bus.bus(fd=True)
@@ -157,7 +157,7 @@ def test_fast_path_remote_and_error_frames_are_counted_and_dropped_by_the_guard(
     import time
 
     from fluxtrack.runtime.bus_guard import BusGuard
-    from fluxtrack.runtime.frame_io import frame_io
+    from fluxtrack.dbc.frame_io import frame_io
 
     tx = netns_bus.bus(fd=True)
     rx = netns_bus.bus(fd=True)
@@ -207,7 +207,7 @@ def test_kernel_drops_on_a_full_receive_queue_are_counted(netns_bus):
     counted in rx_overflows, so received + counted = sent exactly."""
     import socket
 
-    from fluxtrack.runtime.frame_io import frame_io
+    from fluxtrack.dbc.frame_io import frame_io
 
     tx = netns_bus.bus(fd=True)
     rx = netns_bus.bus(fd=True)
@@ -240,7 +240,7 @@ def test_kernel_drops_on_a_full_receive_queue_are_counted(netns_bus):
 def test_no_drop_count_with_the_bpf_filter(netns_bus):
     """UDP counts what a socket filter drops as drops: with the BPF filter attached, SO_RXQ_OVFL
     is off, so the service's own filtered outputs are never counted as overflows."""
-    from fluxtrack.runtime.frame_io import frame_io
+    from fluxtrack.dbc.frame_io import frame_io
 
     tx = netns_bus.bus(fd=True)
     rx = netns_bus.bus(fd=True)
@@ -266,7 +266,7 @@ def test_socketcan_frames_are_byte_identical_to_python_cans(fid, fd, data):
     build_can_frame, and read back by python-can's dissect_can_frame as the same frame."""
     from can.interfaces.socketcan.socketcan import build_can_frame, dissect_can_frame
 
-    from fluxtrack.runtime.frame_io import SocketcanIO
+    from fluxtrack.dbc.frame_io import SocketcanIO
 
     class _T:
         _templates: dict = {}
@@ -287,7 +287,7 @@ def test_socketcan_frames_are_byte_identical_to_python_cans(fid, fd, data):
 
 
 def test_fast_paths_are_registered_by_interface_name():
-    from fluxtrack.runtime.frame_io import FAST_PATHS, FastIO, GenericIO, SocketcanIO, UdpMulticastIO, frame_io
+    from fluxtrack.dbc.frame_io import FAST_PATHS, FastIO, GenericIO, SocketcanIO, UdpMulticastIO, frame_io
 
     assert FAST_PATHS == {"socketcan": SocketcanIO, "udp_multicast": UdpMulticastIO}
     assert all(issubclass(c, FastIO) and c.transport == k for k, c in FAST_PATHS.items())

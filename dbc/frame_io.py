@@ -1,5 +1,6 @@
-"""Frame I/O for the service loop: python-can's `recv`/`send`, with fast paths for `socketcan`
-and `udp_multicast`.
+"""Frame I/O on a python-can bus: python-can's `recv`/`send`, with fast paths for `socketcan`
+and `udp_multicast`. The service loop and the sim ECU both use it (it lives here, with the
+codec, below both).
 
     io = frame_io(bus, skip_ids, counters)   # after the bus is open (python-can opened it)
     io.recv(timeout) -> (arbitration_id, data, is_fd, timestamp, msg, is_extended_id) | None
