@@ -164,6 +164,9 @@ def attach_id_filter(sock: socket.socket, ids: set[int], keep: bool = False) -> 
     return True
 
 
+_FD_SETSIZE = 1024  # select(2) takes descriptors below it
+
+
 class GenericIO:
     """python-can's own recv/send."""
 
@@ -217,6 +220,7 @@ class FastIO(abc.ABC):
         self.want_msg = want_msg
         self._poll = select.poll()
         self._poll.register(sock.fileno(), select.POLLIN)
+        self._rlist = [sock] if sock.fileno() < _FD_SETSIZE else []
         self._poll_out = select.poll()
         self._poll_out.register(sock.fileno(), select.POLLOUT)
         # the kernel's drop count rides on every datagram received after a drop (cumulative)
@@ -239,6 +243,11 @@ class FastIO(abc.ABC):
     def send(self, frame_id: int, data: bytes, is_fd: bool) -> None: ...
 
     def _wait(self, timeout: float) -> bool:
+        # poll(2) counts whole milliseconds (Python rounds a 100 us wait up to ~1.1 ms): a sender
+        # paced at 10 kHz (the sim ECU waits for its next sample's time here) needs select(2)'s
+        # microseconds; poll only for a descriptor select cannot take
+        if self._rlist:
+            return bool(select.select(self._rlist, (), (), timeout)[0])
         return bool(self._poll.poll(timeout * 1000.0))
 
     def _ancillary(self, ancdata: list) -> float:
