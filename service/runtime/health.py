@@ -15,6 +15,16 @@ Checks, run every `check_every` samples (the per-sample cost is two additions):
   reports w_M = w_m / n_p wrong, with a perfectly white innovation.
 - Convergence: after a reset, not VALID within t_retry counts as an alarm.
 
+Left out of the windows (`skip()`, counter `skipped_after_gap`): the estimate of the measurement
+that ends a gap the loop bridged (a coast over missing or shed samples), and those in
+supervision's `recover_samples` hold after a long gap. The coast predicts with the voltage held;
+the first measurement after it carries that hold's error, which the covariance models only
+roughly, so its NIS is not chi-square(2) under the filter's own model (measured in `serve` at
+5 kHz realtime under CPU contention: mean NIS 19 on the sample after a coast, 2.2 on the next
+four, 1.2 elsewhere). Judged, every shed run added to the window mean; with a few per window
+the healthy filter was reset, switched to its fallback and faulted, for data the loop never
+gave it. Missing data is counted by supervision, not held against the estimator.
+
 An alarm is a check failing for t_detect (consecutive checks). Policy (state machine):
 
     OK --alarm--> DEGRADED (action RESET: the loop resets the filter)
@@ -230,7 +240,7 @@ class HealthMonitor:
     """Health checks and the fallback policy of one estimator (see the module docstring)."""
 
     COUNTERS = ("checks", "alarms", "resets", "fallbacks", "faults", "nis_high", "nis_low", "cov_bad",
-                "speed_mismatch", "not_converged", "recoveries")
+                "speed_mismatch", "not_converged", "recoveries", "skipped_after_gap")
 
     def __init__(self, settings: HealthConfig, T_s: float, algorithm: str, w_M_n: float,
                  covariance: Callable[[], np.ndarray] | None = None) -> None:
@@ -280,6 +290,13 @@ class HealthMonitor:
             return NONE
         self.k += n
         return self._check(e)
+
+    def skip(self) -> None:
+        """An estimate left out of the windows (see the module docstring): the measurement that
+        ends a gap the loop bridged, or one in supervision's recovery hold after a long gap.
+        Time runs on for the policy's timers."""
+        self.k += 1
+        self.skipped_after_gap += 1
 
     # ---- decimated -----------------------------------------------------------------------------
     def _check(self, e: Estimate) -> int:

@@ -316,7 +316,10 @@ class DrivePipe:
                         out.append(e)
                 return out
             if mon is not None and not h_act:
-                h_act = mon.observe(e, w)
+                if (act and not k) or sup.hold:  # ends a bridged gap, or recovering: not judged
+                    mon.skip()
+                else:
+                    h_act = mon.observe(e, w)
             state_k = sup.publish_state(e.state)
             if mon is not None and mon.state:
                 state_k = mon.publish_state(state_k)
@@ -404,8 +407,11 @@ class DrivePipe:
             self.last = None
             return None
         mon = self.health
-        if mon is not None and mon.observe(e, s.w_M_meas):  # checks decimated inside
-            self._health_action(mon)
+        if mon is not None:
+            if act or sup.hold:  # ends a gap supervision bridged, or recovering from one: not judged
+                mon.skip()
+            elif mon.observe(e, s.w_M_meas):  # checks decimated inside
+                self._health_action(mon)
         state = sup.publish_state(e.state)
         if mon is not None and mon.state:  # not OK: never VALID from the first alarm on
             state = mon.publish_state(state)

@@ -305,3 +305,36 @@ def test_shipped_config_documents_every_health_key():
     assert cfg.supervision.health == HealthConfig(**{k: v for k, v in shipped.items() if k != "enabled"})
     doc = (DEFAULT_CONFIG.parent / "CONFIG.md").read_text()
     assert all(f"| `{k}` |" in doc for k in keys)
+
+
+def test_the_measurements_ending_bridged_gaps_are_left_out_of_the_checks(kit, serve_virtual, im_trajectory):
+    """Runs of 70 missing samples (longer than coast_cycles: DRIVE_SAMPLE_FD batches dropped, their
+    32-bit SEQ gives each gap's length): the loop coasts over each and holds the next
+    recover_samples estimates DEGRADED; health leaves exactly those out of its windows (the
+    measurement ending the gap and the hold), judges the rest, and raises no alarm on the
+    healthy drive."""
+    s = serve_virtual(_config())
+    d = s.drive(0)
+    sup_cfg = s.svc.cfg.supervision
+    frames = _frames(im_trajectory, N, fd=True)  # (DRIVE_ENCODER, DRIVE_SAMPLE_FD) per batch of 7
+    gap, period = 70, 420  # samples (whole batches)
+    assert sup_cfg.coast_cycles < gap < sup_cfg.fault_cycles and sup_cfg.recover_samples < period - gap
+    kept, runs, dropping = [], 0, False
+    for j in range(0, len(frames), 2):
+        k = (j // 2) * 7  # the batch's first sample
+        drop = k >= 8 * period and k % period < gap  # whole gaps, after the filter converged
+        if dropping and not drop:
+            runs += 1  # a gap that a received sample ends
+        dropping = drop
+        if not drop:
+            kept += frames[j:j + 2]
+    s.send(kept)
+    s.drain()
+    mon, sup = d.health, d.sup
+    assert runs >= 10 and sup.coasted == sup.samples_lost >= runs * gap
+    # a gap met while the filter was not locked resets it (INIT: nothing to judge, no hold)
+    held = runs - sup.gap_resets
+    assert held >= runs - 2 and mon.skipped_after_gap == held * sup_cfg.recover_samples + sup.gap_resets
+    assert mon.alarms == mon.resets == mon.fallbacks == 0 and mon.state.name == "OK", mon.status()
+    assert mon.checks >= (sup.samples - mon.skipped_after_gap) // mon.every - 1  # the rest was judged
+    assert d.status(0.0).extra["health"]["skipped_after_gap"] == mon.skipped_after_gap

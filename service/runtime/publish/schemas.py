@@ -74,7 +74,7 @@ PARAMS = _obj("fluxtrack.Params", {
 STATUS_FIELDS = ("v", "drive", "t", "state", "algorithm", "speed_ref", "counters", "rates", "latency_us", "extra")
 _HEALTH = {"type": "object", "properties": {
     k: _NUM for k in ("nis_mean", "speed_err", "checks", "alarms", "resets", "fallbacks", "faults", "recoveries",
-                      "nis_high", "nis_low", "cov_bad", "speed_mismatch", "not_converged")} | {
+                      "skipped_after_gap", "nis_high", "nis_low", "cov_bad", "speed_mismatch", "not_converged")} | {
     "health": {"type": "string", "enum": ["ok", "degraded", "fallback", "fault"]},
     "reason": {"type": "string"}, "algorithm": {"type": "string"},
     "nis_band": {"type": "array", "items": _NUM}}}

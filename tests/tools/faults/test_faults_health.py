@@ -194,3 +194,25 @@ def test_fallback_switches_algorithm_in_the_loop():
     r = _case("wrong", "pmsm-load-step", "pmsm-ekf-mech", "sensorless", {"psi_f": 0.5}, 0.5)
     assert any("fallback to pmsm-ekf" in e for e in r.events)
     assert r.t_fallback is not None and r.t_alarm < r.t_fallback < 0.3
+
+
+def test_the_measurement_ending_a_bridged_gap_is_not_judged():
+    """chi-square(2) NIS, and every 20th sample the measurement that ends a coast, with the NIS the
+    service measured there (mean 19; 2.2 on the next four, 1.2 elsewhere): judged, the window
+    mean leaves the band and the healthy filter is reset; left out (`skip`), no alarm, and the
+    time still runs (the policy's timers count every sample)."""
+    rng = np.random.default_rng(5)
+    nis = rng.chisquare(2, 40_000)
+    after_gap = np.arange(len(nis)) % 20 == 0
+    nis[after_gap] = 19.0
+    judged = HealthMonitor(HealthConfig(), T_S, "stf", 150.0)
+    assert _feed(judged, nis) and judged.alarms >= 1 and judged.reason.startswith("mean NIS")
+    mon = HealthMonitor(HealthConfig(), T_S, "stf", 150.0)
+    for v, gap_end in zip(nis, after_gap):
+        if gap_end:
+            mon.skip()
+        else:
+            assert mon.observe(_est(float(v))) == NONE
+    assert mon.alarms == 0 and mon.state == Health.OK and mon.skipped_after_gap == after_gap.sum()
+    assert mon.k == len(nis) - (len(nis) - after_gap.sum()) % mon.every  # every sample counted in time
+    assert 1.5 < mon.nis_mean < 2.5
