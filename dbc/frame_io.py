@@ -11,10 +11,10 @@ Generic buses go through `bus.recv` / `bus.send` unchanged (`msg` is the can.Mes
 
 A fast path (`FastIO`, registered by its python-can interface name in `FAST_PATHS`) works on
 the socket of the bus python-can opened and configured (its config conventions stay): a
-non-blocking receive first (drains what is queued without a poll per frame), a poll only when
-the socket is empty; the kernel receive timestamp (SO_TIMESTAMPNS) as python-can takes it; the
-kernel's drop count of the socket (SO_RXQ_OVFL, cumulative, carried on each datagram received
-after a drop) added to `counters["rx_overflows"]` -- frames the kernel dropped because the
+non-blocking receive first (drains what is queued without a wait per frame), a wait only when
+the socket is empty (select(2), to the microsecond: poll(2) rounds up to whole milliseconds);
+the kernel receive timestamp (SO_TIMESTAMPNS) as python-can takes it; the kernel's drop count
+of the socket (SO_RXQ_OVFL, cumulative, carried on each datagram received after a drop) added to `counters["rx_overflows"]` -- frames the kernel dropped because the
 receive queue was full, which no user-space counter could otherwise see (not on udp_multicast
 with its BPF filter: UDP counts the datagrams a socket filter drops in the same count, which
 would then be the service's own outputs; `drop_counting` says whether it is on); frames whose id is in
@@ -203,7 +203,7 @@ def register_fast_path(name: str):
 
 class FastIO(abc.ABC):
     """What the fast paths share (see the module docstring): the bus's socket, non-blocking
-    receives with a poll only when it is empty, the ancillary data (SO_TIMESTAMPNS, SO_RXQ_OVFL),
+    receives with a wait only when it is empty, the ancillary data (SO_TIMESTAMPNS, SO_RXQ_OVFL),
     the counters."""
 
     fast = True

@@ -61,7 +61,9 @@ Clocks (`EcuConfig.clock`):
   the answer in: j = k, nothing to add; realtime: normally one period).
 
 Stop: at the end of the scenario (or `duration`), or when `stop` is set (SIGINT/SIGTERM in the
-CLI). The bus belongs to the caller.
+CLI). The bus belongs to the caller. Frames go through `fluxtrack.dbc.frame_io` (on socketcan and
+udp_multicast its fast path, with the ECU's own frames dropped in the kernel; python-can's
+recv/send on any other bus).
 """
 
 from __future__ import annotations
