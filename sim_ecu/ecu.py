@@ -100,7 +100,8 @@ class EcuConfig:
     drive_id 0..15; clock fast|realtime|lockstep; feedback sensored|sensorless; compensation:
     tau_L feed-forward from the estimator; fd: CAN FD bus (DRIVE_SAMPLE_FD); batch: rows per FD
     frame (1..7, 1 on classic); truth: send SIM_TRUTH; lockstep_timeout_s / ready_timeout_s: see
-    the module doc; stale_s: sensorless, no estimate for this long -> DRIVE_STATUS.FAULT =
+    the module doc (lockstep_timeout_s also bounds the wait for the answer to the last sample in
+    realtime and fast); stale_s: sensorless, no estimate for this long -> DRIVE_STATUS.FAULT =
     estimate_lost; record: keep per-sample arrays (`SimEcu.record`); progress_every: call the
     progress callback every this many samples; e2e_counter: the E2E alive-counter rule, "p01"
     (AUTOSAR P01, 0..14, the default) or "nibble16" (0..15), as serve's `[e2e] counter`.
@@ -483,6 +484,26 @@ class SimEcu:
             if msg is not None:
                 self._on_frame(msg, pc())
 
+    def _wait_last_answer(self, k_last: int, grace_s: float) -> None:
+        """After the last sample: receive until the answer to sample `k_last` is in. A service
+        heard from gets up to `lockstep_timeout_s` (the per-answer bound); none heard: `grace_s`
+        (at most 50 ms), for a run with nobody answering should not end late."""
+        recv = self.io.recv
+        pc = time.perf_counter
+        heard = self._service_seen or self._ack_seq >= 0
+        t_end = pc() + (self.s.lockstep_timeout_s if heard else min(0.05, grace_s))
+        while self._ack_seq < k_last:
+            rem = t_end - pc()
+            if rem <= 0:
+                return
+            msg = recv(rem)
+            if msg is not None:
+                self._on_frame(msg, pc())
+                if not heard and (self._service_seen or self._ack_seq >= 0):
+                    heard = True  # its first frame came in the grace: give it the full wait
+                    t_end = max(t_end, pc() + self.s.lockstep_timeout_s)
+        self._drain()  # what came with it (an EST_LOAD after the EST_STATE it waited for)
+
     def _wait_service(self) -> bool:
         """Lockstep, before sample 0: receive until the service's first EST_STATUS (bounded)."""
         recv = self.io.recv
@@ -630,8 +651,9 @@ class SimEcu:
                 if progress_every and k % progress_every == 0:
                     self._progress(k, n, sm)
             if not lockstep and not stop_set():
-                # the estimate of the last sample(s): give the receiver a moment, then count
-                self._wait_until(pc() + min(0.05, 50 * frame_T))
+                # the answer to the last sample(s) is still on its way: wait for it (bounded), or
+                # a slow service's last replies would count as never received
+                self._wait_last_answer(k - 1, 50 * frame_T)
         finally:
             sm.wall_s = pc() - wall0
             self._finish()
