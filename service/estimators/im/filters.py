@@ -103,6 +103,10 @@ class ImFilter(Estimator):
         # the machine's physical range (tuning.plaus_frac); the speed also below the rotation
         # of a quarter turn per sample, where the discretised model starts to alias
         c[K.CF_W_LIM] = min(t.plaus_frac * w_m_n, 0.5 * math.pi / self.T_s)
+        # the torque-balance check judges a model torque above conflict_frac x tau_n (as a speed
+        # increment per sample at the nominal J); 5 states: the load is noise on the speed row
+        r = self.params.nominal()
+        c[K.CF_TQ_FLOOR] = t.conflict_frac * r.tau_n * self.T_s * self.params.n_p / self.params.J if t.nx == 6 else 0.0
         return c
 
     # --- Estimator API ------------------------------------------------------------------
@@ -161,6 +165,12 @@ class ImFilter(Estimator):
         v_dt, i_band = self.p[P_VDT], self.p[P_IBAND]  # the inverter's, not the machine's: kept
         self.p[:] = pack_params(params, self.T_s)
         self.p[P_VDT], self.p[P_IBAND] = v_dt, i_band
+
+    @property
+    def torque_conflicts(self) -> int:
+        """Samples published DEGRADED because the speed state contradicted the filter's own torque
+        balance (``kernels`` step 6, ``tuning.conflict_frac``), since construction or reset."""
+        return int(self.st[K.ST_CONFLICT])
 
     @property
     def v_dt(self) -> float:

@@ -22,7 +22,11 @@ The step implements, for sample k (voltage u_k over [t_{k-1}, t_k), current i_k 
      P = (I - KH) P (I - KH)^T + K R K^T, then symmetrise;
   6. if x or P went non-finite (or a variance <= 0): restore the pre-step state, count it;
      past INIT, a speed outside the machine's physical range (|w_m| > CF_W_LIM) is counted
-     (ST_IMPLAUSIBLE) and makes the health DEGRADED (never VALID);
+     (ST_IMPLAUSIBLE) and makes the health DEGRADED (never VALID); with the load state, a speed
+     that moves by less than half or more than twice what the model's own torque balance says
+     (both averaged, while that torque exceeds CF_TQ_FLOOR) for t_degraded is DEGRADED too
+     (ST_CONFLICT): the update holds the speed against the mechanics (a filter caught where the
+     currents no longer show the speed, near zero stator frequency);
   7. health from the NIS gamma^T S^-1 gamma (chi-square, 2 dof), averaged exponentially.
 """
 
@@ -61,6 +65,10 @@ ST_COAST_PHI = 31  # flux angle advanced by coasting since the last measurement 
 ST_U_PREV = 32  # 32, 33: voltage of the last accepted sample
 ST_DU2 = 34  # average |u_k - u_{k-1}|^2 (V^2): how far a held voltage is off per sample
 ST_IMPLAUSIBLE = 35  # samples whose speed state left the machine's physical range (CF_W_LIM)
+ST_TQ_M = 36  # the model's own speed increment per sample (electrical rad/s), averaged (CF_NIS_A)
+ST_TQ_C = 37  # the update's correction of the speed state per sample, averaged alike
+ST_CONF_RUN = 38  # consecutive samples whose speed contradicts the torque balance (CF_TQ_FLOOR)
+ST_CONFLICT = 39  # samples made DEGRADED by that contradiction
 N_ST = 40
 
 # --- cfg: filter settings ----------------------------------------------------------------
@@ -75,7 +83,8 @@ CF_FADE = 29  # 0: the paper's (Lambda on F P F^T, N = V - H Q H^T - beta R); 1:
 CF_COAST_W2 = 30  # VALID bound of a coasted estimate: var(w_m) ((electrical rad/s)^2)
 CF_COAST_TH2 = 31  # ... and var(theta_e) of the rotor-flux angle (rad^2)
 CF_W_LIM = 32  # physical range of |w_m| (electrical rad/s); 0: unchecked
-N_CF = 33
+CF_TQ_FLOOR = 33  # torque-balance check: the smallest model increment judged (rad/s el per sample); 0: off
+N_CF = 34
 
 # --- hist: one row per accepted sample (the PSO window) ---------------------------------------
 H_U = 0  # u_a, u_b
@@ -434,6 +443,25 @@ def _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc):
         st[ST_OUT_STATE] = DEGRADED if st[ST_HEALTH] >= VALID else st[ST_HEALTH]
         return 2
     st[ST_V00], st[ST_V01], st[ST_V11] = v00, v01, v11
+    # the torque balance (6 states): the speed the update leaves against the speed the model's
+    # own torque (tau_M - tau_L) moves it to, both averaged like the NIS. A realised increment
+    # outside 1/2..2x the model's (an inertia beyond the PSO's J range) while that torque
+    # matters: the speed state is held against its own mechanics -- measured in a sensorless
+    # start with R_s 25 % off, the estimate stuck at 22 rad/s over a machine at standstill,
+    # tau_L at -3.8 tau_n, the currents tracked, the NIS in band
+    conflict = False
+    floor = cfg[CF_TQ_FLOOR]
+    if nx == 6 and floor > 0.0:
+        a = cfg[CF_NIS_A]
+        st[ST_TQ_M] += a * ((xp[4] - xs[4]) - st[ST_TQ_M])
+        st[ST_TQ_C] += a * ((x[4] - xp[4]) - st[ST_TQ_C])
+        m = st[ST_TQ_M]
+        r = m * (m + st[ST_TQ_C])  # (realised / model increment) x m^2
+        if st[ST_HEALTH] != INIT and abs(m) > floor and (r < 0.5 * m * m or r > 2.0 * m * m):
+            st[ST_CONF_RUN] += 1.0
+        else:
+            st[ST_CONF_RUN] = 0.0
+        conflict = st[ST_CONF_RUN] >= cfg[CF_N_DEGR]
     # past INIT, a speed outside the machine's physical range: the filter has diverged with its
     # currents still tracked (the flux collapsed, the speed no longer shows in them, the NIS in
     # band): DEGRADED while it lasts, and VALID again only after t_valid in band
@@ -482,6 +510,11 @@ def _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc):
         # window from a state before the divergence), as for any out-of-band spell
         h = DEGRADED
         st[ST_IN] = 0.0
+    if conflict and h != INIT:
+        # sustained for t_degraded: DEGRADED, VALID again only after t_valid in band and in balance
+        h = DEGRADED
+        st[ST_IN] = 0.0
+        st[ST_CONFLICT] += 1.0
     st[ST_HEALTH] = h
     st[ST_OUT_STATE] = h
 

@@ -64,6 +64,13 @@ class ImTuning:
     VALID). Such a state is DEGRADED, never VALID, and VALID
     again only after t_valid in band once back in range; a PSO round whose re-filter leaves the
     range is not taken up.
+    Torque balance (6 states; conflict_frac 0: off): the speed the update leaves must move by
+    1/2..2x what the model's own torque tau_M - tau_L says (both averaged over nis_tau; the PSO's
+    J range) whenever that torque exceeds conflict_frac x tau_n (0.5: ~3 sigma of the averaged
+    sensor-driven corrections, measured 2.4 tau_n rms per sample, / sqrt(nis_tau / T_s)). Out of
+    it for t_degraded, the sample is DEGRADED (never VALID; VALID again after t_valid in band):
+    the filter holds its speed against its mechanics (measured: a sensorless start with R_s 25 %
+    off caught the speed at 22 rad/s over a machine at standstill, tau_L -3.8 tau_n, VALID).
     """
 
     P0: tuple[float, ...]
@@ -89,6 +96,7 @@ class ImTuning:
     fly_window: float = 0.005
     fly_w_frac: float = 0.05
     plaus_frac: float = 4.0
+    conflict_frac: float = 0.5
     pso: PsoTuning = field(default_factory=PsoTuning)
 
     @property
@@ -128,6 +136,9 @@ class ImTuning:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
                 raise ConfigError(f"tuning.{name} must be a non-negative number, got {v!r}")
+        if not (isinstance(self.conflict_frac, (int, float)) and math.isfinite(self.conflict_frac)
+                and self.conflict_frac >= 0.0):
+            raise ConfigError(f"tuning.conflict_frac must be a non-negative number, got {self.conflict_frac!r}")
         for name in ("coast_w_frac", "coast_theta_sigma", "plaus_frac"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
