@@ -18,7 +18,7 @@
     fd = codec.encoder("DRIVE_SAMPLE_FD")
     fd.encode_batch(seq0, rows)               # rows: 1..7 tuples in fd.row_names order
     par = codec.encoder("EST_PARAMS")         # multiplexed: encode() sends the next page in turn,
-    par.encode_frames(r_s, l_s, J, tau_L, lam, nis)   # or all pages (one frame each)
+    par.encode_frames(r_s, l_s, J, tau_L, lam, nis, v_dt)   # or all pages (one frame each)
 
     rx = codec.receiver()                     # per-message counter supervision state
     rx.decode_source                          # the generated Python of rx.decode (a DecodeFn)

@@ -63,7 +63,9 @@ class Estimate:
     w_M mechanical speed (rad/s), w_m electrical speed (rad/s), theta_e rotor angle (PMSM) or
     rotor-flux angle (induction) in (-pi, pi], psi_r_ab rotor flux (Wb; PMSM: psi_f on the rotor
     axis), tau_L load/disturbance torque (N m), R_s (ohm), L_s (H), J (kg m^2) as currently used,
-    lam the fading factor (1.0 for a plain EKF), nis the normalised innovation squared.
+    lam the fading factor (1.0 for a plain EKF), nis the normalised innovation squared, V_dt
+    the inverter voltage error the model subtracts along the current (V per phase: tracked by
+    ``stf-pso``; 0 for an estimator that does not model it).
     """
 
     t: float
@@ -80,6 +82,7 @@ class Estimate:
     nis: float
     state: EstimatorState
     speed_ref: SpeedReference = SpeedReference.NONE
+    V_dt: float = 0.0
 
     @property
     def psi_r(self) -> float:

@@ -634,7 +634,7 @@ class DrivePipe:
             return
         if self.svc.can_out:
             nis = e.nis if math.isfinite(e.nis) else 0.0
-            for data in self.enc_params.encode_frames(e.R_s, e.L_s, e.J, e.tau_L, e.lam, nis):
+            for data in self.enc_params.encode_frames(e.R_s, e.L_s, e.J, e.tau_L, e.lam, nis, e.V_dt):
                 self.svc.send(self.id_params, data, False)
         for p in self.svc.publishers:
             p.publish_params(self.id, e)

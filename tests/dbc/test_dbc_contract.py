@@ -18,7 +18,7 @@ FIXED = {
     "DRIVE_ENCODER": {"W_M", "THETA_M"},
     "SIM_TRUTH": {"PSI_R_ALPHA", "PSI_R_BETA", "THETA_E", "TAU_L"},
     "EST_STATE": {"W_M", "THETA_E", "PSI_R", "COUNTER", "CRC"},
-    "EST_PARAMS": {"R_S", "L_S", "J", "TAU_L", "LAMBDA"},
+    "EST_PARAMS": {"R_S", "L_S", "J", "TAU_L", "LAMBDA", "V_DT"},
     "EST_STATUS": {"STATE", "ALGORITHM", "E2E_ERRORS", "SAMPLES_LOST", "REJECTED", "SPEED_REF"},
     "EST_COMMAND": {"ALGORITHM", "RESET", "TRACKING", "COUNTER", "CRC"},
     "EST_LOAD": {"STATE", "TAU_L", "TAU_M", "COUNTER", "CRC"},
@@ -27,7 +27,7 @@ FIXED = {
 }
 UNITS = {"I_A": "A", "I_B": "A", "U_ALPHA": "V", "U_BETA": "V", "U_DC": "V", "T_S": "s", "W_M": "rad/s",
          "THETA_M": "rad", "THETA_E": "rad", "PSI_R": "Wb", "PSI_R_ALPHA": "Wb", "PSI_R_BETA": "Wb",
-         "TAU_L": "Nm", "TAU_M": "Nm", "R_S": "Ohm", "L_S": "H", "J": "kg.m2"}
+         "TAU_L": "Nm", "TAU_M": "Nm", "R_S": "Ohm", "L_S": "H", "J": "kg.m2", "V_DT": "V"}
 FD_DLC = {0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64}
 
 

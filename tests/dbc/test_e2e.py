@@ -31,7 +31,7 @@ def test_encoder_counter_runs_0_to_15_and_wraps(kit) -> None:
     assert NIBBLE_COUNTER_MODULO == 16 and CODEC.counter_modulo == 16
     assert [f[1] & 15 for f in frames(40)] == [i % 16 for i in range(40)]
     par = CODEC.encoder("EST_PARAMS")  # the cantools path counts alike
-    assert [par.encode(1, 0.1, 0.1, 0, 1, 0)[1] & 15 for _ in range(40)] == [i % 16 for i in range(40)]
+    assert [par.encode(1, 0.1, 0.1, 0, 1, 0, 0)[1] & 15 for _ in range(40)] == [i % 16 for i in range(40)]
     data = frames(40)
     for f in data:  # the CRC of every counter, 15 included, is the P01 CRC
         assert f[0] == kit.p01_crc(FID, f) == crc_p01(f, FID)
@@ -235,14 +235,15 @@ def test_slow_messages_through_cantools() -> None:
     rx = CODEC.receiver()
     par = CODEC.encoder("EST_PARAMS")
     got = {}
-    for f in par.encode_frames(1.54, 0.1004, 0.15, -3.25, 1.05, 2.5):
+    for f in par.encode_frames(1.54, 0.1004, 0.15, -3.25, 1.05, 2.5, -2.875):
         r = rx.decode(CODEC.frame_id("EST_PARAMS"), f)
         assert r.ok
         got.update({k: v for k, v in zip(CODEC.signal_names("EST_PARAMS"), r.values) if v is not None})
-    assert got == pytest.approx({"R_S": 1.54, "L_S": 0.1004, "J": 0.15, "TAU_L": -3.25, "LAMBDA": 1.05, "NIS": 2.5})
+    assert got == pytest.approx({"R_S": 1.54, "L_S": 0.1004, "J": 0.15, "TAU_L": -3.25, "LAMBDA": 1.05, "NIS": 2.5,
+                                 "V_DT": -2.875})
     # encode() rotates through the pages, each frame with the next counter
-    pages = [rx.decode(CODEC.frame_id("EST_PARAMS"), par.encode(1, 0.1, 0.1, 0, 1, 0)) for _ in range(3)]
-    assert [p.status for p in pages] == [E2EStatus.OK] * 3 and [p.counter for p in pages] == [3, 4, 5]
+    pages = [rx.decode(CODEC.frame_id("EST_PARAMS"), par.encode(1, 0.1, 0.1, 0, 1, 0, 0)) for _ in range(4)]
+    assert [p.status for p in pages] == [E2EStatus.OK] * 4 and [p.counter for p in pages] == [4, 5, 6, 7]
     cmd = CODEC.encoder("EST_COMMAND")
     r = rx.decode(CODEC.frame_id("EST_COMMAND"), cmd.encode_dict({"ALGORITHM": 3, "TRACKING": 2}))
     assert r.values == (3, 0, 2)

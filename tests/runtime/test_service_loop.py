@@ -542,3 +542,44 @@ def test_a_shed_sample_is_answered_by_one_degraded_est_load(kit, im_trajectory):
     finally:
         svc.close()
         ecu.shutdown()
+
+
+def _est_params_pages(s, frame_id: int = 0x190) -> dict[int, dict[str, float]]:
+    """The newest EST_PARAMS frame of each PAGE the service sent (drained so far), decoded by
+    cantools on the real DBC."""
+    import cantools
+
+    from fluxtrack.dbc import DBC_DIR
+
+    msg = cantools.database.load_file(DBC_DIR / "fluxtrack.dbc").get_message_by_frame_id(frame_id)
+    pages: dict[int, dict[str, float]] = {}
+    for m in s.received:
+        if m.arbitration_id == frame_id:
+            v = msg.decode(bytes(m.data), decode_choices=False)
+            pages[int(v["PAGE"])] = v
+    return pages
+
+
+def test_est_params_page_3_carries_the_models_voltage_error(kit, serve_virtual, im_trajectory):
+    """EST_PARAMS page 3 (V_DT) and the zenoh params record's V_dt are the inverter voltage
+    error the running filter subtracts: 0 until a stf-pso round hands one over, then that value."""
+    from fluxtrack.estimators.im.model import P_VDT
+    from fluxtrack.runtime.publish import zenoh_payloads as P
+
+    s, d, frames = _serving(kit, serve_virtual, im_trajectory, 300, 400)
+
+    def page3(pred):
+        def seen():
+            s.drain(0.01)
+            p = _est_params_pages(s).get(3)
+            return p is not None and pred(p["V_DT"])
+        return kit.wait_for(seen, 60.0)
+
+    assert page3(lambda v: v == 0.0)  # nothing fitted yet (the window is not full)
+    assert d.est.v_dt == 0.0 and P.params_record(0, d.last)["V_dt"] == 0.0
+    d.est.p[P_VDT] = 2.875  # as a round hands its V_dt over (ImStfPso._adopt), between samples
+    s.send(frames[300:301])
+    assert d.last.V_dt == 2.875 and P.params_record(0, d.last)["V_dt"] == 2.875
+    assert page3(lambda v: abs(v - 2.875) <= 1e-5)  # the DBC's 10 uV resolution
+    pages = _est_params_pages(s)
+    assert sorted(pages) == [0, 1, 2, 3] and pages[0]["R_S"] == pytest.approx(d.last.R_s, abs=1e-6)

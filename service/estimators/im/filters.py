@@ -243,6 +243,7 @@ class ImFilter(Estimator):
             tau_L=float(self._tau_L(i_a, i_b, pa, pb, w_m, st[5])),
             R_s=float(self.p[P_RS]), L_s=float(self.p[P_LS]), J=float(self.p[P_J]),
             lam=float(st[K.ST_LAM]), nis=float(st[K.ST_NIS]), state=_HEALTH[int(st[K.ST_OUT_STATE])],
+            V_dt=float(self.p[P_VDT]),
             speed_ref=_SPEED_REF[int(st[K.ST_SPEED_REF])] if self._tracking_on else SpeedReference.NONE,
         )
 

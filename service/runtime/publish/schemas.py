@@ -57,7 +57,7 @@ ESTIMATE = _obj("fluxtrack.Estimate", {
     "tau_L_err": {**_NUM, "description": "tau_L minus truth (N m), where truth exists"},
 }, ["drive", *ESTIMATE_FIELDS], "One estimate of one drive (json_schema.md, estimate samples)")
 
-PARAMS_FIELDS = ("v", "drive", "t", "seq", "R_s", "L_s", "J", "tau_L", "lambda", "state")
+PARAMS_FIELDS = ("v", "drive", "t", "seq", "R_s", "L_s", "J", "tau_L", "lambda", "V_dt", "state")
 PARAMS = _obj("fluxtrack.Params", {
     "v": {"type": "integer"},
     "drive": {"type": "integer", "minimum": 0},
@@ -68,6 +68,7 @@ PARAMS = _obj("fluxtrack.Params", {
     "J": {**_NUM, "description": "inertia in use (kg m^2)"},
     "tau_L": {**_NUM, "description": "load torque (N m)"},
     "lambda": {**_NUM, "description": "fading factor"},
+    "V_dt": {**_NUM, "description": "inverter voltage error the model subtracts along the current (V per phase; 0: none modelled)"},
     "state": {"type": "string", "enum": _STATES},
 }, list(PARAMS_FIELDS), "The parameters the estimator uses (json_schema.md, params)")
 

@@ -66,7 +66,8 @@ def estimate_record(e: Estimate) -> dict[str, Any]:
 
 
 def params_record(drive_id: int, e: Estimate) -> dict[str, Any]:
-    """The parameter message: the parameters the estimator currently uses, plus tau_L and lambda."""
+    """The parameter message: the parameters the estimator currently uses, plus tau_L, lambda and
+    the inverter voltage error V_dt its model subtracts (V per phase; 0 where it has none)."""
     rec: dict[str, Any] = {
         "v": SCHEMA_VERSION,
         "drive": int(drive_id),
@@ -77,9 +78,10 @@ def params_record(drive_id: int, e: Estimate) -> dict[str, Any]:
         "J": _num(e.J),
         "tau_L": _num(e.tau_L),
         "lambda": _num(e.lam),
+        "V_dt": _num(e.V_dt),
         "state": _enum_name(e.state, EstimatorState),
     }
-    if rec["state"] != "init" and any(rec[k] is None for k in ("t", "R_s", "L_s", "J", "tau_L", "lambda")):
+    if rec["state"] != "init" and any(rec[k] is None for k in ("t", "R_s", "L_s", "J", "tau_L", "lambda", "V_dt")):
         rec["state"] = "fault"
     return rec
 
