@@ -1,6 +1,7 @@
 """fluxtrack on data from a simulator it has never seen: motulator's sensorless 2.2 kW drive.
 
-`python -m fluxtrack.tools.independent_check --out DIR [--seed N] [--right-file]`
+`python -m fluxtrack.tools.independent_check --out DIR [--seed N] [--right-file]`: writes
+samples.csv, machine.toml, estimates_<algorithm>.csv, report.md (the table) and speed.png.
 
 motulator (Aalto University's drive simulator, a test dependency pinned to 0.5.0) runs its own
 example machine in its own closed loop: a 2.2 kW, 400 V, 4-pole induction motor whose main flux
@@ -174,10 +175,41 @@ def check(out: Path, algorithms: tuple[str, ...] = ("ekf", "stf", "stf-pso"), se
     write_samples(run, samples)
     toml.write_text(machine_toml(run))
     table = {"motulator observer": speed_rms(run.t, run.w_M_obs, run.w_M)}
+    curves = {"motulator observer": (run.t, run.w_M_obs)}
     for a in algorithms:
         est, rec, _ = replay(str(samples), str(toml), a, str(out / f"estimates_{a}.csv"))
         table[a] = speed_rms(est.t, est.w_M, rec.truth["w_M"])
+        curves[a] = (est.t, est.w_M)
+    plot(run, curves, out / "speed.png")
+    (out / "report.md").write_text(markdown(table) + "\n")
     return table
+
+
+def plot(run: OtherRun, curves: dict[str, tuple[np.ndarray, np.ndarray]], path: Path) -> None:
+    """speed.png: the true speed and each observer's estimate (top), their errors (bottom),
+    the segments shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, ax_e) = plt.subplots(2, 1, sharex=True, figsize=(9, 6))
+    ax.plot(run.t, run.w_M, "k", lw=1.5, label="true (motulator's machine)")
+    for name, (t, w) in curves.items():
+        ax.plot(t, w, lw=0.8, label=name)
+        ax_e.plot(t, w - np.interp(t, run.t, run.w_M), lw=0.8, label=name)
+    for i, (t0, t1) in enumerate(SEGMENTS.values()):
+        for a in (ax, ax_e):
+            a.axvspan(t0, t1, color="0.9" if i % 2 else "0.95", zorder=0)
+    ax.set_ylabel("w_M (rad/s)")
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title("independent check: motulator's sensorless drive, the same wrong parameter file for both")
+    ax_e.set_ylabel("speed error (rad/s)")
+    ax_e.set_xlabel("t (s)")
+    ax_e.set_ylim(-5.0, 5.0)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def markdown(table: dict[str, dict[str, float]]) -> str:

@@ -53,3 +53,6 @@ def test_with_a_wrong_parameter_file_fluxtrack_beats_the_simulators_own_observer
     ours, theirs = table["ekf"], table["motulator observer"]
     assert ours["all"] <= 0.8 * theirs["all"], IC.markdown(table)
     assert all(np.isfinite(v) for v in ours.values())
+    # what a person reads: the table as written, and the plot of the speeds and their errors
+    assert (tmp_path / "report.md").read_text().strip() == IC.markdown(table)
+    assert (tmp_path / "speed.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
