@@ -14,8 +14,9 @@ the socket of the bus python-can opened and configured (its config conventions s
 non-blocking receive first (drains what is queued without a wait per frame), a wait only when
 the socket is empty (select(2), to the microsecond: poll(2) rounds up to whole milliseconds);
 the kernel receive timestamp (SO_TIMESTAMPNS) as python-can takes it; the kernel's drop count
-of the socket (SO_RXQ_OVFL, cumulative, carried on each datagram received after a drop) added to `counters["rx_overflows"]` -- frames the kernel dropped because the
-receive queue was full, which no user-space counter could otherwise see (not on udp_multicast
+of the socket (SO_RXQ_OVFL, cumulative, carried on each datagram received after a drop)
+added to `counters["rx_overflows"]` -- frames the kernel dropped because the receive queue was
+full, which no user-space counter could otherwise see (not on udp_multicast
 with its BPF filter: UDP counts the datagrams a socket filter drops in the same count, which
 would then be the service's own outputs; `drop_counting` says whether it is on); frames whose id is in
 `skip_ids` (the service's own outputs and other ignored ids) counted in `counters["ignored"]`

@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from fluxtrack.core.errors import ConfigError
+from fluxtrack.tools import metrics as M
 
 WRONG_FILE = {"R_s": 1.25, "R_R": 0.8, "L_M": 0.9}
 NOISE_FRAC = 0.003  # of the rated peak current, per phase
@@ -81,18 +82,19 @@ def simulate(seed: int = 1, right_file: bool = False, t_stop: float = T_STOP) ->
     """Run motulator's sensorless drive (module docstring) and return its record."""
     control, model, utils, abc2complex = _motulator()
     nom = utils.NominalValues(U=400, I=5, f=50, P=2.2e3, tau=14.6)
-    base = utils.BaseValues.from_nominal(nom, n_p=2)
+    n_p = 2
+    base = utils.BaseValues.from_nominal(nom, n_p=n_p)
 
     def L_s(psi, L_su=0.34, beta=0.84, S=7.0):  # motulator's saturation curve (its example)
         return L_su / (1.0 + (beta * psi) ** S)
 
-    machine = model.InductionMachine(utils.InductionMachinePars(n_p=2, R_s=3.7, R_r=2.5, L_ell=0.023, L_s=L_s))
+    machine = model.InductionMachine(utils.InductionMachinePars(n_p=n_p, R_s=3.7, R_r=2.5, L_ell=0.023, L_s=L_s))
     mechanics = model.StiffMechanicalSystem(J=0.015, tau_L=lambda t: (t > 0.75) * nom.tau)
     mdl = model.Drive(model.VoltageSourceConverter(u_dc=540.0), machine, mechanics)
     est = {"R_s": 3.7, "R_R": 2.1, "L_sgm": 0.021, "L_M": 0.224}
     if not right_file:
         est = {k: float(v * WRONG_FILE.get(k, 1.0)) for k, v in est.items()}
-    par = utils.InductionMachineInvGammaPars(n_p=2, **est)
+    par = utils.InductionMachineInvGammaPars(n_p=n_p, **est)
     cfg = control.CurrentReferenceCfg(par, max_i_s=1.5 * base.i, nom_u_s=base.u, nom_w_s=base.w)
     ctrl = control.CurrentVectorControl(par, cfg, J=0.015, T_s=T_S, sensorless=True)
     ctrl.ref.w_m = lambda t: (0.5 * base.w if t < 1.5 else 0.1 * base.w) if t > 0.2 else 0.0
@@ -111,7 +113,8 @@ def simulate(seed: int = 1, right_file: bool = False, t_stop: float = T_STOP) ->
             t, w_M = m.t0, m.mechanics.meas_speed()
             T_s, d_abc = ctrl(m)
             fbk = ctrl._data.fbk  # the feedback it just used (measured current, its estimate)
-            rec.append((t, fbk.i_ss[-1], np.array(d_abc, dtype=float), w_M, fbk.w_m[-1] / 2.0, m.converter.meas_dc_voltage()))
+            rec.append((t, fbk.i_ss[-1], np.array(d_abc, dtype=float), w_M, fbk.w_m[-1] / n_p,
+                        m.converter.meas_dc_voltage()))
             return T_s, d_abc
 
         def post_process(self):
@@ -152,14 +155,15 @@ def write_samples(run: OtherRun, path: Path) -> None:
 
 
 def speed_rms(t: np.ndarray, w_hat: np.ndarray, w: np.ndarray) -> dict[str, float]:
-    """Speed-error RMS (rad/s mechanical) per segment, and over all of them ("all")."""
-    out = {}
+    """Speed-error RMS (rad/s mechanical) per segment (NaN beyond a shortened run), and over
+    all of them ("all": the segments' union, the start-up left out)."""
+    rows = M.segment_metrics(t, {"w_M": w_hat}, {"w_M": w}, SEGMENTS)
+    out = {name: math.nan for name in SEGMENTS}
+    out.update({r.segment: r.w_M_rms for r in rows if r.segment != "all"})
     every = np.zeros(t.shape, dtype=bool)
-    for name, (t0, t1) in SEGMENTS.items():
-        m = (t >= t0) & (t < t1)
-        every |= m
-        out[name] = float(np.sqrt(np.mean((w_hat[m] - w[m]) ** 2))) if m.any() else math.nan
-    out["all"] = float(np.sqrt(np.mean((w_hat[every] - w[every]) ** 2)))
+    for t0, t1 in SEGMENTS.values():
+        every |= (t >= t0) & (t < t1)
+    out["all"] = M.rms(M.speed_error(w_hat[every], w[every]))
     return out
 
 

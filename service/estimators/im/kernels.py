@@ -505,16 +505,14 @@ def _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc):
     elif h == VALID:
         if st[ST_OUT] >= cfg[CF_N_DEGR]:
             h = DEGRADED
-    if implausible and h != INIT:
+    if (implausible or conflict) and h != INIT:
         # DEGRADED, not CONVERGING: the tracker keeps running (its next take-up re-filters the
-        # window from a state before the divergence), as for any out-of-band spell
+        # window from a state before the divergence), as for any out-of-band spell; VALID again
+        # only after t_valid in band (and in range, in balance)
         h = DEGRADED
         st[ST_IN] = 0.0
-    if conflict and h != INIT:
-        # sustained for t_degraded: DEGRADED, VALID again only after t_valid in band and in balance
-        h = DEGRADED
-        st[ST_IN] = 0.0
-        st[ST_CONFLICT] += 1.0
+        if conflict:
+            st[ST_CONFLICT] += 1.0
     st[ST_HEALTH] = h
     st[ST_OUT_STATE] = h
 

@@ -132,13 +132,10 @@ class ImTuning:
             raise ConfigError(f"tuning.lam_max must be >= 1, got {self.lam_max}")
         if len(self.x0) < nx:
             raise ConfigError(f"tuning.x0 needs {nx} values")
-        for name in ("fly_window", "fly_w_frac"):
+        for name in ("fly_window", "fly_w_frac", "conflict_frac"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
                 raise ConfigError(f"tuning.{name} must be a non-negative number, got {v!r}")
-        if not (isinstance(self.conflict_frac, (int, float)) and math.isfinite(self.conflict_frac)
-                and self.conflict_frac >= 0.0):
-            raise ConfigError(f"tuning.conflict_frac must be a non-negative number, got {self.conflict_frac!r}")
         for name in ("coast_w_frac", "coast_theta_sigma", "plaus_frac"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
