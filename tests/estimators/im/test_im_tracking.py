@@ -170,7 +170,8 @@ def test_thread_mode_drops_and_counts_rounds_it_cannot_keep_up_with(traj):
     pr, T_s = traj.scenario.params, traj.T_s
     # R_s 25 % off: the rounds have something to correct (a right R_s is kept: no significant gain)
     tun = with_changes(default_im_tuning(pr, T_s), pso={"mode": "thread"})
-    f = create("stf-pso", dataclasses.replace(pr, R_s=1.25 * pr.R_s), T_s, tun)
+    tun_start_R_s = 1.25 * pr.R_s
+    f = create("stf-pso", dataclasses.replace(pr, R_s=tun_start_R_s), T_s, tun)
     try:
         k0 = _converged_untracked(f, traj)
         period = f.tuning.pso.period
@@ -185,18 +186,20 @@ def test_thread_mode_drops_and_counts_rounds_it_cannot_keep_up_with(traj):
         waiting = f.round_waiting
         assert f.tracker.wait_idle(60.0)
         assert f.tracker.swarm.rounds + f.dropped_rounds + int(waiting) == due
-        # a round's candidate is taken up after the next round has judged it on new samples
-        before = (f.p[0], f.p[1], f.p[2])
+        # a round's candidate is taken up after the next round has judged it on new samples. How
+        # many rounds ran above depends on the machine's speed (a fast one may already have R_s
+        # at the plant's, after which candidates are rightly rejected): so the test is against the
+        # file's R_s, which any taken-up round has left
         k = k0 + n
         for _ in range(4):
+            if f.p[0] != tun_start_R_s:
+                break
             for k in range(k, k + period):
                 f.step(_S(traj, k))
             assert f.tracker.wait_idle(60.0)
             k += 1
             f.step(_S(traj, k))
-            if (f.p[0], f.p[1], f.p[2]) != before:
-                break
-        assert (f.p[0], f.p[1], f.p[2]) != before  # a finished round taken up between samples
+        assert f.p[0] != tun_start_R_s  # a finished round taken up between samples
         # towards the plant's R_s, by more than noise: measured 1.125 (a round moves at most
         # step_frac = 10 % of the scale); a round that did nothing stays at 1.25
         assert abs(f.p[0] / pr.R_s - 1.0) <= 0.15
