@@ -172,6 +172,9 @@ class DriveSimulation:
         self._tau_in = 0.0
         self._last_fb = (0.0, 0.0, 0.0, -1.0)
         self.rejected_feedback = 0
+        # DC magnetisation (IM start sequence): the flux current on the alpha axis, no speed loop,
+        # whatever the feedback says, for the first n_magnetise periods
+        self.n_magnetise = int(round(init.magnetise / self.T_s)) if self._is_im else 0
         """Count of actuate() calls whose feedback was non-finite (the last good one was used)."""
 
     # ------------------------------------------------------------------ properties
@@ -273,9 +276,15 @@ class DriveSimulation:
         self._u_in[2] = self._tau_in
         self._u_in[3] = self._k_w
         tau_ref = self._tau_prof[kr]
+        torque_mode = self._imposed
+        if self.k < self.n_magnetise:
+            # the FOC in torque mode at zero torque, its frame held at angle 0 and speed 0: the
+            # current loops put i_d = psi_ref / L_m on the alpha axis (its own current-model flux)
+            w_fb, th_fb, tau_ff, psi_fb = 0.0, 0.0, 0.0, -1.0
+            torque_mode, tau_ref = True, 0.0
         if self._is_im:
             _actuate_im(self._x, self._p, self._work, self._u_in, self._s, self._g, v[1], v[2], w_fb,
-                        th_fb, psi_fb, w_ref, tau_ff, self._u_max, self._imposed, tau_ref, self._u_dt,
+                        th_fb, psi_fb, w_ref, tau_ff, self._u_max, torque_mode, tau_ref, self._u_dt,
                         self._i_band, v[7], v[8], self.T_s, self.scenario.n_sub, self._imposed, self._out,
                         self._u_comp)
         else:

@@ -19,6 +19,9 @@ Format (all speeds mechanical rad/s, torques N m, times s; every key is checked)
     w_M = 0.0
     theta_M = 0.0
     premagnetise = false        # IM: start at rotor flux psi_ref on the alpha axis
+    magnetise = 0.0             # IM: DC magnetisation for this long (s) before the control
+                                # starts: the flux current psi_ref / L_m on the alpha axis, no
+                                # speed loop (a drive's start sequence); [speed] starts after it
 
     [speed]                     # w_M reference, piecewise: held, stepped, ramped
     initial = 2.0
@@ -190,6 +193,8 @@ class InitialState:
     w_M: float = 0.0
     theta_M: float = 0.0
     premagnetise: bool = False
+    magnetise: float = 0.0
+    """IM: seconds of DC magnetisation (the flux current on the alpha axis) before control."""
 
 
 @dataclass(frozen=True)
@@ -324,6 +329,7 @@ INITIAL = Table("initial", (
     Key("w_M", "float", 0.0, "initial speed", unit="rad/s"),
     Key("theta_M", "float", 0.0, "initial angle", unit="rad"),
     Key("premagnetise", "bool", False, "IM: start at rotor flux psi_ref"),
+    Key("magnetise", "float", 0.0, "IM: DC magnetisation before the control starts", unit="s", ge=0),
 ), doc_keys=False)
 _PROFILE = (
     Key("initial", "float", 0.0, "value from t = 0"),
@@ -440,7 +446,9 @@ def scenario_from_dict(data: dict[str, Any], name: str = "scenario", base_dir: P
     it = INITIAL.check(doc["initial"], "initial")
     if it["premagnetise"] and params.type != "induction":
         raise ConfigError("initial.premagnetise only applies to an induction machine")
-    initial = InitialState(it["w_M"], it["theta_M"], it["premagnetise"])
+    if it["magnetise"] > 0.0 and params.type != "induction":
+        raise ConfigError("initial.magnetise only applies to an induction machine")
+    initial = InitialState(it["w_M"], it["theta_M"], it["premagnetise"], it["magnetise"])
 
     if doc["speed"] is None:
         raise ConfigError("missing [speed] table")
