@@ -30,6 +30,11 @@ from fluxtrack.core.machines import ImParams
 
 _HEALTH = tuple(EstimatorState)
 FLY_TRIES = 4  # windows a flying start may look at after a reset (tuning.fly_window each)
+# a DC run (standstill resistance): above 10 % of i_n (a magnetising current is 30-50 %), the
+# current within 2 % of the run's mean (1.1 degrees: a vector turning at 0.1 rad/s leaves it in
+# 0.2 s, sooner than a run gives a value)
+DC_I_MIN_FRAC = 0.1
+DC_TOL = 0.02
 _torque = M.torque.py_func  # the model's torque equation, on floats and numpy arrays
 _SPEED_REF = {0: SpeedReference.NONE, 1: SpeedReference.ENCODER, 2: SpeedReference.ESTIMATE}
 
@@ -107,6 +112,14 @@ class ImFilter(Estimator):
         # increment per sample at the nominal J); 5 states: the load is noise on the speed row
         r = self.params.nominal()
         c[K.CF_TQ_FLOOR] = t.conflict_frac * r.tau_n * self.T_s * self.params.n_p / self.params.J if t.nx == 6 else 0.0
+        # standstill resistance (step 8): a DC run above 10 % of i_n, its current within 2 % plus
+        # 3 sensor sigmas per axis of its mean, in blocks of dc_block T_r (the file's)
+        if t.dc_block > 0.0:
+            c[K.CF_DC_IMIN2] = (DC_I_MIN_FRAC * r.i_n) ** 2
+            c[K.CF_DC_TOL2] = DC_TOL**2
+            c[K.CF_DC_NOISE2] = 9.0 * (t.R[0] + t.R[1])
+            c[K.CF_DC_BLOCK] = max(1, round(t.dc_block * self.params.T_r / self.T_s))
+            c[K.CF_DC_RLO], c[K.CF_DC_RHI] = 0.5 * self.params.R_s, 2.0 * self.params.R_s
         return c
 
     # --- Estimator API ------------------------------------------------------------------
@@ -171,6 +184,13 @@ class ImFilter(Estimator):
         """Samples published DEGRADED because the speed state contradicted the filter's own torque
         balance (``kernels`` step 6, ``tuning.conflict_frac``), since construction or reset."""
         return int(self.st[K.ST_CONFLICT])
+
+    @property
+    def dc_resistance(self) -> tuple[float, int]:
+        """The last standstill resistance taken up (ohm; nan: none yet) and how many were, since
+        construction or reset (``kernels`` step 8: a DC run of the current, ``tuning.dc_block``)."""
+        n = int(self.st[K.ST_DC_IDS])
+        return (float(self.st[K.ST_DC_RS]) if n else math.nan), n
 
     @property
     def v_dt(self) -> float:

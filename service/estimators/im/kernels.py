@@ -27,7 +27,14 @@ The step implements, for sample k (voltage u_k over [t_{k-1}, t_k), current i_k 
      (both averaged, while that torque exceeds CF_TQ_FLOOR) for t_degraded is DEGRADED too
      (ST_CONFLICT): the update holds the speed against the mechanics (a filter caught where the
      currents no longer show the speed, near zero stator frequency);
-  7. health from the NIS gamma^T S^-1 gamma (chi-square, 2 dof), averaged exponentially.
+  7. health from the NIS gamma^T S^-1 gamma (chi-square, 2 dof), averaged exponentially;
+  8. standstill resistance: over a DC run (the measured current vector constant: zero stator
+     frequency, where u_s = R_s i_s in steady state) the ratio y = <u i> / <i i> per block of
+     CF_DC_BLOCK samples; the flux build-up adds to y a transient that decays exponentially
+     (R_r (L_m / L_r)^2 e^{-t / T_r} at a magnetisation), so from the fourth block on the last
+     three are extrapolated to their limit (Aitken: y3 - (y3 - y2) q / (1 - q), q = (y3 - y2) /
+     (y2 - y1), where they decay monotonically by more than 1 %; else y3): R_s, taken up into p
+     at once (``tuning.ImTuning.dc_block``).
 """
 
 from __future__ import annotations
@@ -69,7 +76,20 @@ ST_TQ_M = 36  # the model's own speed increment per sample (electrical rad/s), a
 ST_TQ_C = 37  # the update's correction of the speed state per sample, averaged alike
 ST_CONF_RUN = 38  # consecutive samples whose speed contradicts the torque balance (CF_TQ_FLOOR)
 ST_CONFLICT = 39  # samples made DEGRADED by that contradiction
-N_ST = 40
+# standstill resistance (step 8): the DC run so far
+ST_DC_N = 40  # samples in the run
+ST_DC_SA, ST_DC_SB = 41, 42  # sum of the measured current over the run (A)
+ST_DC_UI = 43  # sum of u . i over the block in progress (W)
+ST_DC_II = 44  # sum of i . i over it (A^2)
+ST_DC_ACC = 45  # samples in it
+ST_DC_BAD = 46  # consecutive samples off the run's current
+ST_DC_Y1, ST_DC_Y2 = 47, 48  # <u i> / <i i> of the two blocks before (ohm)
+ST_DC_NB = 49  # blocks completed in the run
+ST_DC_IDS = 50  # DC runs whose resistance was taken up (since reset)
+ST_DC_RS = 51  # the last resistance taken up (ohm; 0: none)
+ST_DC_REJ = 52  # blocks whose resistance fell outside CF_DC_RLO..CF_DC_RHI (not taken up)
+ST_DC_MOVED = 53  # 1 once the start sequence is over: a DC run ended, or none came after INIT
+N_ST = 54
 
 # --- cfg: filter settings ----------------------------------------------------------------
 CF_NX, CF_DISC, CF_STF, CF_RHO, CF_BETA, CF_SYM, CF_LAM_MAX, CF_MULTI = range(8)
@@ -84,7 +104,13 @@ CF_COAST_W2 = 30  # VALID bound of a coasted estimate: var(w_m) ((electrical rad
 CF_COAST_TH2 = 31  # ... and var(theta_e) of the rotor-flux angle (rad^2)
 CF_W_LIM = 32  # physical range of |w_m| (electrical rad/s); 0: unchecked
 CF_TQ_FLOOR = 33  # torque-balance check: the smallest model increment judged (rad/s el per sample); 0: off
-N_CF = 34
+CF_DC_IMIN2 = 34  # standstill resistance: the smallest |i|^2 of a DC run (A^2); 0: off
+CF_DC_TOL2 = 35  # relative tolerance^2 of the current against the run's mean
+CF_DC_NOISE2 = 36  # ... plus this absolute allowance (A^2: sensor noise)
+CF_DC_BLOCK = 37  # samples per block of a run
+CF_DC_RLO, CF_DC_RHI = 38, 39  # the plausible resistance (ohm)
+N_CF = 40
+DC_BREAK = 3  # consecutive samples off the run's current end it (one noise outlier does not)
 
 # --- hist: one row per accepted sample (the PSO window) ---------------------------------------
 H_U = 0  # u_a, u_b
@@ -288,6 +314,66 @@ def _propagate(F, P, FP, out, nx):
                 s += FP[i, m] * F[j, m]
             out[i, j] = s
             out[j, i] = s
+
+
+@njit(cache=True, nogil=True)
+def _dc_run(st, cfg, p, i_a, i_b, u_a, u_b):
+    """Step 8: one accepted sample towards the standstill resistance (see the module docstring)."""
+    i2 = i_a * i_a + i_b * i_b
+    n = st[ST_DC_N]
+    on = i2 >= cfg[CF_DC_IMIN2]
+    if on and n > 0.0:
+        ma = st[ST_DC_SA] / n
+        mb = st[ST_DC_SB] / n
+        da = i_a - ma
+        db = i_b - mb
+        on = da * da + db * db <= cfg[CF_DC_TOL2] * (ma * ma + mb * mb) + cfg[CF_DC_NOISE2]
+    if not on:
+        st[ST_DC_BAD] += 1.0
+        if n == 0.0 or st[ST_DC_BAD] >= DC_BREAK:
+            if st[ST_DC_NB] >= 1.0:
+                st[ST_DC_MOVED] = 1.0  # a DC run has ended: the start sequence is over
+            _dc_clear(st)  # (what the run gave is taken up already)
+        return
+    st[ST_DC_BAD] = 0.0
+    st[ST_DC_N] = n + 1.0
+    st[ST_DC_SA] += i_a
+    st[ST_DC_SB] += i_b
+    st[ST_DC_UI] += u_a * i_a + u_b * i_b
+    st[ST_DC_II] += i2
+    st[ST_DC_ACC] += 1.0
+    if st[ST_DC_ACC] < cfg[CF_DC_BLOCK]:
+        return
+    y3 = st[ST_DC_UI] / st[ST_DC_II]
+    nb = st[ST_DC_NB] + 1.0
+    if nb >= 4.0:  # the first block holds the current's rise and the start of the build-up
+        y1, y2 = st[ST_DC_Y1], st[ST_DC_Y2]
+        r = y3
+        d1 = y2 - y1
+        d2 = y3 - y2
+        if abs(d1) > 0.01 * abs(y3) and d1 * d2 > 0.0 and abs(d2) < 0.9 * abs(d1):
+            q = d2 / d1
+            r = y3 - d2 * q / (1.0 - q)
+        if cfg[CF_DC_RLO] <= r <= cfg[CF_DC_RHI]:
+            if nb == 4.0 or st[ST_DC_RS] == 0.0:
+                st[ST_DC_IDS] += 1.0
+            p[P_RS] = r
+            st[ST_DC_RS] = r
+        else:
+            st[ST_DC_REJ] += 1.0
+    st[ST_DC_Y1] = st[ST_DC_Y2]
+    st[ST_DC_Y2] = y3
+    st[ST_DC_NB] = nb
+    st[ST_DC_UI] = 0.0
+    st[ST_DC_II] = 0.0
+    st[ST_DC_ACC] = 0.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _dc_clear(st):
+    """No DC run in progress (after one ended, or over a gap: a run needs consecutive samples)."""
+    for i in range(ST_DC_N, ST_DC_NB + 1):
+        st[i] = 0.0
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -538,7 +624,35 @@ def _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc):
             r = 0
         st[ST_HIDX] = r
         st[ST_HCNT] += 1.0
+
+    # 8. standstill resistance over a DC run (the voltage as the model takes it: V_dt subtracted)
+    if cfg[CF_DC_IMIN2] > 0.0:
+        _dc_run(st, cfg, p, i_a, i_b, ue_a, ue_b)
+        if st[ST_DC_MOVED] == 0.0:
+            if st[ST_DC_NB] >= 1.0:
+                # a run of a block or more is DC: its current turned less than a tolerance in
+                # a block (below ~1 rad/s electrical at the defaults)
+                _zero_speed(st, P, cfg, nx)
+            elif st[ST_K] > cfg[CF_N_INIT] + 2.0 * cfg[CF_DC_BLOCK]:
+                st[ST_DC_MOVED] = 1.0  # no DC run at the start: no start sequence to hold
     return 0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _zero_speed(st, P, cfg, nx):
+    """The start sequence's zero-speed update: a filter started with the machine that sees a DC
+    run has the rotor at rest (a DC field gives no starting torque), and at zero stator frequency
+    the currents cannot tell it otherwise. Speed (and load) are set to zero as by an exact
+    measurement: their covariance rows decoupled, the speed's variance one sample's Q."""
+    st[ST_X + 4] = 0.0
+    if nx == 6:
+        st[ST_X + 5] = 0.0
+    for r in range(4, nx):
+        for j in range(nx):
+            if j != r:
+                P[r, j] = 0.0
+                P[j, r] = 0.0
+    P[4, 4] = cfg[CF_Q + 4]
 
 
 # --- mem: one preallocated array holding everything a filter owns (one argument per call) --
@@ -598,6 +712,7 @@ def _coast(st, P, scr, cfg, p, n, u_a, u_b):
         xs[i] = x[i]
         for j in range(nx):
             Ps[i, j] = P[i, j]
+    _dc_clear(st)  # a DC run needs consecutive samples
     disc = int(cfg[CF_DISC])
     T = p[P_TS]
     xi, etr, eta, lmtr, itr, isl, zeta, bj, npj = _coefs(p)

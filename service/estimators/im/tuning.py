@@ -71,6 +71,21 @@ class ImTuning:
     it for t_degraded, the sample is DEGRADED (never VALID; VALID again after t_valid in band):
     the filter holds its speed against its mechanics (measured: a sensorless start with R_s 25 %
     off caught the speed at 22 rad/s over a machine at standstill, tau_L -3.8 tau_n, VALID).
+    Standstill resistance (dc_block 0: off): at zero stator frequency in steady state the
+    stator equation is u_s = R_s i_s (d psi_s / dt = 0, whatever the rotor does), so R_s shows
+    there alone. A run of samples whose current vector stays within 2 % (plus 3 sensor sigmas)
+    of the run's mean, above 10 % of i_n, is a DC run: a drive's DC magnetisation before it
+    starts, or the current held at zero frequency. Per block of dc_block rotor time constants
+    (the file's) the ratio <u i> / <i i>; the flux build-up adds a transient that decays with
+    T_r, so from the fourth block (the first holds the current's rise) the last three are
+    extrapolated to their limit (Aitken's delta-squared) and taken up as R_s at once
+    (``dc_resistance``), if within 0.5x..2x the file's: 2 T_r into a magnetisation. A filter
+    that has seen only that DC run since it started (a start sequence: the rotor at rest, a DC
+    field gives no starting torque) holds its speed and load at zero meanwhile, as a zero-speed
+    update: there the currents cannot tell the speed, and a wrong R_s moves it (measured: with
+    R_s 25 % off the speed state drifted to 8 rad/s over a 0.4 s magnetisation at standstill, and
+    the start that followed was trapped). The resistance holds the inverter's device drop left
+    after compensation (the model's V_dt is subtracted): the resistance the model needs there.
     """
 
     P0: tuple[float, ...]
@@ -97,6 +112,7 @@ class ImTuning:
     fly_w_frac: float = 0.05
     plaus_frac: float = 4.0
     conflict_frac: float = 0.5
+    dc_block: float = 0.5
     pso: PsoTuning = field(default_factory=PsoTuning)
 
     @property
@@ -132,7 +148,7 @@ class ImTuning:
             raise ConfigError(f"tuning.lam_max must be >= 1, got {self.lam_max}")
         if len(self.x0) < nx:
             raise ConfigError(f"tuning.x0 needs {nx} values")
-        for name in ("fly_window", "fly_w_frac", "conflict_frac"):
+        for name in ("fly_window", "fly_w_frac", "conflict_frac", "dc_block"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
                 raise ConfigError(f"tuning.{name} must be a non-negative number, got {v!r}")
