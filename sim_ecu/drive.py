@@ -175,6 +175,8 @@ class DriveSimulation:
         # DC magnetisation (IM start sequence): the flux current on the alpha axis, no speed loop,
         # whatever the feedback says, for the first n_magnetise periods
         self.n_magnetise = int(round(init.magnetise / self.T_s)) if self._is_im else 0
+        self._n_boost = self.n_magnetise // 2 if init.magnetise_boost != 1.0 else 0
+        self._boost = init.magnetise_boost
         """Count of actuate() calls whose feedback was non-finite (the last good one was used)."""
 
     # ------------------------------------------------------------------ properties
@@ -282,6 +284,8 @@ class DriveSimulation:
             # current loops put i_d = psi_ref / L_m on the alpha axis (its own current-model flux)
             w_fb, th_fb, tau_ff, psi_fb = 0.0, 0.0, 0.0, -1.0
             torque_mode, tau_ref = True, 0.0
+            # flux boost: the controller's flux reference (so its i_d = psi_ref / L_m) scaled
+            self._g[_foc.G_PSI_REF] = self.gains.psi_ref * (self._boost if self.k < self._n_boost else 1.0)
         if self._is_im:
             _actuate_im(self._x, self._p, self._work, self._u_in, self._s, self._g, v[1], v[2], w_fb,
                         th_fb, psi_fb, w_ref, tau_ff, self._u_max, torque_mode, tau_ref, self._u_dt,

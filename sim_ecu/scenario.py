@@ -22,6 +22,8 @@ Format (all speeds mechanical rad/s, torques N m, times s; every key is checked)
     magnetise = 0.0             # IM: DC magnetisation for this long (s) before the control
                                 # starts: the flux current psi_ref / L_m on the alpha axis, no
                                 # speed loop (a drive's start sequence); [speed] starts after it
+    magnetise_boost = 1.0       # IM: the flux current's factor over the first half of it (a
+                                # flux boost: two DC levels, which tell R_s from the inverter's error)
 
     [speed]                     # w_M reference, piecewise: held, stepped, ramped
     initial = 2.0
@@ -195,6 +197,8 @@ class InitialState:
     premagnetise: bool = False
     magnetise: float = 0.0
     """IM: seconds of DC magnetisation (the flux current on the alpha axis) before control."""
+    magnetise_boost: float = 1.0
+    """IM: the flux current's factor over the first half of the magnetisation."""
 
 
 @dataclass(frozen=True)
@@ -330,6 +334,7 @@ INITIAL = Table("initial", (
     Key("theta_M", "float", 0.0, "initial angle", unit="rad"),
     Key("premagnetise", "bool", False, "IM: start at rotor flux psi_ref"),
     Key("magnetise", "float", 0.0, "IM: DC magnetisation before the control starts", unit="s", ge=0),
+    Key("magnetise_boost", "float", 1.0, "IM: flux-current factor over the first half of it", gt=0, le=3),
 ), doc_keys=False)
 _PROFILE = (
     Key("initial", "float", 0.0, "value from t = 0"),
@@ -448,7 +453,7 @@ def scenario_from_dict(data: dict[str, Any], name: str = "scenario", base_dir: P
         raise ConfigError("initial.premagnetise only applies to an induction machine")
     if it["magnetise"] > 0.0 and params.type != "induction":
         raise ConfigError("initial.magnetise only applies to an induction machine")
-    initial = InitialState(it["w_M"], it["theta_M"], it["premagnetise"], it["magnetise"])
+    initial = InitialState(it["w_M"], it["theta_M"], it["premagnetise"], it["magnetise"], it["magnetise_boost"])
 
     if doc["speed"] is None:
         raise ConfigError("missing [speed] table")

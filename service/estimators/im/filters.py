@@ -120,6 +120,7 @@ class ImFilter(Estimator):
             c[K.CF_DC_NOISE2] = 9.0 * (t.R[0] + t.R[1])
             c[K.CF_DC_BLOCK] = max(1, round(t.dc_block * self.params.T_r / self.T_s))
             c[K.CF_DC_RLO], c[K.CF_DC_RHI] = 0.5 * self.params.R_s, 2.0 * self.params.R_s
+            c[K.CF_DC_VMAX] = t.pso.vdt_max  # the voltage error's range, as the PSO's fit has it
         return c
 
     # --- Estimator API ------------------------------------------------------------------

@@ -88,8 +88,14 @@ ST_DC_NB = 49  # blocks completed in the run
 ST_DC_IDS = 50  # DC runs whose resistance was taken up (since reset)
 ST_DC_RS = 51  # the last resistance taken up (ohm; 0: none)
 ST_DC_REJ = 52  # blocks whose resistance fell outside CF_DC_RLO..CF_DC_RHI (not taken up)
-ST_DC_MOVED = 53  # 1 once the start sequence is over: a DC run ended, or none came after INIT
-N_ST = 54
+ST_DC_MOVED = 53  # 1 once the start sequence is over: no DC run for INIT + two blocks
+ST_DC_RUN_Y = 54  # the run's resistance so far, the voltage as measured (ohm; 0: none yet)
+ST_DC_LAST_K = 55  # ST_K at the end of the last run that gave a resistance
+ST_DC_PREV_Y = 56  # that run's resistance, as measured (ohm)
+ST_DC_PREV_I = 57  # ... its mean current magnitude (A)
+ST_DC_PREV_A, ST_DC_PREV_B = 58, 59  # ... and direction (unit vector)
+ST_DC_VDTS = 60  # voltage errors taken up from two adjacent levels
+N_ST = 61
 
 # --- cfg: filter settings ----------------------------------------------------------------
 CF_NX, CF_DISC, CF_STF, CF_RHO, CF_BETA, CF_SYM, CF_LAM_MAX, CF_MULTI = range(8)
@@ -109,7 +115,10 @@ CF_DC_TOL2 = 35  # relative tolerance^2 of the current against the run's mean
 CF_DC_NOISE2 = 36  # ... plus this absolute allowance (A^2: sensor noise)
 CF_DC_BLOCK = 37  # samples per block of a run
 CF_DC_RLO, CF_DC_RHI = 38, 39  # the plausible resistance (ohm)
-N_CF = 40
+CF_DC_VMAX = 40  # the largest voltage error two levels may give (V per phase)
+N_CF = 41
+DC_LEVEL_STEP = 0.2  # two adjacent runs are two levels when their currents differ by 20 % or more
+DC_SAME_DIR = 0.9998  # ... along the same direction (cos 1.1 degrees)
 DC_BREAK = 3  # consecutive samples off the run's current end it (one noise outlier does not)
 
 # --- hist: one row per accepted sample (the PSO window) ---------------------------------------
@@ -318,7 +327,8 @@ def _propagate(F, P, FP, out, nx):
 
 @njit(cache=True, nogil=True)
 def _dc_run(st, cfg, p, i_a, i_b, u_a, u_b):
-    """Step 8: one accepted sample towards the standstill resistance (see the module docstring)."""
+    """Step 8: one accepted sample (u as measured, V) towards the standstill resistance (see the
+    module docstring)."""
     i2 = i_a * i_a + i_b * i_b
     n = st[ST_DC_N]
     on = i2 >= cfg[CF_DC_IMIN2]
@@ -331,8 +341,13 @@ def _dc_run(st, cfg, p, i_a, i_b, u_a, u_b):
     if not on:
         st[ST_DC_BAD] += 1.0
         if n == 0.0 or st[ST_DC_BAD] >= DC_BREAK:
-            if st[ST_DC_NB] >= 1.0:
-                st[ST_DC_MOVED] = 1.0  # a DC run has ended: the start sequence is over
+            if st[ST_DC_RUN_Y] > 0.0:  # the run gave a resistance: the level a next one may pair with
+                m = math.sqrt(st[ST_DC_SA] ** 2 + st[ST_DC_SB] ** 2) / n
+                st[ST_DC_PREV_Y] = st[ST_DC_RUN_Y]
+                st[ST_DC_PREV_I] = m
+                st[ST_DC_PREV_A] = st[ST_DC_SA] / (n * m)
+                st[ST_DC_PREV_B] = st[ST_DC_SB] / (n * m)
+                st[ST_DC_LAST_K] = st[ST_K]
             _dc_clear(st)  # (what the run gave is taken up already)
         return
     st[ST_DC_BAD] = 0.0
@@ -348,19 +363,13 @@ def _dc_run(st, cfg, p, i_a, i_b, u_a, u_b):
     nb = st[ST_DC_NB] + 1.0
     if nb >= 4.0:  # the first block holds the current's rise and the start of the build-up
         y1, y2 = st[ST_DC_Y1], st[ST_DC_Y2]
-        r = y3
+        y = y3
         d1 = y2 - y1
         d2 = y3 - y2
         if abs(d1) > 0.01 * abs(y3) and d1 * d2 > 0.0 and abs(d2) < 0.9 * abs(d1):
             q = d2 / d1
-            r = y3 - d2 * q / (1.0 - q)
-        if cfg[CF_DC_RLO] <= r <= cfg[CF_DC_RHI]:
-            if nb == 4.0 or st[ST_DC_RS] == 0.0:
-                st[ST_DC_IDS] += 1.0
-            p[P_RS] = r
-            st[ST_DC_RS] = r
-        else:
-            st[ST_DC_REJ] += 1.0
+            y = y3 - d2 * q / (1.0 - q)
+        _dc_take_up(st, cfg, p, y, n + 1.0)
     st[ST_DC_Y1] = st[ST_DC_Y2]
     st[ST_DC_Y2] = y3
     st[ST_DC_NB] = nb
@@ -369,11 +378,48 @@ def _dc_run(st, cfg, p, i_a, i_b, u_a, u_b):
     st[ST_DC_ACC] = 0.0
 
 
+@njit(cache=True, nogil=True)
+def _dc_take_up(st, cfg, p, y, n):
+    """The run's resistance y as measured (R_s plus the inverter's residual V proj / |i|, proj the
+    voltage-error shape along the current): one level, R_s = y - V_dt proj / |i| with the model's
+    V_dt; after an adjacent run at another level along the same direction, both R_s and V from
+    the two (y_k = R_s + V proj / i_k)."""
+    ma = st[ST_DC_SA] / n
+    mb = st[ST_DC_SB] / n
+    im = math.sqrt(ma * ma + mb * mb)
+    sa, sb = M.dead_time_shape(ma, mb, p[P_IBAND])
+    proj = (sa * ma + sb * mb) / im
+    st[ST_DC_RUN_Y] = y
+    i1 = st[ST_DC_PREV_I]
+    r = y - p[P_VDT] * proj / im
+    v = -1.0
+    if (i1 > 0.0 and proj > 0.0 and abs(im / i1 - 1.0) >= DC_LEVEL_STEP
+            and (ma * st[ST_DC_PREV_A] + mb * st[ST_DC_PREV_B]) / im >= DC_SAME_DIR
+            and st[ST_K] - n - st[ST_DC_LAST_K] <= cfg[CF_DC_BLOCK]):
+        y1 = st[ST_DC_PREV_Y]
+        r2 = (y * im - y1 * i1) / (im - i1)
+        v2 = (y1 - y) * i1 * im / ((im - i1) * proj)
+        if cfg[CF_DC_RLO] <= r2 <= cfg[CF_DC_RHI] and 0.0 <= v2 <= cfg[CF_DC_VMAX]:
+            r, v = r2, v2
+    if cfg[CF_DC_RLO] <= r <= cfg[CF_DC_RHI]:
+        if st[ST_DC_NB] == 3.0 or st[ST_DC_RS] == 0.0:
+            st[ST_DC_IDS] += 1.0
+        p[P_RS] = r
+        st[ST_DC_RS] = r
+        if v >= 0.0:
+            if p[P_VDT] != v and st[ST_DC_NB] == 3.0:
+                st[ST_DC_VDTS] += 1.0
+            p[P_VDT] = v
+    else:
+        st[ST_DC_REJ] += 1.0
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _dc_clear(st):
     """No DC run in progress (after one ended, or over a gap: a run needs consecutive samples)."""
     for i in range(ST_DC_N, ST_DC_NB + 1):
         st[i] = 0.0
+    st[ST_DC_RUN_Y] = 0.0
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -625,16 +671,17 @@ def _filter_step(st, P, scr, cfg, p, hist, i_a, i_b, u_a, u_b, w_m_enc):
         st[ST_HIDX] = r
         st[ST_HCNT] += 1.0
 
-    # 8. standstill resistance over a DC run (the voltage as the model takes it: V_dt subtracted)
+    # 8. standstill resistance over a DC run (and the inverter's voltage error over two levels)
     if cfg[CF_DC_IMIN2] > 0.0:
-        _dc_run(st, cfg, p, i_a, i_b, ue_a, ue_b)
+        _dc_run(st, cfg, p, i_a, i_b, u_a, u_b)
         if st[ST_DC_MOVED] == 0.0:
             if st[ST_DC_NB] >= 1.0:
                 # a run of a block or more is DC: its current turned less than a tolerance in
                 # a block (below ~1 rad/s electrical at the defaults)
                 _zero_speed(st, P, cfg, nx)
-            elif st[ST_K] > cfg[CF_N_INIT] + 2.0 * cfg[CF_DC_BLOCK]:
-                st[ST_DC_MOVED] = 1.0  # no DC run at the start: no start sequence to hold
+            elif st[ST_K] > st[ST_DC_LAST_K] + cfg[CF_N_INIT] + 2.0 * cfg[CF_DC_BLOCK]:
+                # no DC run at the start, or none follows the last: no start sequence to hold
+                st[ST_DC_MOVED] = 1.0
     return 0
 
 

@@ -1,6 +1,7 @@
 """The IM filters' standstill resistance and start-sequence zero-speed update (kernels step 8,
 tuning.dc_block): at zero stator frequency in steady state u_s = R_s i_s, so a drive's DC
-magnetisation tells R_s alone, whatever the parameter file says.
+magnetisation tells R_s alone, whatever the parameter file says, and two levels of it (a flux
+boost) tell R_s from the inverter's residual voltage error.
 
 Measured before: sensorless with the drive's R_s 25 % high, a 0.4 s DC magnetisation from zero
 flux moved the filter's speed to 8 rad/s over a machine at rest (tau_L -19 N m), and the start
@@ -42,15 +43,16 @@ def _magnetise(sc, est, feedback=None):
 
 def test_dc_magnetisation_holds_the_flux_current_on_alpha_whatever_the_feedback():
     sc = load_scenario("im-real-start")
-    assert sc.initial.magnetise == 0.4 and not sc.initial.premagnetise
-    sc = replace(sc, sensors=None).shortened(0.4)
+    assert sc.initial.magnetise == 0.6 and sc.initial.magnetise_boost == 1.5 and not sc.initial.premagnetise
+    sc = replace(sc, sensors=None).shortened(0.6)
     est = est_base.create("ekf", sc.estimator_params, sc.T_s, realtime=False)
     # a feedback that would turn any frame: ignored while the drive magnetises
     sim, i_s, w_M, _, _ = _magnetise(sc, est, Feedback(w_M=50.0, theta_e=1.0, psi_r=0.3))
     i_d = sim.gains.psi_ref / sc.estimator_params.L_m
-    late = slice(len(w_M) // 2, None)
-    assert np.abs(i_s[late, 0] / i_d - 1.0).max() < 0.01
-    assert np.abs(i_s[late, 1]).max() < 0.01 * i_d
+    n = len(w_M)
+    for sl, level in ((slice(n // 4, n // 2), 1.5), (slice(3 * n // 4, None), 1.0)):  # the flux boost, then 1x
+        assert np.abs(i_s[sl, 0] / (level * i_d) - 1.0).max() < 0.01
+        assert np.abs(i_s[sl, 1]).max() < 0.01 * i_d
     assert np.abs(w_M).max() < 1e-3  # a DC field gives no torque on a rotor at rest
     m = sim.measure()
     assert m.psi_r_ab[0] > 0.9 * sim.gains.psi_ref and abs(m.psi_r_ab[1]) < 1e-3
@@ -68,31 +70,49 @@ def test_magnetise_is_for_induction_machines():
         S.scenario_from_dict(doc, "x", base_dir=S.SCENARIO_DIR)
 
 
+@pytest.mark.parametrize("boost", [1.0, 1.5])
 @pytest.mark.parametrize("dead_time", [False, True])
-def test_standstill_resistance_of_a_dc_magnetisation(dead_time):
-    """The file's R_s is 25 % high; the resistance taken up is the plant's, plus (with the
-    inverter's dead time) the residual device drop per unit of current: (4/3) dV / i_d for the
-    sign pattern (+, -, -) of a current on the alpha axis."""
+def test_standstill_resistance_of_a_dc_magnetisation(dead_time, boost):
+    """The file's R_s is 25 % high. One DC level: the resistance taken up is the plant's plus the
+    inverter's residual device drop per unit of current, (4/3) dV / i_d for the sign pattern
+    (+, -, -) of a current on the alpha axis. Two levels (a flux boost): the plant's R_s and the
+    residual dV itself, taken up as the model's V_dt."""
     sc = load_scenario("im-real-start")
     noise = sc.noise if dead_time else replace(sc.noise, dead_time_voltage=0.0, dead_time_compensation=0.0)
-    sc = replace(sc, noise=noise).shortened(0.4)
+    sc = replace(sc, noise=noise, initial=replace(sc.initial, magnetise_boost=boost)).shortened(0.6)
     pr, ep = sc.params, sc.estimator_params
     assert ep.R_s == pytest.approx(1.25 * pr.R_s)
     est = est_base.create("ekf", ep, sc.T_s, realtime=False)
     sim, i_s, w_M, w_est, R_s = _magnetise(sc, est)
     r_dc, n = est.dc_resistance
-    assert n == 1
-    i_d = float(np.mean(i_s[-1000:, 0]))
     dv = sc.noise.dead_time_voltage - sc.noise.dead_time_compensation
-    expected = pr.R_s + 4.0 / 3.0 * dv / i_d
-    assert r_dc == pytest.approx(expected, rel=0.02)
+    if boost == 1.0:
+        assert n == 1
+        i_d = float(np.mean(i_s[-1000:, 0]))
+        assert r_dc == pytest.approx(pr.R_s + 4.0 / 3.0 * dv / i_d, rel=0.02)
+        assert est.v_dt == 0.0  # one level cannot tell the two apart: R_s holds both
+    else:
+        assert n == 2  # one per level
+        assert r_dc == pytest.approx(pr.R_s, rel=0.02)  # measured 0.990x
+        if dead_time:
+            assert est.v_dt == pytest.approx(dv, rel=0.05)  # measured 1.468 V of 1.5
+        else:
+            assert abs(est.v_dt) < 0.1
     assert R_s[-1] == r_dc
     # taken up within 2.5 rotor time constants of the file from the start (4 blocks of 0.5 T_r)
     k_first = int(np.argmax(R_s != ep.R_s))
     assert k_first * sc.T_s < 2.5 * ep.T_r
-    # the start sequence's zero-speed update: the speed is held at the rotor's (at rest)
-    settled = int(est.tuning.dc_block * ep.T_r / sc.T_s) + 200
-    assert np.abs(w_est[settled:]).max() == 0.0 and np.abs(w_M).max() < 0.02  # the sensors' errors: a little torque
+    # the start sequence's zero-speed update: the speed is held at the rotor's (at rest), but for
+    # the block between the two levels
+    block = int(est.tuning.dc_block * ep.T_r / sc.T_s)
+    held = np.ones(len(w_est), bool)
+    held[: block + 200] = False
+    if boost != 1.0:
+        held[len(w_est) // 2 - 10: len(w_est) // 2 + block + 200] = False
+    # (the first block is the filter's start: INIT, the current's step from zero)
+    # between the levels it drifts (measured 0.25 rad/s, 0.2 % of rated) for the block unheld
+    assert np.abs(w_est[held]).max() == 0.0 and np.abs(w_est[block + 200:]).max() < 0.5
+    assert np.abs(w_M).max() < 0.02  # the sensors' errors: a little torque
     est.close()
 
 
@@ -112,20 +132,24 @@ def test_a_rotating_start_has_no_dc_run():
     np.testing.assert_array_equal(runs[0.5].est.R_s, runs[0.0].est.R_s)
 
 
-def test_a_magnetised_start_with_a_wrong_file_is_not_trapped():
+@pytest.mark.parametrize("name", ["im-real-start", "im-real-start-reversal"])
+def test_a_magnetised_start_with_a_wrong_file_is_not_trapped(name):
     """Sensorless, the wrong file (R_s x1.25, R_r x0.8, L_m x0.9), saturation, sensors, dead time:
-    with the standstill resistance the start follows the plant (measured 1.26 rad/s RMS over the
-    run); without it the estimate is trapped at ~17-19 rad/s over a rotor near rest (23.4)."""
-    sc = load_scenario("im-real-start")
+    with the standstill resistance and voltage error the drive follows the plant in every
+    segment, the generating side of the reversal included (measured: 1.72 and 1.03 rad/s RMS over
+    the runs, at most 2.3 per segment, R_r's error under rated load); without them the estimate
+    is trapped over a rotor near rest (~23 rad/s RMS)."""
+    sc = load_scenario(name)
     ep = sc.estimator_params
-    rms = {}
+    seg = {}
     for block in (0.5, 0.0):
         est = est_base.create("ekf", ep, sc.T_s, with_changes(default_im_tuning(ep, sc.T_s), dc_block=block),
                               realtime=False)
         r = run_closed_loop(sc, "ekf", "sensorless", estimator=est)
-        late = r.t >= 2.4  # rated load at 6 rad/s
         err = r.est.w_M - r.truth["w_M"]
-        rms[block] = (math.sqrt(np.mean(err**2)), math.sqrt(np.mean(err[late] ** 2)))
+        seg[block] = {k: math.sqrt(np.mean(err[(r.t >= a) & (r.t < b)] ** 2)) for k, (a, b) in r.segments.items()}
+        seg[block]["all"] = math.sqrt(np.mean(err**2))
         est.close()
-    assert rms[0.5][0] < 2.5 and rms[0.5][1] < 2.5
-    assert rms[0.0][1] > 10.0  # the trap: what the feature cures
+    assert seg[0.5]["all"] < 2.5 and max(seg[0.5].values()) < 3.0, seg[0.5]
+    last = list(r.segments)[-1]  # rated load / generating at -7.5 rad/s
+    assert seg[0.0][last] > 10.0, seg[0.0]  # the trap: what the feature cures
