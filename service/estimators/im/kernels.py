@@ -29,12 +29,17 @@ The step implements, for sample k (voltage u_k over [t_{k-1}, t_k), current i_k 
      currents no longer show the speed, near zero stator frequency);
   7. health from the NIS gamma^T S^-1 gamma (chi-square, 2 dof), averaged exponentially;
   8. standstill resistance: over a DC run (the measured current vector constant: zero stator
-     frequency, where u_s = R_s i_s in steady state) the ratio y = <u i> / <i i> per block of
-     CF_DC_BLOCK samples; the flux build-up adds to y a transient that decays exponentially
-     (R_r (L_m / L_r)^2 e^{-t / T_r} at a magnetisation), so from the fourth block on the last
-     three are extrapolated to their limit (Aitken: y3 - (y3 - y2) q / (1 - q), q = (y3 - y2) /
-     (y2 - y1), where they decay monotonically by more than 1 %; else y3): R_s, taken up into p
-     at once (``tuning.ImTuning.dc_block``).
+     frequency, where u_s = R_s i_s + V_dt s(i) in steady state, s the inverter error's shape)
+     the ratio y = <u i> / <i i> per block of CF_DC_BLOCK samples; the flux build-up adds to y a
+     transient that decays exponentially (R_r (L_m / L_r)^2 e^{-t / T_r} at a magnetisation), so
+     from the fourth block (the first holds the current's rise) the last three are extrapolated
+     to their limit (Aitken: y3 - (y3 - y2) q / (1 - q), q = (y3 - y2) / (y2 - y1), where they
+     decay monotonically by more than 1 %; else y3). One level: R_s = y - V_dt proj / |i| with
+     the model's V_dt (proj = s . i / |i|). A run right after another at a level 20 % apart along
+     the same direction (a flux boost): y_k = R_s + V proj / i_k for both, solved for R_s and V,
+     V taken up as V_dt. Taken up into p at once (``tuning.ImTuning.dc_block``). A filter whose
+     first DC run comes at its start (within INIT + two blocks: a start sequence, the rotor at
+     rest) holds speed and load at zero while such runs last, once a block long (``_zero_speed``).
 """
 
 from __future__ import annotations

@@ -72,20 +72,22 @@ class ImTuning:
     the filter holds its speed against its mechanics (measured: a sensorless start with R_s 25 %
     off caught the speed at 22 rad/s over a machine at standstill, tau_L -3.8 tau_n, VALID).
     Standstill resistance (dc_block 0: off): at zero stator frequency in steady state the
-    stator equation is u_s = R_s i_s (d psi_s / dt = 0, whatever the rotor does), so R_s shows
-    there alone. A run of samples whose current vector stays within 2 % (plus 3 sensor sigmas)
-    of the run's mean, above 10 % of i_n, is a DC run: a drive's DC magnetisation before it
-    starts, or the current held at zero frequency. Per block of dc_block rotor time constants
+    stator equation is u_s = R_s i_s + V_dt s(i) (d psi_s / dt = 0, whatever the rotor does), so
+    R_s shows there alone. A run of samples whose current vector stays within 2 % (plus 3 sensor
+    sigmas) of the run's mean, above 10 % of i_n, is a DC run: a drive's DC magnetisation before
+    it starts, or the current held at zero frequency. Per block of dc_block rotor time constants
     (the file's) the ratio <u i> / <i i>; the flux build-up adds a transient that decays with
     T_r, so from the fourth block (the first holds the current's rise) the last three are
     extrapolated to their limit (Aitken's delta-squared) and taken up as R_s at once
-    (``dc_resistance``), if within 0.5x..2x the file's: 2 T_r into a magnetisation. A filter
-    that has seen only that DC run since it started (a start sequence: the rotor at rest, a DC
-    field gives no starting torque) holds its speed and load at zero meanwhile, as a zero-speed
-    update: there the currents cannot tell the speed, and a wrong R_s moves it (measured: with
-    R_s 25 % off the speed state drifted to 8 rad/s over a 0.4 s magnetisation at standstill, and
-    the start that followed was trapped). The resistance holds the inverter's device drop left
-    after compensation (the model's V_dt is subtracted): the resistance the model needs there.
+    (``dc_resistance``), if within 0.5x..2x the file's: 2 T_r into a magnetisation. One level
+    holds the inverter's residual device drop in that R_s (the resistance the model needs at that
+    current); two adjacent levels along one direction (a flux boost, 1.5x then 1x) give R_s and
+    the residual voltage apart, the latter taken up as the model's V_dt (within pso.vdt_max).
+    A filter whose first DC run comes at its start (a start sequence: the rotor at rest, a DC
+    field gives no starting torque) holds its speed and load at zero while the runs last, as a
+    zero-speed update: there the currents cannot tell the speed, and a wrong R_s moves it
+    (measured: with R_s 25 % off the speed state drifted to 8 rad/s over a 0.4 s magnetisation
+    at standstill, and the start that followed was trapped).
     """
 
     P0: tuple[float, ...]
