@@ -7,8 +7,9 @@ tau_L is the load-torque state (6-state tuning) or, in the 5-state form, the qua
 load tau_M_hat - B w_M_hat. Health: INIT for t_init, CONVERGING until the averaged NIS has
 stayed in band for t_valid, VALID, DEGRADED once it has stayed out of band for t_degraded
 (and for any sample that was rejected or undone, and while the speed state is beyond the
-machine's range: tuning.plaus_frac). stf-pso's model also carries the inverter's voltage error
-V_dt that its rounds fit (``v_dt``; 0 for the others).
+machine's range: tuning.plaus_frac). The model carries the inverter's voltage error V_dt
+(``v_dt``): fitted by stf-pso's rounds, or told apart from R_s by two standstill DC levels
+(``dc_resistance``, a flux boost); 0 otherwise.
 """
 
 from __future__ import annotations
@@ -195,8 +196,8 @@ class ImFilter(Estimator):
 
     @property
     def v_dt(self) -> float:
-        """The inverter voltage error the model subtracts along the current (V per phase; tracked
-        by ``stf-pso``'s rounds, 0 for the others)."""
+        """The inverter voltage error the model subtracts along the current (V per phase; fitted
+        by ``stf-pso``'s rounds, or from two standstill DC levels; else 0)."""
         return float(self.p[P_VDT])
 
     def set_tracked(self, R_s: float, L_s: float, J: float) -> None:
