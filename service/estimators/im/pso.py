@@ -957,9 +957,12 @@ class ImParamTracker:
         at the last row (None, None: the state left the machine's range on the way)."""
         m = np.zeros(K.mem_size(1))  # a one-row history: the window comes from win
         m[:K.M_HIST] = mem[:K.M_HIST]
-        st, P, _, _, p, _ = _mem_views(m)
+        st, P, _, cfg, p, _ = _mem_views(m)
         p[P_RS], p[P_LS], p[P_J] = theta
         p[P_VDT] = v_dt
+        # no standstill identification in the re-run: it is of theta, and the DC-run sums in st
+        # belong to the window's end, not to row j0
+        cfg[K.CF_DC_IMIN2] = 0.0
         st[K.ST_X:K.ST_X + 6] = win[j0, K.H_X:K.H_X + 6]
         st[K.ST_HIDX] = 0.0  # the ring write index of the one-row history
         n = win.shape[0]
