@@ -306,7 +306,8 @@ class ImFilter(Estimator):
     def _run_chunks(self, i_s, u_s, w_enc, out, R_s, L_s, J) -> None:
         n = i_s.shape[0]
         K.filter_run(self.st, self.P, self.scr, self.cfg, self.p, self.hist, i_s, u_s, w_enc, 0, n, out)
-        R_s[:], L_s[:], J[:] = self.p[P_RS], self.p[P_LS], self.p[P_J]
+        R_s[:] = out[:, K.O_RS]  # per sample: a DC run's identification moves it mid-batch
+        L_s[:], J[:] = self.p[P_LS], self.p[P_J]
 
     def _batch_result(self, t, out, R_s, L_s, J) -> EstimateBatch:
         pr = self.params
@@ -562,7 +563,8 @@ class ImStfPso(ImStf):
             need = max(1, self._next_round() - int(self.st[K.ST_HCNT]))
             stop = min(n, k + need)
             K.filter_run(self.st, self.P, self.scr, self.cfg, self.p, self.hist, i_s, u_s, w_enc, k, stop, out)
-            R_s[k:stop], L_s[k:stop], J[k:stop] = self.p[P_RS], self.p[P_LS], self.p[P_J]
+            R_s[k:stop] = out[k:stop, K.O_RS]
+            L_s[k:stop], J[k:stop] = self.p[P_LS], self.p[P_J]
             k = stop
             if self._round_due() and out[stop - 1, K.O_CODE] == 0:
                 self._start_round(sync=True)

@@ -834,7 +834,8 @@ def mem_coast(mem: np.ndarray, n: int, u_a: float, u_b: float) -> int:
 # Columns of the batch output
 O_X = 0  # 0..5
 O_LAM, O_NIS, O_STATE, O_REF, O_CODE = 6, 7, 8, 9, 10
-N_O = 11
+O_RS = 11  # R_s in effect after the sample (ohm: the standstill identification moves it mid-batch)
+N_O = 12
 
 
 @njit(cache=True, nogil=True)
@@ -861,3 +862,4 @@ def filter_run(st: np.ndarray, P: np.ndarray, scr: np.ndarray, cfg: np.ndarray, 
         out[k, O_STATE] = st[ST_OUT_STATE]
         out[k, O_REF] = st[ST_SPEED_REF]
         out[k, O_CODE] = code
+        out[k, O_RS] = p[P_RS]

@@ -153,3 +153,23 @@ def test_a_magnetised_start_with_a_wrong_file_is_not_trapped(name):
     assert seg[0.5]["all"] < 2.5 and max(seg[0.5].values()) < 3.0, seg[0.5]
     last = list(r.segments)[-1]  # rated load / generating at -7.5 rad/s
     assert seg[0.0][last] > 10.0, seg[0.0]  # the trap: what the feature cures
+
+
+def test_replay_batch_and_step_take_up_the_same_identification():
+    """`fluxtrack replay` runs the batch kernel, `serve` the per-sample one: over a recorded
+    two-level magnetisation and start both take up the same R_s and V_dt at the same samples."""
+    from fluxtrack.core.signals import SampleBatch
+    from fluxtrack.sim_ecu.drive import run
+
+    sc = load_scenario("im-real-start").shortened(1.0)
+    tr = run(sc)  # the drive on its own sensors (sensored FOC): a recording to replay
+    ep = sc.estimator_params
+    a = est_base.create("ekf", ep, sc.T_s, realtime=False)
+    b = est_base.create("ekf", ep, sc.T_s, realtime=False)
+    eb = a.run_batch(SampleBatch(t=tr.t, i_s_ab=tr.i_s_ab, u_s_ab=tr.u_s_ab))
+    es = [b.step(Sample(float(tr.t[k]), k, tuple(tr.i_s_ab[k]), tuple(tr.u_s_ab[k]), None)) for k in range(len(tr.t))]
+    assert a.dc_resistance[1] == 2 and a.dc_resistance == b.dc_resistance and a.v_dt == b.v_dt > 0.0
+    np.testing.assert_array_equal(eb.w_M, [e.w_M for e in es])
+    np.testing.assert_array_equal(eb.R_s, [e.R_s for e in es])  # sample for sample, as it moved
+    assert len(set(eb.R_s)) > 2 and eb.R_s[-1] == pytest.approx(sc.params.R_s, rel=0.02)
+    a.close(), b.close()
