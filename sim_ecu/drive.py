@@ -172,12 +172,13 @@ class DriveSimulation:
         self._tau_in = 0.0
         self._last_fb = (0.0, 0.0, 0.0, -1.0)
         self.rejected_feedback = 0
+        """Count of actuate() calls whose feedback was non-finite (the last good one was used)."""
         # DC magnetisation (IM start sequence): the flux current on the alpha axis, no speed loop,
-        # whatever the feedback says, for the first n_magnetise periods
+        # whatever the feedback says, for the first n_magnetise periods; the first half at
+        # magnetise_boost times it (a flux boost)
         self.n_magnetise = int(round(init.magnetise / self.T_s)) if self._is_im else 0
         self._n_boost = self.n_magnetise // 2 if init.magnetise_boost != 1.0 else 0
         self._boost = init.magnetise_boost
-        """Count of actuate() calls whose feedback was non-finite (the last good one was used)."""
 
     # ------------------------------------------------------------------ properties
     @property
