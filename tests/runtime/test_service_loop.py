@@ -578,7 +578,10 @@ def test_est_params_page_3_carries_the_models_voltage_error(kit, serve_virtual, 
     assert page3(lambda v: v == 0.0)  # nothing fitted yet (the window is not full)
     assert d.est.v_dt == 0.0 and P.params_record(0, d.last)["V_dt"] == 0.0
     d.est.p[P_VDT] = 2.875  # as a round hands its V_dt over (ImStfPso._adopt), between samples
+    seq = d.last.seq
     s.send(frames[300:301])
+    # the service's thread steps that sample: wait for its estimate (CI once read the one before)
+    assert kit.wait_for(lambda: d.last.seq != seq, 60.0)
     assert d.last.V_dt == 2.875 and P.params_record(0, d.last)["V_dt"] == 2.875
     assert page3(lambda v: abs(v - 2.875) <= 1e-5)  # the DBC's 10 uV resolution
     pages = _est_params_pages(s)
