@@ -82,25 +82,22 @@ ST_TQ_C = 37  # the update's correction of the speed state per sample, averaged 
 ST_CONF_RUN = 38  # consecutive samples whose speed contradicts the torque balance (CF_TQ_FLOOR)
 ST_CONFLICT = 39  # samples made DEGRADED by that contradiction
 # standstill resistance (step 8): the DC run so far
-ST_DC_N = 40  # samples in the run
+ST_DC_N = 40  # samples in the run (the block in progress: the ST_DC_N - ST_DC_NB x CF_DC_BLOCK last)
 ST_DC_SA, ST_DC_SB = 41, 42  # sum of the measured current over the run (A)
 ST_DC_UI = 43  # sum of u . i over the block in progress (W)
 ST_DC_II = 44  # sum of i . i over it (A^2)
-ST_DC_ACC = 45  # samples in it
-ST_DC_BAD = 46  # consecutive samples off the run's current
-ST_DC_Y1, ST_DC_Y2 = 47, 48  # <u i> / <i i> of the two blocks before (ohm)
-ST_DC_NB = 49  # blocks completed in the run
-ST_DC_IDS = 50  # DC runs whose resistance was taken up (since reset)
-ST_DC_RS = 51  # the last resistance taken up (ohm; 0: none)
-ST_DC_REJ = 52  # blocks whose resistance fell outside CF_DC_RLO..CF_DC_RHI (not taken up)
-ST_DC_MOVED = 53  # 1 once the start sequence is over: no DC run for INIT + two blocks
-ST_DC_RUN_Y = 54  # the run's resistance so far, the voltage as measured (ohm; 0: none yet)
-ST_DC_LAST_K = 55  # ST_K at the end of the last run that gave a resistance
-ST_DC_PREV_Y = 56  # that run's resistance, as measured (ohm)
-ST_DC_PREV_I = 57  # ... its mean current magnitude (A)
-ST_DC_PREV_A, ST_DC_PREV_B = 58, 59  # ... and direction (unit vector)
-ST_DC_VDTS = 60  # voltage errors taken up from two adjacent levels
-N_ST = 61
+ST_DC_BAD = 45  # consecutive samples off the run's current
+ST_DC_Y1, ST_DC_Y2 = 46, 47  # <u i> / <i i> of the two blocks before (ohm)
+ST_DC_NB = 48  # blocks completed in the run
+ST_DC_IDS = 49  # DC runs whose resistance was taken up (since reset)
+ST_DC_RS = 50  # the last resistance taken up (ohm; 0: none)
+ST_DC_MOVED = 51  # 1 once the start sequence is over: no DC run for INIT + two blocks
+ST_DC_RUN_Y = 52  # the run's resistance so far, the voltage as measured (ohm; 0: none yet)
+ST_DC_LAST_K = 53  # ST_K at the end of the last run that gave a resistance
+ST_DC_PREV_Y = 54  # that run's resistance, as measured (ohm)
+ST_DC_PREV_I = 55  # ... its mean current magnitude (A)
+ST_DC_PREV_A, ST_DC_PREV_B = 56, 57  # ... and direction (unit vector)
+N_ST = 58
 
 # --- cfg: filter settings ----------------------------------------------------------------
 CF_NX, CF_DISC, CF_STF, CF_RHO, CF_BETA, CF_SYM, CF_LAM_MAX, CF_MULTI = range(8)
@@ -361,8 +358,7 @@ def _dc_run(st, cfg, p, i_a, i_b, u_a, u_b):
     st[ST_DC_SB] += i_b
     st[ST_DC_UI] += u_a * i_a + u_b * i_b
     st[ST_DC_II] += i2
-    st[ST_DC_ACC] += 1.0
-    if st[ST_DC_ACC] < cfg[CF_DC_BLOCK]:
+    if n + 1.0 - st[ST_DC_NB] * cfg[CF_DC_BLOCK] < cfg[CF_DC_BLOCK]:
         return
     y3 = st[ST_DC_UI] / st[ST_DC_II]
     nb = st[ST_DC_NB] + 1.0
@@ -380,7 +376,6 @@ def _dc_run(st, cfg, p, i_a, i_b, u_a, u_b):
     st[ST_DC_NB] = nb
     st[ST_DC_UI] = 0.0
     st[ST_DC_II] = 0.0
-    st[ST_DC_ACC] = 0.0
 
 
 @njit(cache=True, nogil=True)
@@ -412,11 +407,7 @@ def _dc_take_up(st, cfg, p, y, n):
         p[P_RS] = r
         st[ST_DC_RS] = r
         if v >= 0.0:
-            if p[P_VDT] != v and st[ST_DC_NB] == 3.0:
-                st[ST_DC_VDTS] += 1.0
             p[P_VDT] = v
-    else:
-        st[ST_DC_REJ] += 1.0
 
 
 @njit(cache=True, nogil=True, inline="always")
