@@ -58,21 +58,25 @@ def run(args: argparse.Namespace) -> int:
     def on_signal(signum: int, frame: Any) -> None:
         stop.set()
 
+    # the handlers stay until the summary is written: a second SIGTERM during the shutdown (a
+    # supervisor repeating itself) must not kill the process between the loop and its summary
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        if args.ready_file:
-            open(args.ready_file, "w").close()
-        summary = svc.run(stop, duration=args.duration)
+        try:
+            if args.ready_file:
+                open(args.ready_file, "w").close()
+            svc.run(stop, duration=args.duration)
+        finally:
+            svc.close()
+        summary = svc.summary()
+        if args.summary:
+            text = json.dumps(summary, indent=1, default=str)
+            if args.summary == "-":
+                print(text, flush=True)
+            else:
+                with open(args.summary, "w", encoding="utf-8") as f:
+                    f.write(text)
     finally:
-        svc.close()
         for s, h in old.items():
             signal.signal(s, h)
-    summary = svc.summary()
-    if args.summary:
-        text = json.dumps(summary, indent=1, default=str)
-        if args.summary == "-":
-            print(text, flush=True)
-        else:
-            with open(args.summary, "w", encoding="utf-8") as f:
-                f.write(text)
     return 0

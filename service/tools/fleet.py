@@ -173,6 +173,7 @@ class ServiceProc:
     proc: subprocess.Popen
     summary: Path
     ecus: list[subprocess.Popen] = field(default_factory=list)
+    signalled: bool = False  # SIGTERM sent: it is stopping (not signalled twice)
 
 
 class Fleet:
@@ -272,7 +273,9 @@ class Fleet:
         s = self.services[i]
         killed = False
         if s.proc.poll() is None:
-            s.proc.send_signal(signal.SIGTERM)
+            if not s.signalled:  # once: the service is shutting down from the first
+                s.proc.send_signal(signal.SIGTERM)
+                s.signalled = True
             try:
                 s.proc.wait(timeout)
             except subprocess.TimeoutExpired:
@@ -319,6 +322,7 @@ def run_fleet(fleet: Fleet, viewer: Viewer, stop_after: int = 100, keep_flowing:
         raise ConfigError(f"estimates did not arrive from every drive: { {d: viewer.count(d) for d in all_drives} }")
     t_stop = time.monotonic()
     first.proc.send_signal(signal.SIGTERM)
+    first.signalled = True
     gone = viewer.wait(lambda: all(viewer.alive.get(d) is False for d in first.drives), timeout)
     drop_s = None
     if gone:

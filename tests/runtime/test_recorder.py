@@ -72,3 +72,38 @@ def test_sigterm_mid_run_loses_nothing_recorded(netns_bus, kit, im_trajectory, t
     assert s["recorded"] == len(recorded)
     assert s["record_dropped"] == 0
     assert "event=stopped" in err
+
+
+@pytest.mark.netns
+def test_sigterm_repeated_through_the_shutdown_still_writes_the_summary(netns_bus, kit, tmp_path):
+    """A supervisor that repeats its SIGTERM while the service shuts down (the fleet demo did:
+    the service stopped, then its stop_service signalled again) must not kill it between the loop
+    and its summary: SIGTERM every millisecond until it exits, and the summary is there, whole."""
+    summary, ready = tmp_path / "summary.json", tmp_path / "ready"
+    proc = netns_bus.popen(
+        [sys.executable, "-m", "fluxtrack.cli", "serve", "--config", str(DEFAULT_CONFIG),
+         "-i", "udp_multicast", "-c", kit.UDP_CHANNEL, "--no-zenoh",
+         "--summary", str(summary), "--ready-file", str(ready)],
+        cwd=kit.ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert kit.wait_for(lambda: ready.exists() or proc.poll() is not None, 60.0), "serve did not start"
+        assert proc.poll() is None, proc.communicate()[1]
+        signals = 0
+        deadline = time.monotonic() + 30.0
+        while proc.poll() is None and time.monotonic() < deadline:
+            proc.send_signal(signal.SIGTERM)
+            signals += 1
+            try:
+                proc.wait(0.001)
+            except subprocess.TimeoutExpired:
+                pass
+        assert proc.poll() is not None, "serve did not stop within 30 s of SIGTERM"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    assert signals >= 2  # it was still shutting down when signalled again
+    # signals after the summary may end it by SIGTERM's default; the summary is written by then
+    assert proc.returncode in (0, -signal.SIGTERM)
+    s = json.loads(summary.read_text())
+    assert "0" in s["drives"]
