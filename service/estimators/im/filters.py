@@ -23,7 +23,7 @@ from fluxtrack.core.signals import (Estimate, EstimateBatch, EstimatorState, Sam
                                     SpeedReference)
 from fluxtrack.estimators.base import Estimator, register, set_default
 from fluxtrack.estimators.im import model as M
-from fluxtrack.estimators.im.model import DISCRETISATIONS, P_IBAND, P_J, P_LS, P_RS, P_VDT, pack_params
+from fluxtrack.estimators.im.model import DISCRETISATIONS, P_IBAND, P_J, P_LM, P_LR, P_LS, P_RS, P_VDT, pack_params
 from fluxtrack.estimators.im.tuning import ImTuning, default_im_tuning
 from fluxtrack.estimators.im.pso import ImParamTracker
 from fluxtrack.core.errors import ConfigError
@@ -170,16 +170,25 @@ class ImFilter(Estimator):
         self.P[:] = 0.0
         for i, v in enumerate(self.tuning.P0):
             self.P[i, i] = v
+        kf = self._flux_factor()  # the tuning's flux variances are in the file's referral
+        self.P[2:4, 2:4] *= kf * kf
         self._rounds_at = 0
         self._t_last, self._seq_last = 0.0, -1
+
+    def _flux_factor(self) -> float:
+        """(L_m / L_r) of the file over that of the parameters in use: a file-referral rotor flux
+        times this is in the referral in use (1 until a tracked L_s moves L_m / L_r)."""
+        return float((self.params.L_m / self.params.L_r) / (self.p[P_LM] / self.p[P_LR]))
 
     def set_params(self, params: ImParams) -> None:
         if not isinstance(params, ImParams):
             raise ConfigError(f"{self.name}: expected induction-machine parameters")
+        kf = self._flux_factor() if hasattr(self, "p") else 1.0
         self.params = params
         v_dt, i_band = self.p[P_VDT], self.p[P_IBAND]  # the inverter's, not the machine's: kept
         self.p[:] = pack_params(params, self.T_s)
         self.p[P_VDT], self.p[P_IBAND] = v_dt, i_band
+        self.cfg[K.CF_Q + 2:K.CF_Q + 4] /= kf * kf  # back to the file's referral
 
     @property
     def torque_conflicts(self) -> int:
@@ -200,11 +209,26 @@ class ImFilter(Estimator):
         by ``stf-pso``'s rounds, or from two standstill DC levels; else 0)."""
         return float(self.p[P_VDT])
 
-    def set_tracked(self, R_s: float, L_s: float, J: float) -> None:
-        """Take up tracked parameters (ohm, H, kg m^2) for the next sample."""
+    def set_tracked(self, R_s: float, L_s: float, J: float) -> float:
+        """Take up tracked parameters (ohm, H, kg m^2) for the next sample; L_m, L_r, R_r move
+        with L_s as the tracker reads an L_s step (``pso.PsoTuning.l_s_moves``; no tracker: L_s
+        alone). Where L_m / L_r moves, the rotor-flux state, its covariance and process noise
+        go to the new referral, the flux behind the leakage (L_m / L_r) psi_r kept: the machine's
+        state does not change with a parameter estimate. Returns that flux factor (1: none)."""
         if not (R_s > 0 and L_s > 0 and J > 0 and math.isfinite(R_s + L_s + J)):
-            return
-        self.p[P_RS], self.p[P_LS], self.p[P_J] = R_s, L_s, J
+            return 1.0
+        tr = getattr(self, "tracker", None)
+        self.p[P_RS], self.p[P_J] = R_s, J
+        k_old = self.p[P_LM] / self.p[P_LR]
+        M.take_up_inductance(self.p, L_s, tr is not None and tr.s.l_s_moves == "main")
+        kr = float(k_old / (self.p[P_LM] / self.p[P_LR]))
+        if kr != 1.0:
+            self.st[K.ST_X + 2:K.ST_X + 4] *= kr
+            self.P[2:4, :] *= kr
+            self.P[:, 2:4] *= kr
+            self.cfg[K.CF_Q + 2:K.CF_Q + 4] *= kr * kr
+            self.hist[:, K.H_X + 2:K.H_X + 4] *= kr  # the tracker's window: one referral
+        return kr
 
     @property
     def rejected(self) -> int:
@@ -502,7 +526,7 @@ class ImStfPso(ImStf):
         Sync mode: the re-filtered state and covariance as they are. Thread mode (the filter has
         moved on since the snapshot): the correction carried over, the rotor flux by the complex
         ratio new/old (it turns with the field), the other states by their difference."""
-        self.set_tracked(*res.theta)
+        kr = self.set_tracked(*res.theta)
         if math.isfinite(res.v_dt):
             self.p[P_VDT] = res.v_dt
         if res.x_new is None or int(self.st[K.ST_GAP_AT]) > res.hcnt:
@@ -515,7 +539,8 @@ class ImStfPso(ImStf):
         xo, xn = res.x_old, res.x_new
         zo = complex(xo[2], xo[3])
         if abs(zo) > 0.0:
-            z = complex(xn[2], xn[3]) / zo * complex(x[2], x[3])
+            # x already in the new referral (set_tracked), xn / xo carries it too
+            z = complex(xn[2], xn[3]) / (zo * kr) * complex(x[2], x[3])
             x[2], x[3] = z.real, z.imag
         for i in (0, 1, 4, 5):
             x[i] += xn[i] - xo[i]

@@ -43,7 +43,9 @@ chain rule through w_h, whose column d/dw_h is the central difference of the exa
 end-of-period torque.
 
 Runtime parameters R_s, L_s, J (tracked by the PSO) live in a small float64 vector (see
-``pack_params``) that the compiled kernels read every step; R_r, L_r, L_m, n_p, B are fixed.
+``pack_params``) that the compiled kernels read every step; n_p, B are fixed, and L_m, L_r, R_r
+move with a tracked L_s where the tracker reads its change as the main flux's
+(``moved_inductances``: the leakage and the rotor time constant's resistance stay).
 The inverter's voltage error left after its own compensation (dead time, device drops) is the
 vector's V_dt (V per phase, fitted by the PSO rounds): the machine sees the reported voltage
 minus V_dt ``dead_time_shape(i_s_ab)``, each phase pulled against its current (a sign with a
@@ -110,6 +112,37 @@ def coefficients(R_s, L_s, R_r, L_r, L_m, n_p, J, B):
     inv_Tr = R_r / L_r
     return (xi, eta * inv_Tr, eta, L_m * inv_Tr, inv_Tr, 1.0 / sLs, 1.5 * n_p * n_p * L_m / (J * L_r),
             B / J, n_p / J)
+
+
+@_inline
+def moved_inductances(L_s_new, L_s, L_m, L_r, R_r, main):
+    """(L_m, L_r, R_r) (H, H, ohm) that go with a tracked stator inductance L_s_new against the
+    current (L_s, L_m, L_r, R_r).
+
+    main != 0: the step is the main flux's (saturation, a wrong L_m in the file): the leakage
+    sigma L_s and the inverse-Gamma rotor resistance R_R = R_r (L_m / L_r)^2 stay, so the
+    magnetising inductance L_M = L_m^2 / L_r takes the step; the circuit's own form is kept by
+    holding its stator leakage L_s - L_m (zero in a Gamma file, sigma L_s in an inverse-Gamma
+    one), which fixes the referral of L_m, L_r, R_r. The currents depend only on (R_s, L_s,
+    sigma L_s, T_r = L_M / R_R), so one machine written in any of its equivalent circuits moves the
+    same way. main == 0: the paper's reading, L_m, L_r, R_r fixed: the leakage sigma L_s takes the
+    step."""
+    if main == 0:
+        return L_m, L_r, R_r
+    L_M = L_m * L_m / L_r
+    R_R = R_r * L_M / L_r
+    L_m_new = L_s_new - (L_s - L_m)
+    L_M_new = L_M + (L_s_new - L_s)
+    L_r_new = L_m_new * L_m_new / L_M_new
+    return L_m_new, L_r_new, R_R * L_r_new / L_M_new
+
+
+def take_up_inductance(p: np.ndarray, L_s_new: float, main: bool) -> None:
+    """Write a tracked L_s (H) into the parameter vector p, with L_m, L_r and R_r moved as
+    ``moved_inductances`` says."""
+    p[P_LM], p[P_LR], p[P_RR] = moved_inductances.py_func(L_s_new, p[P_LS], p[P_LM], p[P_LR], p[P_RR],
+                                                           1.0 if main else 0.0)
+    p[P_LS] = L_s_new
 
 
 @_inline

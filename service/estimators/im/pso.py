@@ -124,9 +124,19 @@ class PsoTuning:
     one 60 degree sector: there each phase keeps its sign, the error is a constant vector like an
     R_s i of a near-DC current, and the two cannot be told apart (``held_V_dt``).
 
+    l_s_moves: what a tracked L_s step is, ``model.moved_inductances``: "main" (default) the main
+    flux's, the magnetising inductance L_m^2 / L_r taking it with the leakage sigma L_s kept (what
+    saturation and a wrong L_m in the file do: the realistic scenarios' errors); "leakage" the
+    paper's reading, L_m, L_r, R_r fixed and the leakage sigma L_s taking the whole step. Measured on im-real-low-speed with the
+    rounds on the encoder (offline closed loop, sensorless filter): "leakage" took L_s to 0.93x
+    in a few rounds, which halves the leakage, and the speed estimate ran to the aliasing limit;
+    the filter with that same L_s through L_m instead stays on the machine (README "Accuracy").
+
     Adoption guard (``ImParamTracker.run_round``; all three derived, none per scenario):
-    scale: the parameters' own scales (R_s, sigma L_s, J): L_s enters the model only through the
-    leakage sigma L_s = L_s - L_m^2 / L_r, so its steps are measured against that (0: nominal);
+    scale: the parameters' own scales (R_s, L_s, J; 0: nominal): L_s's is the leakage sigma L_s
+    (what an L_s step moves in the paper's reading; with l_s_moves "main" a cautious step of
+    1.4 % of L_s per round: measured with L_m^2 / L_r as the scale, L_s ran to its lower bound at
+    6 rad/s and a sensorless start-up spiked, and im-stf-paper's R_s jump was half taken by L_s);
     step_frac: trust region, the largest step of one round per scale (the whole step vector is
     shortened, keeping its direction); accept_alpha: a round's R_s, L_s are taken up only if they
     explain the newest ``period`` samples better than the current ones with this significance
@@ -170,6 +180,7 @@ class PsoTuning:
     fit_vdt: bool = True
     vdt_max: float = math.inf
     vdt_prior: float = 0.0
+    l_s_moves: str = "main"
 
     @property
     def chi(self) -> float:
@@ -195,6 +206,8 @@ class PsoTuning:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0.0 and not math.isnan(v)):
                 raise ConfigError(f"pso.{name} must be a non-negative number of volts, got {v!r}")
+        if self.l_s_moves not in ("main", "leakage"):
+            raise ConfigError(f"pso.l_s_moves must be 'main' or 'leakage', got {self.l_s_moves!r}")
         if self.preset not in PSO_PRESETS:
             raise ConfigError(f"pso.preset must be one of {', '.join(PSO_PRESETS)}, got {self.preset!r}")
         for a, b in zip(self.lo, self.hi):
@@ -207,7 +220,7 @@ class PsoTuning:
             if not (isinstance(v, (int, float)) and 0.0 < v < 1.0):
                 raise ConfigError(f"pso.{name} must be a probability in (0, 1), got {v!r}")
         if len(self.scale) != 3 or min(self.scale) < 0.0:
-            raise ConfigError("pso.scale needs three non-negative values (R_s, sigma L_s, J)")
+            raise ConfigError("pso.scale needs three non-negative values (R_s, L_s, J)")
 
     @property
     def step_scale(self) -> tuple[float, float, float]:
@@ -217,12 +230,12 @@ class PsoTuning:
 
 def default_pso_tuning(params: ImParams | None, T_s: float, sig_i: float) -> PsoTuning:
     """The paper's swarm, bounds 0.5x..2x the nominal (R_s, L_s, J) (L_s: at least the value where
-    sigma is half the nominal), window N = 1000 samples,
+    the magnetising inductance L_m^2 / L_r is half the nominal, an L_s step being the main flux's:
+    ``PsoTuning.l_s_moves``), window N = 1000 samples,
     a round every N/4 samples (overlapping windows: a parameter jump is seen 4x sooner than with
     one round per window; measured on im-stf-paper: R_s settles in 0.10 s instead of 0.17 s),
     s_i = the current-sensor noise std (A), s_w = 1 % of the rated electrical speed (rad/s);
-    trust-region scales R_s, sigma L_s (the leakage: the only way L_s enters the model with L_m,
-    L_r fixed), J, a step of at most 10 % of them per round (R_s 20 % off, its temperature range
+    trust-region scales R_s, sigma L_s, J, a step of at most 10 % of them per round (R_s 20 % off, its temperature range
     in the filter tuning, is followed in two rounds)."""
     if params is None:
         return PsoTuning()
@@ -234,10 +247,11 @@ def default_pso_tuning(params: ImParams | None, T_s: float, sig_i: float) -> Pso
     # change the rated torque makes over a quarter of it (load steps under speed control move the
     # speed far less, and a constant-load fit would read them as inertia)
     j_min_dw = params.n_p * r.tau_n * s.window * T_s / (4.0 * params.J)
-    # with L_m and L_r fixed, L_s < L_m^2 / L_r would make sigma negative (no machine): the lower
-    # L_s bound keeps at least half the nominal leakage, sigma >= sigma_n / 2
+    # an L_s step moves the magnetising inductance L_M = L_m^2 / L_r, the leakage kept
+    # (l_s_moves "main"): L_M stays above half its nominal value
+    L_M = params.L_m**2 / params.L_r
     lo = [0.5 * v for v in nom]
-    lo[1] = max(lo[1], params.L_m**2 / (params.L_r * (1.0 - 0.5 * params.sigma)))
+    lo[1] = max(lo[1], params.L_s - 0.5 * L_M)
     return PsoTuning(
         lo=tuple(lo), hi=tuple(2.0 * v for v in nom), nominal=nom,
         i_scale=float(sig_i), w_scale=0.01 * w_m_n, j_min_dw=float(j_min_dw),
@@ -254,7 +268,8 @@ C_PSI0 = 10  # 1: fit the window's initial rotor flux (closed form, see fitness)
 C_IT0, C_ITN = 11, 12  # first iteration of this call, iterations of the whole round (inertia schedule)
 C_VDT = 13  # 1: fit the inverter's voltage error V_dt (closed form, see fitness)
 C_VLAM = 14  # ridge weight of V_dt - V_dt(now) in the current residual (A^2 / V^2; 0: none)
-N_C = 15
+C_LMAIN = 15  # 1: an L_s step is the main flux's (L_m, L_r, R_r move with it: model.moved_inductances)
+N_C = 16
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -270,19 +285,20 @@ def _euler(ia, ib, pa, pb, w, ua, ub, T, xi, etr, eta, lmtr, itr, isl):
  Z_IA, Z_IB, Z_PA, Z_PB,  # simulated current and rotor flux
  Z_XIA, Z_XIB, Z_XPA, Z_XPB,  # sensitivity to psi_a(0) (to psi_b(0): its quarter turn)
  Z_VIA, Z_VIB, Z_VPA, Z_VPB,  # sensitivity to V_dt
- Z_S, Z_EI, Z_B0, Z_B1, Z_B2, Z_A00, Z_A02, Z_A12, Z_A22, Z_SRR, Z_SRK) = range(30)
-N_Z = 30
+ Z_S, Z_EI, Z_B0, Z_B1, Z_B2, Z_A00, Z_A02, Z_A12, Z_A22, Z_SRR, Z_SRK,
+ Z_LM, Z_LR) = range(32)  # the particle's L_m, L_r (the torque's; model.moved_inductances)
+N_Z = 32
 ZW = 64  # particles per chunk: the scratch's row length, a compile-time constant (the compiler
 # then proves the rows apart and vectorises the particle loop)
 
 
 @njit(cache=True, nogil=True, inline="always", fastmath={'contract'})
-def _advance(z, s, heun, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, n_p, L_m, L_r):
+def _advance(z, s, heun, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, n_p):
     """Particle s of ``fit_batch`` one sample on: its model, sensitivities and sums (z rows Z_*)."""
     xi, etr, eta = z[Z_XI * ZW + s], z[Z_ETR * ZW + s], z[Z_ETA * ZW + s]
     lmtr, itr, isl = z[Z_LMTR * ZW + s], z[Z_ITR * ZW + s], z[Z_ISL * ZW + s]
     ia, ib, pa, pb = z[Z_IA * ZW + s], z[Z_IB * ZW + s], z[Z_PA * ZW + s], z[Z_PB * ZW + s]
-    S = z[Z_S * ZW + s] + M.torque(ia, ib, pa, pb, n_p, L_m, L_r) - bw  # the torque integral
+    S = z[Z_S * ZW + s] + M.torque(ia, ib, pa, pb, n_p, z[Z_LM * ZW + s], z[Z_LR * ZW + s]) - bw  # the torque integral
     d0, d1, d2, d3 = M.electrical(ia, ib, pa, pb, w, ua, ub, xi, etr, eta, lmtr, itr, isl)
     if heun:
         e0, e1, e2, e3 = M.electrical(ia + T * d0, ib + T * d1, pa + T * d2, pb + T * d3, w, ua, ub,
@@ -324,20 +340,26 @@ def _advance(z, s, heun, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, n_p, L_m, L
 def _fit_chunk(th: np.ndarray, c0: int, m: int, pfix: np.ndarray, win: np.ndarray, n: int, cfg: np.ndarray,
                anchor: np.ndarray, nom: np.ndarray, f_out: np.ndarray, v_out: np.ndarray, z: np.ndarray) -> None:
     """``fit_batch`` for the particles c0 .. c0 + m - 1 (m <= ZW)."""
-    L_r, L_m, n_p, B, T = pfix[P_LR], pfix[P_LM], pfix[P_NP], pfix[P_B], pfix[P_TS]
-    R_r, i_band = pfix[P_RR], pfix[P_IBAND]
+    L_r0, L_m0, L_s0, n_p, B, T = pfix[P_LR], pfix[P_LM], pfix[P_LS], pfix[P_NP], pfix[P_B], pfix[P_TS]
+    R_r0, i_band = pfix[P_RR], pfix[P_IBAND]
+    main = cfg[C_LMAIN]
     heun = cfg[C_DISC] != 0.0
     h = 0.5 * T
     for s in range(m):
         R_s, L_s, J = th[c0 + s, 0], th[c0 + s, 1], th[c0 + s, 2]
+        L_m, L_r, R_r = M.moved_inductances(L_s, L_s0, L_m0, L_r0, R_r0, main)
+        z[Z_LM * ZW + s], z[Z_LR * ZW + s] = L_m, L_r
         coef = M.coefficients(R_s, L_s, R_r, L_r, L_m, n_p, J, B)
         for j in range(6):  # xi, eta/T_r, eta, L_m/T_r, 1/T_r, 1/(sigma L_s): rows Z_XI .. Z_ISL
             z[(Z_XI + j) * ZW + s] = coef[j]
         z[Z_G * ZW + s] = T * n_p / J
-        for j in range(4):  # the window's first posterior current and flux; psi_a(0)'s sensitivity
-            z[(Z_IA + j) * ZW + s] = win[0, 5 + j]
+        # the window's first posterior current and flux (the flux in the particle's referral:
+        # (L_m / L_r) psi_r stays, as in ImParamTracker._refilter); psi_a(0)'s sensitivity
+        kr = (L_m0 / L_r0) / (L_m / L_r)
+        for j in range(4):
+            z[(Z_IA + j) * ZW + s] = win[0, 5 + j] * (kr if j >= 2 else 1.0)
             z[(Z_XIA + j) * ZW + s] = 1.0 if j == 2 else 0.0
-        for j in range(Z_VIA, N_Z):
+        for j in range(Z_VIA, Z_LM):
             z[j * ZW + s] = 0.0
     w0 = win[0, 4]
     for k in range(1, n):
@@ -351,10 +373,10 @@ def _fit_chunk(th: np.ndarray, c0: int, m: int, pfix: np.ndarray, win: np.ndarra
         # the discretisation's branch outside the particle loop (it vectorises without it)
         if heun:
             for s in range(m):
-                _advance(z, s, True, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, n_p, L_m, L_r)
+                _advance(z, s, True, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, n_p)
         else:
             for s in range(m):
-                _advance(z, s, False, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, n_p, L_m, L_r)
+                _advance(z, s, False, w, ua, ub, ma, mb, sa, sb, bw, wr, k, T, h, n_p)
     # sum of k^2 for k = 1 .. n-1: the speed term's regressor of the constant load, over g^2
     skk = (n - 1) * n * (2 * n - 1) / 6.0
     fit_psi0 = cfg[C_PSI0] != 0.0
@@ -558,6 +580,7 @@ class Swarm:
         self.cfg[C_PSI0] = 1.0 if s.fit_psi0 else 0.0
         self.cfg[C_VDT] = 1.0 if s.fit_vdt else 0.0
         self.cfg[C_VLAM] = (s.i_scale / s.vdt_prior) ** 2 if s.vdt_prior > 0.0 else 0.0
+        self.cfg[C_LMAIN] = 1.0 if s.l_s_moves == "main" else 0.0
         self.started = False
         self.rounds = 0
 
@@ -958,12 +981,22 @@ class ImParamTracker:
         m = np.zeros(K.mem_size(1))  # a one-row history: the window comes from win
         m[:K.M_HIST] = mem[:K.M_HIST]
         st, P, _, cfg, p, _ = _mem_views(m)
-        p[P_RS], p[P_LS], p[P_J] = theta
+        p[P_RS], p[P_J] = theta[0], theta[2]
+        k_old = p[P_LM] / p[P_LR]
+        M.take_up_inductance(p, float(theta[1]), self.s.l_s_moves == "main")
         p[P_VDT] = v_dt
         # no standstill identification in the re-run: it is of theta, and the DC-run sums in st
         # belong to the window's end, not to row j0
         cfg[K.CF_DC_IMIN2] = 0.0
         st[K.ST_X:K.ST_X + 6] = win[j0, K.H_X:K.H_X + 6]
+        # the rotor flux in the new parameters' referral: the flux behind the leakage,
+        # (L_m / L_r) psi_r, is the machine's and stays (model.moved_inductances; as
+        # ImFilter.set_tracked does to the live filter)
+        kr = k_old / (p[P_LM] / p[P_LR])
+        st[K.ST_X + 2:K.ST_X + 4] *= kr
+        P[2:4, :] *= kr
+        P[:, 2:4] *= kr
+        cfg[K.CF_Q + 2:K.CF_Q + 4] *= kr * kr
         st[K.ST_HIDX] = 0.0  # the ring write index of the one-row history
         n = win.shape[0]
         i_s = np.ascontiguousarray(win[:, K.H_I:K.H_I + 2])

@@ -13,9 +13,20 @@ import pytest
 from fluxtrack.core.machines import im_circuit, load_machine
 from fluxtrack.core.signals import SampleBatch
 from fluxtrack.estimators.base import create
+from fluxtrack.estimators.im.model import moved_inductances
 from fluxtrack.estimators.im.tuning import default_im_tuning, with_changes
 from fluxtrack.sim_ecu.drive import run
 from fluxtrack.sim_ecu.scenario import MACHINE_DIR, load_scenario
+
+def _referral(p, L_s: np.ndarray) -> np.ndarray:
+    """L_m / L_r of the machine p with its L_s moved to each of L_s (``moved_inductances``)
+    over the file's."""
+    out = np.empty(len(L_s))
+    for k, v in enumerate(L_s):
+        L_m, L_r, _ = moved_inductances.py_func(float(v), p.L_s, p.L_m, p.L_r, p.R_r, 1.0)
+        out[k] = (L_m / L_r) / (p.L_m / p.L_r)
+    return out
+
 
 W_TOL = 1e-9      # rad/s: the forms differ only by float rounding of the converted values (seen: 1.3e-13)
 PSI_RTOL = 1e-9   # relative, on the flux magnitude
@@ -87,11 +98,14 @@ def test_three_forms_give_the_same_speed_and_the_documented_flux(drive, forms, a
         eb, a = res[model]
         assert np.max(np.abs(eb.w_M - ref.w_M)) < W_TOL, model
         assert np.max(np.abs(eb.R_s - ref.R_s)) < 1e-6 * ref.R_s.max() and np.max(np.abs(eb.J - ref.J)) < 1e-6
-        # the published flux is the circuit's own: a x the T-model's; its angle is the same
+        # the published flux is the circuit's own: a x the T-model's; its angle is the same.
+        # Where stf-pso moved L_s, the step is the main flux's and each circuit keeps its form
+        # (model.moved_inductances), so a follows the moved L_m / L_r of both
         mag, mag_ref = np.hypot(*eb.psi_r_ab.T), np.hypot(*ref.psi_r_ab.T)
         ok = mag_ref > 0.05
         assert ok.mean() > 0.9
-        np.testing.assert_allclose(mag[ok], a * mag_ref[ok], rtol=PSI_RTOL)
+        a_t = a * _referral(forms["T"][0].params, ref.L_s) / _referral(forms[model][0].params, eb.L_s)
+        np.testing.assert_allclose(mag[ok], a_t[ok] * mag_ref[ok], rtol=PSI_RTOL)
         d = np.angle(np.exp(1j * (eb.theta_e - ref.theta_e)))
         assert np.max(np.abs(d[ok])) < 1e-6
         assert abs(a - 1.0) > 0.05  # the forms really differ (the flux check is not vacuous)
