@@ -4,7 +4,7 @@ Under a real-time policy (SCHED_FIFO / SCHED_RR: the systemd unit's CPUSchedulin
 `chrt -f`) the loop only wins against normal tasks up to a point: Linux lends normal (CFS) tasks
 that are runnable on a CPU held by real-time work up to 50 ms of every second there (the fair
 server since 6.12, RT throttling before). One normal task that the kernel places on the loop's
-CPU -- the stf-pso worker at nice 19, any busy process of the machine -- then stalls the loop for
+CPU -- the stf-pso worker (SCHED_IDLE), any busy process of the machine -- then stalls the loop for
 tens of ms, and at 10 kHz with the loop ~90 % busy such a backlog takes ~1 s to drain (`fluxtrack
 bench`, README "The service per transport"). So with `[realtime] loop_cpu = "auto"`, a real-time
 policy and two or more allowed CPUs, `serve`:

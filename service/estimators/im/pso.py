@@ -1163,18 +1163,25 @@ class ImParamTracker:
             self._thread = None
 
 
-def _lowest_priority() -> None:
+def _lowest_priority(idle: bool = False) -> None:
     """The sample loop must win any competition for a core: a worker (thread or process) runs at
     the lowest priority (Linux: setpriority on the thread id affects this thread only; no
     privilege needed to lower it). A round then takes longer when the machine is busy, never a
-    sample."""
+    sample.
+
+    idle (the worker process): SCHED_IDLE, below nice 19: any task that wakes on its CPU takes
+    it at once, with no wakeup granularity to wait out. Measured (`bench --only serve-pso`, five
+    runs each, alternating, load average 0.6-1.8): the loop's p99 with stf-pso 913 us at nice 19
+    against 155 us at SCHED_IDLE (medians; the rounds done 0.997 in every run). A thread stays at
+    nice 19: it shares the GIL with the loop, and a starved GIL holder would stall it."""
     tid = threading.get_native_id()
     worker_placement()  # off the sample loop's CPU, where serve gave the loop one (fluxtrack.core.cpus)
     try:
         # a real-time service (systemd CPUSchedulingPolicy=fifo, chrt) hands its policy to new
         # threads and processes, and nice means nothing under SCHED_FIFO: back to the normal policy
-        if os.sched_getscheduler(tid) != os.SCHED_OTHER:
-            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        policy = os.SCHED_IDLE if idle else os.SCHED_OTHER
+        if os.sched_getscheduler(tid) != policy:
+            os.sched_setscheduler(tid, policy, os.sched_param(0))
     except (AttributeError, OSError):  # pragma: no cover - not Linux, or not allowed
         pass
     try:
@@ -1253,7 +1260,7 @@ def _process_main(conn, shm_name: str, n_rows: int, s: PsoTuning) -> None:
     the round finished in the shared header (the parent reads it without a system call)."""
     from multiprocessing import resource_tracker, shared_memory
 
-    _lowest_priority()
+    _lowest_priority(idle=True)
     shm = shared_memory.SharedMemory(name=shm_name)
     try:  # the parent owns (and unlinks) the segment
         resource_tracker.unregister(shm._name, "shared_memory")  # noqa: SLF001

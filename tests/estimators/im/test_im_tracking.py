@@ -250,3 +250,34 @@ def test_worker_leaves_a_real_time_policy_to_the_sample_loop(tmp_path):
     main_policy, worker_policy, worker_nice = map(int, out.stdout.split())
     assert main_policy == os.SCHED_FIFO  # the sample loop keeps its real-time policy
     assert worker_policy == os.SCHED_OTHER and worker_nice == 19
+
+
+_PROCESS_POLICY = r"""
+import os, sys, threading, time
+from fluxtrack.estimators.im.pso import ImParamTracker
+from fluxtrack.estimators.im.tuning import default_im_tuning
+from fluxtrack.core.machines import load_machine
+pr = load_machine(sys.argv[1]).params
+t = ImParamTracker(default_im_tuning(pr, 1e-4).pso, "process")
+t.start()
+pid = t._proc.proc.pid
+deadline = time.monotonic() + 30.0
+while time.monotonic() < deadline and os.sched_getscheduler(pid) != os.SCHED_IDLE:
+    time.sleep(0.01)  # the worker sets its own policy first thing
+print(os.sched_getscheduler(threading.get_native_id()), os.sched_getscheduler(pid))
+t.close()
+"""
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("chrt") is None, reason="SCHED_FIFO needs root and chrt")
+def test_worker_process_runs_sched_idle_beside_a_real_time_loop():
+    """The worker process (serve's mode) leaves SCHED_FIFO for SCHED_IDLE: a task waking on its
+    CPU (the bus's receive path, the feeder) takes it at once (README "Real time": the loop's p99
+    with stf-pso 913 -> 155 us, medians of five runs)."""
+    machine = Path(__file__).resolve().parents[3] / "sim_ecu" / "machines" / "im-paper.toml"
+    out = subprocess.run(["chrt", "-f", "5", sys.executable, "-c", _PROCESS_POLICY, str(machine)],
+                         capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parents[3])
+    assert out.returncode == 0, out.stderr
+    main_policy, worker_policy = map(int, out.stdout.split())
+    assert main_policy == os.SCHED_FIFO
+    assert worker_policy == os.SCHED_IDLE
