@@ -241,7 +241,19 @@ class FastIO(abc.ABC):
     def recv(self, timeout: float) -> Received | None: ...
 
     @abc.abstractmethod
-    def send(self, frame_id: int, data: bytes, is_fd: bool) -> None: ...
+    def template(self, frame_id: int, length: int, is_fd: bool) -> tuple[bytes, bytes]:
+        """The bytes before and after a frame's payload on this socket (built once per id,
+        length and FD flag, kept in ``self._templates``)."""
+
+    def packed(self, frame_id: int, data: bytes, is_fd: bool) -> bytes:
+        pre, post = self.template(frame_id, len(data), is_fd)
+        return pre + data + post
+
+    def send(self, frame_id: int, data: bytes, is_fd: bool) -> None:
+        if is_fd and not self._fd_ok:
+            raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
+        pre, post = self._templates.get((frame_id, len(data), is_fd)) or self.template(frame_id, len(data), is_fd)
+        self._send_raw(pre + data + post, self._sock_send)
 
     def _wait(self, timeout: float) -> bool:
         # poll(2) counts whole milliseconds (Python rounds a 100 us wait up to ~1.1 ms): a sender
@@ -384,16 +396,6 @@ class SocketcanIO(FastIO):
             t = self._templates[key] = (packed[:8], packed[8 + length:])
         return t
 
-    def packed(self, frame_id: int, data: bytes, is_fd: bool) -> bytes:
-        hdr, pad = self.template(frame_id, len(data), is_fd)
-        return hdr + data + pad
-
-    def send(self, frame_id: int, data: bytes, is_fd: bool) -> None:
-        if is_fd and not self._fd_ok:
-            raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
-        hdr, pad = self._templates.get((frame_id, len(data), is_fd)) or self.template(frame_id, len(data), is_fd)
-        self._send_raw(hdr + data + pad, self._sock_send)
-
 
 # ---- udp_multicast ---------------------------------------------------------------------------
 @register_fast_path("udp_multicast")
@@ -493,16 +495,6 @@ class UdpMulticastIO(FastIO):
             at = packed.index(marker) + len(marker)
             t = self._templates[key] = (packed[:at], packed[at + length:])
         return t
-
-    def packed(self, frame_id: int, data: bytes, is_fd: bool) -> bytes:
-        pre, post = self.template(frame_id, len(data), is_fd)
-        return pre + data + post
-
-    def send(self, frame_id: int, data: bytes, is_fd: bool) -> None:
-        if is_fd and not self._fd_ok:
-            raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
-        pre, post = self._templates.get((frame_id, len(data), is_fd)) or self.template(frame_id, len(data), is_fd)
-        self._send_raw(pre + data + post, self._sock_send)
 
 
 def frame_io(bus: can.BusABC, skip_ids: set[int], counters: dict[str, int], want_msg: bool = False,
