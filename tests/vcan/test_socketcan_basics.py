@@ -167,9 +167,27 @@ def test_kernel_filters_keep_foreign_ids_out(vcan_channel):
     assert extra is None, f"unexpected frame passed the filters: {extra}"
 
 
+def _stamping_on(rx: can.BusABC, tx: can.BusABC, lag: float = 0.05, tries: int = 50) -> bool:
+    """Wait (bounded) until the kernel stamps frames as they arrive. Linux turns receive
+    timestamps on lazily once a socket asks for them (a deferred static key), and until then
+    stamps a frame when recvmsg() reads it: a frame sent `lag` s before its read carries a stamp
+    at least ~lag older than the read once stamping is on."""
+    for _ in range(tries):
+        tx.send(can.Message(arbitration_id=0x0F, is_extended_id=False))
+        time.sleep(lag)
+        t_read = time.time()
+        got = _recv_ids(rx, 1, 5.0)
+        if got and t_read - got[0].timestamp >= 0.5 * lag:
+            return True
+    return False
+
+
 def test_receive_timestamps_are_kernel_timestamps(vcan_channel):
     gap = 0.3
     with _bus(vcan_channel) as rx, _bus(vcan_channel) as tx:
+        # seen once in CI (a QEMU VM on a loaded host): the first frame stamped at its read, 0.3 s
+        # after the burst that followed it, before the kernel had turned stamping on
+        assert _stamping_on(rx, tx), "the kernel never stamped a frame on arrival"
         t_start = time.time()
         tx.send(can.Message(arbitration_id=0x10, is_extended_id=False))
         time.sleep(gap)
