@@ -7,6 +7,8 @@ period that led to it, [t_k - T_s, t_k).
 
 from __future__ import annotations
 
+import math
+
 import enum
 from dataclasses import dataclass, field
 
@@ -65,7 +67,8 @@ class Estimate:
     axis), tau_L load/disturbance torque (N m), R_s (ohm), L_s (H), J (kg m^2) as currently used,
     lam the fading factor (1.0 for a plain EKF), nis the normalised innovation squared, V_dt
     the inverter voltage error the model subtracts along the current (V per phase: tracked by
-    ``stf-pso``; 0 for an estimator that does not model it).
+    ``stf-pso``; 0 for an estimator that does not model it), R_r the induction machine's rotor
+    resistance in use (ohm, the file's circuit; tracked by ``stf-pso``; NaN for a PMSM).
     """
 
     t: float
@@ -83,6 +86,7 @@ class Estimate:
     state: EstimatorState
     speed_ref: SpeedReference = SpeedReference.NONE
     V_dt: float = 0.0
+    R_r: float = math.nan
 
     @property
     def psi_r(self) -> float:

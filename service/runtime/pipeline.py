@@ -283,6 +283,8 @@ class DrivePipe:
         lam, nis, state = b.lam.tolist(), b.nis.tolist(), b.state.tolist()
         ref = b.extra.get("speed_ref")
         ref = ref.tolist() if ref is not None else [0] * n
+        R_r = b.extra.get("R_r")  # the induction filters' rotor resistance in use (a PMSM has none)
+        R_r = R_r.tolist() if R_r is not None else [math.nan] * n
         # the IM filters' step takes the angle of the rotor flux with math.atan2 (np.arctan2 may
         # differ in the last bit); the PMSM filters' angle is a state
         theta = None if est.params.type == "induction" else b.theta_e.tolist()
@@ -299,7 +301,7 @@ class DrivePipe:
             pa, pb = psi[k]
             e = Estimate(t[k], seq, w_M[k], w_m[k], atan2(pb, pa) if theta is None else theta[k], (pa, pb),
                          tau_L[k], R_s[k], L_s[k], J[k],
-                         lam[k], nis[k], _HEALTH[state[k]], _SPEED_REFS[ref[k]])
+                         lam[k], nis[k], _HEALTH[state[k]], _SPEED_REFS[ref[k]], R_r=R_r[k])
             self.last_u = pairs[k][1]
             self.last_i = pairs[k][0]
             if not finite_estimate(e):

@@ -23,7 +23,8 @@ from fluxtrack.core.signals import (Estimate, EstimateBatch, EstimatorState, Sam
                                     SpeedReference)
 from fluxtrack.estimators.base import Estimator, register, set_default
 from fluxtrack.estimators.im import model as M
-from fluxtrack.estimators.im.model import DISCRETISATIONS, P_IBAND, P_J, P_LM, P_LR, P_LS, P_RS, P_VDT, pack_params
+from fluxtrack.estimators.im.model import (DISCRETISATIONS, P_IBAND, P_J, P_LM, P_LR, P_LS, P_RR, P_RS, P_VDT,
+                                           pack_params)
 from fluxtrack.estimators.im.tuning import ImTuning, default_im_tuning
 from fluxtrack.estimators.im.pso import ImParamTracker
 from fluxtrack.core.errors import ConfigError
@@ -209,16 +210,23 @@ class ImFilter(Estimator):
         by ``stf-pso``'s rounds, or from two standstill DC levels; else 0)."""
         return float(self.p[P_VDT])
 
-    def set_tracked(self, R_s: float, L_s: float, J: float) -> float:
-        """Take up tracked parameters (ohm, H, kg m^2) for the next sample; L_m, L_r, R_r move
-        with L_s as the tracker reads an L_s step (``pso.PsoTuning.l_s_moves``; no tracker: L_s
-        alone). Where L_m / L_r moves, the rotor-flux state, its covariance and process noise
-        go to the new referral, the flux behind the leakage (L_m / L_r) psi_r kept: the machine's
-        state does not change with a parameter estimate. Returns that flux factor (1: none)."""
-        if not (R_s > 0 and L_s > 0 and J > 0 and math.isfinite(R_s + L_s + J)):
+    def set_tracked(self, R_s: float, L_s: float, J: float, R_R: float | None = None) -> float:
+        """Take up tracked parameters (ohm, H, kg m^2; R_R = R_r (L_m / L_r)^2 ohm, the rotor
+        resistance as the inverse-Gamma circuit has it, None: kept) for the next sample;
+        L_m, L_r, R_r move with L_s as the tracker reads an L_s step (``pso.PsoTuning.l_s_moves``;
+        no tracker: L_s alone). Where L_m / L_r moves, the rotor-flux state, its covariance and
+        process noise go to the new referral, the flux behind the leakage (L_m / L_r) psi_r kept:
+        the machine's state does not change with a parameter estimate. Returns that flux factor
+        (1: none)."""
+        # the file's circuit's R_r at the current L_m, L_r (the L_s step below keeps R_R)
+        tr = getattr(self, "tracker", None)
+        if tr is not None and not tr.s.track_r_r:
+            R_R = None  # not tracked: the filter's R_r as it is
+        R_r = float(self.p[P_RR]) if R_R is None else float(R_R) * (self.p[P_LR] / self.p[P_LM]) ** 2
+        if not (R_s > 0 and L_s > 0 and J > 0 and R_r > 0 and math.isfinite(R_s + L_s + J + R_r)):
             return 1.0
         tr = getattr(self, "tracker", None)
-        self.p[P_RS], self.p[P_J] = R_s, J
+        self.p[P_RS], self.p[P_J], self.p[P_RR] = R_s, J, R_r
         k_old = self.p[P_LM] / self.p[P_LR]
         M.take_up_inductance(self.p, L_s, tr is not None and tr.s.l_s_moves == "main")
         kr = float(k_old / (self.p[P_LM] / self.p[P_LR]))
@@ -289,7 +297,7 @@ class ImFilter(Estimator):
             tau_L=float(self._tau_L(i_a, i_b, pa, pb, w_m, st[5])),
             R_s=float(self.p[P_RS]), L_s=float(self.p[P_LS]), J=float(self.p[P_J]),
             lam=float(st[K.ST_LAM]), nis=float(st[K.ST_NIS]), state=_HEALTH[int(st[K.ST_OUT_STATE])],
-            V_dt=float(self.p[P_VDT]),
+            V_dt=float(self.p[P_VDT]), R_r=float(self.p[P_RR]),
             speed_ref=_SPEED_REF[int(st[K.ST_SPEED_REF])] if self._tracking_on else SpeedReference.NONE,
         )
 
@@ -313,25 +321,28 @@ class ImFilter(Estimator):
         R_s = np.empty(n)
         L_s = np.empty(n)
         J = np.empty(n)
+        R_r = np.empty(n)
         k = 0
         while self._fly_buf is not None and k < n:  # as step(): the flying start after its samples
             j = min(n, k + self._fly_buf.shape[0] - self._fly_n)
-            self._run_chunks(i_s[k:j], u_s[k:j], w_enc[k:j], out[k:j], R_s[k:j], L_s[k:j], J[k:j])
+            self._run_chunks(i_s[k:j], u_s[k:j], w_enc[k:j], out[k:j], R_s[k:j], L_s[k:j], J[k:j], R_r[k:j])
             for r in range(k, j):
                 if self._fly_buf is not None:
                     self._fly(i_s[r, 0], i_s[r, 1], u_s[r, 0], u_s[r, 1])
             k = j
         if k < n:
-            self._run_chunks(i_s[k:], u_s[k:], w_enc[k:], out[k:], R_s[k:], L_s[k:], J[k:])
+            self._run_chunks(i_s[k:], u_s[k:], w_enc[k:], out[k:], R_s[k:], L_s[k:], J[k:], R_r[k:])
         if n:
             self._t_last, self._seq_last = float(batch.t[-1]), self._seq_last + n
-        return self._batch_result(np.asarray(batch.t, dtype=np.float64), out, R_s, L_s, J)
+        res = self._batch_result(np.asarray(batch.t, dtype=np.float64), out, R_s, L_s, J)
+        res.extra["R_r"] = R_r  # ohm, the rotor resistance in use per sample
+        return res
 
-    def _run_chunks(self, i_s, u_s, w_enc, out, R_s, L_s, J) -> None:
+    def _run_chunks(self, i_s, u_s, w_enc, out, R_s, L_s, J, R_r) -> None:
         n = i_s.shape[0]
         K.filter_run(self.st, self.P, self.scr, self.cfg, self.p, self.hist, i_s, u_s, w_enc, 0, n, out)
         R_s[:] = out[:, K.O_RS]  # per sample: a DC run's identification moves it mid-batch
-        L_s[:], J[:] = self.p[P_LS], self.p[P_J]
+        L_s[:], J[:], R_r[:] = self.p[P_LS], self.p[P_J], self.p[P_RR]
 
     def _batch_result(self, t, out, R_s, L_s, J) -> EstimateBatch:
         pr = self.params
@@ -502,7 +513,8 @@ class ImStfPso(ImStf):
         self._submit_waiting()
 
     def _round_args(self) -> tuple[np.ndarray, int, int]:
-        return (np.array([self.p[P_RS], self.p[P_LS], self.p[P_J]]), int(self.cfg[K.CF_DISC]),
+        return (np.array([self.p[P_RS], self.p[P_LS], self.p[P_J],
+                          self.p[P_RR] * (self.p[P_LM] / self.p[P_LR]) ** 2]), int(self.cfg[K.CF_DISC]),
                 int(self.st[K.ST_HCNT]))
 
     def _submit_waiting(self) -> None:
@@ -581,7 +593,7 @@ class ImStfPso(ImStf):
                 self._start_round(sync=tr.mode == "sync")
                 self._due_at = self._next_round()
 
-    def _run_chunks(self, i_s, u_s, w_enc, out, R_s, L_s, J) -> None:
+    def _run_chunks(self, i_s, u_s, w_enc, out, R_s, L_s, J, R_r) -> None:
         n = i_s.shape[0]
         k = 0
         while k < n:
@@ -589,13 +601,14 @@ class ImStfPso(ImStf):
             stop = min(n, k + need)
             K.filter_run(self.st, self.P, self.scr, self.cfg, self.p, self.hist, i_s, u_s, w_enc, k, stop, out)
             R_s[k:stop] = out[k:stop, K.O_RS]
-            L_s[k:stop], J[k:stop] = self.p[P_LS], self.p[P_J]
+            L_s[k:stop], J[k:stop], R_r[k:stop] = self.p[P_LS], self.p[P_J], self.p[P_RR]
             k = stop
             if self._round_due() and out[stop - 1, K.O_CODE] == 0:
                 self._start_round(sync=True)
                 # step() reports the parameters and the re-filtered state taken up after this
                 # sample's round
                 R_s[stop - 1], L_s[stop - 1], J[stop - 1] = self.p[P_RS], self.p[P_LS], self.p[P_J]
+                R_r[stop - 1] = self.p[P_RR]
                 out[stop - 1, K.O_X:K.O_X + 6] = self.st[K.ST_X:K.ST_X + 6]
 
     def close(self) -> None:

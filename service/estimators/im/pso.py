@@ -132,6 +132,16 @@ class PsoTuning:
     in a few rounds, which halves the leakage, and the speed estimate ran to the aliasing limit;
     the filter with that same L_s through L_m instead stays on the machine (README "Accuracy").
 
+    track_r_r: also track the rotor resistance, as R_R = R_r (L_m / L_r)^2 (the inverse-Gamma
+    circuit's: the same in every equivalent circuit, and kept by a main-flux L_s step), theta's
+    fourth column, judged with R_s and L_s on the current term, trust-region scale ``R_R_STEP``
+    R_R. Off by default: offline it took the file's R_r x0.8 to the plant's within 1 % and cut the
+    realistic scenarios' speed error (im-real-start 0.45-0.55 against 0.56-0.71 rad/s RMS, seeds
+    1-3), but in serve over CAN one run each of im-real-start and im-real-start-reversal got worse
+    (0.531 against 0.466, 1.49 against 0.73), and one offline seed of im-real-start-reversal
+    diverged (9.0 rad/s RMS) (README "R_R tracked"). Off, the swarm searches (R_s, L_s, J) with
+    the filter's R_r exactly as before.
+
     Adoption guard (``ImParamTracker.run_round``; all three derived, none per scenario):
     scale: the parameters' own scales (R_s, L_s, J; 0: nominal): L_s's is the leakage sigma L_s
     (what an L_s step moves in the paper's reading; with l_s_moves "main" a cautious step of
@@ -156,9 +166,9 @@ class PsoTuning:
     gamma: float = 0.2
     window: int = 1000
     period: int = 250
-    lo: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    hi: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    nominal: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    lo: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    hi: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    nominal: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     v_frac: float = 0.2
     i_scale: float = 1.0
     w_scale: float = 1.0
@@ -170,7 +180,7 @@ class PsoTuning:
     seed: int = 0
     mode: str = "auto"
     parallel: bool = False
-    scale: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    scale: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     step_frac: float = 0.1
     accept_alpha: float = 0.01
     change_alpha: float = 1e-6
@@ -181,6 +191,7 @@ class PsoTuning:
     vdt_max: float = math.inf
     vdt_prior: float = 0.0
     l_s_moves: str = "main"
+    track_r_r: bool = False
 
     @property
     def chi(self) -> float:
@@ -219,13 +230,27 @@ class PsoTuning:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0.0 < v < 1.0):
                 raise ConfigError(f"pso.{name} must be a probability in (0, 1), got {v!r}")
-        if len(self.scale) != 3 or min(self.scale) < 0.0:
-            raise ConfigError("pso.scale needs three non-negative values (R_s, L_s, J)")
+        for name in ("lo", "hi", "nominal", "scale"):
+            if len(getattr(self, name)) != N_TH:
+                raise ConfigError(f"pso.{name} needs {N_TH} values (R_s, L_s, J, R_r), got {len(getattr(self, name))}")
+        if min(self.scale) < 0.0:
+            raise ConfigError("pso.scale needs non-negative values (R_s, L_s, J, R_r)")
 
     @property
-    def step_scale(self) -> tuple[float, float, float]:
-        """Scales of the trust region (ohm, H, kg m^2): ``scale``, or the nominal values."""
+    def step_scale(self) -> tuple[float, ...]:
+        """Scales of the trust region (ohm, H, kg m^2, ohm): ``scale``, or the nominal values."""
         return tuple(c if c > 0.0 else n for c, n in zip(self.scale, self.nominal))
+
+
+R_R_STEP = 0.2
+"""R_R's trust-region scale as a fraction of R_R (a round moves it at most step_frac x this: 2 %).
+One round's R_r is the least certain of the four: it shows only under load, through the slip, and
+trades off against L_m^2 / L_r (T_r = L_M / R_R) and J in a transient. 2 % a round still follows
+any rotor heating (80 % a second at 10 kHz). Measured, offline closed loop with the rounds on the
+encoder, seeds 1-3 (README "R_r tracked"): 0.2 against 0.14, 0.5 and 1.0 (R_r's own scale, as R_s
+has): the loaded reversal of im-real-start-reversal 0.54-0.65 rad/s RMS at 0.2, 0.69-1.87 at 0.5,
+1.54-1.70 at 1.0; im-stf-paper's 2 -> 80 rad/s transition 0.09-0.11 at 0.2 and 0.5, 0.09-0.39 at
+1.0. A constant of the tracker, the same for every machine and scenario."""
 
 
 def default_pso_tuning(params: ImParams | None, T_s: float, sig_i: float) -> PsoTuning:
@@ -235,11 +260,12 @@ def default_pso_tuning(params: ImParams | None, T_s: float, sig_i: float) -> Pso
     a round every N/4 samples (overlapping windows: a parameter jump is seen 4x sooner than with
     one round per window; measured on im-stf-paper: R_s settles in 0.10 s instead of 0.17 s),
     s_i = the current-sensor noise std (A), s_w = 1 % of the rated electrical speed (rad/s);
-    trust-region scales R_s, sigma L_s, J, a step of at most 10 % of them per round (R_s 20 % off, its temperature range
+    trust-region scales R_s, sigma L_s, J, R_R_STEP R_r, a step of at most 10 % of them per round (R_s 20 % off, its temperature range
     in the filter tuning, is followed in two rounds)."""
     if params is None:
         return PsoTuning()
-    nom = (params.R_s, params.L_s, params.J)
+    R_R = params.R_r * (params.L_m / params.L_r) ** 2
+    nom = (params.R_s, params.L_s, params.J, R_R)
     r = params.nominal()
     w_m_n = r.w_M_n * params.n_p
     s = PsoTuning()
@@ -257,11 +283,18 @@ def default_pso_tuning(params: ImParams | None, T_s: float, sig_i: float) -> Pso
         i_scale=float(sig_i), w_scale=0.01 * w_m_n, j_min_dw=float(j_min_dw),
         # the voltage-error scale of the filter's Q (tuning.DEAD_TIME_VOLT_FRAC: 1 % of u_n)
         vdt_max=5.0 * 0.01 * r.u_n, vdt_prior=s.prior_std * 0.01 * r.u_n,
-        scale=(params.R_s, params.sigma * params.L_s, params.J),
+        scale=(params.R_s, params.sigma * params.L_s, params.J, R_R_STEP * R_R),
     )
 
 
 # --- compiled fitness and round ---------------------------------------------------------------
+# the tracked parameters, in this order in every theta: R_s (ohm), L_s (H), J (kg m^2) and the
+# rotor resistance as the inverse-Gamma circuit has it, R_R = R_r (L_m / L_r)^2 (ohm): the same in
+# every equivalent circuit of the machine and kept by a main-flux L_s step (model.moved_inductances),
+# so a particle's R_R means the same before and after a take-up; the file's R_r follows from it
+TH_RS, TH_LS, TH_J, TH_RR = range(4)
+N_TH = 4
+TH_ELECTRICAL = (TH_RS, TH_LS, TH_RR)  # judged on the current term; J on the speed term
 # cfg vector of the round
 C_GAMMA, C_IS2, C_WS2, C_PRIOR, C_DISC, C_CHI, C_WMAX, C_WMIN, C_C1, C_C2 = range(10)
 C_PSI0 = 10  # 1: fit the window's initial rotor flux (closed form, see fitness)
@@ -269,7 +302,8 @@ C_IT0, C_ITN = 11, 12  # first iteration of this call, iterations of the whole r
 C_VDT = 13  # 1: fit the inverter's voltage error V_dt (closed form, see fitness)
 C_VLAM = 14  # ridge weight of V_dt - V_dt(now) in the current residual (A^2 / V^2; 0: none)
 C_LMAIN = 15  # 1: an L_s step is the main flux's (L_m, L_r, R_r move with it: model.moved_inductances)
-N_C = 16
+C_TRR = 16  # 1: R_R is searched (theta's last column); 0: the filter's R_r as it is
+N_C = 17
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -343,11 +377,14 @@ def _fit_chunk(th: np.ndarray, c0: int, m: int, pfix: np.ndarray, win: np.ndarra
     L_r0, L_m0, L_s0, n_p, B, T = pfix[P_LR], pfix[P_LM], pfix[P_LS], pfix[P_NP], pfix[P_B], pfix[P_TS]
     R_r0, i_band = pfix[P_RR], pfix[P_IBAND]
     main = cfg[C_LMAIN]
+    trr = cfg[C_TRR] != 0.0
     heun = cfg[C_DISC] != 0.0
     h = 0.5 * T
     for s in range(m):
-        R_s, L_s, J = th[c0 + s, 0], th[c0 + s, 1], th[c0 + s, 2]
-        L_m, L_r, R_r = M.moved_inductances(L_s, L_s0, L_m0, L_r0, R_r0, main)
+        R_s, L_s, J = th[c0 + s, TH_RS], th[c0 + s, TH_LS], th[c0 + s, TH_J]
+        # the particle's R_R in the file's circuit (not searched: the filter's R_r as it is)
+        R_r_now = th[c0 + s, TH_RR] * (L_r0 / L_m0) ** 2 if trr else R_r0
+        L_m, L_r, R_r = M.moved_inductances(L_s, L_s0, L_m0, L_r0, R_r_now, main)
         z[Z_LM * ZW + s], z[Z_LR * ZW + s] = L_m, L_r
         coef = M.coefficients(R_s, L_s, R_r, L_r, L_m, n_p, J, B)
         for j in range(6):  # xi, eta/T_r, eta, L_m/T_r, 1/T_r, 1/(sigma L_s): rows Z_XI .. Z_ISL
@@ -418,7 +455,7 @@ def _fit_chunk(th: np.ndarray, c0: int, m: int, pfix: np.ndarray, win: np.ndarra
             continue
         f = e_i / cfg[C_IS2] + cfg[C_GAMMA] * e_w / cfg[C_WS2]
         if ps > 0.0:
-            for j in range(3):
+            for j in range(N_TH):
                 d = (th[c0 + s, j] - anchor[j]) / (ps * nom[j])
                 f += d * d
         f_out[c0 + s] = f
@@ -428,7 +465,7 @@ def _fit_chunk(th: np.ndarray, c0: int, m: int, pfix: np.ndarray, win: np.ndarra
 @njit(cache=True, nogil=True)
 def fit_batch(th: np.ndarray, m: int, pfix: np.ndarray, win: np.ndarray, n: int, cfg: np.ndarray,
               anchor: np.ndarray, nom: np.ndarray, f_out: np.ndarray, v_out: np.ndarray, z: np.ndarray) -> None:
-    """(fitness, V_dt) of the first m rows of th ((R_s, L_s, J) each) on the window rows win[0:n]
+    """(fitness, V_dt) of the first m rows of th ((R_s, L_s, J, R_r) each) on the window rows win[0:n]
     (im_kernels.H_* columns: u_a u_b i_a i_b w_ref x0..x5) into f_out[:m], v_out[:m]; z: scratch
     (N_Z * ZW). Allocation-free. The particles advance together sample by sample (the window's
     reads and the dead-time shape once per sample, the particle loop vectorised).
@@ -455,30 +492,36 @@ def fit_batch(th: np.ndarray, m: int, pfix: np.ndarray, win: np.ndarray, n: int,
 
 
 @njit(cache=True, nogil=True)
-def _fit(th0, th1, th2, pfix, win, n, cfg, anchor, nom):
-    """(fitness, V_dt) of one parameter set (``fit_batch`` with one particle)."""
-    th = np.empty((1, 3))
-    th[0, 0], th[0, 1], th[0, 2] = th0, th1, th2
+def _fit(th, pfix, win, n, cfg, anchor, nom):
+    """(fitness, V_dt) of one parameter set (``fit_batch`` with one particle). th, anchor:
+    (R_s, L_s, J, R_R), or (R_s, L_s, J) with R_R the filter's (pfix)."""
+    t = np.empty((1, N_TH))
+    a = np.empty(N_TH)
+    R_R = pfix[P_RR] * (pfix[P_LM] / pfix[P_LR]) ** 2
+    for j in range(N_TH):
+        t[0, j] = th[j] if j < th.shape[0] else R_R
+        a[j] = anchor[j] if j < anchor.shape[0] else R_R
     f = np.empty(1)
     v = np.empty(1)
-    fit_batch(th, 1, pfix, win, n, cfg, anchor, nom, f, v, np.empty(N_Z * ZW))
+    fit_batch(t, 1, pfix, win, n, cfg, a, nom, f, v, np.empty(N_Z * ZW))
     return f[0], v[0]
 
 
 @njit(cache=True, nogil=True)
-def fitness(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarray, n: int,
-            cfg: np.ndarray, anchor: np.ndarray, nom: np.ndarray) -> float:
-    """The swarm's fitness of (R_s, L_s, J) on win[0:n] (``fit_batch``: with the window's initial
-    flux and the inverter's voltage error fitted in closed form where cfg says so)."""
-    return _fit(th0, th1, th2, pfix, win, n, cfg, anchor, nom)[0]
+def fitness(th: np.ndarray, pfix: np.ndarray, win: np.ndarray, n: int, cfg: np.ndarray, anchor: np.ndarray,
+            nom: np.ndarray) -> float:
+    """The swarm's fitness of th = (R_s, L_s, J[, R_r]) on win[0:n] (``fit_batch``: with the
+    window's initial flux and the inverter's voltage error fitted in closed form where cfg says
+    so; without R_r, the filter's)."""
+    return _fit(th, pfix, win, n, cfg, anchor, nom)[0]
 
 
 @njit(cache=True, nogil=True)
-def fitted_vdt(th0: float, th1: float, th2: float, pfix: np.ndarray, win: np.ndarray, n: int,
-               cfg: np.ndarray, anchor: np.ndarray, nom: np.ndarray) -> float:
-    """The inverter voltage error V_dt (V per phase) that best explains win[0:n] with (R_s, L_s,
-    J) = (th0, th1, th2) (``fit_batch``); NaN where it is not fitted or not told apart."""
-    return _fit(th0, th1, th2, pfix, win, n, cfg, anchor, nom)[1]
+def fitted_vdt(th: np.ndarray, pfix: np.ndarray, win: np.ndarray, n: int, cfg: np.ndarray, anchor: np.ndarray,
+               nom: np.ndarray) -> float:
+    """The inverter voltage error V_dt (V per phase) that best explains win[0:n] with th = (R_s,
+    L_s, J[, R_r]) (``fit_batch``); NaN where it is not fitted or not told apart."""
+    return _fit(th, pfix, win, n, cfg, anchor, nom)[1]
 
 
 def _pso_round_impl(pos, vel, pbest, pbest_f, gbest, fbuf, vbuf, zc, r1, r2, lo, hi, vmax, cfg, pfix, win, n,
@@ -501,7 +544,7 @@ def _pso_round_impl(pos, vel, pbest, pbest_f, gbest, fbuf, vbuf, zc, r1, r2, lo,
         if pbest_f[i] < pbest_f[gi]:
             gi = i
     gf = pbest_f[gi]
-    for d in range(3):
+    for d in range(N_TH):
         gbest[d] = pbest[gi, d]
     chi, c1_, c2_ = cfg[C_CHI], cfg[C_C1], cfg[C_C2]
     wmax, wmin = cfg[C_WMAX], cfg[C_WMIN]
@@ -509,7 +552,7 @@ def _pso_round_impl(pos, vel, pbest, pbest_f, gbest, fbuf, vbuf, zc, r1, r2, lo,
     for it in range(iters):
         w = wmax - (wmax - wmin) * (it0 + it) / itn
         for i in range(S):
-            for d in range(3):
+            for d in range(N_TH):
                 v = chi * (w * vel[i, d] + c1_ * r1[it, i, d] * (pbest[i, d] - pos[i, d])
                            + c2_ * r2[it, i, d] * (gbest[d] - pos[i, d]))
                 if v > vmax[d]:
@@ -532,11 +575,11 @@ def _pso_round_impl(pos, vel, pbest, pbest_f, gbest, fbuf, vbuf, zc, r1, r2, lo,
         for i in range(S):
             if fbuf[i] < pbest_f[i]:
                 pbest_f[i] = fbuf[i]
-                for d in range(3):
+                for d in range(N_TH):
                     pbest[i, d] = pos[i, d]
                 if fbuf[i] < gf:
                     gf = fbuf[i]
-                    for d in range(3):
+                    for d in range(N_TH):
                         gbest[d] = pos[i, d]
     return gf
 
@@ -557,18 +600,18 @@ class Swarm:
         self.hi = np.array(s.hi, float)
         self.nom = np.array(s.nominal, float)
         self.vmax = s.v_frac * (self.hi - self.lo)
-        self.pos = np.empty((S, 3))
-        self.vel = np.empty((S, 3))
-        self.pbest = np.empty((S, 3))
+        self.pos = np.empty((S, N_TH))
+        self.vel = np.empty((S, N_TH))
+        self.pbest = np.empty((S, N_TH))
         self.pbest_f = np.full(S, np.inf)
-        self.gbest = np.empty(3)
+        self.gbest = np.empty(N_TH)
         self.fbuf = np.empty(S)
         self.vbuf = np.empty(S)
         # fitness scratch per chunk of particles: one chunk serially, one per numba thread with prange
         nc = max(1, min(S, numba.get_num_threads())) if s.parallel else 1
         self.zc = np.empty((nc, N_Z * ZW))
-        self.r1 = np.empty((s.iter_max, S, 3))
-        self.r2 = np.empty((s.iter_max, S, 3))
+        self.r1 = np.empty((s.iter_max, S, N_TH))
+        self.r2 = np.empty((s.iter_max, S, N_TH))
         self.cfg = np.zeros(N_C)
         self.cfg[C_GAMMA] = s.gamma
         self.cfg[C_IS2] = s.i_scale**2
@@ -581,20 +624,37 @@ class Swarm:
         self.cfg[C_VDT] = 1.0 if s.fit_vdt else 0.0
         self.cfg[C_VLAM] = (s.i_scale / s.vdt_prior) ** 2 if s.vdt_prior > 0.0 else 0.0
         self.cfg[C_LMAIN] = 1.0 if s.l_s_moves == "main" else 0.0
+        self.cfg[C_TRR] = 1.0 if s.track_r_r else 0.0
+        self._n_free = N_TH if s.track_r_r else TH_RR  # R_R is the last column
         self.started = False
         self.rounds = 0
 
+    def _uniform(self, shape: tuple[int, ...]) -> np.ndarray:
+        """Uniforms for the searched parameters (shape + (N_TH,)); a pinned R_R's column is 0.5 and
+        draws nothing, so that the generator's stream is that of the three-parameter swarm."""
+        if self._n_free == N_TH:
+            return self.rng.random(shape + (N_TH,))
+        u = np.full(shape + (N_TH,), 0.5)
+        u[..., :self._n_free] = self.rng.random(shape + (self._n_free,))
+        return u
+
     def _start(self, anchor: np.ndarray) -> None:
         S = self.s.n_particles
-        self.pos[:] = self.lo + (self.hi - self.lo) * self.rng.random((S, 3))
+        self.pos[:] = self.lo + (self.hi - self.lo) * self._uniform((S,))
         self.pos[0] = np.clip(anchor, self.lo, self.hi)  # one particle at the current estimate
-        self.vel[:] = self.vmax * (2.0 * self.rng.random((S, 3)) - 1.0) * 0.1
+        self.vel[:] = self.vmax * (2.0 * self._uniform((S,)) - 1.0) * 0.1
         self.pbest[:] = self.pos
         self.started = True
 
     def round(self, win: np.ndarray, pfix: np.ndarray, anchor: np.ndarray, disc: int) -> tuple[np.ndarray, float]:
-        """One dynamic round on the window rows ``win`` (N x N_H); anchor: current (R_s, L_s, J)."""
-        anchor = np.ascontiguousarray(anchor, dtype=float)
+        """One dynamic round on the window rows ``win`` (N x N_H); anchor: current (R_s, L_s, J, R_r)."""
+        anchor = with_r_r(anchor, pfix)
+        if not self.s.track_r_r:
+            # R_r not tracked: the swarm searches the other three with the filter's R_r
+            self.lo[TH_RR] = self.hi[TH_RR] = anchor[TH_RR]
+            self.vmax[TH_RR] = 0.0
+            self.pos[:, TH_RR] = self.pbest[:, TH_RR] = anchor[TH_RR]
+            self.vel[:, TH_RR] = 0.0
         if not self.started:
             self._start(anchor)
         # the current parameters compete as particle 0's memory: a round never returns a
@@ -606,7 +666,7 @@ class Swarm:
         if self.rounds > 0 and n_imm > 0:
             S = self.s.n_particles
             idx = 1 + (np.arange(n_imm) + self.rounds * n_imm) % (S - 1)
-            self.pos[idx] = self.lo + (self.hi - self.lo) * self.rng.random((n_imm, 3))
+            self.pos[idx] = self.lo + (self.hi - self.lo) * self._uniform((n_imm,))
             self.vel[idx] = 0.0
             self.pbest[idx] = self.pos[idx]
         # "realtime": the cold first round iter_cold iterations, the warm ones (the swarm carried
@@ -616,8 +676,12 @@ class Swarm:
         else:
             iters = min(self.s.iter_cold if self.rounds == 0 else self.s.iter_warm, self.s.iter_max)
         r1, r2 = self.r1[:iters], self.r2[:iters]
-        self.rng.random(out=r1)
-        self.rng.random(out=r2)
+        if self._n_free == N_TH:
+            self.rng.random(out=r1)
+            self.rng.random(out=r2)
+        else:
+            r1[:] = self._uniform(r1.shape[:-1])
+            r2[:] = self._uniform(r2.shape[:-1])
         self.cfg[C_DISC] = float(disc)
         n = win.shape[0]
         fn = pso_round_parallel if self.s.parallel else pso_round
@@ -627,8 +691,21 @@ class Swarm:
         self.rounds += 1
         theta = self.gbest.copy()
         if self.s.j_min_dw > 0.0 and np.ptp(win[:, 4]) < self.s.j_min_dw:
-            theta[2] = anchor[2]  # J is not observable in this window: keep it
+            theta[TH_J] = anchor[TH_J]  # J is not observable in this window: keep it
         return theta, float(gf)
+
+
+def rotor_resistance_R(p: np.ndarray) -> float:
+    """R_R = R_r (L_m / L_r)^2 (ohm) of a kernel parameter vector: the tracked rotor resistance."""
+    return float(p[P_RR] * (p[P_LM] / p[P_LR]) ** 2)
+
+
+def with_r_r(theta: np.ndarray, pfix: np.ndarray) -> np.ndarray:
+    """theta as (R_s, L_s, J, R_R): a three-value (R_s, L_s, J) gets the filter's R_R (pfix)."""
+    theta = np.asarray(theta, dtype=float)
+    if theta.shape[0] == N_TH:
+        return np.ascontiguousarray(theta)
+    return np.concatenate([theta, [rotor_resistance_R(pfix)]])
 
 
 VDT_HELD = 1e12  # ridge weight (A^2 / V^2) that holds V_dt at the filter's value
@@ -741,8 +818,12 @@ class ImParamTracker:
         self._thr_cache: dict[tuple[int, int], float] = {}
         self._ratio_hist: list[float] = []  # log residual ratios of the last rounds
         self._last_ratio = math.nan
-        self._chi2_accept = -2.0 * math.log(s.accept_alpha)  # chi-square, 2 dof
         from scipy.special import chdtri  # = chi2.ppf(1 - q, k); lighter import than scipy.stats
+
+        # chi-square at accept_alpha with as many dof as electrical parameters a candidate moves,
+        # at least 2 (R_s and L_s judged together, as before R_r was tracked)
+        self._chi2_accept_dof = {k: -2.0 * math.log(s.accept_alpha) if k <= 2 else float(chdtri(k, s.accept_alpha))
+                                 for k in range(1, len(TH_ELECTRICAL) + 1)}
 
         self._chi2_accept_j = float(chdtri(1, s.accept_alpha))
         # speed term only (the current term scaled away), no prior: J's acceptance
@@ -750,7 +831,7 @@ class ImParamTracker:
         self._cfg_w[C_IS2] = math.inf
         self._cfg_w[C_PRIOR] = 0.0
         self._pending: np.ndarray | None = None  # the last round's candidate, judged next round
-        self.rounds_held = [0, 0, 0]  # rounds whose window did not excite R_s, L_s, J (held)
+        self.rounds_held = [0] * N_TH  # rounds whose window did not excite R_s, L_s, J, R_r (held)
         self.vdt_held = 0  # rounds whose window turned the current by less than a sector: V_dt held
         self._vlam = self.swarm.cfg[C_VLAM]
         self.log: list[dict] | None = None  # set to [] to record every round's decision
@@ -762,7 +843,7 @@ class ImParamTracker:
     def _cost(self, th: np.ndarray, pfix: np.ndarray, w: np.ndarray, disc: int) -> float:
         """Current residual sum / s_i^2 of th on the rows w (from the posterior at w[0])."""
         self._cfg_i[C_DISC] = float(disc)
-        return fitness(th[0], th[1], th[2], pfix, w, w.shape[0], self._cfg_i, th, self.swarm.nom)
+        return fitness(th, pfix, w, w.shape[0], self._cfg_i, th, self.swarm.nom)
 
     def _per_sample(self, th, pfix, w, disc) -> float:
         return self._cost(th, pfix, w, disc) / max(1, w.shape[0] - 1)
@@ -833,7 +914,7 @@ class ImParamTracker:
         filter's memory (``im_kernels`` layout, at least its head up to ``M_HIST``; not modified)
         to re-filter the window with the new parameters. None: deferred (too few samples since a change point)."""
         s = self.s
-        anchor = np.array(anchor, dtype=float)
+        anchor = with_r_r(anchor, pfix).copy()
         N = win.shape[0]
         hcnt = N if hcnt is None else int(hcnt)
         first = hcnt - N  # absolute count of row 0
@@ -872,29 +953,35 @@ class ImParamTracker:
         cand = self._pending
         self._pending = None
         if cand is not None and r is None:
-            if cand[0] != anchor[0] or cand[1] != anchor[1]:
-                stat = self._lr_stat(anchor, cand, pfix, w, disc, self._cfg_i)
-                if stat > self._chi2_accept:
-                    out[0], out[1] = cand[0], cand[1]
+            el = list(TH_ELECTRICAL) if s.track_r_r else [TH_RS, TH_LS]
+            # R_R's anchor is recomputed from the filter's R_r, L_m, L_r after each take-up: a
+            # rounding difference is no move
+            moved = int(np.count_nonzero(np.abs(cand[el] - anchor[el]) > 1e-12 * np.abs(anchor[el])))
+            if moved:
+                ec = anchor.copy()
+                ec[el] = cand[el]
+                stat = self._lr_stat(anchor, ec, pfix, w, disc, self._cfg_i)
+                if stat > self._chi2_accept_k(moved):
+                    out[el] = cand[el]
                     accepted = True
                 else:
                     self.rounds_rejected += 1
-            if cand[2] != anchor[2]:
+            if cand[TH_J] != anchor[TH_J]:
                 # J: on the speed term of the whole window (the newest block alone rarely
                 # accelerates the rotor)
                 jc = out.copy()
-                jc[2] = cand[2]
+                jc[TH_J] = cand[TH_J]
                 self._cfg_w[C_DISC] = float(disc)
-                c_a = fitness(out[0], out[1], out[2], pfix, w, w.shape[0], self._cfg_w, out, self.swarm.nom)
-                c_j = fitness(jc[0], jc[1], jc[2], pfix, w, w.shape[0], self._cfg_w, jc, self.swarm.nom)
+                c_a = fitness(out, pfix, w, w.shape[0], self._cfg_w, out, self.swarm.nom)
+                c_j = fitness(jc, pfix, w, w.shape[0], self._cfg_w, jc, self.swarm.nom)
                 if c_j > 0.0 and (c_a - c_j) * w.shape[0] / c_j > self._chi2_accept_j:
-                    out[2] = cand[2]
+                    out[TH_J] = cand[TH_J]
         # 2. the swarm on the window since the last change point, from the parameters now taken up
         theta, gf = self.swarm.round(w, pfix, out, disc)
         theta_pso = theta.copy()
         # 2b. excitation test: a parameter the window does not inform is held
         excited = self.excitation(out, pfix, w, disc)
-        for j in range(3):
+        for j in range(N_TH):
             if not excited[j]:
                 theta[j] = out[j]
                 self.rounds_held[j] += 1
@@ -915,7 +1002,7 @@ class ImParamTracker:
         v_now = float(pfix[P_VDT])
         if s.fit_vdt and sector:
             self._cfg_i[C_DISC] = float(disc)
-            v = fitted_vdt(out[0], out[1], out[2], pfix, w, w.shape[0], self._cfg_i, out, self.swarm.nom)
+            v = fitted_vdt(out, pfix, w, w.shape[0], self._cfg_i, out, self.swarm.nom)
             if math.isfinite(v) and abs(v) <= s.vdt_max:
                 v_dt = v
         # a voltage step worth re-filtering for: 1 % of the ridge's width (below, the state
@@ -938,29 +1025,36 @@ class ImParamTracker:
                            rows=int(w.shape[0]), change_at=None if r is None else first + r, hcnt=hcnt,
                            x_old=x_old, x_new=x_new, P_new=P_new, v_dt=v_dt)
 
-    def excitation(self, th: np.ndarray, pfix: np.ndarray, w: np.ndarray, disc: int) -> tuple[bool, bool, bool]:
-        """Which of (R_s, L_s, J) the window ``w`` informs, at the parameters th.
+    def _chi2_accept_k(self, moved: int) -> float:
+        return self._chi2_accept_dof[moved]
+
+    def excitation(self, th: np.ndarray, pfix: np.ndarray, w: np.ndarray, disc: int) -> tuple[bool, ...]:
+        """Which of (R_s, L_s, J, R_r) the window ``w`` informs, at the parameters th.
 
         Fisher information per parameter from the fitness's curvature: with the residual sum c
         in units of the noise variance (c = -2 log L + const), I_j = (1/2) d^2 c / d theta_j^2,
         by central differences over one trust-region step h_j. The residual is not white (model
         errors), so I_j is divided by the residual level c0 / (2 (n - 1)) where that exceeds 1
         (the per-sample residual against the sensor noise: fewer independent samples). R_s and
-        L_s on the current term; J on the speed term (s_w as its noise, the electrical fit is
+        L_s and R_r on the current term (R_r: held without ``track_r_r``); J on the speed term (s_w as its noise, the electrical fit is
         driven by the speed reference and does not see J). A parameter is excited when the
         window tells a change of one trust-region step apart at the acceptance significance:
         I_j h_j^2 >= chi-square_1 quantile at accept_alpha (6.6 for 0.01). The others are held
         this round (``rounds_held`` counts them per parameter)."""
+        th = with_r_r(th, pfix)
         n = w.shape[0]
         h = self._step
         out = []
         self._cfg_w[C_DISC] = float(disc)
-        for j in range(3):
-            if j < 2:
+        for j in range(N_TH):
+            if j == TH_RR and not self.s.track_r_r:
+                out.append(False)
+                continue
+            if j != TH_J:
                 cost = lambda t: self._cost(t, pfix, w, disc)  # noqa: E731
             else:
                 g = max(self.s.gamma, 1e-300)
-                cost = lambda t: fitness(t[0], t[1], t[2], pfix, w, n, self._cfg_w, t, self.swarm.nom) / g  # noqa: E731
+                cost = lambda t: fitness(t, pfix, w, n, self._cfg_w, t, self.swarm.nom) / g  # noqa: E731
             c0 = cost(th)
             tp, tm = th.copy(), th.copy()
             tp[j] += h[j]
@@ -981,9 +1075,11 @@ class ImParamTracker:
         m = np.zeros(K.mem_size(1))  # a one-row history: the window comes from win
         m[:K.M_HIST] = mem[:K.M_HIST]
         st, P, _, cfg, p, _ = _mem_views(m)
-        p[P_RS], p[P_J] = theta[0], theta[2]
+        p[P_RS], p[P_J] = theta[TH_RS], theta[TH_J]
+        if self.s.track_r_r:
+            p[P_RR] = theta[TH_RR] * (p[P_LR] / p[P_LM]) ** 2  # R_R in the file's circuit, before the L_s step
         k_old = p[P_LM] / p[P_LR]
-        M.take_up_inductance(p, float(theta[1]), self.s.l_s_moves == "main")
+        M.take_up_inductance(p, float(theta[TH_LS]), self.s.l_s_moves == "main")
         p[P_VDT] = v_dt
         # no standstill identification in the re-run: it is of theta, and the DC-run sums in st
         # belong to the window's end, not to row j0
@@ -1037,6 +1133,7 @@ class ImParamTracker:
                 "changes": self.changes, "rounds_dropped": self.dropped,
                 "rounds_implausible": self.rounds_implausible,
                 "held_R_s": self.rounds_held[0], "held_L_s": self.rounds_held[1], "held_J": self.rounds_held[2],
+                "held_R_r": self.rounds_held[TH_RR],
                 "held_V_dt": self.vdt_held}
 
     @property
@@ -1300,7 +1397,7 @@ def _process_main(conn, shm_name: str, n_rows: int, s: PsoTuning) -> None:
 
 _ZERO_STATUS = {"rounds": 0, "rounds_rejected": 0, "rounds_limited": 0, "rounds_deferred": 0, "changes": 0,
                 "rounds_implausible": 0,
-                "held_R_s": 0, "held_L_s": 0, "held_J": 0, "held_V_dt": 0}
+                "held_R_s": 0, "held_L_s": 0, "held_J": 0, "held_R_r": 0, "held_V_dt": 0}
 
 
 class _ProcessWorker:

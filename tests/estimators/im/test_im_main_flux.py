@@ -79,7 +79,7 @@ def test_stf_pso_moving_l_s_runs_the_same_in_a_gamma_file():
     res = {}
     for name, q in (("T", p), ("gamma", g)):
         tun = default_im_tuning(q, drive.T_s)
-        wide = (q.R_s, q.L_m**2 / q.L_r, q.J)
+        wide = (q.R_s, q.L_m**2 / q.L_r, q.J, 0.0)  # R_r at its own scale (0: nominal)
         tun = with_changes(tun, pso=dataclasses.replace(tun.pso, n_particles=16, iter_max=25, scale=wide))
         est = est_base.create("stf-pso", q, drive.T_s, tun, realtime=False)
         try:
@@ -116,8 +116,9 @@ def test_stf_pso_on_the_encoder_stays_on_a_realistic_start_and_beats_the_untrack
     sensorless loop, stf-pso's rounds on the encoder (sync, deterministic): with L_s as the main
     flux the estimate follows the plant, below the untracked STF's error over the run and in
     every segment (measured: 0.61 against 1.72 rad/s RMS; 0.30 / 0.77 / 0.68 against 0.48 / 2.30
-    / 2.29 per segment). The paper's reading on the same run: the speed estimate runs off
-    (measured: ~2e5 rad/s RMS over the run), run here as the contrast."""
+    / 2.29 per segment; with R_R tracked too, the default since, 0.55). The paper's reading
+    without R_R on the same run: the speed estimate runs off (measured: ~2e5 rad/s RMS over the
+    run), run here as the contrast."""
     sc = load_scenario("im-real-start")
     ep = sc.estimator_params
     runs = {}
@@ -132,7 +133,7 @@ def test_stf_pso_on_the_encoder_stays_on_a_realistic_start_and_beats_the_untrack
     for k in stf:
         assert pso[k] < stf[k], (k, pso, stf)
     tun = default_im_tuning(ep, sc.T_s)
-    tun = with_changes(tun, pso=dataclasses.replace(tun.pso, l_s_moves="leakage"))
+    tun = with_changes(tun, pso=dataclasses.replace(tun.pso, l_s_moves="leakage", track_r_r=False))
     est = est_base.create("stf-pso", ep, sc.T_s, tun, realtime=False)
     try:
         r = run_closed_loop(sc, "stf-pso", "sensorless", estimator=est)

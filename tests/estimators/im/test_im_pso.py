@@ -23,9 +23,11 @@ def traj():
 
 
 def _settings(tr, **kw):
+    """The default swarm with R_r pinned at the filter's (the plant's here), unless kw says: these
+    tests are of the stator parameters and J (R_r's own test: test_im_rotor_resistance.py)."""
     pr = tr.scenario.params
     s = default_im_tuning(pr, tr.T_s).pso
-    return dataclasses.replace(s, **kw)
+    return dataclasses.replace(s, **{"track_r_r": False, **kw})
 
 
 def test_recovers_stator_parameters_from_a_wrong_start(traj, pso_window):
@@ -104,7 +106,7 @@ def test_initial_flux_fit_makes_the_fitness_blind_to_a_wrong_start_flux(traj, ps
             w = win.copy()
             w[0, 7] += off
             w[0, 8] -= off
-            f[fit, off] = fitness(th[0], th[1], th[2], p, w, w.shape[0], sw.cfg, th, sw.nom)
+            f[fit, off] = fitness(th, p, w, w.shape[0], sw.cfg, th, sw.nom)
     assert f[True, 0.05] == pytest.approx(f[True, 0.0], rel=0.02)
     assert f[False, 0.05] > 10.0 * f[False, 0.0]
     assert f[True, 0.0] <= f[False, 0.0]
@@ -124,20 +126,20 @@ def test_batch_fitness_equals_each_particle_alone_and_profiles_out_either_flux_a
     sw.cfg[C_DISC] = 1.0
     rng = np.random.default_rng(4)
     m = ZW + 9  # more particles than one chunk of the scratch holds
-    th = np.array(sw.lo) + (np.array(sw.hi) - np.array(sw.lo)) * rng.random((m, 3))
-    anchor = np.array([pr.R_s, pr.L_s, pr.J])
+    th = np.array(sw.s.lo) + (np.array(sw.s.hi) - np.array(sw.s.lo)) * rng.random((m, 4))
+    anchor = np.array([pr.R_s, pr.L_s, pr.J, pr.R_r])
     f, v = np.empty(m), np.empty(m)
     fit_batch(th, m, p, win, win.shape[0], sw.cfg, anchor, sw.nom, f, v, np.empty(N_Z * ZW))
     for j in (0, 7, ZW - 1, ZW, m - 1):
-        assert f[j] == pytest.approx(fitness(th[j, 0], th[j, 1], th[j, 2], p, win, win.shape[0], sw.cfg, anchor, sw.nom), rel=1e-12)
-        assert v[j] == pytest.approx(fitted_vdt(th[j, 0], th[j, 1], th[j, 2], p, win, win.shape[0], sw.cfg, anchor, sw.nom), rel=1e-9)
+        assert f[j] == pytest.approx(fitness(th[j], p, win, win.shape[0], sw.cfg, anchor, sw.nom), rel=1e-12)
+        assert v[j] == pytest.approx(fitted_vdt(th[j], p, win, win.shape[0], sw.cfg, anchor, sw.nom), rel=1e-9)
     assert len(set(np.round(f, 6))) == m  # different particles, different fitness
     th0 = np.array([traj.R_s[-1], pr.L_s, traj.J[-1]])
-    base = fitness(th0[0], th0[1], th0[2], p, win, win.shape[0], sw.cfg, th0, sw.nom)
+    base = fitness(th0, p, win, win.shape[0], sw.cfg, th0, sw.nom)
     for col in (7, 8):
         w = win.copy()
         w[0, col] += 0.05
-        assert fitness(th0[0], th0[1], th0[2], p, w, w.shape[0], sw.cfg, th0, sw.nom) == pytest.approx(base, rel=0.02)
+        assert fitness(th0, p, w, w.shape[0], sw.cfg, th0, sw.nom) == pytest.approx(base, rel=0.02)
 
 
 def test_stator_parameters_from_a_window_recorded_with_the_wrong_R_s(traj, pso_window):

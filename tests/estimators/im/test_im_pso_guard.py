@@ -11,7 +11,7 @@ import pytest
 from fluxtrack.core.signals import SampleBatch
 from fluxtrack.estimators.im.filters import ImStf, ImStfPso
 from fluxtrack.estimators.im.tuning import default_im_tuning, with_changes
-from fluxtrack.estimators.im.pso import ImParamTracker
+from fluxtrack.estimators.im.pso import R_R_STEP, ImParamTracker
 from fluxtrack.core.errors import ConfigError
 from fluxtrack.sim_ecu.drive import run
 from fluxtrack.sim_ecu.scenario import load_scenario
@@ -44,17 +44,20 @@ def tracked(traj):
 
 def test_trust_region_bounds_the_step_of_a_round(traj, pso_window):
     """A window that wants R_s +20 % (the plant's 1.2x) from the nominal: the swarm finds it, the
-    step taken up is shortened to step_frac of each parameter's scale (R_s, sigma L_s, J)."""
+    step taken up is shortened to step_frac of each parameter's scale (R_s, sigma L_s, J, R_R)."""
     pr = traj.scenario.params
-    s = _small(pr, traj.T_s, prior_std=0.0).pso
+    # R_R pinned (it is the plant's): at 2 rad/s a free R_R takes part of the R_s jump in this
+    # unguarded swarm (R_s 1.07x), and the test is of the step, not of the search
+    s = _small(pr, traj.T_s, prior_std=0.0, track_r_r=False).pso
     win, p = pso_window(traj, int(1.7 / traj.T_s), 1000)
     tr = ImParamTracker(s, "sync")
-    anchor = np.array([pr.R_s, pr.L_s, pr.J])
+    R_R = pr.R_r * (pr.L_m / pr.L_r) ** 2  # the tracked rotor resistance (inverse-Gamma)
+    anchor = np.array([pr.R_s, pr.L_s, pr.J, R_R])
     r1 = tr.run_round(win, p, anchor, 1, hcnt=20000)
     assert np.array_equal(r1.theta, anchor)  # a candidate is first judged on samples it has not seen
     assert r1.theta_pso[0] == pytest.approx(1.2 * pr.R_s, rel=0.03)
     r2 = tr.run_round(win, p, anchor, 1, hcnt=20000)
-    step = s.step_frac * np.array([pr.R_s, pr.sigma * pr.L_s, pr.J])
+    step = s.step_frac * np.array([pr.R_s, pr.sigma * pr.L_s, pr.J, R_R_STEP * R_R])
     assert np.all(np.abs(r2.theta - anchor) <= step * (1.0 + 1e-9))
     assert r2.theta[0] == pytest.approx(pr.R_s + step[0])  # the binding component moves its full step
     assert r2.accepted and tr.rounds_limited >= 1

@@ -12,7 +12,7 @@ import pytest
 
 from fluxtrack.core.errors import ConfigError
 from fluxtrack.estimators.base import create
-from fluxtrack.estimators.im.pso import ImParamTracker
+from fluxtrack.estimators.im.pso import N_TH, ImParamTracker
 from fluxtrack.estimators.im.tuning import default_im_tuning, with_changes
 from fluxtrack.sim_ecu.drive import run
 from fluxtrack.sim_ecu.scenario import load_scenario
@@ -100,11 +100,13 @@ def test_warm_rounds_run_iter_warm_iterations_and_the_paper_preset_iter_max(traj
                 k += 1
             sizes.append(k)
         draws[preset, cold] = sizes
-    # per round: 2 x iterations x particles x 3 uniforms (+ the start / immigrant draws)
+    # per round: 2 x iterations x particles x the searched parameters' uniforms (+ the start /
+    # immigrant draws): 3, or 4 with track_r_r
+    d = N_TH if base.track_r_r else N_TH - 1
     rt, rt12, paper = draws["realtime", 40], draws["realtime", 12], draws["paper", 12]
-    assert rt[1] - 2 * 4 * 8 * 3 == paper[1] - 2 * 40 * 8 * 3 and rt12[2] == rt[2]
+    assert rt[1] - 2 * 4 * 8 * d == paper[1] - 2 * 40 * 8 * d and rt12[2] == rt[2]
     assert rt[0] == paper[0]  # iter_cold 40 = iter_max: the same cold round
-    assert rt12[0] - 2 * 12 * 8 * 3 == paper[0] - 2 * 40 * 8 * 3  # iter_cold 12: a cheaper one
+    assert rt12[0] - 2 * 12 * 8 * d == paper[0] - 2 * 40 * 8 * d  # iter_cold 12: a cheaper one
     with pytest.raises(ConfigError, match="pso.preset"):
         with_changes(default_im_tuning(pr, T_s), pso={"preset": "fast"})
     with pytest.raises(ConfigError, match="pso.iter_warm"):

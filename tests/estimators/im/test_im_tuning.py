@@ -33,7 +33,7 @@ def test_derived_tuning_positive_definite_and_scaled(pr, T_s, tau_L_state):
     acc = r.tau_n * T_s * pr.n_p / pr.J
     assert np.sqrt(t.Q[4]) <= acc
     lo, hi = np.array(t.pso.lo), np.array(t.pso.hi)
-    nom = np.array([pr.R_s, pr.L_s, pr.J])
+    nom = np.array([pr.R_s, pr.L_s, pr.J, pr.R_r])
     assert np.all(lo < nom) and np.all(nom < hi)
 
 

@@ -55,10 +55,11 @@ def test_the_fitness_finds_the_dead_time_voltage_and_R_s_stops_absorbing_it(load
     k0 = int(2.5 / tr.T_s)
     win, p = pso_window(tr, k0, 1000)
     th = np.array([pr.R_s, pr.L_s, pr.J])
-    base = default_im_tuning(pr, tr.T_s).pso
+    # R_r pinned at the filter's (the plant's here): the question is R_s against the voltage error
+    base = dataclasses.replace(default_im_tuning(pr, tr.T_s).pso, track_r_r=False)
     sw = Swarm(dataclasses.replace(base, prior_std=0.0))
     sw.cfg[C_DISC] = 2.0
-    v = fitted_vdt(th[0], th[1], th[2], p, win, win.shape[0], sw.cfg, th, sw.nom)
+    v = fitted_vdt(th, p, win, win.shape[0], sw.cfg, th, sw.nom)
     assert v == pytest.approx(tr.scenario.noise.dead_time_voltage, rel=0.1)
     r_s = {}
     for fit in (True, False):
