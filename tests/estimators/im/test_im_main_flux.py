@@ -63,11 +63,14 @@ def test_a_main_flux_step_is_the_same_machine_in_every_circuit():
             assert q[j] == pytest.approx(ref[j], rel=1e-12), (model, j)
 
 
-def test_stf_pso_moving_l_s_runs_the_same_in_a_gamma_file():
+@pytest.mark.parametrize("track_r_r", [False, True])
+def test_stf_pso_moving_l_s_runs_the_same_in_a_gamma_file(track_r_r):
     """stf-pso with a trust region wide enough that L_s moves (scale L_m^2 / L_r: the rounds take
     up L_s steps here) on the same record, once with the T-model file and once with its Gamma
     form: the same speeds and parameters to float rounding, the published flux in each file's own
-    referral (the rotor flux behind the leakage, (L_m / L_r) psi_r, the same)."""
+    referral (the rotor flux behind the leakage, (L_m / L_r) psi_r, the same). With R_R tracked
+    too (``track_r_r``): R_R is the same in every equivalent circuit and a main-flux step keeps
+    it, so the swarm's R_R means the same before and after a take-up."""
     from fluxtrack.core.signals import SampleBatch
     from fluxtrack.sim_ecu.drive import run
 
@@ -80,14 +83,20 @@ def test_stf_pso_moving_l_s_runs_the_same_in_a_gamma_file():
     for name, q in (("T", p), ("gamma", g)):
         tun = default_im_tuning(q, drive.T_s)
         wide = (q.R_s, q.L_m**2 / q.L_r, q.J, 0.0)  # R_r at its own scale (0: nominal)
-        tun = with_changes(tun, pso=dataclasses.replace(tun.pso, n_particles=16, iter_max=25, scale=wide))
+        tun = with_changes(tun, pso=dataclasses.replace(tun.pso, n_particles=16, iter_max=25, scale=wide,
+                                                        track_r_r=track_r_r))
         est = est_base.create("stf-pso", q, drive.T_s, tun, realtime=False)
         try:
             res[name] = (est.run_batch(b), q)
         finally:
             est.close()
     (t, _), (e, _) = res["T"], res["gamma"]
-    assert np.ptp(t.L_s) > 0.01 * p.L_s  # L_s moved
+    assert np.ptp(t.L_s) > 0.005 * p.L_s  # L_s moved
+    if track_r_r:
+        R_R = {n: eb.extra["R_r"] * np.array([_referral_ratio(q, v) for v in eb.L_s]) ** 2 for n, (eb, q) in res.items()}
+        assert np.ptp(R_R["T"]) > 0.0  # R_R moved
+        np.testing.assert_allclose(R_R["gamma"], R_R["T"], rtol=1e-9)
+    np.testing.assert_allclose(e.R_s, t.R_s, rtol=1e-9)
     np.testing.assert_allclose(e.L_s, t.L_s, rtol=1e-9)
     np.testing.assert_allclose(e.w_M, t.w_M, rtol=0, atol=1e-8)
     k = {}
@@ -97,6 +106,12 @@ def test_stf_pso_moving_l_s_runs_the_same_in_a_gamma_file():
     ok = np.hypot(*t.psi_r_ab.T) > 0.05
     np.testing.assert_allclose((k["gamma"][:, None] * e.psi_r_ab)[ok], (k["T"][:, None] * t.psi_r_ab)[ok],
                                rtol=1e-7, atol=1e-9)
+
+
+def _referral_ratio(q, L_s: float) -> float:
+    """L_m / L_r of the file q with its L_s moved to L_s (a main-flux step)."""
+    L_m, L_r, _ = moved_inductances.py_func(float(L_s), q.L_s, q.L_m, q.L_r, q.R_r, 1.0)
+    return L_m / L_r
 
 
 def _moved_T(p, L_s, _):

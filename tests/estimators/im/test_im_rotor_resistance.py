@@ -1,6 +1,7 @@
 """stf-pso's optional fourth tracked parameter, the rotor resistance R_R = R_r (L_m / L_r)^2
 (``pso.PsoTuning.track_r_r``, off by default: README "R_R tracked"). Data from the sim_ecu plant,
-never from the estimator's own model."""
+never from the estimator's own model; that a T and a Gamma file track R_R alike is in
+test_im_main_flux.py."""
 
 from __future__ import annotations
 
@@ -10,13 +11,10 @@ import math
 import numpy as np
 import pytest
 
-from fluxtrack.core.machines import im_circuit
-from fluxtrack.core.signals import SampleBatch
 from fluxtrack.estimators import base as est_base
 from fluxtrack.estimators.im.model import P_LM, P_LR, P_RR
 from fluxtrack.estimators.im.tuning import default_im_tuning, with_changes
-from fluxtrack.sim_ecu.drive import run
-from fluxtrack.sim_ecu.scenario import load_machine, load_scenario
+from fluxtrack.sim_ecu.scenario import load_scenario
 from fluxtrack.tools.closed_loop import run_closed_loop
 
 
@@ -48,28 +46,3 @@ def test_r_r_from_a_file_20_percent_low_to_the_plant_and_a_better_estimate():
     # not tracked: the file's R_R (R_r itself moves with a main-flux L_s step, R_R does not)
     assert R_R_end[False] == pytest.approx(ep.R_r * (ep.L_m / ep.L_r) ** 2, rel=1e-9)
     assert rms[True] < rms[False], rms
-
-
-def test_r_r_tracking_is_the_same_in_a_gamma_file():
-    """With R_R tracked and L_s moving, the T file and its Gamma form give the same speeds and
-    parameters to float rounding: R_R is the same in every equivalent circuit and a main-flux
-    L_s step keeps it, so the swarm's R_R means the same before and after a take-up."""
-    drive = run(load_scenario("im-stf-paper").shortened(2.4), seed=1)
-    b = SampleBatch(t=drive.t, i_s_ab=drive.i_s_ab, u_s_ab=drive.u_s_ab, w_M_meas=drive.w_M_enc)
-    p = load_machine("im-paper").params
-    c = im_circuit(p, "gamma")
-    g = dataclasses.replace(p, L_m=c["L_M"], L_r=c["L_M"] + c["L_l"], R_r=c["R_R"])
-    res = {}
-    for name, q in (("T", p), ("gamma", g)):
-        wide = (q.R_s, q.L_m**2 / q.L_r, q.J, 0.0)  # L_s steps wide enough to move
-        est = est_base.create("stf-pso", q, drive.T_s, _tuning(q, drive.T_s, n_particles=16, iter_max=25,
-                                                                 scale=wide, track_r_r=True), realtime=False)
-        try:
-            res[name] = est.run_batch(b)
-        finally:
-            est.close()
-    t, e = res["T"], res["gamma"]
-    assert np.ptp(t.L_s) > 0.005 * p.L_s and np.ptp(t.extra["R_r"]) > 0.0  # both moved
-    np.testing.assert_allclose(e.L_s, t.L_s, rtol=1e-9)
-    np.testing.assert_allclose(e.R_s, t.R_s, rtol=1e-9)
-    np.testing.assert_allclose(e.w_M, t.w_M, rtol=0, atol=1e-8)
