@@ -221,6 +221,15 @@ kv = dict(w.split("=", 1) for w in append.split() if "=" in w)
 rundir = Path(kv["fxt_rw"]) / "runs" / kv["fxt_run"]
 assert (rundir / "guest.sh").is_file()
 print("SeaBIOS", flush=True)
+boots = Path(os.environ["FAKE_QEMU_PIDFILE"] + ".boots")
+n = int(boots.read_text()) + 1 if boots.exists() else 1
+boots.write_text(str(n))
+if mode == "bootpanic" or (mode == "bootpanic-once" and n == 1):
+    print("[    1.21] Oops: int3: 0000 [#1] PREEMPT SMP NOPTI", flush=True)
+    print("[    1.21] Kernel panic - not syncing: Fatal exception in interrupt", flush=True)
+    sys.exit(1)
+if mode == "bootpanic-once":
+    mode = "pass"
 print("FLUXTRACK-VM: vcan0/vcan1 up (mtu 72), uptime 1.0s", flush=True)
 if mode == "hang":
     signal.pause()  # hang until the runner kills us
@@ -333,3 +342,18 @@ def test_guest_watchdog_stops_hung_pytest_and_reports_timeout(tmp_path):
 def test_console_cleanup_strips_terminal_sequences():
     raw = "\x1bc\x1b[?7l\x1b[2J\x1b[0mSeaBIOS (version 1.16)\r\nFLUXTRACK-VM: booted\r\n"
     assert run.clean_console(raw) == "SeaBIOS (version 1.16)\nFLUXTRACK-VM: booted\n"
+
+
+def test_a_guest_that_panics_in_its_boot_is_booted_again(fake_vm):
+    """The emulated kernel can die in its own boot (seen in CI: an int3 Oops in sched_clock_cpu
+    under TCG) before a single test ran: the runner boots it again, up to BOOT_ATTEMPTS times; a
+    guest that dies after its vcan devices are up is not retried (test above)."""
+    r, _ = fake_vm("bootpanic-once")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "died during boot" in r.stdout and "booting again (2 of 3)" in r.stdout
+    assert int(Path(str(fake_vm.pidfile) + ".boots").read_text()) == 2
+    Path(str(fake_vm.pidfile) + ".boots").unlink()
+    r, _ = fake_vm("bootpanic")
+    assert r.returncode == run.EXIT_INFRA
+    assert int(Path(str(fake_vm.pidfile) + ".boots").read_text()) == run.BOOT_ATTEMPTS
+    assert "without a pytest exit status" in r.stdout

@@ -39,6 +39,7 @@ EXIT_PASS, EXIT_FAIL, EXIT_INFRA, EXIT_PREREQ = 0, 1, 2, 3
 KEEP_RUNS = 10
 GUEST_TIMEOUT_RC = (124, 137)  # GNU timeout: timed out (signal sent) / had to SIGKILL
 BOOT_ALLOWANCE = 45.0          # host timeout minus this = in-guest pytest watchdog
+BOOT_ATTEMPTS = 3              # a guest that dies before its vcan devices are up is booted again
 
 
 def cache_dir() -> Path:
@@ -339,8 +340,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vcan-vm: booting kernel {found['kver']} (timeout {a.timeout:.0f}s, run dir {rundir})",
               flush=True)
     console = rundir / "console.log"
-    status, wall, boot = run_vm(cmd, console, a.timeout, stream=not a.summary)
-    rc_py = read_exit_code(rundir)
+    for attempt in range(1, BOOT_ATTEMPTS + 1):
+        left = a.timeout - (time.monotonic() - t_start)
+        status, wall, boot = run_vm(cmd, console, left, stream=not a.summary)
+        rc_py = read_exit_code(rundir)
+        # seen in CI: the emulated guest kernel panics in its own boot (an int3 Oops in
+        # sched_clock_cpu under TCG with 2 vCPUs) before the guest script ran a single test: that
+        # is the emulator's, not the tier's, so the VM is booted again (nothing ran, nothing is lost)
+        if not (status == "exited" and boot is None and rc_py is None) or attempt == BOOT_ATTEMPTS:
+            break
+        text = clean_console(console.read_text(errors="replace"))
+        why = next((ln.strip() for ln in text.splitlines() if "Kernel panic" in ln or "Oops" in ln), "no vcan devices")
+        shutil.copyfile(console, rundir / f"console-boot{attempt}.log")
+        print(f"vcan-vm: the guest died during boot ({why}); booting again ({attempt + 1} of {BOOT_ATTEMPTS})",
+              flush=True)
     if a.junitxml and (rundir / "junit.xml").is_file():
         dst = Path(a.junitxml)
         dst.parent.mkdir(parents=True, exist_ok=True)
