@@ -562,7 +562,7 @@ def compare_runs(rec, ref) -> dict[str, float]:
 
 
 def _deterministic_in_serve(algorithm: str) -> bool:
-    """False for stf-pso: in `serve` its PSO rounds run in a worker thread (create(realtime=True)),
+    """False for stf-pso: in `serve` its PSO rounds run in a worker process (create(realtime=True)),
     applied when they finish, so the HIL run depends on timing and cannot equal an offline run."""
     return algorithm != "stf-pso"
 
@@ -619,7 +619,7 @@ def _report(plan: DemoPlan, rec, ecu_sum: dict, svc_sum: dict, how: str, args: a
                       f"max |du_s| {d_can['u_s_max']:.3g} V")
             else:
                 print(f"vs offline runner with the CAN path modelled: skipped ({plan.algorithm} runs its PSO in a "
-                      f"worker thread in serve, so the HIL run depends on timing; --algorithm stf for an exact comparison)")
+                      f"worker process in serve, so the HIL run depends on timing; --algorithm stf for an exact comparison)")
             ref_off = run_closed_loop(sc, plan.algorithm, variant, seed=plan.seed)
             d_off = compare_runs(rec, ref_off)
             out["vs_offline"] = d_off

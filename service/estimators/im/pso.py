@@ -756,7 +756,8 @@ class RoundResult:
 
 
 class ImParamTracker:
-    """Runs guarded swarm rounds on window snapshots, inline (``sync``) or in a worker thread.
+    """Runs guarded swarm rounds on window snapshots: inline (``sync``), in a worker thread, or
+    in a worker process.
 
     ``submit(win, pfix, anchor, disc, hcnt)`` starts a round (thread mode: if the worker is
     idle, else the snapshot is dropped and counted in ``dropped``; sync mode: runs now); hcnt is
