@@ -218,14 +218,14 @@ class ImFilter(Estimator):
         process noise go to the new referral, the flux behind the leakage (L_m / L_r) psi_r kept:
         the machine's state does not change with a parameter estimate. Returns that flux factor
         (1: none)."""
-        # the file's circuit's R_r at the current L_m, L_r (the L_s step below keeps R_R)
         tr = getattr(self, "tracker", None)
         if tr is not None and not tr.s.track_r_r:
             R_R = None  # not tracked: the filter's R_r as it is
-        R_r = float(self.p[P_RR]) if R_R is None else float(R_R) * (self.p[P_LR] / self.p[P_LM]) ** 2
+        # the file's circuit's R_r at the current L_m, L_r (the L_s step below keeps R_R)
+        R_r = (float(self.p[P_RR]) if R_R is None
+               else float(M.rotor_resistance_of.py_func(R_R, self.p[P_LM], self.p[P_LR])))
         if not (R_s > 0 and L_s > 0 and J > 0 and R_r > 0 and math.isfinite(R_s + L_s + J + R_r)):
             return 1.0
-        tr = getattr(self, "tracker", None)
         self.p[P_RS], self.p[P_J], self.p[P_RR] = R_s, J, R_r
         k_old = self.p[P_LM] / self.p[P_LR]
         M.take_up_inductance(self.p, L_s, tr is not None and tr.s.l_s_moves == "main")
@@ -514,7 +514,7 @@ class ImStfPso(ImStf):
 
     def _round_args(self) -> tuple[np.ndarray, int, int]:
         return (np.array([self.p[P_RS], self.p[P_LS], self.p[P_J],
-                          self.p[P_RR] * (self.p[P_LM] / self.p[P_LR]) ** 2]), int(self.cfg[K.CF_DISC]),
+                          M.inverse_gamma_R_R.py_func(self.p[P_RR], self.p[P_LM], self.p[P_LR])]), int(self.cfg[K.CF_DISC]),
                 int(self.st[K.ST_HCNT]))
 
     def _submit_waiting(self) -> None:

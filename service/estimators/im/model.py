@@ -137,6 +137,20 @@ def moved_inductances(L_s_new, L_s, L_m, L_r, R_r, main):
     return L_m_new, L_r_new, R_R * L_r_new / L_M_new
 
 
+@_inline
+def inverse_gamma_R_R(R_r, L_m, L_r):
+    """R_R = R_r (L_m / L_r)^2 (ohm): the rotor resistance as the inverse-Gamma circuit has it, the
+    same in every equivalent circuit of the machine (the one ``stf-pso`` may track)."""
+    return R_r * (L_m / L_r) ** 2
+
+
+@_inline
+def rotor_resistance_of(R_R, L_m, L_r):
+    """The circuit's R_r (ohm) for an inverse-Gamma R_R at its L_m, L_r (``inverse_gamma_R_R``
+    inverted)."""
+    return R_R * (L_r / L_m) ** 2
+
+
 def take_up_inductance(p: np.ndarray, L_s_new: float, main: bool) -> None:
     """Write a tracked L_s (H) into the parameter vector p, with L_m, L_r and R_r moved as
     ``moved_inductances`` says."""

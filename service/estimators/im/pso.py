@@ -136,14 +136,14 @@ class PsoTuning:
     circuit's: the same in every equivalent circuit, and kept by a main-flux L_s step), theta's
     fourth column, judged with R_s and L_s on the current term, trust-region scale ``R_R_STEP``
     R_R. Off by default: offline it took the file's R_r x0.8 to the plant's within 1 % and cut the
-    realistic scenarios' speed error (im-real-start 0.45-0.55 against 0.56-0.71 rad/s RMS, seeds
+    realistic scenarios' speed error (im-real-start 0.45-0.55 against 0.61-0.64 rad/s RMS, seeds
     1-3), but in serve over CAN one run each of im-real-start and im-real-start-reversal got worse
     (0.531 against 0.466, 1.49 against 0.73), and one offline seed of im-real-start-reversal
     diverged (9.0 rad/s RMS) (README "R_R tracked"). Off, the swarm searches (R_s, L_s, J) with
     the filter's R_r exactly as before.
 
     Adoption guard (``ImParamTracker.run_round``; all three derived, none per scenario):
-    scale: the parameters' own scales (R_s, L_s, J; 0: nominal): L_s's is the leakage sigma L_s
+    scale: the parameters' own scales (R_s, L_s, J, R_R; 0: nominal): L_s's is the leakage sigma L_s
     (what an L_s step moves in the paper's reading; with l_s_moves "main" a cautious step of
     1.4 % of L_s per round: measured with L_m^2 / L_r as the scale, L_s ran to its lower bound at
     6 rad/s and a sensorless start-up spiked, and im-stf-paper's R_s jump was half taken by L_s);
@@ -232,25 +232,28 @@ class PsoTuning:
                 raise ConfigError(f"pso.{name} must be a probability in (0, 1), got {v!r}")
         for name in ("lo", "hi", "nominal", "scale"):
             if len(getattr(self, name)) != N_TH:
-                raise ConfigError(f"pso.{name} needs {N_TH} values (R_s, L_s, J, R_r), got {len(getattr(self, name))}")
+                raise ConfigError(f"pso.{name} needs {N_TH} values (R_s, L_s, J, R_R), got {len(getattr(self, name))}")
         if min(self.scale) < 0.0:
-            raise ConfigError("pso.scale needs non-negative values (R_s, L_s, J, R_r)")
+            raise ConfigError("pso.scale needs non-negative values (R_s, L_s, J, R_R)")
 
     @property
     def step_scale(self) -> tuple[float, ...]:
-        """Scales of the trust region (ohm, H, kg m^2, ohm): ``scale``, or the nominal values."""
+        """Scales of the trust region (ohm, H, kg m^2, ohm: R_s, L_s, J, R_R): ``scale``, or the
+        nominal values."""
         return tuple(c if c > 0.0 else n for c, n in zip(self.scale, self.nominal))
 
 
 R_R_STEP = 0.2
 """R_R's trust-region scale as a fraction of R_R (a round moves it at most step_frac x this: 2 %).
-One round's R_r is the least certain of the four: it shows only under load, through the slip, and
+One round's R_R is the least certain of the four: it shows only under load, through the slip, and
 trades off against L_m^2 / L_r (T_r = L_M / R_R) and J in a transient. 2 % a round still follows
-any rotor heating (80 % a second at 10 kHz). Measured, offline closed loop with the rounds on the
-encoder, seeds 1-3 (README "R_r tracked"): 0.2 against 0.14, 0.5 and 1.0 (R_r's own scale, as R_s
-has): the loaded reversal of im-real-start-reversal 0.54-0.65 rad/s RMS at 0.2, 0.69-1.87 at 0.5,
-1.54-1.70 at 1.0; im-stf-paper's 2 -> 80 rad/s transition 0.09-0.11 at 0.2 and 0.5, 0.09-0.39 at
-1.0. A constant of the tracker, the same for every machine and scenario."""
+any rotor heating (80 % a second at 10 kHz). Chosen from a measurement (README "R_R tracked"),
+offline closed loop with the rounds on the encoder, seeds 1-3, made while the tracked quantity
+was still the file's R_r: 0.2 against 0.14, 0.5 and 1.0 (R_r's own scale, as R_s has): the loaded
+reversal of im-real-start-reversal 0.54-0.65 rad/s RMS at 0.2, 0.69-1.87 at 0.5, 1.54-1.70 at
+1.0; im-stf-paper's 2 -> 80 rad/s transition 0.09-0.11 at 0.2 and 0.5, 0.09-0.39 at 1.0. With R_R
+at 0.2: im-real-start-reversal 0.81-0.99 in two seeds and 9.0 (diverged) in the third. A tuned
+constant of the option, the same for every machine and scenario."""
 
 
 def default_pso_tuning(params: ImParams | None, T_s: float, sig_i: float) -> PsoTuning:
@@ -260,11 +263,11 @@ def default_pso_tuning(params: ImParams | None, T_s: float, sig_i: float) -> Pso
     a round every N/4 samples (overlapping windows: a parameter jump is seen 4x sooner than with
     one round per window; measured on im-stf-paper: R_s settles in 0.10 s instead of 0.17 s),
     s_i = the current-sensor noise std (A), s_w = 1 % of the rated electrical speed (rad/s);
-    trust-region scales R_s, sigma L_s, J, R_R_STEP R_r, a step of at most 10 % of them per round (R_s 20 % off, its temperature range
+    trust-region scales R_s, sigma L_s, J, R_R_STEP R_R, a step of at most 10 % of them per round (R_s 20 % off, its temperature range
     in the filter tuning, is followed in two rounds)."""
     if params is None:
         return PsoTuning()
-    R_R = params.R_r * (params.L_m / params.L_r) ** 2
+    R_R = M.inverse_gamma_R_R.py_func(params.R_r, params.L_m, params.L_r)
     nom = (params.R_s, params.L_s, params.J, R_R)
     r = params.nominal()
     w_m_n = r.w_M_n * params.n_p
@@ -383,7 +386,7 @@ def _fit_chunk(th: np.ndarray, c0: int, m: int, pfix: np.ndarray, win: np.ndarra
     for s in range(m):
         R_s, L_s, J = th[c0 + s, TH_RS], th[c0 + s, TH_LS], th[c0 + s, TH_J]
         # the particle's R_R in the file's circuit (not searched: the filter's R_r as it is)
-        R_r_now = th[c0 + s, TH_RR] * (L_r0 / L_m0) ** 2 if trr else R_r0
+        R_r_now = M.rotor_resistance_of(th[c0 + s, TH_RR], L_m0, L_r0) if trr else R_r0
         L_m, L_r, R_r = M.moved_inductances(L_s, L_s0, L_m0, L_r0, R_r_now, main)
         z[Z_LM * ZW + s], z[Z_LR * ZW + s] = L_m, L_r
         coef = M.coefficients(R_s, L_s, R_r, L_r, L_m, n_p, J, B)
@@ -465,7 +468,7 @@ def _fit_chunk(th: np.ndarray, c0: int, m: int, pfix: np.ndarray, win: np.ndarra
 @njit(cache=True, nogil=True)
 def fit_batch(th: np.ndarray, m: int, pfix: np.ndarray, win: np.ndarray, n: int, cfg: np.ndarray,
               anchor: np.ndarray, nom: np.ndarray, f_out: np.ndarray, v_out: np.ndarray, z: np.ndarray) -> None:
-    """(fitness, V_dt) of the first m rows of th ((R_s, L_s, J, R_r) each) on the window rows win[0:n]
+    """(fitness, V_dt) of the first m rows of th ((R_s, L_s, J, R_R) each) on the window rows win[0:n]
     (im_kernels.H_* columns: u_a u_b i_a i_b w_ref x0..x5) into f_out[:m], v_out[:m]; z: scratch
     (N_Z * ZW). Allocation-free. The particles advance together sample by sample (the window's
     reads and the dead-time shape once per sample, the particle loop vectorised).
@@ -497,7 +500,7 @@ def _fit(th, pfix, win, n, cfg, anchor, nom):
     (R_s, L_s, J, R_R), or (R_s, L_s, J) with R_R the filter's (pfix)."""
     t = np.empty((1, N_TH))
     a = np.empty(N_TH)
-    R_R = pfix[P_RR] * (pfix[P_LM] / pfix[P_LR]) ** 2
+    R_R = M.inverse_gamma_R_R(pfix[P_RR], pfix[P_LM], pfix[P_LR])
     for j in range(N_TH):
         t[0, j] = th[j] if j < th.shape[0] else R_R
         a[j] = anchor[j] if j < anchor.shape[0] else R_R
@@ -510,9 +513,9 @@ def _fit(th, pfix, win, n, cfg, anchor, nom):
 @njit(cache=True, nogil=True)
 def fitness(th: np.ndarray, pfix: np.ndarray, win: np.ndarray, n: int, cfg: np.ndarray, anchor: np.ndarray,
             nom: np.ndarray) -> float:
-    """The swarm's fitness of th = (R_s, L_s, J[, R_r]) on win[0:n] (``fit_batch``: with the
+    """The swarm's fitness of th = (R_s, L_s, J[, R_R]) on win[0:n] (``fit_batch``: with the
     window's initial flux and the inverter's voltage error fitted in closed form where cfg says
-    so; without R_r, the filter's)."""
+    so; without R_R, the filter's)."""
     return _fit(th, pfix, win, n, cfg, anchor, nom)[0]
 
 
@@ -520,7 +523,7 @@ def fitness(th: np.ndarray, pfix: np.ndarray, win: np.ndarray, n: int, cfg: np.n
 def fitted_vdt(th: np.ndarray, pfix: np.ndarray, win: np.ndarray, n: int, cfg: np.ndarray, anchor: np.ndarray,
                nom: np.ndarray) -> float:
     """The inverter voltage error V_dt (V per phase) that best explains win[0:n] with th = (R_s,
-    L_s, J[, R_r]) (``fit_batch``); NaN where it is not fitted or not told apart."""
+    L_s, J[, R_R]) (``fit_batch``); NaN where it is not fitted or not told apart."""
     return _fit(th, pfix, win, n, cfg, anchor, nom)[1]
 
 
@@ -647,10 +650,10 @@ class Swarm:
         self.started = True
 
     def round(self, win: np.ndarray, pfix: np.ndarray, anchor: np.ndarray, disc: int) -> tuple[np.ndarray, float]:
-        """One dynamic round on the window rows ``win`` (N x N_H); anchor: current (R_s, L_s, J, R_r)."""
+        """One dynamic round on the window rows ``win`` (N x N_H); anchor: current (R_s, L_s, J[, R_R])."""
         anchor = with_r_r(anchor, pfix)
         if not self.s.track_r_r:
-            # R_r not tracked: the swarm searches the other three with the filter's R_r
+            # R_R not tracked: the swarm searches the other three with the filter's R_r
             self.lo[TH_RR] = self.hi[TH_RR] = anchor[TH_RR]
             self.vmax[TH_RR] = 0.0
             self.pos[:, TH_RR] = self.pbest[:, TH_RR] = anchor[TH_RR]
@@ -697,7 +700,7 @@ class Swarm:
 
 def rotor_resistance_R(p: np.ndarray) -> float:
     """R_R = R_r (L_m / L_r)^2 (ohm) of a kernel parameter vector: the tracked rotor resistance."""
-    return float(p[P_RR] * (p[P_LM] / p[P_LR]) ** 2)
+    return float(M.inverse_gamma_R_R.py_func(p[P_RR], p[P_LM], p[P_LR]))
 
 
 def with_r_r(theta: np.ndarray, pfix: np.ndarray) -> np.ndarray:
@@ -962,7 +965,7 @@ class ImParamTracker:
                 ec = anchor.copy()
                 ec[el] = cand[el]
                 stat = self._lr_stat(anchor, ec, pfix, w, disc, self._cfg_i)
-                if stat > self._chi2_accept_k(moved):
+                if stat > self._chi2_accept_dof[moved]:
                     out[el] = cand[el]
                     accepted = True
                 else:
@@ -1026,9 +1029,6 @@ class ImParamTracker:
                            rows=int(w.shape[0]), change_at=None if r is None else first + r, hcnt=hcnt,
                            x_old=x_old, x_new=x_new, P_new=P_new, v_dt=v_dt)
 
-    def _chi2_accept_k(self, moved: int) -> float:
-        return self._chi2_accept_dof[moved]
-
     def excitation(self, th: np.ndarray, pfix: np.ndarray, w: np.ndarray, disc: int) -> tuple[bool, ...]:
         """Which of (R_s, L_s, J, R_r) the window ``w`` informs, at the parameters th.
 
@@ -1078,7 +1078,8 @@ class ImParamTracker:
         st, P, _, cfg, p, _ = _mem_views(m)
         p[P_RS], p[P_J] = theta[TH_RS], theta[TH_J]
         if self.s.track_r_r:
-            p[P_RR] = theta[TH_RR] * (p[P_LR] / p[P_LM]) ** 2  # R_R in the file's circuit, before the L_s step
+            # R_R in the file's circuit, before the L_s step
+            p[P_RR] = M.rotor_resistance_of.py_func(theta[TH_RR], p[P_LM], p[P_LR])
         k_old = p[P_LM] / p[P_LR]
         M.take_up_inductance(p, float(theta[TH_LS]), self.s.l_s_moves == "main")
         p[P_VDT] = v_dt
